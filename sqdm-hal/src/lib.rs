@@ -1,0 +1,3 @@
+//! sqdm-hal: analog front end, converter drivers, sample loop and wire protocol.
+#![no_std]
+#![forbid(unsafe_code)]

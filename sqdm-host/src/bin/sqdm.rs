@@ -1,0 +1,2 @@
+//! The `sqdm` command line.
+fn main() {}

@@ -1,0 +1,2 @@
+//! sqdm-host: simulator, emulated board, serial client and tuning console.
+#![forbid(unsafe_code)]
