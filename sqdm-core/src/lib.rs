@@ -1,3 +1,42 @@
-//! sqdm-core: the control core of scanning quantum dot microscopy.
+#![doc = include_str!("../README.md")]
 #![no_std]
 #![forbid(unsafe_code)]
+// Nothing in the core may panic: no unwrap/expect/panic outside tests.
+#![cfg_attr(
+    not(test),
+    deny(
+        clippy::unwrap_used,
+        clippy::expect_used,
+        clippy::panic,
+        clippy::indexing_slicing
+    )
+)]
+
+pub mod dither;
+pub mod error;
+pub mod esc;
+pub mod feedforward;
+pub mod filter;
+pub mod noise;
+pub mod num;
+pub mod plant;
+pub mod potential;
+pub mod spectrum;
+pub mod stc;
+pub mod twodof;
+
+pub use error::{Guideline, Guidelines, ParamError, Problem};
+pub use esc::{Esc, EscParams, EscState, GainCompensation};
+pub use feedforward::{
+    Direction, Feedforward, FeedforwardParams, FeedforwardSource, FeedforwardState,
+};
+pub use filter::FirstOrder;
+pub use num::Real;
+pub use plant::{Plant, PlantParams};
+pub use potential::PotentialReference;
+pub use spectrum::{Dip, DipPositions, Spectrum, SpectrumParams};
+pub use stc::{Stc, StcParams, StcReference};
+pub use twodof::{
+    ControllerParams, Faults, Feedback, FeedbackParams, LimitParams, Output, Status, TwoDof,
+    TwoDofState,
+};

@@ -1,0 +1,522 @@
+//! Feedforward from earlier scan passes (Sec. III-C).
+//!
+//! While a pass is scanned, Vb (without dither) is accumulated into bins of
+//! the **measured** x position; when the pass ends, each bin's mean is
+//! smoothed by a moving mean over `window` bins (the paper's mean filter)
+//! and kept. During later passes [`Feedforward::predict`] interpolates that
+//! smoothed line linearly at the current measured x, so a scan speed that
+//! varies within a line is handled: the prediction follows position, not
+//! time.
+//!
+//! # Which earlier pass
+//!
+//! Every line is scanned forward then backward. [`FeedforwardSource`]
+//! chooses what a pass uses:
+//!
+//! * `PreviousPass`: the pass just completed, whichever direction (for a
+//!   backward pass that is the forward pass of the same line; for a forward
+//!   pass, the backward pass of the line before). The freshest data; its
+//!   tracking lag points the other way.
+//! * `SameDirection`: the last pass in the same direction (the paper's
+//!   "previous line" read literally): same lag direction, one pass older.
+//! * `BothPasses`: the mean of the last forward and last backward pass,
+//!   whose opposite lags cancel to first order.
+//!
+//! The simulator measures all three (`sqdm experiment` in sqdm-host).
+//!
+//! # Cost
+//!
+//! `record` and `predict` are O(1) per sample. The smoothing runs once per
+//! pass, in [`Feedforward::begin_pass`]: O(bins) additions and `bins`
+//! divisions (a sliding window sum), bounded and allocation-free.
+
+use crate::error::ParamError;
+use crate::num::{Accumulator, Real};
+
+/// Scan direction of a pass.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "lowercase"))]
+pub enum Direction {
+    /// x increasing.
+    Forward,
+    /// x decreasing.
+    Backward,
+}
+
+/// Which earlier pass the feedforward predicts from (see module docs).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "snake_case"))]
+pub enum FeedforwardSource {
+    /// The most recently completed pass.
+    #[default]
+    PreviousPass,
+    /// The last completed pass in the same direction.
+    SameDirection,
+    /// Mean of the last forward and the last backward pass.
+    BothPasses,
+}
+
+/// Feedforward parameters.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct FeedforwardParams {
+    /// x at the left edge of the first bin, Å.
+    pub x_start: f32,
+    /// x at the right edge of the last bin, Å (> `x_start`).
+    pub x_end: f32,
+    /// Number of position bins (1 ..= the buffer capacity `N`).
+    pub bins: u16,
+    /// Moving-mean window n, in bins (odd, 1 = no smoothing).
+    pub window: u16,
+    /// Which earlier pass to predict from.
+    pub source: FeedforwardSource,
+}
+
+impl FeedforwardParams {
+    /// One bin per pixel of an `pixels`-wide line of `length` Å, with the
+    /// given window.
+    pub const fn per_pixel(length: f32, pixels: u16, window: u16) -> Self {
+        Self {
+            x_start: 0.0,
+            x_end: length,
+            bins: pixels,
+            window,
+            source: FeedforwardSource::PreviousPass,
+        }
+    }
+}
+
+/// Feedforward configuration in the loop's numeric type.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Feedforward<T> {
+    x_start: T,
+    bins_per_angstrom: T,
+    half: T,
+    bins: usize,
+    half_window: usize,
+    source: FeedforwardSource,
+    params: FeedforwardParams,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Line<T, const N: usize> {
+    value: [T; N],
+    valid: [bool; N],
+    present: bool,
+}
+
+impl<T: Real, const N: usize> Line<T, N> {
+    fn new() -> Self {
+        Self {
+            value: [T::ZERO; N],
+            valid: [false; N],
+            present: false,
+        }
+    }
+}
+
+/// Feedforward running state: the pass being recorded and the smoothed
+/// last forward and backward passes, `N` bins each (fixed capacity).
+#[derive(Clone, Debug)]
+pub struct FeedforwardState<T, const N: usize> {
+    sum: [Accumulator<T>; N],
+    count: [u16; N],
+    recording: Option<Direction>,
+    forward: Line<T, N>,
+    backward: Line<T, N>,
+    last: Option<Direction>,
+    generation: u32,
+}
+
+impl<T: Real, const N: usize> FeedforwardState<T, N> {
+    /// An empty state (no pass recorded, nothing to predict from).
+    pub fn new() -> Self {
+        Self {
+            sum: [Accumulator::new(T::ZERO); N],
+            count: [0; N],
+            recording: None,
+            forward: Line::new(),
+            backward: Line::new(),
+            last: None,
+            generation: 0,
+        }
+    }
+
+    /// Incremented whenever the data predictions come from changes (a pass
+    /// was completed or the state was cleared); the 2DOF controller uses it
+    /// for bumpless transfer.
+    pub fn generation(&self) -> u32 {
+        self.generation
+    }
+
+    /// The direction of the pass being recorded, if any.
+    pub fn recording(&self) -> Option<Direction> {
+        self.recording
+    }
+
+    /// Whether any completed pass is available.
+    pub fn has_data(&self) -> bool {
+        self.forward.present || self.backward.present
+    }
+
+    /// Drops all recorded data (e.g. after changing the bin layout).
+    pub fn clear(&mut self) {
+        let generation = self.generation.wrapping_add(1);
+        *self = Self::new();
+        self.generation = generation;
+    }
+
+    fn line(&self, d: Direction) -> &Line<T, N> {
+        match d {
+            Direction::Forward => &self.forward,
+            Direction::Backward => &self.backward,
+        }
+    }
+}
+
+impl<T: Real, const N: usize> Default for FeedforwardState<T, N> {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl<T: Real> Feedforward<T> {
+    /// Builds the feedforward; `capacity` is the buffer size `N` of the
+    /// state it will run with.
+    pub fn new(params: &FeedforwardParams, capacity: usize) -> Result<Self, ParamError> {
+        ParamError::check("feedforward.x_start", params.x_start, -1e7, 1e7)?;
+        ParamError::check(
+            "feedforward.x_end",
+            params.x_end,
+            params.x_start + 1e-3,
+            params.x_start + 1e7,
+        )?;
+        let cap = capacity.min(u16::MAX as usize) as f32;
+        ParamError::check("feedforward.bins", params.bins as f32, 1.0, cap)?;
+        ParamError::check(
+            "feedforward.window",
+            params.window as f32,
+            1.0,
+            params.bins as f32,
+        )?;
+        if params.window % 2 == 0 {
+            return Err(ParamError::new(
+                "feedforward.window",
+                params.window as f32,
+                crate::error::Problem::NotOdd,
+            ));
+        }
+        let bins = params.bins as usize;
+        let per_angstrom = bins as f32 / (params.x_end - params.x_start);
+        Ok(Self {
+            x_start: T::from_f32(params.x_start),
+            bins_per_angstrom: T::from_f32(per_angstrom),
+            half: T::from_f32(0.5),
+            bins,
+            half_window: (params.window / 2) as usize,
+            source: params.source,
+            params: *params,
+        })
+    }
+
+    /// The parameters this configuration was built from.
+    pub fn params(&self) -> &FeedforwardParams {
+        &self.params
+    }
+
+    /// Position in bin units, `(x − x_start)·bins/length`.
+    #[inline]
+    fn bin_coordinate(&self, x: T) -> T {
+        (x - self.x_start) * self.bins_per_angstrom
+    }
+
+    /// Ends the pass being recorded (smoothing it into the kept line of its
+    /// direction) and starts recording a pass in `direction`.
+    pub fn begin_pass<const N: usize>(
+        &self,
+        state: &mut FeedforwardState<T, N>,
+        direction: Direction,
+    ) {
+        if let Some(done) = state.recording {
+            if state.count.iter().take(self.bins).any(|&c| c > 0) {
+                self.finish(state, done);
+            }
+        }
+        for (sum, count) in state.sum.iter_mut().zip(state.count.iter_mut()) {
+            sum.set(T::ZERO);
+            *count = 0;
+        }
+        state.recording = Some(direction);
+    }
+
+    fn finish<const N: usize>(&self, state: &mut FeedforwardState<T, N>, done: Direction) {
+        let bins = self.bins.min(N);
+        let h = self.half_window;
+        let FeedforwardState {
+            sum,
+            count,
+            forward,
+            backward,
+            ..
+        } = state;
+        let line = match done {
+            Direction::Forward => forward,
+            Direction::Backward => backward,
+        };
+        // Sliding window over the bin means; only visited bins count.
+        let mean = |j: usize| -> Option<T> {
+            match (sum.get(j), count.get(j)) {
+                (Some(s), Some(&c)) if c > 0 && j < bins => Some(s.value().div_count(c as u32)),
+                _ => None,
+            }
+        };
+        let mut acc = Accumulator::new(T::ZERO);
+        let mut n = 0u32;
+        for m in (0..h.min(bins)).filter_map(mean) {
+            acc.add(m);
+            n += 1;
+        }
+        let slots = line.valid.iter_mut().zip(line.value.iter_mut());
+        for (i, (valid, value)) in slots.enumerate().take(bins) {
+            if let Some(m) = mean(i + h) {
+                acc.add(m);
+                n += 1;
+            }
+            if let Some(m) = i.checked_sub(h + 1).and_then(mean) {
+                acc.add(-m);
+                n = n.saturating_sub(1);
+            }
+            *valid = n > 0;
+            *value = acc.value().div_count(n);
+        }
+        line.present = true;
+        state.last = Some(done);
+        state.generation = state.generation.wrapping_add(1);
+    }
+
+    /// Records the bias `vb` (without dither) at measured position `x`.
+    /// Positions outside the bin range are not recorded.
+    #[inline]
+    pub fn record<const N: usize>(&self, state: &mut FeedforwardState<T, N>, x: T, vb: T) {
+        if state.recording.is_none() {
+            return;
+        }
+        let u = self.bin_coordinate(x);
+        if u < T::ZERO {
+            return;
+        }
+        let i = u.to_index() as usize;
+        if i >= self.bins {
+            return;
+        }
+        if let (Some(sum), Some(count)) = (state.sum.get_mut(i), state.count.get_mut(i)) {
+            if *count < u16::MAX {
+                sum.add(vb);
+                *count += 1;
+            }
+        }
+    }
+
+    fn predict_line<const N: usize>(&self, line: &Line<T, N>, x: T) -> Option<T> {
+        if !line.present {
+            return None;
+        }
+        let bins = self.bins.min(N).max(1);
+        // Bin centres sit at i + 1/2; interpolate between the two around u.
+        let u = self.bin_coordinate(x) - self.half;
+        let (i0, frac) = if u <= T::ZERO {
+            (0, T::ZERO)
+        } else {
+            let i = u.to_index() as usize;
+            if i >= bins - 1 {
+                (bins - 1, T::ZERO)
+            } else {
+                (i, u - T::from_index(i as i32))
+            }
+        };
+        let i1 = (i0 + 1).min(bins - 1);
+        let at = |i: usize| match (line.valid.get(i), line.value.get(i)) {
+            (Some(true), Some(&v)) => Some(v),
+            _ => None,
+        };
+        match (at(i0), at(i1)) {
+            (Some(v0), Some(v1)) => Some(v0 + frac * (v1 - v0)),
+            (Some(v), None) | (None, Some(v)) => Some(v),
+            (None, None) => None,
+        }
+    }
+
+    /// The feedforward bias at measured position `x` for the pass being
+    /// recorded, or `None` if no usable earlier pass covers `x`.
+    #[inline]
+    pub fn predict<const N: usize>(&self, state: &FeedforwardState<T, N>, x: T) -> Option<T> {
+        let current = state.recording.unwrap_or(Direction::Forward);
+        match self.source {
+            FeedforwardSource::PreviousPass => self.predict_line(state.line(state.last?), x),
+            FeedforwardSource::SameDirection => self.predict_line(state.line(current), x),
+            FeedforwardSource::BothPasses => {
+                match (
+                    self.predict_line(&state.forward, x),
+                    self.predict_line(&state.backward, x),
+                ) {
+                    (Some(f), Some(b)) => Some(self.half * (f + b)),
+                    (Some(v), None) | (None, Some(v)) => Some(v),
+                    (None, None) => None,
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const N: usize = 64;
+
+    fn ff(window: u16, source: FeedforwardSource) -> Feedforward<f32> {
+        Feedforward::new(
+            &FeedforwardParams {
+                x_start: 0.0,
+                x_end: 600.0,
+                bins: 60,
+                window,
+                source,
+            },
+            N,
+        )
+        .unwrap()
+    }
+
+    /// Scans one pass of `profile` with a non-uniform speed profile.
+    fn scan(
+        f: &Feedforward<f32>,
+        s: &mut FeedforwardState<f32, N>,
+        dir: Direction,
+        profile: impl Fn(f32) -> f32,
+    ) {
+        f.begin_pass(s, dir);
+        let steps = 5000;
+        for n in 0..steps {
+            // x(t) with speed varying 0.5x … 1.5x along the line.
+            let t = n as f32 / steps as f32;
+            let p = t - 0.5 * (core::f32::consts::TAU * t).sin() / core::f32::consts::TAU;
+            let x = match dir {
+                Direction::Forward => 600.0 * p,
+                Direction::Backward => 600.0 * (1.0 - p),
+            };
+            f.record(s, x, profile(x));
+        }
+    }
+
+    #[test]
+    fn predicts_previous_line_at_arbitrary_x_and_speed() {
+        let f = ff(1, FeedforwardSource::PreviousPass);
+        let mut s = FeedforwardState::<f32, N>::new();
+        assert_eq!(f.predict(&s, 100.0), None);
+        // A linear profile: bin means are the profile at bin centres (up to
+        // the speed change within a bin, which shifts a bin's mean position
+        // by < 1 % of its width here), and linear interpolation between
+        // centres is exact for a line.
+        let profile = |x: f32| -1.3 + 1e-4 * x;
+        scan(&f, &mut s, Direction::Forward, profile);
+        f.begin_pass(&mut s, Direction::Backward);
+        for &x in &[7.0f32, 123.4, 300.0, 512.5, 594.0] {
+            let p = f.predict(&s, x).unwrap();
+            let tol = 0.01 * 1e-4 * 10.0;
+            assert!((p - profile(x)).abs() < tol, "x={x}: {p} vs {}", profile(x));
+        }
+        // Beyond the ends: the edge bin centres' values.
+        assert!((f.predict(&s, -50.0).unwrap() - profile(5.0)).abs() < 1e-5);
+        assert!((f.predict(&s, 900.0).unwrap() - profile(595.0)).abs() < 1e-5);
+    }
+
+    #[test]
+    fn moving_mean_matches_direct_computation() {
+        let window = 7u16;
+        let f = ff(window, FeedforwardSource::PreviousPass);
+        let mut s = FeedforwardState::<f32, N>::new();
+        let profile = |x: f32| (x / 40.0).sin() * 0.05 + if x > 300.0 { 0.06 } else { 0.0 };
+        scan(&f, &mut s, Direction::Forward, profile);
+        // Reference: bin means computed directly, then a truncated window.
+        let mut sum = [0.0f64; 60];
+        let mut cnt = [0u32; 60];
+        let steps = 5000;
+        for n in 0..steps {
+            let t = n as f32 / steps as f32;
+            let p = t - 0.5 * (core::f32::consts::TAU * t).sin() / core::f32::consts::TAU;
+            let x = 600.0 * p;
+            let i = (x / 10.0) as usize;
+            if i < 60 {
+                sum[i] += profile(x) as f64;
+                cnt[i] += 1;
+            }
+        }
+        f.begin_pass(&mut s, Direction::Backward);
+        for i in 0..60usize {
+            let lo = i.saturating_sub(3);
+            let hi = (i + 3).min(59);
+            let vals: f64 = (lo..=hi).map(|j| sum[j] / cnt[j] as f64).sum();
+            let expected = vals / (hi - lo + 1) as f64;
+            let got = f.predict(&s, 10.0 * i as f32 + 5.0).unwrap() as f64;
+            assert!(
+                (got - expected).abs() < 1e-6,
+                "bin {i}: {got} vs {expected}"
+            );
+        }
+    }
+
+    #[test]
+    fn sources_pick_the_documented_pass() {
+        let mut s = FeedforwardState::<f32, N>::new();
+        let prev = ff(1, FeedforwardSource::PreviousPass);
+        let same = ff(1, FeedforwardSource::SameDirection);
+        let both = ff(1, FeedforwardSource::BothPasses);
+        scan(&prev, &mut s, Direction::Forward, |_| 1.0);
+        scan(&prev, &mut s, Direction::Backward, |_| 2.0);
+        // Now recording a forward pass (begin_pass inside scan finished the
+        // backward one).
+        prev.begin_pass(&mut s, Direction::Forward);
+        assert_eq!(prev.predict(&s, 300.0), Some(2.0));
+        assert_eq!(same.predict(&s, 300.0), Some(1.0));
+        assert_eq!(both.predict(&s, 300.0), Some(1.5));
+    }
+
+    #[test]
+    fn generation_counts_completed_passes() {
+        let f = ff(3, FeedforwardSource::PreviousPass);
+        let mut s = FeedforwardState::<f32, N>::new();
+        let g0 = s.generation();
+        f.begin_pass(&mut s, Direction::Forward); // nothing recorded yet
+        assert_eq!(s.generation(), g0);
+        f.record(&mut s, 10.0, 1.0);
+        f.begin_pass(&mut s, Direction::Backward);
+        assert_eq!(s.generation(), g0 + 1);
+    }
+
+    #[test]
+    fn rejects_bad_layout() {
+        let mut p = FeedforwardParams::per_pixel(600.0, 60, 5);
+        p.bins = 65;
+        assert_eq!(
+            Feedforward::<f32>::new(&p, N).unwrap_err().field,
+            "feedforward.bins"
+        );
+        let p = FeedforwardParams::per_pixel(600.0, 60, 4);
+        assert_eq!(
+            Feedforward::<f32>::new(&p, N).unwrap_err().field,
+            "feedforward.window"
+        );
+        let mut p = FeedforwardParams::per_pixel(600.0, 60, 5);
+        p.x_end = -1.0;
+        assert_eq!(
+            Feedforward::<f32>::new(&p, N).unwrap_err().field,
+            "feedforward.x_end"
+        );
+    }
+}

@@ -1,0 +1,147 @@
+//! The microscope as a plant (Sec. II-C), so a board or a test can emulate it.
+//!
+//! Vb → static spectrum Δf(Vb) → PLL (unity-DC-gain first-order system,
+//! bandwidth ω_PLL) → additive white Gaussian noise → measured Δf.
+//!
+//! The DAC holds Vb between samples, so the PLL is discretised exactly by
+//! the step-invariant section of [`crate::filter`]: the value measured at
+//! sample n responds to the bias applied during the previous sample period.
+//! This is the one-sample delay the ESC compensation accounts for.
+
+use crate::error::ParamError;
+use crate::filter::FirstOrder;
+use crate::noise::Gaussian;
+use crate::spectrum::{DipPositions, Spectrum, SpectrumParams};
+
+/// Plant parameters.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct PlantParams {
+    /// The spectrum model (Tab. I by default).
+    pub spectrum: SpectrumParams,
+    /// PLL bandwidth ω_PLL in rad/s (paper: 10 s⁻¹ from a step-response fit).
+    pub pll_omega: f32,
+    /// Standard deviation of the white measurement noise on Δf, Hz
+    /// (paper: 0.03 Hz). Zero gives a noise-free plant.
+    pub noise_sigma: f32,
+}
+
+impl PlantParams {
+    /// The paper's simulation plant: Tab. I, ω_PLL = 10 s⁻¹, σ = 0.03 Hz.
+    pub const fn paper() -> Self {
+        Self {
+            spectrum: SpectrumParams::paper(),
+            pll_omega: 10.0,
+            noise_sigma: 0.03,
+        }
+    }
+}
+
+impl Default for PlantParams {
+    fn default() -> Self {
+        Self::paper()
+    }
+}
+
+/// The emulated microscope: spectrum, PLL state and noise generator.
+#[derive(Clone, Debug)]
+pub struct Plant {
+    spectrum: Spectrum,
+    pll: FirstOrder<f32>,
+    pll_state: f32,
+    noise_sigma: f32,
+    noise: Gaussian,
+}
+
+impl Plant {
+    /// A plant sampled every `ts` s with noise seed `seed`, its PLL settled
+    /// at the spectrum value of `vb0` with the dips at `dips`.
+    pub fn new(
+        params: &PlantParams,
+        ts: f32,
+        seed: u64,
+        vb0: f32,
+        dips: DipPositions,
+    ) -> Result<Self, ParamError> {
+        let spectrum = Spectrum::new(params.spectrum)?;
+        let pll = FirstOrder::new("plant.pll_omega", params.pll_omega, ts)?;
+        ParamError::check("plant.noise_sigma", params.noise_sigma, 0.0, 100.0)?;
+        Ok(Self {
+            pll_state: spectrum.delta_f(vb0, dips),
+            spectrum,
+            pll,
+            noise_sigma: params.noise_sigma,
+            noise: Gaussian::new(seed),
+        })
+    }
+
+    /// The spectrum model.
+    pub fn spectrum(&self) -> &Spectrum {
+        &self.spectrum
+    }
+
+    /// The noise-free PLL output (what the PLL would show without noise).
+    pub fn pll_output(&self) -> f32 {
+        self.pll_state
+    }
+
+    /// One sample period: the ADC reads the PLL output (plus noise) at the
+    /// start of the period, then `vb` is applied and held for the period.
+    /// Returns the measured Δf.
+    #[inline]
+    pub fn step(&mut self, vb: f32, dips: DipPositions) -> f32 {
+        let noise = if self.noise_sigma > 0.0 {
+            self.noise_sigma * self.noise.sample()
+        } else {
+            0.0
+        };
+        let measured = self.pll_state + noise;
+        let target = self.spectrum.delta_f(vb, dips);
+        self.pll.lowpass(&mut self.pll_state, target);
+        measured
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pll_step_response_is_first_order_with_one_sample_delay() {
+        let params = PlantParams {
+            noise_sigma: 0.0,
+            ..PlantParams::paper()
+        };
+        let dips = SpectrumParams::paper_positions();
+        let ts = 5e-3;
+        let v0 = 0.0f32;
+        let v1 = 1.0f32;
+        let mut plant = Plant::new(&params, ts, 1, v0, dips).unwrap();
+        let s = *plant.spectrum();
+        let (f0, f1) = (s.delta_f(v0, dips) as f64, s.delta_f(v1, dips) as f64);
+        for n in 0..400 {
+            let y = plant.step(v1, dips) as f64;
+            // Bias stepped at t = 0 is first seen at sample 1.
+            let t = n as f64 * ts as f64;
+            let expected = f1 + (f0 - f1) * (-10.0 * t).exp();
+            assert!((y - expected).abs() < 1e-5, "n={n}: {y} vs {expected}");
+        }
+    }
+
+    #[test]
+    fn noise_has_configured_sigma() {
+        let params = PlantParams::paper();
+        let dips = SpectrumParams::paper_positions();
+        let mut plant = Plant::new(&params, 5e-3, 9, 0.0, dips).unwrap();
+        let settled = plant.pll_output() as f64;
+        let n = 50_000;
+        let mut s2 = 0.0f64;
+        for _ in 0..n {
+            let y = plant.step(0.0, dips) as f64;
+            s2 += (y - settled).powi(2);
+        }
+        let sigma = (s2 / n as f64).sqrt();
+        assert!((sigma - 0.03).abs() < 0.03 * 0.02, "sigma {sigma}");
+    }
+}

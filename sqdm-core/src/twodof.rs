@@ -1,0 +1,417 @@
+//! The 2DOF controller: feedback (ESC or STC) plus feedforward, with the
+//! output clamp, anti-windup, slew limit and fault hold.
+//!
+//! ```text
+//! Vb     = I + Vb_FF(x)              (for the image: no dither)
+//! Vb_mod = clamp(Vb + dither)        (to the DAC)
+//! I[n+1] = I[n] + ΔVb_feedback       (one integrator for both feedback laws)
+//! ```
+//!
+//! * **One integrator.** ESC and STC each produce an increment per sample;
+//!   the 2DOF controller owns the integral `I`, so anti-windup and bumpless
+//!   transfer exist once.
+//! * **Bumpless transfer.** Whenever the feedforward *source* changes —
+//!   switched on or off, or a pass completed so predictions now come from a
+//!   newer line — `I` absorbs the step so `Vb` is continuous. Changes of the
+//!   prediction with x within a pass are the feedforward's job and pass
+//!   through. Where the prediction has no data (an unvisited bin), the last
+//!   feedforward value is held.
+//! * **Clamp and slew.** `Vb` moves at most `slew_rate·Ts` per sample and
+//!   stays in `[vb_min, vb_max]`; when either limit acts, `I` is set back to
+//!   what the limited output implies (back-calculation), so it never winds
+//!   up. `Vb_mod` is clamped to the same range.
+//! * **Faults.** A Δf sample that is not finite or exceeds `delta_f_limit`,
+//!   or a non-finite position, never reaches the output: the loop holds the
+//!   last `Vb` (no dither) and latches a fault flag. It stays held until
+//!   [`TwoDof::clear_faults`], after which it resumes from the held bias.
+
+use crate::error::ParamError;
+use crate::esc::{Esc, EscParams, EscState};
+use crate::feedforward::{Direction, Feedforward, FeedforwardParams, FeedforwardState};
+use crate::num::{Accumulator, Real};
+use crate::spectrum::{Dip, DipPositions, Spectrum};
+use crate::stc::{Stc, StcParams};
+
+/// Which feedback law, with its parameters.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "snake_case"))]
+pub enum FeedbackParams {
+    /// Extremum seeking.
+    Esc(EscParams),
+    /// Slope tracking.
+    Stc(StcParams),
+}
+
+/// Output limits and input plausibility limits.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct LimitParams {
+    /// Lowest bias the DAC may be given, V.
+    pub vb_min: f32,
+    /// Highest bias the DAC may be given, V.
+    pub vb_max: f32,
+    /// Largest bias rate of change, V/s.
+    pub slew_rate: f32,
+    /// Largest plausible |Δf|, Hz; beyond it a sample is a fault.
+    pub delta_f_limit: f32,
+}
+
+impl LimitParams {
+    /// ±10 V, 5 V/s, |Δf| ≤ 50 Hz.
+    pub const fn default_limits() -> Self {
+        Self {
+            vb_min: -10.0,
+            vb_max: 10.0,
+            slew_rate: 5.0,
+            delta_f_limit: 50.0,
+        }
+    }
+}
+
+impl Default for LimitParams {
+    fn default() -> Self {
+        Self::default_limits()
+    }
+}
+
+/// Everything that configures the loop.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct ControllerParams {
+    /// Sample period Ts, s (50 µs … 10 ms; paper 5 ms).
+    pub ts: f32,
+    /// The dip being tracked.
+    pub dip: Dip,
+    /// The feedback law.
+    pub feedback: FeedbackParams,
+    /// The feedforward line buffer.
+    pub feedforward: FeedforwardParams,
+    /// Output and input limits.
+    pub limits: LimitParams,
+}
+
+/// The feedback law in the loop's numeric type.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Feedback<T> {
+    /// Extremum seeking.
+    Esc(Esc<T>),
+    /// Slope tracking.
+    Stc(Stc<T>),
+}
+
+/// Latched fault flags (bits).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct Faults(pub u8);
+
+impl Faults {
+    /// A Δf sample was NaN or infinite.
+    pub const DELTA_F_NOT_FINITE: u8 = 1 << 0;
+    /// A Δf sample exceeded the configured limit.
+    pub const DELTA_F_OUT_OF_RANGE: u8 = 1 << 1;
+    /// A position sample was NaN or infinite.
+    pub const POSITION_NOT_FINITE: u8 = 1 << 2;
+
+    /// Whether no fault is latched.
+    pub fn is_clear(self) -> bool {
+        self.0 == 0
+    }
+
+    /// Whether `bit` is latched.
+    pub fn has(self, bit: u8) -> bool {
+        self.0 & bit != 0
+    }
+}
+
+/// Per-sample status flags (bits; not latched).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct Status(pub u8);
+
+impl Status {
+    /// The output clamp limited Vb or Vb_mod.
+    pub const CLAMPED: u8 = 1 << 0;
+    /// The slew limit acted.
+    pub const SLEW_LIMITED: u8 = 1 << 1;
+    /// The loop is holding (a fault is latched).
+    pub const HOLDING: u8 = 1 << 2;
+    /// The feedforward contributed this sample.
+    pub const FEEDFORWARD: u8 = 1 << 3;
+
+    /// Whether `bit` is set.
+    pub fn has(self, bit: u8) -> bool {
+        self.0 & bit != 0
+    }
+}
+
+/// What one step produces.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Output<T> {
+    /// Bias for the image (feedback + feedforward, no dither), V.
+    pub vb: T,
+    /// Bias for the DAC (with dither, clamped), V.
+    pub vb_mod: T,
+    /// Feedforward part of `vb`, V.
+    pub feedforward: T,
+    /// ESC: gradient estimate ĝ (Hz/V); STC: error e_f (Hz).
+    pub error: T,
+    /// Status flags of this sample.
+    pub status: Status,
+}
+
+/// 2DOF configuration in the loop's numeric type (immutable while running;
+/// a new one can be swapped in between samples, bumplessly).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TwoDof<T> {
+    feedback: Feedback<T>,
+    feedforward: Feedforward<T>,
+    vb_min: T,
+    vb_max: T,
+    max_step: T,
+    delta_f_limit: T,
+    params: ControllerParams,
+}
+
+/// 2DOF running state with an `N`-bin feedforward buffer.
+#[derive(Clone, Debug)]
+pub struct TwoDofState<T, const N: usize> {
+    esc: EscState<T>,
+    feedforward: FeedforwardState<T, N>,
+    integrator: Accumulator<T>,
+    vb: T,
+    ff_value: T,
+    ff_generation: u32,
+    ff_enabled: bool,
+    ff_was_used: bool,
+    faults: Faults,
+}
+
+impl<T: Real, const N: usize> TwoDofState<T, N> {
+    /// A state holding bias `vb0` (V), feedforward off and empty.
+    pub fn new(vb0: T) -> Self {
+        Self {
+            esc: EscState::new(),
+            feedforward: FeedforwardState::new(),
+            integrator: Accumulator::new(vb0),
+            vb: vb0,
+            ff_value: T::ZERO,
+            ff_generation: 0,
+            ff_enabled: false,
+            ff_was_used: false,
+            faults: Faults::default(),
+        }
+    }
+
+    /// The bias for the image (no dither), V.
+    pub fn vb(&self) -> T {
+        self.vb
+    }
+
+    /// Latched faults.
+    pub fn faults(&self) -> Faults {
+        self.faults
+    }
+
+    /// Whether the feedforward is switched on.
+    pub fn feedforward_enabled(&self) -> bool {
+        self.ff_enabled
+    }
+
+    /// The feedforward buffers.
+    pub fn feedforward(&self) -> &FeedforwardState<T, N> {
+        &self.feedforward
+    }
+
+    /// The feedback integrator I (Vb without feedforward), V.
+    pub fn integrator(&self) -> T {
+        self.integrator.value()
+    }
+}
+
+impl<T: Real> TwoDof<T> {
+    /// Builds and validates the loop. `spectrum` and `dips` (the dip
+    /// positions at the first pixel) resolve the STC reference point; the
+    /// feedforward buffer capacity `capacity` is the `N` of the state.
+    pub fn new(
+        params: &ControllerParams,
+        spectrum: &Spectrum,
+        dips: DipPositions,
+        capacity: usize,
+    ) -> Result<Self, ParamError> {
+        let ts = params.ts;
+        ParamError::check(
+            "ts",
+            ts,
+            crate::filter::TS_RANGE.0,
+            crate::filter::TS_RANGE.1,
+        )?;
+        let feedback = match &params.feedback {
+            FeedbackParams::Esc(p) => Feedback::Esc(Esc::new(p, ts)?),
+            FeedbackParams::Stc(p) => Feedback::Stc(Stc::new(p, spectrum, params.dip, dips, ts)?),
+        };
+        let feedforward = Feedforward::new(&params.feedforward, capacity)?;
+        let l = &params.limits;
+        ParamError::check("limits.vb_min", l.vb_min, -100.0, 100.0)?;
+        ParamError::check("limits.vb_max", l.vb_max, l.vb_min + 1e-3, 100.0)?;
+        ParamError::check("limits.slew_rate", l.slew_rate, 1e-6, 1e6)?;
+        ParamError::check("limits.delta_f_limit", l.delta_f_limit, 1e-3, 1e6)?;
+        Ok(Self {
+            feedback,
+            feedforward,
+            vb_min: T::from_f32(l.vb_min),
+            vb_max: T::from_f32(l.vb_max),
+            max_step: T::from_f32(l.slew_rate * ts),
+            delta_f_limit: T::from_f32(l.delta_f_limit),
+            params: *params,
+        })
+    }
+
+    /// The parameters this configuration was built from.
+    pub fn params(&self) -> &ControllerParams {
+        &self.params
+    }
+
+    /// The feedback law.
+    pub fn feedback(&self) -> &Feedback<T> {
+        &self.feedback
+    }
+
+    /// The feedforward configuration.
+    pub fn feedforward(&self) -> &Feedforward<T> {
+        &self.feedforward
+    }
+
+    /// Starts a new scan pass in `direction` (ends the recording of the
+    /// previous one). Call at every turn of the fast scan axis.
+    pub fn begin_pass<const N: usize>(&self, state: &mut TwoDofState<T, N>, direction: Direction) {
+        self.feedforward
+            .begin_pass(&mut state.feedforward, direction);
+    }
+
+    /// Switches the feedforward on or off (bumpless).
+    pub fn set_feedforward<const N: usize>(&self, state: &mut TwoDofState<T, N>, enabled: bool) {
+        state.ff_enabled = enabled;
+    }
+
+    /// Clears latched faults; the loop resumes from the held bias.
+    pub fn clear_faults<const N: usize>(&self, state: &mut TwoDofState<T, N>) {
+        state.faults = Faults::default();
+        state.esc.reprime();
+    }
+
+    /// Sets the bias (e.g. procedure step 2: move to the reference point),
+    /// keeping the feedforward part as it is.
+    pub fn set_bias<const N: usize>(&self, state: &mut TwoDofState<T, N>, vb: T) {
+        let vb = vb.clamp_to(self.vb_min, self.vb_max);
+        state.integrator.set(vb - state.ff_value);
+        state.vb = vb;
+    }
+
+    fn hold<const N: usize>(&self, state: &mut TwoDofState<T, N>, fault: u8) -> Output<T> {
+        state.faults.0 |= fault;
+        let held = state.vb.clamp_to(self.vb_min, self.vb_max);
+        Output {
+            vb: held,
+            vb_mod: held,
+            feedforward: state.ff_value,
+            error: T::ZERO,
+            status: Status(Status::HOLDING),
+        }
+    }
+
+    /// One sample: `delta_f` (Hz) measured now and the measured fast-axis
+    /// position `x` (Å). Returns the biases to image and to write.
+    #[inline]
+    pub fn step<const N: usize>(
+        &self,
+        state: &mut TwoDofState<T, N>,
+        delta_f: T,
+        x: T,
+    ) -> Output<T> {
+        if !delta_f.is_valid_input() {
+            return self.hold(state, Faults::DELTA_F_NOT_FINITE);
+        }
+        if delta_f.abs_val() > self.delta_f_limit {
+            return self.hold(state, Faults::DELTA_F_OUT_OF_RANGE);
+        }
+        if !x.is_valid_input() {
+            return self.hold(state, Faults::POSITION_NOT_FINITE);
+        }
+        if !state.faults.is_clear() {
+            return self.hold(state, 0);
+        }
+
+        let (dvb, dither, error) = match &self.feedback {
+            Feedback::Esc(esc) => {
+                let s = esc.step(&mut state.esc, delta_f);
+                (s.dvb, s.dither, s.gradient)
+            }
+            Feedback::Stc(stc) => {
+                let s = stc.step(delta_f);
+                (s.dvb, T::ZERO, s.error)
+            }
+        };
+
+        // Feedforward with bumpless transfer on every change of source.
+        let mut status = 0u8;
+        let prediction = if state.ff_enabled {
+            self.feedforward.predict(&state.feedforward, x)
+        } else {
+            None
+        };
+        let used = state.ff_enabled && (prediction.is_some() || state.ff_was_used);
+        let ff = match prediction {
+            Some(p) => p,
+            None if used => state.ff_value, // hold over an unvisited bin
+            None => T::ZERO,
+        };
+        let generation = state.feedforward.generation();
+        if used != state.ff_was_used || (used && generation != state.ff_generation) {
+            state.integrator.add(state.ff_value - ff);
+        }
+        state.ff_generation = generation;
+        state.ff_was_used = used;
+        state.ff_value = ff;
+        if used {
+            status |= Status::FEEDFORWARD;
+        }
+
+        state.integrator.add(dvb);
+        let wanted = state.integrator.value() + ff;
+        let lo = state.vb - self.max_step;
+        let hi = state.vb + self.max_step;
+        let mut vb = wanted.clamp_to(lo, hi);
+        if vb != wanted {
+            status |= Status::SLEW_LIMITED;
+        }
+        let slewed = vb;
+        vb = vb.clamp_to(self.vb_min, self.vb_max);
+        if vb != slewed {
+            status |= Status::CLAMPED;
+        }
+        if vb != wanted {
+            // Back-calculation: the integral is what the limited output implies.
+            state.integrator.set(vb - ff);
+        }
+        let wanted_mod = vb + dither;
+        let vb_mod = wanted_mod.clamp_to(self.vb_min, self.vb_max);
+        if vb_mod != wanted_mod {
+            status |= Status::CLAMPED;
+        }
+        state.vb = vb;
+        self.feedforward.record(&mut state.feedforward, x, vb);
+        Output {
+            vb,
+            vb_mod,
+            feedforward: ff,
+            error,
+            status: Status(status),
+        }
+    }
+}

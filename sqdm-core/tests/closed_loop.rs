@@ -1,0 +1,220 @@
+//! Closed-loop tests of the 2DOF controller on the plant model, against
+//! independent expectations: the spectrum minimum found by Newton's method,
+//! the linearised loop rate, the STC operating point.
+
+use sqdm_core::feedforward::Direction;
+use sqdm_core::spectrum::Spectrum;
+use sqdm_core::*;
+
+const N: usize = 256;
+
+fn plant_params(noise: f32) -> PlantParams {
+    PlantParams {
+        noise_sigma: noise,
+        ..PlantParams::paper()
+    }
+}
+
+fn params(dip: Dip, feedback: FeedbackParams, ts: f32) -> ControllerParams {
+    ControllerParams {
+        ts,
+        dip,
+        feedback,
+        feedforward: FeedforwardParams::per_pixel(600.0, 200, 5),
+        limits: LimitParams::default(),
+    }
+}
+
+/// Runs the loop at a fixed position for `seconds`, returning Vb (image
+/// bias) at every sample.
+fn run_fixed(p: &ControllerParams, vb0: f32, seconds: f32, noise: f32) -> Vec<f32> {
+    let dips = SpectrumParams::paper_positions();
+    let spectrum = Spectrum::paper();
+    let ctrl = TwoDof::<f32>::new(p, &spectrum, dips, N).unwrap();
+    let mut st = TwoDofState::<f32, N>::new(vb0);
+    let mut plant = Plant::new(&plant_params(noise), p.ts, 11, vb0, dips).unwrap();
+    let steps = (seconds / p.ts) as usize;
+    let mut out = Vec::with_capacity(steps);
+    let mut vb_mod = vb0;
+    for _ in 0..steps {
+        let df = plant.step(vb_mod, dips);
+        let o = ctrl.step(&mut st, df, 300.0);
+        vb_mod = o.vb_mod;
+        out.push(o.vb);
+    }
+    out
+}
+
+/// Decay rate of |e| between two error levels, by least squares on ln|e|.
+fn decay_rate(errors: &[f64], ts: f64, hi: f64, lo: f64) -> f64 {
+    let pts: Vec<(f64, f64)> = errors
+        .iter()
+        .enumerate()
+        .skip_while(|(_, e)| e.abs() > hi)
+        .take_while(|(_, e)| e.abs() > lo)
+        .map(|(i, e)| (i as f64 * ts, e.abs().ln()))
+        .collect();
+    assert!(
+        pts.len() > 20,
+        "too few points in [{lo}, {hi}]: {}",
+        pts.len()
+    );
+    let n = pts.len() as f64;
+    let (sx, sy) = pts.iter().fold((0.0, 0.0), |a, p| (a.0 + p.0, a.1 + p.1));
+    let (mx, my) = (sx / n, sy / n);
+    let (num, den) = pts.iter().fold((0.0, 0.0), |a, p| {
+        (a.0 + (p.0 - mx) * (p.1 - my), a.1 + (p.0 - mx).powi(2))
+    });
+    -num / den
+}
+
+#[test]
+fn esc_converges_to_the_spectrum_minimum_at_the_linearised_rate() {
+    let spectrum = Spectrum::paper();
+    let dips = SpectrumParams::paper_positions();
+    let vmin = spectrum.dip_minimum(Dip::Negative, dips).unwrap();
+    // The background pulls the minimum ≈ −0.9 mV off the dip parameter.
+    assert!((vmin + 1.3 + 0.87e-3).abs() < 0.05e-3, "vmin {vmin}");
+    let (_, _, curvature) = spectrum.with_derivatives(vmin, dips);
+    let w = 0.022;
+    for &ts in &[5e-3f32, 50e-6, 10e-3] {
+        for side in [1.0f64, -1.0] {
+            let esc = EscParams::paper(Dip::Negative);
+            let p = params(Dip::Negative, FeedbackParams::Esc(esc), ts);
+            let vb0 = (vmin + side * 0.5 * w) as f32;
+            let vb = run_fixed(&p, vb0, 80.0, 0.0);
+            let err: Vec<f64> = vb.iter().map(|&v| v as f64 - vmin).collect();
+            // Converged and stays: the last 20 s within 0.05 mV.
+            let tail = (20.0 / ts) as usize;
+            let worst = err[err.len() - tail..]
+                .iter()
+                .fold(0.0f64, |a, e| a.max(e.abs()));
+            assert!(worst < 0.05e-3, "ts {ts} side {side}: tail error {worst}");
+            // Rate of the linearised loop k·Δf″ within 20 %.
+            let expected = esc.gain as f64 * curvature;
+            let rate = decay_rate(&err, ts as f64, 2e-3, 0.1e-3);
+            assert!(
+                (rate / expected - 1.0).abs() < 0.2,
+                "ts {ts} side {side}: rate {rate} vs k·h'' = {expected}"
+            );
+        }
+    }
+}
+
+#[test]
+fn esc_on_the_positive_dip_finds_its_minimum() {
+    let spectrum = Spectrum::paper();
+    let dips = SpectrumParams::paper_positions();
+    let vmin = spectrum.dip_minimum(Dip::Positive, dips).unwrap();
+    let p = params(
+        Dip::Positive,
+        FeedbackParams::Esc(EscParams::paper(Dip::Positive)),
+        5e-3,
+    );
+    // The positive dip is wide and shallow in curvature: k·Δf″ ≈ 0.05 s⁻¹,
+    // a 20 s time constant (the paper's ESC is slow there).
+    let vb = run_fixed(&p, (vmin - 0.3 * 0.087) as f32, 400.0, 0.0);
+    let last = *vb.last().unwrap() as f64;
+    assert!((last - vmin).abs() < 0.05e-3, "{last} vs {vmin}");
+    let (_, _, curvature) = spectrum.with_derivatives(vmin, dips);
+    let err: Vec<f64> = vb.iter().map(|&v| v as f64 - vmin).collect();
+    let rate = decay_rate(&err, 5e-3, 2e-3, 0.1e-3);
+    let expected = 6e-5 * curvature;
+    assert!(
+        (rate / expected - 1.0).abs() < 0.2,
+        "rate {rate} vs {expected}"
+    );
+}
+
+#[test]
+fn stc_converges_to_its_reference_point() {
+    let spectrum = Spectrum::paper();
+    let dips = SpectrumParams::paper_positions();
+    for dip in [Dip::Negative, Dip::Positive] {
+        let sp = StcParams::paper(dip);
+        let stc = Stc::<f32>::new(&sp, &spectrum, dip, dips, 5e-3).unwrap();
+        let v_ref = stc.operating_point() as f64;
+        let w = spectrum.params().width(dip) as f64;
+        let p = params(dip, FeedbackParams::Stc(sp), 5e-3);
+        // Start a quarter width further from the minimum than the reference.
+        let vb0 = v_ref + dip.inner_sign() * 0.25 * w;
+        let vb = run_fixed(&p, vb0 as f32, 40.0, 0.0);
+        let err: Vec<f64> = vb.iter().map(|&v| v as f64 - v_ref).collect();
+        let last = *err.last().unwrap();
+        assert!(last.abs() < 0.01e-3, "{dip:?}: {last}");
+        let rate = decay_rate(&err, 5e-3, 0.2 * w, 1e-3 * w);
+        let expected = stc.loop_rate() as f64;
+        // The PLL pole (10 s⁻¹) is in the loop: for the slower positive-dip
+        // loop the rate matches K·Δf′; the negative one is slowed by it.
+        let pll = 10.0;
+        let second_order = pll / 2.0 * (1.0 - (1.0 - 4.0 * expected / pll).max(0.0).sqrt());
+        assert!(
+            (rate / second_order - 1.0).abs() < 0.2,
+            "{dip:?}: rate {rate} vs {second_order} (K·Δf′ = {expected})"
+        );
+    }
+}
+
+#[test]
+fn enabling_feedforward_is_bumpless() {
+    let spectrum = Spectrum::paper();
+    let dips = SpectrumParams::paper_positions();
+    let sp = StcParams::paper(Dip::Negative);
+    let p = params(Dip::Negative, FeedbackParams::Stc(sp), 5e-3);
+    let ctrl = TwoDof::<f32>::new(&p, &spectrum, dips, N).unwrap();
+    let mut st = TwoDofState::<f32, N>::new(-1.28);
+    // Record a pass at a bias far from the current one, then enable.
+    ctrl.begin_pass(&mut st, Direction::Forward);
+    for i in 0..600 {
+        ctrl.step(&mut st, -1.6, i as f32);
+    }
+    ctrl.begin_pass(&mut st, Direction::Backward);
+    let prior = ctrl.step(&mut st, -1.6, 300.0).vb;
+    let before = ctrl.step(&mut st, -1.6, 300.0).vb;
+    // A constant error: every STC increment is the same.
+    let one_step = (before - prior).abs() * 1.001 + 1e-7;
+    ctrl.set_feedforward(&mut st, true);
+    let after = ctrl.step(&mut st, -1.6, 300.0);
+    assert!(after.status.has(Status::FEEDFORWARD));
+    assert!(after.feedforward.abs() > 0.1, "ff {}", after.feedforward);
+    // One STC increment, no jump by the feedforward value.
+    assert!(
+        (after.vb - before).abs() < one_step,
+        "{before} -> {}",
+        after.vb
+    );
+    // And off again.
+    ctrl.set_feedforward(&mut st, false);
+    let off = ctrl.step(&mut st, -1.6, 300.0);
+    assert!((off.vb - after.vb).abs() < one_step);
+}
+
+#[test]
+fn non_finite_input_holds_and_latches_until_cleared() {
+    let spectrum = Spectrum::paper();
+    let dips = SpectrumParams::paper_positions();
+    let p = params(
+        Dip::Negative,
+        FeedbackParams::Esc(EscParams::paper(Dip::Negative)),
+        5e-3,
+    );
+    let ctrl = TwoDof::<f32>::new(&p, &spectrum, dips, N).unwrap();
+    let mut st = TwoDofState::<f32, N>::new(-1.3);
+    for _ in 0..100 {
+        ctrl.step(&mut st, -1.0, 1.0);
+    }
+    let held = st.vb();
+    let o = ctrl.step(&mut st, f32::NAN, 1.0);
+    assert_eq!(o.vb_mod, held);
+    assert!(st.faults().has(Faults::DELTA_F_NOT_FINITE));
+    // Good samples do not release the hold.
+    for _ in 0..10 {
+        let o = ctrl.step(&mut st, -1.0, 1.0);
+        assert!(o.status.has(Status::HOLDING));
+        assert_eq!(o.vb_mod, held);
+    }
+    ctrl.clear_faults(&mut st);
+    let o = ctrl.step(&mut st, -1.0, 1.0);
+    assert!(!o.status.has(Status::HOLDING));
+    assert!((o.vb - held).abs() < 1e-4);
+}
