@@ -1,0 +1,103 @@
+#!/usr/bin/env bash
+# Build (release) and run the QEMU firmware, check the results.
+#   ./run-qemu.sh [an386|an385|all]      (default: all)
+# Per board:
+#   1. cargo build --release             -> flash/RAM sizes via llvm-size
+#   2. run on QEMU                        -> must PASS (exit 0)
+#   3. --features broken-params           -> must FAIL (exit 1): the check can fail
+#   4. --features force-panic             -> must FAIL (exit 1) with the panic text:
+#                                            a panic ends the run, it does not hang
+#   5. --features force-hang              -> must be detected as a hang (timeout 5 s,
+#                                            exit 124): the script cannot wait forever
+# A hang (timeout, exit 124) is an error everywhere except in step 5. Exit status: 0 iff every
+# expectation held.
+# Env: QEMU_TIMEOUT (s, default 120); FW_NO_INSTALL=1 to never install tools
+# (otherwise missing rustup targets/llvm-tools, defmt-print and, as root,
+# Debian's qemu-system-arm are installed).
+set -uo pipefail
+here=$(cd "$(dirname "$0")" && pwd)
+which=${1:-all}
+case $which in
+  an386) boards=(an386) ;;
+  an385) boards=(an385) ;;
+  all) boards=(an386 an385) ;;
+  *) echo "usage: $0 [an386|an385|all]" >&2; exit 2 ;;
+esac
+
+declare -A target=([an386]=thumbv7em-none-eabihf [an385]=thumbv6m-none-eabi)
+
+# ---- tools ------------------------------------------------------------------
+install_ok() { [ "${FW_NO_INSTALL:-0}" != 1 ]; }
+need_targets=()
+for b in "${boards[@]}"; do
+  rustup target list --installed 2>/dev/null | grep -qx "${target[$b]}" || need_targets+=("${target[$b]}")
+done
+if [ ${#need_targets[@]} -gt 0 ] && install_ok; then rustup target add "${need_targets[@]}"; fi
+sysroot_bin="$(rustc --print sysroot)/lib/rustlib/$(rustc -vV | sed -n 's/^host: //p')/bin"
+if [ ! -x "$sysroot_bin/llvm-size" ] && install_ok; then rustup component add llvm-tools; fi
+LLVM_SIZE="$sysroot_bin/llvm-size"
+if ! command -v defmt-print >/dev/null && install_ok; then
+  echo "== installing defmt-print (host decoder for defmt frames; takes a few minutes)"
+  cargo install defmt-print --locked --version '^1' -j "$(nproc)"
+fi
+if ! command -v qemu-system-arm >/dev/null && install_ok && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+  echo "== installing Debian package qemu-system-arm"
+  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq qemu-system-arm) >/dev/null
+fi
+command -v qemu-system-arm >/dev/null || { echo "qemu-system-arm missing (apt-get install qemu-system-arm)" >&2; exit 127; }
+command -v defmt-print >/dev/null || echo "warning: defmt-print missing: logs will be shown as raw strings" >&2
+echo "== $(qemu-system-arm --version | head -n 1); $(defmt-print --version 2>/dev/null || echo 'no defmt-print')"
+
+# ---- runs -------------------------------------------------------------------
+results=()
+fails=0
+record() { # name expected got detail
+  local verdict=ok
+  [ "$2" = "$3" ] || { verdict=MISMATCH; fails=$((fails + 1)); }
+  results+=("$(printf '%-42s expect %-4s got %-4s %-8s %s' "$1" "$2" "$3" "$verdict" "$4")")
+}
+exit_name() { case $1 in 0) echo pass ;; 1) echo fail ;; 124) echo hang ;; *) echo "rc$1" ;; esac; }
+
+run_variant() { # board features expect(pass|fail|hang) [must-contain] [timeout]
+  local b=$1 feat=$2 expect=$3 must=${4:-} tmo=${5:-${QEMU_TIMEOUT:-120}}
+  local crate="$here/qemu-mps2-$b" name="qemu-mps2-$b${feat:+ --features $feat}"
+  local elf="$here/target/${target[$b]}/release/qemu-mps2-$b"
+  echo
+  echo "==== $name (expect $expect)"
+  if ! (cd "$crate" && cargo build --release --quiet ${feat:+--features "$feat"}); then
+    record "$name" "$expect" build "cargo build failed"; return
+  fi
+  if [ -z "$feat" ]; then
+    echo "-- size ($LLVM_SIZE):"
+    "$LLVM_SIZE" "$elf"
+    # Berkeley: text = code + rodata + vectors (flash), data = initialised
+    # RAM (flash copy + RAM), bss = zeroed RAM. Stack (from the top of RAM) not included.
+    read -r text data bss _ < <("$LLVM_SIZE" "$elf" | awk 'NR==2')
+    echo "SIZE qemu-mps2-$b: flash = $((text + data)) B (text $text + data $data), static RAM = $((data + bss)) B (data $data + bss $bss)"
+  fi
+  local out rc
+  out=$(cd "$crate" && QEMU_TIMEOUT=$tmo "$here/qemu-run.sh" "$b" "$elf" 2>&1)
+  rc=$?
+  printf '%s\n' "$out"
+  local got; got=$(exit_name $rc)
+  local detail=""
+  if [ -n "$must" ]; then
+    if grep -qF -- "$must" <<<"$out"; then detail="output has '$must'"; else detail="output LACKS '$must'"; got="$got-no-msg"; fi
+  fi
+  record "$name" "$expect" "$got" "$detail"
+}
+
+for b in "${boards[@]}"; do
+  run_variant "$b" "" pass "SELF-CHECK PASS"
+  run_variant "$b" broken-params fail "SELF-CHECK FAIL"
+  run_variant "$b" force-panic fail "deliberate panic"
+  run_variant "$b" force-hang hang "QEMU HUNG" 5
+done
+# Leave the nominal ELFs in target/ (the feature runs overwrote them).
+for b in "${boards[@]}"; do (cd "$here/qemu-mps2-$b" && cargo build --release --quiet); done
+
+echo
+echo "==== summary"
+printf '%s\n' "${results[@]}"
+if [ $fails -ne 0 ]; then echo "run-qemu.sh: $fails expectation(s) not met"; exit 1; fi
+echo "run-qemu.sh: all expectations met"
