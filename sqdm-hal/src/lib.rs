@@ -1,3 +1,6 @@
 //! sqdm-hal: analog front end, converter drivers, sample loop and wire protocol.
 #![no_std]
 #![forbid(unsafe_code)]
+
+pub mod drivers;
+pub mod frontend;
