@@ -1,2 +1,3 @@
 //! sqdm-host: simulator, emulated board, serial client and tuning console.
 #![forbid(unsafe_code)]
+pub mod io;
