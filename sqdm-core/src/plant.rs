@@ -86,20 +86,35 @@ impl Plant {
         self.pll_state
     }
 
-    /// One sample period: the ADC reads the PLL output (plus noise) at the
-    /// start of the period, then `vb` is applied and held for the period.
-    /// Returns the measured Δf.
+    /// The ADC reading at the start of a sample period: the PLL output plus
+    /// measurement noise.
     #[inline]
-    pub fn step(&mut self, vb: f32, dips: DipPositions) -> f32 {
+    pub fn measure(&mut self) -> f32 {
         let noise = if self.noise_sigma > 0.0 {
             self.noise_sigma * self.noise.sample()
         } else {
             0.0
         };
-        let measured = self.pll_state + noise;
+        self.pll_state + noise
+    }
+
+    /// The DAC holds `vb` for one sample period with the dips at `dips`;
+    /// the PLL follows the spectrum value over that period (exactly, for a
+    /// held input).
+    #[inline]
+    pub fn apply(&mut self, vb: f32, dips: DipPositions) {
         let target = self.spectrum.delta_f(vb, dips);
         self.pll.lowpass(&mut self.pll_state, target);
-        measured
+    }
+
+    /// One sample period of a loop that computed `vb` from the previous
+    /// reading: holds `vb` for the period ([`Self::apply`]), then returns the
+    /// next ADC reading ([`Self::measure`]). The reading responds to `vb`
+    /// one sample later: the loop delay the ESC compensation includes.
+    #[inline]
+    pub fn step(&mut self, vb: f32, dips: DipPositions) -> f32 {
+        self.apply(vb, dips);
+        self.measure()
     }
 }
 
@@ -120,10 +135,11 @@ mod tests {
         let mut plant = Plant::new(&params, ts, 1, v0, dips).unwrap();
         let s = *plant.spectrum();
         let (f0, f1) = (s.delta_f(v0, dips) as f64, s.delta_f(v1, dips) as f64);
+        assert!((plant.measure() as f64 - f0).abs() < 1e-6);
         for n in 0..400 {
+            // Bias stepped at t = 0, read at the end of each period.
             let y = plant.step(v1, dips) as f64;
-            // Bias stepped at t = 0 is first seen at sample 1.
-            let t = n as f64 * ts as f64;
+            let t = (n + 1) as f64 * ts as f64;
             let expected = f1 + (f0 - f1) * (-10.0 * t).exp();
             assert!((y - expected).abs() < 1e-5, "n={n}: {y} vs {expected}");
         }
