@@ -17,7 +17,7 @@
 //! costs two multiplies with the constants `cos φ`, `sin φ`.
 
 use crate::error::ParamError;
-use crate::num::Real;
+use crate::num::{coefficient, level, Real};
 
 /// Oscillator configuration: rotation per sample and reference phase.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -78,12 +78,14 @@ impl<T: Real> Oscillator<T> {
         ParamError::check("esc.phase", phase, -10.0, 10.0)?;
         let theta = omega as f64 * ts as f64;
         Ok(Self {
-            rot_re: T::from_f32(libm::cos(theta) as f32),
-            rot_im: T::from_f32(libm::sin(theta) as f32),
-            ref_cos: T::from_f32(libm::cosf(phase)),
-            ref_sin: T::from_f32(libm::sinf(phase)),
-            three_halves: T::from_f32(1.5),
-            half: T::from_f32(0.5),
+            rot_re: level("esc.dither_omega", omega, libm::cos(theta) as f32)?,
+            // sin θ sets the frequency: it must keep its relative precision.
+            rot_im: coefficient("esc.dither_omega", omega, libm::sin(theta) as f32)?,
+            // |cos φ|, |sin φ| ≤ 1: only their absolute error matters.
+            ref_cos: level("esc.phase", phase, libm::cosf(phase))?,
+            ref_sin: level("esc.phase", phase, libm::sinf(phase))?,
+            three_halves: level("esc.dither_omega", omega, 1.5)?,
+            half: level("esc.dither_omega", omega, 0.5)?,
             theta: theta as f32,
         })
     }

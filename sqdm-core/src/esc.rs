@@ -38,7 +38,7 @@
 use crate::dither::{Oscillator, OscillatorState};
 use crate::error::{Guideline, Guidelines, ParamError};
 use crate::filter::FirstOrder;
-use crate::num::Real;
+use crate::num::{coefficient, Real};
 use crate::spectrum::Dip;
 
 /// Which PLL model the gain compensation of eq. (compGain) divides by.
@@ -187,6 +187,12 @@ pub struct EscStep<T> {
 
 impl<T: Real> Esc<T> {
     /// Builds the ESC for sample period `ts` (s), validating every field.
+    ///
+    /// Besides the ranges, the derived per-sample quantities must fit the
+    /// numeric type `T` ([`crate::Problem::NotRepresentable`] otherwise):
+    /// the per-sample gain `k·Ts·2/(a_d·|G|)` (reported as `esc.gain`) and
+    /// the gradient scale `2/(a_d·|G|)` (reported as
+    /// `esc.dither_amplitude`).
     pub fn new(params: &EscParams, ts: f32) -> Result<Self, ParamError> {
         ParamError::check("esc.dither_amplitude", params.dither_amplitude, 1e-6, 1.0)?;
         ParamError::check("esc.pll_omega", params.pll_omega, 1e-3, 1e5)?;
@@ -209,13 +215,14 @@ impl<T: Real> Esc<T> {
         };
         let gradient_scale = 2.0 / (params.dither_amplitude * plant_gain);
         let step_gain = params.gain * rate_scale * ts * gradient_scale;
+        let a = params.dither_amplitude;
         Ok(Self {
             oscillator,
             highpass,
             lowpass,
-            amplitude: T::from_f32(params.dither_amplitude),
-            step_gain: T::from_f32(step_gain),
-            gradient_scale: T::from_f32(gradient_scale),
+            amplitude: coefficient("esc.dither_amplitude", a, a)?,
+            step_gain: coefficient("esc.gain", params.gain, step_gain)?,
+            gradient_scale: coefficient("esc.dither_amplitude", a, gradient_scale)?,
             phase,
             plant_gain,
             rate_per_curvature: params.gain * rate_scale,

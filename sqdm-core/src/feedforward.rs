@@ -31,7 +31,7 @@
 //! divisions (a sliding window sum), bounded and allocation-free.
 
 use crate::error::ParamError;
-use crate::num::{Accumulator, Real};
+use crate::num::{coefficient, level, Accumulator, Real};
 
 /// Scan direction of a pass.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -214,9 +214,9 @@ impl<T: Real> Feedforward<T> {
         let bins = params.bins as usize;
         let per_angstrom = bins as f32 / (params.x_end - params.x_start);
         Ok(Self {
-            x_start: T::from_f32(params.x_start),
-            bins_per_angstrom: T::from_f32(per_angstrom),
-            half: T::from_f32(0.5),
+            x_start: level("feedforward.x_start", params.x_start, params.x_start)?,
+            bins_per_angstrom: coefficient("feedforward.x_end", params.x_end, per_angstrom)?,
+            half: level("feedforward.bins", params.bins as f32, 0.5)?,
             bins,
             half_window: (params.window / 2) as usize,
             source: params.source,

@@ -27,7 +27,7 @@
 //! for its phase and gain compensation, so that lag is accounted for.
 
 use crate::error::ParamError;
-use crate::num::Real;
+use crate::num::{coefficient, level, Real};
 /// Complex numbers for the construction-time frequency responses.
 pub type Complex = num_complex::Complex<f64>;
 
@@ -59,7 +59,10 @@ pub const TS_RANGE: (f32, f32) = (1e-5, 1.0);
 impl<T: Real> FirstOrder<T> {
     /// A section with corner `omega` (rad/s) at sample period `ts` (s).
     ///
-    /// `field` names the parameter in the error (e.g. `esc.lowpass_omega`).
+    /// `field` names the parameter in the error (e.g. `esc.lowpass_omega`);
+    /// a corner whose coefficient `b = 1 − e^{−ω·Ts}` the format `T` cannot
+    /// hold to [`crate::num::COEFFICIENT_TOLERANCE`] is rejected with
+    /// [`crate::Problem::NotRepresentable`].
     pub fn new(field: &'static str, omega: f32, ts: f32) -> Result<Self, ParamError> {
         ParamError::check("ts", ts, TS_RANGE.0, TS_RANGE.1)?;
         // Above Nyquist the "corner" is meaningless for a sampled section.
@@ -69,8 +72,9 @@ impl<T: Real> FirstOrder<T> {
         let b = -libm::expm1(-x);
         let a = libm::exp(-x);
         Ok(Self {
-            a: T::from_f32(a as f32),
-            b: T::from_f32(b as f32),
+            a: level(field, omega, a as f32)?,
+            // b sets the corner: it must keep its relative precision.
+            b: coefficient(field, omega, b as f32)?,
             corner: Corner { omega, ts },
         })
     }

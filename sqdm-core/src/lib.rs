@@ -17,6 +17,7 @@ pub mod error;
 pub mod esc;
 pub mod feedforward;
 pub mod filter;
+pub mod fx;
 pub mod noise;
 pub mod num;
 pub mod plant;
@@ -31,6 +32,7 @@ pub use feedforward::{
     Direction, Feedforward, FeedforwardParams, FeedforwardSource, FeedforwardState,
 };
 pub use filter::FirstOrder;
+pub use fx::Fx;
 pub use num::Real;
 pub use plant::{Plant, PlantParams};
 pub use potential::PotentialReference;

@@ -22,7 +22,7 @@
 //! `e_STC = V_ref − V_min` is reported so images can correct it.
 
 use crate::error::{ParamError, Problem};
-use crate::num::Real;
+use crate::num::{coefficient, level, Real};
 use crate::spectrum::{Dip, DipPositions, Spectrum};
 
 /// How the STC reference point is given.
@@ -90,6 +90,9 @@ pub struct StcStep<T> {
 impl<T: Real> Stc<T> {
     /// Builds the STC for `dip`, resolving the reference against `spectrum`
     /// with the dips at `dips` (the first pixel), at sample period `ts`.
+    ///
+    /// The per-sample gain `K_STC·Ts` must fit the numeric type `T`
+    /// ([`Problem::NotRepresentable`] on `stc.gain` otherwise).
     pub fn new(
         params: &StcParams,
         spectrum: &Spectrum,
@@ -145,9 +148,12 @@ impl<T: Real> Stc<T> {
                 Problem::WrongGainSign,
             ));
         }
+        let reference_value = match params.reference {
+            StcReference::DeltaF(f) | StcReference::DipWidths(f) => f,
+        };
         Ok(Self {
-            reference: T::from_f32(f_ref as f32),
-            step_gain: T::from_f32(params.gain * ts),
+            reference: level("stc.reference", reference_value, f_ref as f32)?,
+            step_gain: coefficient("stc.gain", params.gain, params.gain * ts)?,
             reference_hz: f_ref as f32,
             v_ref: v_ref as f32,
             offset: (v_ref - vmin) as f32,

@@ -28,7 +28,7 @@
 use crate::error::ParamError;
 use crate::esc::{Esc, EscParams, EscState};
 use crate::feedforward::{Direction, Feedforward, FeedforwardParams, FeedforwardState};
-use crate::num::{Accumulator, Real};
+use crate::num::{coefficient, level, Accumulator, Real};
 use crate::spectrum::{Dip, DipPositions, Spectrum};
 use crate::stc::{Stc, StcParams};
 
@@ -264,10 +264,10 @@ impl<T: Real> TwoDof<T> {
         Ok(Self {
             feedback,
             feedforward,
-            vb_min: T::from_f32(l.vb_min),
-            vb_max: T::from_f32(l.vb_max),
-            max_step: T::from_f32(l.slew_rate * ts),
-            delta_f_limit: T::from_f32(l.delta_f_limit),
+            vb_min: level("limits.vb_min", l.vb_min, l.vb_min)?,
+            vb_max: level("limits.vb_max", l.vb_max, l.vb_max)?,
+            max_step: coefficient("limits.slew_rate", l.slew_rate, l.slew_rate * ts)?,
+            delta_f_limit: level("limits.delta_f_limit", l.delta_f_limit, l.delta_f_limit)?,
             params: *params,
         })
     }
@@ -323,6 +323,32 @@ impl<T: Real> TwoDof<T> {
             error: T::ZERO,
             status: Status(Status::HOLDING),
         }
+    }
+
+    /// One sample from raw `f32` readings (a simulator, an `f32` front-end):
+    /// the readings are checked for finiteness **before** they are
+    /// converted to `T`, so a fixed-point loop latches the same faults as
+    /// the `f32` loop (a NaN would otherwise convert to zero). Then as
+    /// [`Self::step`].
+    #[inline]
+    pub fn step_f32<const N: usize>(
+        &self,
+        state: &mut TwoDofState<T, N>,
+        delta_f: f32,
+        x: f32,
+    ) -> Output<T> {
+        if !delta_f.is_finite() {
+            return self.hold(state, Faults::DELTA_F_NOT_FINITE);
+        }
+        let delta_f = T::from_f32(delta_f);
+        if !x.is_finite() {
+            // Same precedence as `step`: an out-of-range Δf is reported first.
+            if delta_f.abs_val() > self.delta_f_limit {
+                return self.hold(state, Faults::DELTA_F_OUT_OF_RANGE);
+            }
+            return self.hold(state, Faults::POSITION_NOT_FINITE);
+        }
+        self.step(state, delta_f, T::from_f32(x))
     }
 
     /// One sample: `delta_f` (Hz) measured now and the measured fast-axis
