@@ -1,3 +1,5 @@
 //! sqdm-host: simulator, emulated board, serial client and tuning console.
 #![forbid(unsafe_code)]
+pub mod cli;
 pub mod io;
+pub mod sim;

@@ -1,7 +1,14 @@
 //! The `sqdm` command line.
 
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand, ValueEnum};
 use sqdm_core::*;
+use sqdm_host::cli::{parse_duration, progress_bar, user_sample};
+use sqdm_host::sim::output::{table, write_outcome, write_report};
+use sqdm_host::sim::run::{simulate, ControllerKind, Method, Numeric, ParamSet, SimConfig};
+use sqdm_host::sim::sample::BuiltIn;
+use sqdm_host::sim::scan::Interpolation;
+use sqdm_host::sim::SimError;
+use std::path::PathBuf;
 
 /// Scanning quantum dot microscopy: simulate, tune and drive the control loop.
 #[derive(Parser)]
@@ -16,6 +23,176 @@ enum Command {
     /// Short demonstration of the core loop: ESC and STC acquire both dips
     /// of the paper's spectrum (Tab. I) from 0.5 dip widths away.
     Demo,
+    /// Simulate whole scans (Sec. IV): dip maps, Φ* images, MSE/PSNR.
+    Simulate(SimulateArgs),
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum Which {
+    Neg,
+    Pos,
+    Both,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum ControllerChoice {
+    Esc,
+    Stc,
+    Both,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum OnOff {
+    On,
+    Off,
+}
+
+/// Options of `sqdm simulate`.
+#[derive(Args, Debug)]
+struct SimulateArgs {
+    /// Built-in sample.
+    #[arg(long, value_enum, default_value_t = BuiltIn::Island)]
+    sample: BuiltIn,
+    /// Your own V⁻ map (CSV: rows are lines in scan order, columns x pixels,
+    /// volts, no header; or .npy f64/f32). Needs --vpos.
+    #[arg(long, requires = "vpos")]
+    vneg: Option<PathBuf>,
+    /// Your own V⁺ map (same format and shape as --vneg).
+    #[arg(long, requires = "vneg")]
+    vpos: Option<PathBuf>,
+    /// Side of the scanned square along x, Å.
+    #[arg(long, default_value_t = 600.0)]
+    size_angstrom: f64,
+    /// Which dip maps to scan.
+    #[arg(long, value_enum, default_value_t = Which::Both)]
+    dip: Which,
+    /// Which feedback controller(s).
+    #[arg(long, value_enum, default_value_t = ControllerChoice::Both)]
+    controller: ControllerChoice,
+    /// Feedforward from the previous pass.
+    #[arg(long, value_enum, default_value_t = OnOff::On)]
+    feedforward: OnOff,
+    /// Control method.
+    #[arg(long, value_enum, default_value_t = Method::Paper)]
+    method: Method,
+    /// Controller parameters: `paper` (Tab. III) or a JSON file.
+    #[arg(long, default_value = "paper")]
+    params: String,
+    /// Scan time per dip map (e.g. 2h, 30min).
+    #[arg(long, default_value = "2h", value_parser = parse_duration)]
+    scan_time: f64,
+    /// Pixels per line (built-in samples; user maps bring their own).
+    #[arg(long, default_value_t = 200)]
+    pixels: usize,
+    /// Sample period (e.g. 5ms, 50us).
+    #[arg(long, default_value = "5ms", value_parser = parse_duration)]
+    ts: f64,
+    /// Noise seed.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Numeric type of the loop.
+    #[arg(long, value_enum, default_value_t = Numeric::F32)]
+    numeric: Numeric,
+    /// Dip positions between pixel centres.
+    #[arg(long, value_enum, default_value_t = Interpolation::Nearest)]
+    interpolation: Interpolation,
+    /// Relative scan-speed variation within a pass (0 = constant).
+    #[arg(long, default_value_t = 0.0)]
+    speed_variation: f64,
+    /// Output directory.
+    #[arg(long, default_value = "sqdm-out")]
+    out: PathBuf,
+}
+
+fn simulate_cmd(a: SimulateArgs) -> Result<(), SimError> {
+    let reference = PotentialReference::paper();
+    let sample = match (&a.vneg, &a.vpos) {
+        (Some(n), Some(p)) => user_sample(n, p, a.size_angstrom)?,
+        _ => {
+            if !(2..=1024).contains(&a.pixels) {
+                return Err(SimError::Invalid(format!(
+                    "--pixels {}: must lie in 2..=1024",
+                    a.pixels
+                )));
+            }
+            a.sample.build(a.pixels, a.size_angstrom, &reference)?
+        }
+    };
+    let mut cfg = SimConfig::paper(sample);
+    cfg.scan_time_s = a.scan_time;
+    cfg.ts = a.ts;
+    cfg.seed = a.seed;
+    cfg.method = a.method;
+    cfg.numeric = a.numeric;
+    cfg.interpolation = a.interpolation;
+    cfg.speed_variation = a.speed_variation;
+    cfg.feedforward = a.feedforward == OnOff::On;
+    cfg.dips = match a.dip {
+        Which::Neg => vec![Dip::Negative],
+        Which::Pos => vec![Dip::Positive],
+        Which::Both => vec![Dip::Negative, Dip::Positive],
+    };
+    cfg.controllers = match a.controller {
+        ControllerChoice::Esc => vec![ControllerKind::Esc],
+        ControllerChoice::Stc => vec![ControllerKind::Stc],
+        ControllerChoice::Both => vec![ControllerKind::Esc, ControllerKind::Stc],
+    };
+    cfg.params = if a.params == "paper" {
+        ParamSet::paper()
+    } else {
+        ParamSet::from_file(std::path::Path::new(&a.params))?
+    };
+    let bar = progress_bar(cfg.total_samples(), "simulating");
+    let started = std::time::Instant::now();
+    let outcome = simulate(&cfg, &|n| bar.inc(n))?;
+    bar.finish_and_clear();
+    let elapsed = started.elapsed().as_secs_f64();
+    let runs = outcome.records();
+    write_outcome(&a.out, &outcome, cfg.feedforward)?;
+    let report = write_report(
+        &a.out,
+        &runs,
+        serde_json::json!({
+            "sample": cfg.sample.name,
+            "seed": cfg.seed,
+            "ts_s": cfg.ts,
+            "numeric": cfg.numeric,
+            "params": cfg.params,
+            "plant": cfg.plant,
+            "elapsed_s": elapsed,
+        }),
+    )?;
+    println!(
+        "sample {}, {}×{} px, {} per dip map, Ts = {} ms, method {:?}, seed {}",
+        cfg.sample.name,
+        cfg.pixels(),
+        cfg.sample.v_neg.height(),
+        format_duration(cfg.scan_time_s),
+        cfg.ts * 1e3,
+        cfg.method,
+        cfg.seed
+    );
+    print!("{}", table(&runs));
+    println!(
+        "{:.1} s; figures, maps (.npy, .gsf) and {} in {}",
+        elapsed,
+        report
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or("report.json"),
+        a.out.display()
+    );
+    Ok(())
+}
+
+fn format_duration(s: f64) -> String {
+    if s >= 3600.0 && (s / 3600.0).fract() == 0.0 {
+        format!("{} h", s / 3600.0)
+    } else if s >= 60.0 {
+        format!("{} min", s / 60.0)
+    } else {
+        format!("{s} s")
+    }
 }
 
 fn demo() -> Result<(), ParamError> {
@@ -73,7 +250,8 @@ fn demo() -> Result<(), ParamError> {
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Demo => demo(),
+        Command::Demo => demo().map_err(SimError::from),
+        Command::Simulate(a) => simulate_cmd(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

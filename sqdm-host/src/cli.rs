@@ -1,0 +1,120 @@
+//! Command-line helpers shared by the `sqdm` subcommands: durations, map
+//! loading, progress bars.
+
+use crate::io::{read_csv, read_npy, Map2};
+use crate::sim::sample::Sample;
+use crate::sim::SimError;
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::Path;
+
+/// Parses a duration such as `2h`, `30min`, `1.5h`, `90s`, `5ms`, `50us`
+/// into seconds.
+pub fn parse_duration(text: &str) -> Result<f64, String> {
+    let t = text.trim();
+    let split = t
+        .find(|c: char| !(c.is_ascii_digit() || c == '.' || c == 'e' || c == '-' || c == '+'))
+        .unwrap_or(t.len());
+    let (num, unit) = t.split_at(split);
+    let value: f64 = num.parse().map_err(|_| {
+        format!("{text:?}: expected a number followed by a unit (h, min, s, ms, us)")
+    })?;
+    let scale = match unit.trim() {
+        "h" => 3600.0,
+        "min" | "m" => 60.0,
+        "s" | "" => 1.0,
+        "ms" => 1e-3,
+        "us" | "µs" => 1e-6,
+        other => {
+            return Err(format!(
+                "{text:?}: unknown unit {other:?} (use h, min, s, ms, us)"
+            ))
+        }
+    };
+    let seconds = value * scale;
+    if !(seconds.is_finite() && seconds > 0.0) {
+        return Err(format!("{text:?}: must be a positive duration"));
+    }
+    Ok(seconds)
+}
+
+/// Reads a map from `.csv` or `.npy` (by extension) for a scan of side
+/// `size_angstrom` along x; the y size follows from the pixel pitch.
+pub fn read_map(path: &Path, size_angstrom: f64) -> Result<Map2, SimError> {
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase)
+        .unwrap_or_default();
+    let x_m = size_angstrom * 1e-10;
+    let map = match ext.as_str() {
+        "csv" => read_csv(path, x_m, x_m).map_err(|e| SimError::Io(e.to_string()))?,
+        "npy" => read_npy(path, x_m, x_m).map_err(|e| SimError::Io(e.to_string()))?,
+        _ => {
+            return Err(SimError::Io(format!(
+                "{}: unknown map format (use .csv or .npy)",
+                path.display()
+            )))
+        }
+    };
+    let y_m = x_m * map.height() as f64 / map.width() as f64;
+    map.with_real_size(x_m, y_m)
+        .map_err(|e| SimError::Io(format!("{}: {e}", path.display())))
+}
+
+/// A user sample from two dip maps of the same shape.
+pub fn user_sample(vneg: &Path, vpos: &Path, size_angstrom: f64) -> Result<Sample, SimError> {
+    let v_neg = read_map(vneg, size_angstrom)?;
+    let v_pos = read_map(vpos, size_angstrom)?;
+    if v_neg.shape() != v_pos.shape() {
+        return Err(SimError::Invalid(format!(
+            "{} is {}×{} but {} is {}×{}: the maps must have the same shape",
+            vneg.display(),
+            v_neg.width(),
+            v_neg.height(),
+            vpos.display(),
+            v_pos.width(),
+            v_pos.height()
+        )));
+    }
+    let name = vneg
+        .file_stem()
+        .and_then(|s| s.to_str())
+        .unwrap_or("user")
+        .to_string();
+    Ok(Sample {
+        name,
+        v_neg,
+        v_pos,
+        phi: None,
+    })
+}
+
+/// A progress bar over `total` samples (hidden when stderr is not a terminal).
+pub fn progress_bar(total: u64, what: &str) -> ProgressBar {
+    let bar = ProgressBar::new(total);
+    if let Ok(style) = ProgressStyle::with_template(
+        "{msg:>12} [{bar:40}] {percent:>3}% {human_pos}/{human_len} samples, eta {eta}",
+    ) {
+        bar.set_style(style.progress_chars("=> "));
+    }
+    bar.set_message(what.to_string());
+    bar
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn durations() {
+        assert_eq!(parse_duration("2h"), Ok(7200.0));
+        assert_eq!(parse_duration("30min"), Ok(1800.0));
+        assert_eq!(parse_duration("1.5h"), Ok(5400.0));
+        assert_eq!(parse_duration("5ms"), Ok(0.005));
+        assert_eq!(parse_duration("50us"), Ok(50e-6));
+        assert_eq!(parse_duration("90"), Ok(90.0));
+        assert!(parse_duration("2 fortnights").is_err());
+        assert!(parse_duration("-1h").is_err());
+        assert!(parse_duration("h").is_err());
+    }
+}

@@ -1,0 +1,36 @@
+//! The scan simulator: the paper's Sec. IV as a library.
+//!
+//! * [`sample`]: built-in samples (Φ* from dipoles above a metal) and the
+//!   dip maps that produce them;
+//! * [`scan`]: the raster scan of one dip map through plant and loop;
+//! * [`run`]: whole simulations (both dips, ESC/STC, Φ* images);
+//! * [`metrics`]: MSE, PSNR, error extremes;
+//! * [`output`]: PNG figures, `.npy`/`.gsf` maps and `report.json`.
+
+pub mod metrics;
+pub mod output;
+pub mod run;
+pub mod sample;
+pub mod scan;
+
+use sqdm_core::ParamError;
+
+/// Why a simulation could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    /// A controller or plant parameter was rejected by sqdm-core.
+    #[error("invalid parameter: {0}")]
+    Param(ParamError),
+    /// A configuration or input problem, described.
+    #[error("{0}")]
+    Invalid(String),
+    /// Reading or writing a file failed.
+    #[error("{0}")]
+    Io(String),
+}
+
+impl From<ParamError> for SimError {
+    fn from(e: ParamError) -> Self {
+        SimError::Param(e)
+    }
+}

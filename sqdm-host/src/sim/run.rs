@@ -1,0 +1,485 @@
+//! Whole simulations: one or both dips, ESC and/or STC, the Φ* images and
+//! their figures.
+
+use super::metrics::{error_map, error_stats, ErrorStats};
+use super::sample::Sample;
+use super::scan::{minima, scan_dip, DipScan, Interpolation, Raster, ScanSpec, TraceSpec};
+use super::SimError;
+use crate::io::Map2;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use sqdm_core::{
+    ControllerParams, Dip, DipPositions, EscParams, FeedbackParams, FeedforwardParams,
+    FeedforwardSource, LimitParams, PlantParams, PotentialReference, Spectrum, Stc, StcParams,
+};
+
+/// Which feedback law.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum ControllerKind {
+    /// Extremum seeking.
+    Esc,
+    /// Slope tracking.
+    Stc,
+}
+
+/// Which control method.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    /// The paper's 2DOF controller as published: Tab. III, one-pass mean
+    /// feedforward, nothing added.
+    Paper,
+}
+
+/// Numeric type the loop runs on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Numeric {
+    /// IEEE single precision.
+    #[default]
+    F32,
+}
+
+/// Controller parameters of one dip.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DipParams {
+    /// ESC parameters.
+    pub esc: EscParams,
+    /// STC parameters.
+    pub stc: StcParams,
+}
+
+/// A full parameter set (`--params FILE` reads this as JSON).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ParamSet {
+    /// Negative dip.
+    pub neg: DipParams,
+    /// Positive dip.
+    pub pos: DipParams,
+    /// Feedforward moving-mean window, pixels (odd).
+    pub feedforward_window: u16,
+    /// Which earlier pass the feedforward uses.
+    pub feedforward_source: FeedforwardSource,
+    /// Lines scanned before the feedforward is switched on (procedure step 5).
+    pub feedforward_after_lines: usize,
+    /// Output limits.
+    pub limits: LimitParams,
+}
+
+impl ParamSet {
+    /// Tab. III with the core's conventions (see `sqdm_core::esc`), a
+    /// 5-pixel mean over the previous pass, feedforward from the second line.
+    pub fn paper() -> Self {
+        Self {
+            neg: DipParams {
+                esc: EscParams::paper(Dip::Negative),
+                stc: StcParams::paper(Dip::Negative),
+            },
+            pos: DipParams {
+                esc: EscParams::paper(Dip::Positive),
+                stc: StcParams::paper(Dip::Positive),
+            },
+            feedforward_window: 5,
+            feedforward_source: FeedforwardSource::PreviousPass,
+            feedforward_after_lines: 1,
+            limits: LimitParams::default(),
+        }
+    }
+
+    /// The parameters of `dip`.
+    pub fn dip(&self, dip: Dip) -> &DipParams {
+        match dip {
+            Dip::Negative => &self.neg,
+            Dip::Positive => &self.pos,
+        }
+    }
+
+    /// Reads a parameter set from a JSON file.
+    pub fn from_file(path: &std::path::Path) -> Result<Self, SimError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| SimError::Invalid(format!("{}: {e}", path.display())))?;
+        serde_json::from_str(&text).map_err(|e| {
+            SimError::Invalid(format!(
+                "{}:{}:{}: {e}",
+                path.display(),
+                e.line(),
+                e.column()
+            ))
+        })
+    }
+}
+
+/// Everything one simulation needs.
+#[derive(Clone, Debug)]
+pub struct SimConfig {
+    /// The sample (dip maps).
+    pub sample: Sample,
+    /// Scan time per dip map, s.
+    pub scan_time_s: f64,
+    /// Sample period, s.
+    pub ts: f64,
+    /// Relative speed variation within a pass.
+    pub speed_variation: f64,
+    /// Dip positions between pixels.
+    pub interpolation: Interpolation,
+    /// Which dips.
+    pub dips: Vec<Dip>,
+    /// Which controllers.
+    pub controllers: Vec<ControllerKind>,
+    /// Feedforward on (after `params.feedforward_after_lines`).
+    pub feedforward: bool,
+    /// The method.
+    pub method: Method,
+    /// Controller parameters.
+    pub params: ParamSet,
+    /// The microscope model.
+    pub plant: PlantParams,
+    /// Reference point of eq. (SQDM).
+    pub reference: PotentialReference,
+    /// Noise seed (the positive dip uses `seed + 1`).
+    pub seed: u64,
+    /// Numeric type of the loop.
+    pub numeric: Numeric,
+    /// Optional time-evolution recording.
+    pub trace: Option<TraceSpec>,
+}
+
+impl SimConfig {
+    /// The paper's set-up on `sample`: 2 h per dip map, Ts = 5 ms, both
+    /// dips, ESC and STC with feedforward, Tab. I plant, seed 1.
+    pub fn paper(sample: Sample) -> Self {
+        Self {
+            sample,
+            scan_time_s: 7200.0,
+            ts: 5e-3,
+            speed_variation: 0.0,
+            interpolation: Interpolation::Nearest,
+            dips: vec![Dip::Negative, Dip::Positive],
+            controllers: vec![ControllerKind::Esc, ControllerKind::Stc],
+            feedforward: true,
+            method: Method::Paper,
+            params: ParamSet::paper(),
+            plant: PlantParams::paper(),
+            reference: PotentialReference::paper(),
+            seed: 1,
+            numeric: Numeric::F32,
+            trace: None,
+        }
+    }
+
+    /// Pixels per line of the sample.
+    pub fn pixels(&self) -> usize {
+        self.sample.v_neg.width()
+    }
+
+    /// Side of the sample, Å.
+    pub fn size_angstrom(&self) -> f64 {
+        self.sample.v_neg.x_real_m() * 1e10
+    }
+
+    /// The raster of one dip map.
+    pub fn raster(&self) -> Raster {
+        let mut r = Raster::new(
+            self.pixels(),
+            self.size_angstrom(),
+            self.scan_time_s,
+            self.ts,
+        );
+        r.speed_variation = self.speed_variation;
+        r
+    }
+
+    /// Total samples of all runs (for progress bars).
+    pub fn total_samples(&self) -> u64 {
+        let r = self.raster();
+        let lines = self.sample.v_neg.height();
+        (2 * r.samples_per_pass() * lines) as u64
+            * (self.dips.len() * self.controllers.len()) as u64
+    }
+}
+
+/// One figure of `report.json` (a dip map or a Φ* image).
+#[derive(Clone, Debug, Serialize)]
+pub struct RunRecord {
+    /// `neg`, `pos` or `potential`.
+    pub dip: String,
+    /// `esc` or `stc`.
+    pub controller: ControllerKind,
+    /// Feedforward on.
+    pub feedforward: bool,
+    /// The method.
+    pub method: Method,
+    /// Numeric type of the loop.
+    pub numeric: Numeric,
+    /// Sample name.
+    pub sample: String,
+    /// Scan time per dip map, s.
+    pub scan_time_s: f64,
+    /// Pixels per line.
+    pub pixels: usize,
+    /// MSE against the spectrum minima, V².
+    pub mse_v2: f64,
+    /// MSE, mV².
+    pub mse_mv2: f64,
+    /// PSNR against the spectrum minima, dB.
+    pub psnr_db: f64,
+    /// Smallest error, V.
+    pub err_min_v: f64,
+    /// Largest error, V.
+    pub err_max_v: f64,
+    /// Mean error, V.
+    pub err_mean_v: f64,
+    /// A dip was lost (for `potential`: either).
+    pub lost: bool,
+    /// The same figures against the input maps (dip parameters / input Φ*).
+    pub vs_input: ErrorStats,
+    /// The figures of the backward map (dip maps only).
+    pub backward: Option<ErrorStats>,
+    /// STC: the systematic offset e_STC removed from the map, V.
+    pub stc_offset_v: Option<f64>,
+    /// Longest run off the dip, samples (dip maps only).
+    pub longest_off_dip_samples: Option<usize>,
+}
+
+/// A finished dip-map run.
+#[derive(Clone, Debug)]
+pub struct DipResult {
+    /// Which dip.
+    pub dip: Dip,
+    /// Which controller.
+    pub controller: ControllerKind,
+    /// The map as imaged (STC offset removed), V.
+    pub map: Map2,
+    /// The spectrum minima at every pixel, V.
+    pub reference: Map2,
+    /// The raw scan.
+    pub scan: DipScan,
+    /// The record for the report.
+    pub record: RunRecord,
+}
+
+/// A finished Φ* image.
+#[derive(Clone, Debug)]
+pub struct PotentialResult {
+    /// Which controller.
+    pub controller: ControllerKind,
+    /// Φ* as imaged, V.
+    pub image: Map2,
+    /// Φ* from the spectrum minima, V.
+    pub reference: Map2,
+    /// The record for the report.
+    pub record: RunRecord,
+}
+
+/// Everything a simulation produced.
+#[derive(Clone, Debug)]
+pub struct SimOutcome {
+    /// Dip maps.
+    pub dips: Vec<DipResult>,
+    /// Φ* images (where both dips were scanned).
+    pub potentials: Vec<PotentialResult>,
+}
+
+impl SimOutcome {
+    /// All records, dip maps first.
+    pub fn records(&self) -> Vec<RunRecord> {
+        self.dips
+            .iter()
+            .map(|d| d.record.clone())
+            .chain(self.potentials.iter().map(|p| p.record.clone()))
+            .collect()
+    }
+}
+
+fn dip_positions(sample: &Sample) -> Vec<DipPositions> {
+    sample
+        .v_neg
+        .data()
+        .iter()
+        .zip(sample.v_pos.data())
+        .map(|(&n, &p)| DipPositions {
+            v_neg: n as f32,
+            v_pos: p as f32,
+        })
+        .collect()
+}
+
+/// The controller parameters of one run.
+pub fn controller_params(cfg: &SimConfig, dip: Dip, kind: ControllerKind) -> ControllerParams {
+    let p = cfg.params.dip(dip);
+    let feedback = match kind {
+        ControllerKind::Esc => FeedbackParams::Esc(p.esc),
+        ControllerKind::Stc => FeedbackParams::Stc(p.stc),
+    };
+    let mut ff = FeedforwardParams::per_pixel(
+        cfg.size_angstrom() as f32,
+        cfg.pixels() as u16,
+        cfg.params.feedforward_window,
+    );
+    ff.source = cfg.params.feedforward_source;
+    ControllerParams {
+        ts: cfg.ts as f32,
+        dip,
+        feedback,
+        feedforward: ff,
+        limits: cfg.params.limits,
+    }
+}
+
+/// Scans one dip map with one controller.
+pub fn run_dip(
+    cfg: &SimConfig,
+    dip: Dip,
+    kind: ControllerKind,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<DipResult, SimError> {
+    let spectrum = Spectrum::new(cfg.plant.spectrum)?;
+    let dips = dip_positions(&cfg.sample);
+    let reference = minima(&spectrum, dip, &dips)?;
+    let params = controller_params(cfg, dip, kind);
+    // Procedure step 2: start at the reference point of the first pixel.
+    let (vb0, offset) = match kind {
+        ControllerKind::Esc => (reference[0], None),
+        ControllerKind::Stc => {
+            let stc = Stc::<f32>::new(
+                &cfg.params.dip(dip).stc,
+                &spectrum,
+                dip,
+                dips[0],
+                cfg.ts as f32,
+            )?;
+            (stc.operating_point() as f64, Some(stc.offset() as f64))
+        }
+    };
+    let spec = ScanSpec {
+        raster: cfg.raster(),
+        interpolation: cfg.interpolation,
+        feedforward_after_lines: cfg
+            .feedforward
+            .then_some(cfg.params.feedforward_after_lines),
+        seed: cfg.seed + if dip == Dip::Positive { 1 } else { 0 },
+        trace: cfg.trace,
+        kick: None,
+    };
+    let scan = match cfg.numeric {
+        Numeric::F32 => {
+            scan_dip::<f32>(&params, &cfg.plant, &dips, &reference, vb0, &spec, progress)?
+        }
+    };
+    let (w, h) = cfg.sample.v_neg.shape();
+    let (xr, yr) = (cfg.sample.v_neg.x_real_m(), cfg.sample.v_neg.y_real_m());
+    let reference =
+        Map2::new(w, h, reference, xr, yr).map_err(|e| SimError::Invalid(e.to_string()))?;
+    let shift = offset.unwrap_or(0.0);
+    let map = scan.forward.map_values(|v| v - shift);
+    let backward = scan.backward.map_values(|v| v - shift);
+    let input = match dip {
+        Dip::Negative => &cfg.sample.v_neg,
+        Dip::Positive => &cfg.sample.v_pos,
+    };
+    let stats = error_stats(&map, &reference);
+    let record = RunRecord {
+        dip: dip.name().to_string(),
+        controller: kind,
+        feedforward: cfg.feedforward,
+        method: cfg.method,
+        numeric: cfg.numeric,
+        sample: cfg.sample.name.clone(),
+        scan_time_s: cfg.scan_time_s,
+        pixels: cfg.pixels(),
+        mse_v2: stats.mse_v2,
+        mse_mv2: stats.mse_mv2,
+        psnr_db: stats.psnr_db,
+        err_min_v: stats.err_min_v,
+        err_max_v: stats.err_max_v,
+        err_mean_v: stats.err_mean_v,
+        lost: scan.lost(),
+        vs_input: error_stats(&map, input),
+        backward: Some(error_stats(&backward, &reference)),
+        stc_offset_v: offset,
+        longest_off_dip_samples: Some(scan.longest_off_dip),
+    };
+    Ok(DipResult {
+        dip,
+        controller: kind,
+        map,
+        reference,
+        scan,
+        record,
+    })
+}
+
+/// Φ* image from the two dip maps of one controller.
+fn potential(
+    cfg: &SimConfig,
+    neg: &DipResult,
+    pos: &DipResult,
+) -> Result<PotentialResult, SimError> {
+    let r = cfg.reference;
+    let phi = |a: &Map2, b: &Map2| {
+        a.zip_with(b, |n, p| r.phi_star(n, p))
+            .map_err(|e| SimError::Invalid(e.to_string()))
+    };
+    let image = phi(&neg.map, &pos.map)?;
+    let reference = phi(&neg.reference, &pos.reference)?;
+    let input = match &cfg.sample.phi {
+        Some(p) => p.clone(),
+        None => phi(&cfg.sample.v_neg, &cfg.sample.v_pos)?,
+    };
+    let stats = error_stats(&image, &reference);
+    let record = RunRecord {
+        dip: "potential".into(),
+        controller: neg.controller,
+        feedforward: cfg.feedforward,
+        method: cfg.method,
+        numeric: cfg.numeric,
+        sample: cfg.sample.name.clone(),
+        scan_time_s: cfg.scan_time_s,
+        pixels: cfg.pixels(),
+        mse_v2: stats.mse_v2,
+        mse_mv2: stats.mse_mv2,
+        psnr_db: stats.psnr_db,
+        err_min_v: stats.err_min_v,
+        err_max_v: stats.err_max_v,
+        err_mean_v: stats.err_mean_v,
+        lost: neg.record.lost || pos.record.lost,
+        vs_input: error_stats(&image, &input),
+        backward: None,
+        stc_offset_v: None,
+        longest_off_dip_samples: None,
+    };
+    Ok(PotentialResult {
+        controller: neg.controller,
+        image,
+        reference,
+        record,
+    })
+}
+
+/// Runs every (dip, controller) scan of `cfg` in parallel and forms the Φ*
+/// images.
+pub fn simulate(cfg: &SimConfig, progress: &(dyn Fn(u64) + Sync)) -> Result<SimOutcome, SimError> {
+    let jobs: Vec<(Dip, ControllerKind)> = cfg
+        .controllers
+        .iter()
+        .flat_map(|&c| cfg.dips.iter().map(move |&d| (d, c)))
+        .collect();
+    let dips: Vec<DipResult> = jobs
+        .par_iter()
+        .map(|&(d, c)| run_dip(cfg, d, c, progress))
+        .collect::<Result<_, _>>()?;
+    let mut potentials = Vec::new();
+    for &c in &cfg.controllers {
+        let find = |d: Dip| dips.iter().find(|r| r.dip == d && r.controller == c);
+        if let (Some(n), Some(p)) = (find(Dip::Negative), find(Dip::Positive)) {
+            potentials.push(potential(cfg, n, p)?);
+        }
+    }
+    Ok(SimOutcome { dips, potentials })
+}
+
+/// Error image of a Φ* result.
+pub fn potential_error(p: &PotentialResult) -> Map2 {
+    error_map(&p.image, &p.reference)
+}

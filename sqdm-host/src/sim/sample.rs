@@ -1,0 +1,282 @@
+//! Samples: Φ* maps and the dip-position maps V∓ that produce them.
+//!
+//! The built-in samples are synthetic but physical: every feature is a
+//! vertical point dipole on a metal surface (a molecule or adatom with its
+//! image), and Φ* is their potential seen from the quantum dot at height z:
+//!
+//! ```text
+//! φ(ρ) = p · z / (ρ² + z²)^{3/2}
+//! ```
+//!
+//! which integrates to `2π·p` over the plane, so a dense island of dipoles
+//! (density 1/a²) shows a plateau of `2π·p/a²` with edges blurred over ~z.
+//! The maps are then scaled to the total Φ* variation of the paper's Fig. 1
+//! (≈ 190 mV). The dip maps follow from eq. (SQDM) inverted:
+//!
+//! ```text
+//! V⁻ = V0⁻ · ΔV/ΔV0 − Φ*,   V⁺ = V⁻ + ΔV
+//! ```
+//!
+//! with a dip separation ΔV that grows by 1 % over the island (the tip–
+//! sample capacitance changes with the island's height), so the two maps
+//! are not copies of each other.
+
+use super::SimError;
+use crate::io::{Map2, MapError};
+use sqdm_core::noise::Pcg32;
+use sqdm_core::PotentialReference;
+
+/// A sample ready to scan: the dip-position maps fed to the plant.
+#[derive(Clone, Debug)]
+pub struct Sample {
+    /// Name for reports.
+    pub name: String,
+    /// V⁻ map (dip parameter of eq. negPeak), V.
+    pub v_neg: Map2,
+    /// V⁺ map, V.
+    pub v_pos: Map2,
+    /// The Φ* the maps were built from, V (None for user maps).
+    pub phi: Option<Map2>,
+}
+
+/// The built-in samples.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BuiltIn {
+    /// A molecular island of ~300 molecules, isolated molecules and
+    /// adatoms; Φ* varies by ≈ 190 mV (the default).
+    Island,
+    /// The island with three times its dipoles (≈ 570 mV).
+    Contrast,
+    /// An abrupt substrate step of 60 mV over ~10 Å, with a few molecules.
+    Step,
+}
+
+/// Height of the quantum dot above the surface, Å (paper: 20 Å).
+pub const HEIGHT_ANGSTROM: f64 = 20.0;
+/// Total Φ* variation of the island sample, V (paper: 190.5 mV).
+pub const ISLAND_VARIATION_V: f64 = 0.1905;
+
+struct Dipole {
+    x: f64,
+    y: f64,
+    p: f64,
+}
+
+fn dipole_potential(d: &[Dipole], x: f64, y: f64, z: f64) -> f64 {
+    d.iter()
+        .map(|m| {
+            let r2 = (x - m.x).powi(2) + (y - m.y).powi(2) + z * z;
+            m.p * z / (r2 * r2.sqrt())
+        })
+        .sum()
+}
+
+/// Island outline: an irregular blob centred right of the middle.
+fn in_island(x: f64, y: f64, size: f64) -> bool {
+    let (cx, cy) = (0.66 * size, 0.52 * size);
+    let (dx, dy) = (x - cx, y - cy);
+    let r = (dx * dx + dy * dy).sqrt();
+    let th = dy.atan2(dx);
+    let radius = 0.2 * size * (1.0 + 0.12 * (3.0 * th).sin() + 0.07 * (5.0 * th + 1.0).cos());
+    r < radius
+}
+
+/// The dipoles of the island sample; `scale` multiplies every dipole.
+fn island_dipoles(size: f64, scale: f64) -> Vec<Dipole> {
+    let mut rng = Pcg32::new(0x15_1a_4d, 7);
+    let mut unit = move || rng.uniform_open0() as f64;
+    let mut d = Vec::new();
+    // Island: rectangular lattice with two molecules per cell (herringbone-
+    // like), lattice 12.5 × 19 Å as for PTCDA, dipoles ±4 %.
+    let (a, b) = (12.5 * size / 600.0, 19.0 * size / 600.0);
+    let mut j = 0;
+    while j as f64 * b < size {
+        let mut i = 0;
+        while i as f64 * a < size {
+            for (ox, oy, pm) in [(0.0, 0.0, 1.0), (0.5, 0.5, 0.9)] {
+                let x = (i as f64 + ox) * a;
+                let y = (j as f64 + oy) * b;
+                if in_island(x, y, size) {
+                    d.push(Dipole {
+                        x,
+                        y,
+                        p: scale * pm * (1.0 + 0.08 * (unit() - 0.5)),
+                    });
+                }
+            }
+            i += 1;
+        }
+        j += 1;
+    }
+    // Isolated molecules (left half) and adatoms (weaker, some inverted).
+    for k in 0..7 {
+        let (x, y) = (size * (0.06 + 0.34 * unit()), size * (0.08 + 0.84 * unit()));
+        let p = if k < 5 { 1.6 } else { -1.1 };
+        d.push(Dipole { x, y, p: scale * p });
+    }
+    for _ in 0..5 {
+        let (x, y) = (size * (0.05 + 0.9 * unit()), size * (0.05 + 0.9 * unit()));
+        if !in_island(x, y, size) {
+            d.push(Dipole {
+                x,
+                y,
+                p: scale * 0.7,
+            });
+        }
+    }
+    d
+}
+
+/// Φ* and the island mask (1 over the island, blurred over ~z) on an
+/// `n×n` pixel grid of side `size` Å.
+fn island_phi(n: usize, size: f64, scale: f64) -> Result<(Map2, Map2), MapError> {
+    let d = island_dipoles(size, scale);
+    let m = size * 1e-10;
+    let px = size / n as f64;
+    let phi = Map2::from_fn(n, n, m, m, |i, j| {
+        dipole_potential(
+            &d,
+            (i as f64 + 0.5) * px,
+            (j as f64 + 0.5) * px,
+            HEIGHT_ANGSTROM,
+        )
+    })?;
+    let mask = Map2::from_fn(n, n, m, m, |i, j| {
+        let (x, y) = ((i as f64 + 0.5) * px, (j as f64 + 0.5) * px);
+        if in_island(x, y, size) {
+            1.0
+        } else {
+            0.0
+        }
+    })?;
+    Ok((phi, mask))
+}
+
+fn scale_to(phi: &Map2, variation: f64) -> Map2 {
+    let (lo, hi) = phi.finite_range().unwrap_or((0.0, 1.0));
+    let k = if hi > lo { variation / (hi - lo) } else { 0.0 };
+    phi.map_values(|v| (v - lo) * k)
+}
+
+impl BuiltIn {
+    /// Builds the sample on an `n×n` grid of side `size` Å.
+    pub fn build(
+        self,
+        n: usize,
+        size: f64,
+        reference: &PotentialReference,
+    ) -> Result<Sample, SimError> {
+        self.build_maps(n, size, reference)
+            .map_err(|e| SimError::Invalid(format!("sample {self:?}: {e}")))
+    }
+
+    fn build_maps(
+        self,
+        n: usize,
+        size: f64,
+        reference: &PotentialReference,
+    ) -> Result<Sample, MapError> {
+        let (phi, mask) = match self {
+            BuiltIn::Island | BuiltIn::Contrast => {
+                // Both from the same dipoles: the island's scaling fixes the
+                // dipole strength, `contrast` triples it.
+                let (raw, mask) = island_phi(n, size, 1.0)?;
+                let (lo, hi) = raw.finite_range().unwrap_or((0.0, 1.0));
+                let k = ISLAND_VARIATION_V / (hi - lo).max(1e-300);
+                let factor = if self == BuiltIn::Contrast { 3.0 } else { 1.0 };
+                (raw.map_values(|v| (v - lo) * k * factor), mask)
+            }
+            BuiltIn::Step => {
+                let m = size * 1e-10;
+                let px = size / n as f64;
+                let step = Map2::from_fn(n, n, m, m, |i, j| {
+                    let (x, y) = ((i as f64 + 0.5) * px, (j as f64 + 0.5) * px);
+                    let edge = 0.5 * size + 0.15 * (y - 0.5 * size);
+                    // 60 mV rising over ~10 Å (10–90 % over 10 Å: tanh width 4.55 Å).
+                    0.03 * (1.0 + ((x - edge) / 4.55).tanh())
+                })?;
+                let mut d = island_dipoles(size, 1.0);
+                d.retain(|m| !in_island(m.x, m.y, size));
+                let extra = Map2::from_fn(n, n, m, m, |i, j| {
+                    dipole_potential(
+                        &d,
+                        (i as f64 + 0.5) * px,
+                        (j as f64 + 0.5) * px,
+                        HEIGHT_ANGSTROM,
+                    )
+                })?;
+                let extra = scale_to(&extra, 0.03);
+                let phi = step.zip_with(&extra, |a, b| a + b)?;
+                (phi, Map2::filled(n, n, 0.0, m, m)?)
+            }
+        };
+        let (v_neg, v_pos) = dip_maps(&phi, &mask, reference)?;
+        Ok(Sample {
+            name: format!("{self:?}").to_lowercase(),
+            v_neg,
+            v_pos,
+            phi: Some(phi),
+        })
+    }
+}
+
+/// V⁻ and V⁺ maps for a Φ* map, with ΔV = ΔV0·(1 + 0.01·mask).
+pub fn dip_maps(
+    phi: &Map2,
+    mask: &Map2,
+    reference: &PotentialReference,
+) -> Result<(Map2, Map2), MapError> {
+    let dv0 = reference.dv0 as f64;
+    let pairs: Vec<(f64, f64)> = phi
+        .data()
+        .iter()
+        .zip(mask.data())
+        .map(|(&p, &m)| reference.dips_for(p, dv0 * (1.0 + 0.01 * m)))
+        .collect();
+    let (w, h) = phi.shape();
+    let (xr, yr) = (phi.x_real_m(), phi.y_real_m());
+    let make = |f: fn(&(f64, f64)) -> f64| Map2::new(w, h, pairs.iter().map(f).collect(), xr, yr);
+    Ok((make(|p| p.0)?, make(|p| p.1)?))
+}
+
+/// How many molecules the island sample has (for the README).
+pub fn island_molecule_count(size: f64) -> usize {
+    island_dipoles(size, 1.0).len()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn island_has_the_papers_variation_and_recovers_phi() {
+        let r = PotentialReference::paper();
+        let s = BuiltIn::Island.build(100, 600.0, &r).unwrap();
+        let phi = s.phi.as_ref().unwrap();
+        let (lo, hi) = phi.finite_range().unwrap();
+        assert!((hi - lo - ISLAND_VARIATION_V).abs() < 1e-9);
+        for ((&vn, &vp), &p) in s.v_neg.data().iter().zip(s.v_pos.data()).zip(phi.data()) {
+            assert!((r.phi_star(vn, vp) - p).abs() < 1e-9);
+        }
+        let n = island_molecule_count(600.0);
+        assert!((200..=600).contains(&n), "{n} molecules");
+    }
+
+    #[test]
+    fn contrast_triples_and_step_is_sixty_millivolts() {
+        let r = PotentialReference::paper();
+        let c = BuiltIn::Contrast.build(60, 600.0, &r).unwrap();
+        let (lo, hi) = c.phi.as_ref().unwrap().finite_range().unwrap();
+        assert!((hi - lo - 3.0 * ISLAND_VARIATION_V).abs() < 1e-9);
+        let s = BuiltIn::Step.build(200, 600.0, &r).unwrap();
+        let phi = s.phi.unwrap();
+        // Across the step on the middle line: ~60 mV within ~4 pixels (12 Å).
+        let row = phi.row(100).unwrap();
+        let jump = row
+            .windows(4)
+            .map(|w| (w[3] - w[0]).abs())
+            .fold(0.0f64, f64::max);
+        assert!(jump > 0.045 && jump < 0.075, "step {jump}");
+    }
+}
