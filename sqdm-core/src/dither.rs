@@ -115,6 +115,7 @@ impl<T: Real> Oscillator<T> {
 
 #[cfg(test)]
 mod tests {
+    extern crate std;
     use super::*;
 
     /// Runs `n` steps and returns the final phasor.
@@ -159,6 +160,59 @@ mod tests {
         let s = run(&osc, 1_000_000_000);
         let amp = ((s.re as f64).powi(2) + (s.im as f64).powi(2)).sqrt();
         assert!((amp - 1.0).abs() < 3e-7, "amplitude {amp}");
+    }
+
+    /// Runs the fixed-point oscillator for `n` steps and returns the worst
+    /// amplitude error and the final phase error against the rotation its
+    /// quantised coefficients actually apply, both in LSB (2⁻⁴⁰).
+    fn fixed_drift(n: u64) -> (f64, f64) {
+        use crate::fx::Fx;
+        let osc = Oscillator::<Fx>::new(40.0, 5e-3, 0.0).unwrap();
+        let theta = osc.rot_im.to_f64().atan2(osc.rot_re.to_f64());
+        // The coefficients come from f32 values: the applied rotation is the
+        // intended one to f32 precision (ω·Ts = 40·5e-3 in f32 arithmetic).
+        assert!((theta - 0.2).abs() < 4.0 * f32::EPSILON as f64);
+        let lsb = Fx::LSB.to_f64();
+        let mut s = OscillatorState::<Fx>::new();
+        let mut worst = 0.0f64;
+        for _ in 0..n {
+            osc.advance(&mut s);
+            let (re, im) = (s.cos().to_f64(), s.sin().to_f64());
+            worst = worst.max(((re * re + im * im).sqrt() - 1.0).abs());
+        }
+        let phase = s.sin().to_f64().atan2(s.cos().to_f64());
+        let tau = 2.0 * core::f64::consts::PI;
+        // n·θ mod 2π in f64: n·θ ≤ 2·10⁸ rad, f64 keeps 10⁻⁸ rad of it.
+        let mut d = (phase - (n as f64 * theta).rem_euclid(tau)).rem_euclid(tau);
+        if d > core::f64::consts::PI {
+            d -= tau;
+        }
+        std::eprintln!(
+            "{n} steps: worst amplitude error {:.2} LSB, phase drift {:.3e} rad",
+            worst / lsb,
+            d.abs()
+        );
+        (worst / lsb, d.abs() / lsb)
+    }
+
+    #[test]
+    fn fixed_point_amplitude_is_stable_over_ten_million_steps() {
+        // Each step rounds ~6 products by ≤ ½ LSB; the Newton correction
+        // removes the accumulated error quadratically, so the amplitude
+        // error stays at a few LSB however long it runs.
+        let (amp, phase) = fixed_drift(10_000_000);
+        assert!(amp <= 4.0, "amplitude error {amp} LSB");
+        // Phase: at most ~1 LSB per step (rounded, so it random-walks far
+        // below that bound); 10⁷ LSB = 9·10⁻⁶ rad.
+        assert!(phase <= 1e7, "phase drift {phase} LSB");
+    }
+
+    #[test]
+    #[ignore = "10⁹ fixed-point steps: run with --ignored --release (about a minute)"]
+    fn fixed_point_amplitude_is_stable_over_a_billion_steps() {
+        let (amp, phase) = fixed_drift(1_000_000_000);
+        assert!(amp <= 4.0, "amplitude error {amp} LSB");
+        assert!(phase <= 1e9, "phase drift {phase} LSB");
     }
 
     #[test]

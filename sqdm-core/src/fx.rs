@@ -47,6 +47,10 @@ impl Fx {
     pub const LSB: Self = Self(I24F40::DELTA);
     /// Zero.
     pub const ZERO: Self = Self(I24F40::ZERO);
+    /// Smallest magnitude a nonzero gain or coefficient may have:
+    /// ½ LSB / [`COEFFICIENT_TOLERANCE`] = 2⁻³¹ ≈ 4.66·10⁻¹⁰, where the
+    /// rounding error is at most 0.1 % of the value.
+    pub const MIN_COEFFICIENT: f64 = 0.5 / (COEFFICIENT_TOLERANCE * (1u64 << 40) as f64);
     /// One.
     pub const ONE: Self = Self(I24F40::ONE);
 
@@ -204,12 +208,13 @@ impl Real for Fx {
         self.0.to_num::<f32>()
     }
 
+    /// Worst-case rather than measured: a nonzero coefficient must have
+    /// magnitude ≥ [`Fx::MIN_COEFFICIENT`], where half an LSB is at most
+    /// [`COEFFICIENT_TOLERANCE`] of it, so acceptance does not depend on
+    /// where the value happens to fall between two LSBs.
     fn try_from_f32(x: f32) -> Option<Self> {
-        // Exact: the f32 is converted (rounded to nearest) and the error
-        // is measured in f64, where both values are exact.
         let y = Self(I24F40::checked_from_num(x)?);
-        let err = (y.to_f64() - x as f64).abs();
-        (err <= COEFFICIENT_TOLERANCE * (x as f64).abs()).then_some(y)
+        (x == 0.0 || x.abs() as f64 >= Self::MIN_COEFFICIENT).then_some(y)
     }
 
     fn try_level_from_f32(x: f32) -> Option<Self> {
@@ -436,12 +441,15 @@ mod tests {
         let lo = 2f32.powi(-31);
         assert!(Fx::try_from_f32(lo).is_some());
         assert!(Fx::try_from_f32(-lo).is_some());
-        // 1.5 LSB: rounds to 2 LSB (33 % off), well under 2⁻³¹.
+        assert_eq!(Fx::MIN_COEFFICIENT, lo as f64);
+        // Below 2⁻³¹ = 512 LSB even an exactly representable value fails
+        // (acceptance is by worst case, not by luck); above, any value
+        // passes and its rounding error is within the tolerance.
         assert_eq!(Fx::try_from_f32(1.5 * 2f32.powi(-40)), None);
-        // Below 2⁻³¹ = 512 LSB a value half-way between two LSBs fails;
-        // above, it passes.
-        assert_eq!(Fx::try_from_f32(300.5 * 2f32.powi(-40)), None);
-        assert!(Fx::try_from_f32(600.5 * 2f32.powi(-40)).is_some());
+        assert_eq!(Fx::try_from_f32(511.0 * 2f32.powi(-40)), None);
+        let x = 512.5 * 2f32.powi(-40);
+        let y = Fx::try_from_f32(x).unwrap().to_f64();
+        assert!((y - x as f64).abs() <= COEFFICIENT_TOLERANCE * x as f64);
         // Levels: range only.
         assert_eq!(Fx::try_level_from_f32(1e-13), Some(Fx::ZERO));
         assert_eq!(Fx::try_level_from_f32(-8_388_608.0), Some(Fx::MIN));
