@@ -4,6 +4,7 @@
 
 use proptest::prelude::*;
 use sqdm_core::feedforward::Direction;
+use sqdm_core::num::Real;
 use sqdm_core::*;
 
 const N: usize = 64;
@@ -19,7 +20,7 @@ fn input() -> impl Strategy<Value = f32> {
     ]
 }
 
-fn controller(esc: bool) -> TwoDof<f32> {
+fn controller<T: Real>(esc: bool) -> TwoDof<T> {
     let dip = Dip::Negative;
     let feedback = if esc {
         // An aggressive gain so the clamps are exercised.
@@ -93,6 +94,40 @@ proptest! {
             let o = ctrl.step(&mut st, -1.2, 10.0);
             prop_assert!(st.faults().is_clear());
             prop_assert!((-1.5..=-1.1).contains(&o.vb_mod));
+        }
+    }
+
+    /// The same properties for the fixed-point loop fed raw f32 readings
+    /// (a NaN must be a fault, not a zero): every product and conversion
+    /// saturates, and the clamps hold.
+    #[test]
+    fn fixed_point_output_is_clamped_slewed_and_faults_hold(
+        esc in any::<bool>(),
+        samples in proptest::collection::vec((input(), input(), any::<bool>(), any::<bool>()), 1..400),
+    ) {
+        let ctrl = controller::<Fx>(esc);
+        let mut st = TwoDofState::<Fx, N>::new(Fx::from_f32(-1.3));
+        let max_step = 2.0 * 5e-3 * 1.0001 + 1e-3 + 1e-6;
+        let (lo, hi) = (Fx::from_f32(-1.5), Fx::from_f32(-1.1));
+        let mut prev_vb = st.vb();
+        let mut faulted = false;
+        for (i, (df, x, turn, ff)) in samples.into_iter().enumerate() {
+            if turn {
+                ctrl.begin_pass(&mut st, if i % 2 == 0 { Direction::Forward } else { Direction::Backward });
+            }
+            ctrl.set_feedforward(&mut st, ff);
+            let bad = !df.is_finite() || df.abs() > 50.0 || !x.is_finite();
+            let o = ctrl.step_f32(&mut st, df, x);
+            prop_assert!(lo <= o.vb_mod && o.vb_mod <= hi, "vb_mod {}", o.vb_mod);
+            prop_assert!(lo <= o.vb && o.vb <= hi, "vb {}", o.vb);
+            prop_assert!((o.vb - prev_vb).abs_val().to_f32() <= max_step, "slew {} -> {}", prev_vb, o.vb);
+            faulted |= bad;
+            if faulted {
+                prop_assert!(o.status.has(Status::HOLDING));
+                prop_assert_eq!(o.vb_mod, prev_vb);
+                prop_assert!(!st.faults().is_clear());
+            }
+            prev_vb = o.vb;
         }
     }
 }
