@@ -22,6 +22,8 @@ pub mod noise;
 pub mod num;
 pub mod plant;
 pub mod potential;
+#[cfg(feature = "probe")]
+pub mod probe;
 pub mod spectrum;
 pub mod stc;
 pub mod twodof;
