@@ -1,7 +1,8 @@
 //! Seedable white Gaussian noise for the plant model, `no_std`.
 //!
-//! PCG32 (O'Neill's `pcg32`, XSH-RR output on a 64-bit LCG) feeds the
-//! Box–Muller transform in `f32`. Written here rather than taken from
+//! PCG32 (O'Neill's `pcg32`, XSH-RR output on a 64-bit LCG) feeds
+//! Marsaglia's polar method in `f32` (one `ln` and one `sqrt` per pair of
+//! samples, no trigonometry; 21 % of the uniform pairs are rejected). Written here rather than taken from
 //! `rand`/`rand_distr` because the same seed must give the *same* noise
 //! sequence bit for bit on the host simulator, the emulated board and the
 //! Cortex-M firmware (the processor-in-the-loop test compares their maps):
@@ -41,6 +42,12 @@ impl Pcg32 {
         xorshifted.rotate_right(rot)
     }
 
+    /// Uniform in [−1, 1) on a 2⁻²³ grid.
+    #[inline]
+    pub fn uniform_signed(&mut self) -> f32 {
+        (self.next_u32() >> 8) as f32 * (1.0 / 8_388_608.0) - 1.0
+    }
+
     /// Uniform in (0, 1]: never zero, so `ln` is finite.
     #[inline]
     pub fn uniform_open0(&mut self) -> f32 {
@@ -48,7 +55,7 @@ impl Pcg32 {
     }
 }
 
-/// Standard normal samples by the Box–Muller transform (pairs, cached).
+/// Standard normal samples by Marsaglia's polar method (pairs, cached).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Gaussian {
     rng: Pcg32,
@@ -70,12 +77,16 @@ impl Gaussian {
         if let Some(s) = self.spare.take() {
             return s;
         }
-        let u1 = self.rng.uniform_open0();
-        let u2 = self.rng.uniform_open0();
-        let r = libm::sqrtf(-2.0 * libm::logf(u1));
-        let (s, c) = libm::sincosf(core::f32::consts::TAU * u2);
-        self.spare = Some(r * s);
-        r * c
+        loop {
+            let u = self.rng.uniform_signed();
+            let v = self.rng.uniform_signed();
+            let s = u * u + v * v;
+            if s < 1.0 && s > 0.0 {
+                let m = libm::sqrtf(-2.0 * libm::logf(s) / s);
+                self.spare = Some(v * m);
+                return u * m;
+            }
+        }
     }
 }
 

@@ -257,6 +257,12 @@ impl Spectrum {
         let g = x2 * (a1 + x2 * (a2 + x2 * a3));
         let g1 = x * (F::of(2.0) * a1 + x2 * (F::of(4.0) * a2 + x2 * F::of(6.0) * a3));
         let g2 = F::of(2.0) * a1 + x2 * (F::of(12.0) * a2 + x2 * F::of(30.0) * a3);
+        // Far from the dip, exp(−g) underflows f32 (e^{−88} ≈ 6e−39): the
+        // term is exactly zero in any f32 sum with the background, so skip
+        // the exponential (most samples are far from the other dip).
+        if g > F::of(88.0) {
+            return (F::of(0.0), F::of(0.0), F::of(0.0));
+        }
         let e = d * (-g).exp();
         (e, -e * g1 / w, e * (g1 * g1 - g2) / (w * w))
     }

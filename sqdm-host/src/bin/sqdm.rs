@@ -3,6 +3,7 @@
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use sqdm_core::*;
 use sqdm_host::cli::{parse_duration, progress_bar, user_sample};
+use sqdm_host::sim::experiments::{run_experiment, Experiment};
 use sqdm_host::sim::output::{table, write_outcome, write_report};
 use sqdm_host::sim::run::{simulate, ControllerKind, Method, Numeric, ParamSet, SimConfig};
 use sqdm_host::sim::sample::BuiltIn;
@@ -25,6 +26,66 @@ enum Command {
     Demo,
     /// Simulate whole scans (Sec. IV): dip maps, Φ* images, MSE/PSNR.
     Simulate(SimulateArgs),
+    /// Run one of the paper's experiments (or all), writing PNG and JSON.
+    Experiment(ExperimentArgs),
+}
+
+/// Options of `sqdm experiment`.
+#[derive(Args, Debug)]
+struct ExperimentArgs {
+    /// Which experiment.
+    #[arg(value_enum)]
+    which: Experiment,
+    /// Built-in sample.
+    #[arg(long, value_enum, default_value_t = BuiltIn::Island)]
+    sample: BuiltIn,
+    /// Pixels per line.
+    #[arg(long, default_value_t = 200)]
+    pixels: usize,
+    /// Scan time per dip map (the scan-time sweep ignores it).
+    #[arg(long, default_value = "2h", value_parser = parse_duration)]
+    scan_time: f64,
+    /// Noise seed.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Output directory.
+    #[arg(long, default_value = "sqdm-out/experiments")]
+    out: PathBuf,
+}
+
+fn experiment_cmd(a: ExperimentArgs) -> Result<(), SimError> {
+    if !(2..=1024).contains(&a.pixels) {
+        return Err(SimError::Invalid(format!(
+            "--pixels {}: must lie in 2..=1024",
+            a.pixels
+        )));
+    }
+    let sample = a
+        .sample
+        .build(a.pixels, 600.0, &PotentialReference::paper())?;
+    let mut cfg = SimConfig::paper(sample);
+    cfg.scan_time_s = a.scan_time;
+    cfg.seed = a.seed;
+    // The bar counts samples of the scans; its total is an estimate for `all`.
+    let per_sim = cfg.total_samples();
+    let sims = match a.which {
+        Experiment::Evolution => 4,
+        Experiment::Images | Experiment::Table => 1,
+        Experiment::ScanTime => 10,
+        Experiment::DipShape => 0,
+        Experiment::All => 17,
+    };
+    let bar = progress_bar(per_sim * sims / 2, "experiments");
+    let started = std::time::Instant::now();
+    let summary = run_experiment(a.which, &cfg, &a.out, &|n| bar.inc(n))?;
+    bar.finish_and_clear();
+    print!("{summary}");
+    println!(
+        "{:.1} s; figures and JSON in {}",
+        started.elapsed().as_secs_f64(),
+        a.out.display()
+    );
+    Ok(())
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -252,6 +313,7 @@ fn main() -> std::process::ExitCode {
     let result = match cli.command {
         Command::Demo => demo().map_err(SimError::from),
         Command::Simulate(a) => simulate_cmd(a),
+        Command::Experiment(a) => experiment_cmd(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -7,6 +7,7 @@
 //! * [`metrics`]: MSE, PSNR, error extremes;
 //! * [`output`]: PNG figures, `.npy`/`.gsf` maps and `report.json`.
 
+pub mod experiments;
 pub mod metrics;
 pub mod output;
 pub mod run;

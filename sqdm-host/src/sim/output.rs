@@ -127,11 +127,11 @@ pub fn write_report(
 /// The table the CLI prints (like Tab. IV).
 pub fn table(runs: &[RunRecord]) -> String {
     let mut s = String::from(
-        "map        controller  FF   MSE [mV²]  PSNR [dB]  err min [mV]  err max [mV]  lost\n",
+        "map        controller  FF   MSE [mV²]  PSNR [dB]  err min [mV]  err max [mV]  off-dip  lost\n",
     );
     for r in runs {
         s.push_str(&format!(
-            "{:<10} {:<11} {:<4} {:>9.4}  {:>9.2}  {:>12.3}  {:>12.3}  {}\n",
+            "{:<10} {:<11} {:<4} {:>9.4}  {:>9.2}  {:>12.3}  {:>12.3}  {:>7}  {}\n",
             r.dip,
             controller_name(r.controller),
             if r.feedforward { "on" } else { "off" },
@@ -139,6 +139,8 @@ pub fn table(runs: &[RunRecord]) -> String {
             r.psnr_db,
             r.err_min_v * 1e3,
             r.err_max_v * 1e3,
+            r.off_dip_fraction
+                .map_or("".to_string(), |f| format!("{:.1}%", f * 100.0)),
             if r.lost { "LOST" } else { "no" }
         ));
     }

@@ -10,7 +10,8 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use sqdm_core::{
     ControllerParams, Dip, DipPositions, EscParams, FeedbackParams, FeedforwardParams,
-    FeedforwardSource, LimitParams, PlantParams, PotentialReference, Spectrum, Stc, StcParams,
+    FeedforwardSource, GainCompensation, LimitParams, PlantParams, PotentialReference, Spectrum,
+    Stc, StcParams,
 };
 
 /// Which feedback law.
@@ -68,16 +69,24 @@ pub struct ParamSet {
 }
 
 impl ParamSet {
-    /// Tab. III with the core's conventions (see `sqdm_core::esc`), a
-    /// 5-pixel mean over the previous pass, feedforward from the second line.
+    /// Tab. III as the paper ran it: the core's conventions (see
+    /// `sqdm_core::esc`; `k_core = −k_table`) with the paper's literal gain
+    /// compensation `G_PLL = 1/(jω+ω_PLL)`
+    /// ([`GainCompensation::PaperLiteral`]: the reading that reproduces the
+    /// paper's ESC time scales, see README), a 5-pixel mean over the
+    /// previous pass, feedforward from the second line.
     pub fn paper() -> Self {
+        let esc = |dip| EscParams {
+            compensation: GainCompensation::PaperLiteral,
+            ..EscParams::paper(dip)
+        };
         Self {
             neg: DipParams {
-                esc: EscParams::paper(Dip::Negative),
+                esc: esc(Dip::Negative),
                 stc: StcParams::paper(Dip::Negative),
             },
             pos: DipParams {
-                esc: EscParams::paper(Dip::Positive),
+                esc: esc(Dip::Positive),
                 stc: StcParams::paper(Dip::Positive),
             },
             feedforward_window: 5,
@@ -240,6 +249,8 @@ pub struct RunRecord {
     pub stc_offset_v: Option<f64>,
     /// Longest run off the dip, samples (dip maps only).
     pub longest_off_dip_samples: Option<usize>,
+    /// Fraction of samples off the dip (beyond 3 dip widths; dip maps only).
+    pub off_dip_fraction: Option<f64>,
 }
 
 /// A finished dip-map run.
@@ -399,6 +410,7 @@ pub fn run_dip(
         backward: Some(error_stats(&backward, &reference)),
         stc_offset_v: offset,
         longest_off_dip_samples: Some(scan.longest_off_dip),
+        off_dip_fraction: Some(scan.off_dip_samples as f64 / scan.samples.max(1) as f64),
     };
     Ok(DipResult {
         dip,
@@ -448,6 +460,7 @@ fn potential(
         backward: None,
         stc_offset_v: None,
         longest_off_dip_samples: None,
+        off_dip_fraction: None,
     };
     Ok(PotentialResult {
         controller: neg.controller,

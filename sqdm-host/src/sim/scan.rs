@@ -168,6 +168,8 @@ pub struct DipScan {
     pub longest_off_dip: usize,
     /// Samples per pass (the "lost" threshold is one pass).
     pub samples_per_pass: usize,
+    /// Samples more than [`LOST_WIDTHS`] dip widths from the reference.
+    pub off_dip_samples: u64,
     /// Samples simulated.
     pub samples: u64,
 }
@@ -223,13 +225,16 @@ pub fn scan_dip<T: Real>(
     let mut counts = [vec![0u32; n * lines], vec![0u32; n * lines]];
     let mut trace = Vec::new();
     let mut run = 0usize;
+    let mut off_dip = 0u64;
     let mut longest = 0usize;
     let mut t_index = 0u64;
     let kick_index = spec
         .kick
         .map(|(t, dv)| ((t / raster.ts).round() as u64, dv));
-    // Column → x offset within the pixel row for bilinear interpolation.
     let pitch = raster.pitch();
+    // Positions of a forward pass (a backward pass mirrors them), computed
+    // once: the speed profile costs a sine per sample.
+    let xs_forward: Vec<f64> = (0..spp).map(|k| raster.x(k, Direction::Forward)).collect();
     for line in 0..lines {
         for (d, direction) in [Direction::Forward, Direction::Backward]
             .into_iter()
@@ -242,7 +247,10 @@ pub fn scan_dip<T: Real>(
             let row = line * n;
             let (sum, count) = (&mut sums[d], &mut counts[d]);
             for k in 0..spp {
-                let x = raster.x(k, direction);
+                let x = match direction {
+                    Direction::Forward => xs_forward[k],
+                    Direction::Backward => raster.size_angstrom - xs_forward[k],
+                };
                 let col = raster.column(x);
                 let pixel = row + col;
                 let here = match spec.interpolation {
@@ -272,6 +280,7 @@ pub fn scan_dip<T: Real>(
                 sum[pixel] += vb;
                 count[pixel] += 1;
                 if (vb - reference[pixel]).abs() > off_limit {
+                    off_dip += 1;
                     run += 1;
                     longest = longest.max(run);
                 } else {
@@ -310,6 +319,7 @@ pub fn scan_dip<T: Real>(
         trace,
         longest_off_dip: longest,
         samples_per_pass: spp,
+        off_dip_samples: off_dip,
         samples: t_index,
     })
 }

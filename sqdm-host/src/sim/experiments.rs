@@ -1,0 +1,502 @@
+//! The paper's simulation experiments (Sec. IV), each writing PNG plots and
+//! JSON:
+//!
+//! * `evolution`: Vb against the reference over time for ESC/STC with and
+//!   without feedforward (Figs. Sim1_negDip/posDip);
+//! * `images`: the Φ* and error images of ESC+FF and STC+FF (Figs. image_*);
+//! * `table`: MSE/PSNR of those images (Tab. IV);
+//! * `scan-time`: MSE/PSNR over T_scan = 2 h … 6 h (Fig. image_MSE_PSNR);
+//! * `dip-shape`: ESC regaining the minimum after the bias is moved onto
+//!   the right slope, for dips of scaled depth and width
+//!   (Figs. influenceDipDepth/Width).
+
+use super::output::{table, write_outcome, write_report};
+use super::run::{simulate, ControllerKind, RunRecord, SimConfig, SimOutcome};
+use super::scan::TraceSpec;
+use super::SimError;
+use crate::io::{plot_lines, plot_sweep, Panel, Series, SeriesStyle};
+use rayon::prelude::*;
+use serde::Serialize;
+use sqdm_core::{
+    ControllerParams, Dip, DipPositions, EscParams, FeedbackParams, FeedforwardParams, LimitParams,
+    Plant, PlantParams, Spectrum, TwoDof, TwoDofState,
+};
+use std::path::Path;
+
+/// Which experiment.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Experiment {
+    /// Time evolution of Vb (Figs. Sim1_negDip/posDip).
+    Evolution,
+    /// Φ* and error images (Figs. image_*).
+    Images,
+    /// MSE/PSNR table (Tab. IV).
+    Table,
+    /// Scan-time sweep 2 h … 6 h (Fig. image_MSE_PSNR).
+    ScanTime,
+    /// Dip depth and width influence (Figs. influenceDipDepth/Width).
+    DipShape,
+    /// All of the above.
+    All,
+}
+
+fn io_err(e: impl std::fmt::Display) -> SimError {
+    SimError::Io(e.to_string())
+}
+
+fn mkdir(dir: &Path) -> Result<(), SimError> {
+    std::fs::create_dir_all(dir).map_err(|e| SimError::Io(format!("{}: {e}", dir.display())))
+}
+
+/// The time window the evolution plots show: 600 s starting at the line
+/// where the island begins (35 % of the map height).
+pub fn evolution_window(cfg: &SimConfig) -> (f64, f64) {
+    let lines = cfg.sample.v_neg.height() as f64;
+    let line_time = 2.0 * cfg.raster().pass_time_s;
+    let start = (0.35 * lines).floor() * line_time;
+    (start, start + 600.0)
+}
+
+/// Time evolution: ESC/STC × feedforward on/off, both dips.
+pub fn evolution(
+    base: &SimConfig,
+    dir: &Path,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<Vec<RunRecord>, SimError> {
+    mkdir(dir)?;
+    let (from, until) = evolution_window(base);
+    let mut runs = Vec::new();
+    for dip in [Dip::Negative, Dip::Positive] {
+        let outcomes: Vec<(bool, SimOutcome)> = [false, true]
+            .into_par_iter()
+            .map(|ff| {
+                let mut cfg = base.clone();
+                cfg.dips = vec![dip];
+                cfg.feedforward = ff;
+                cfg.trace = Some(TraceSpec {
+                    every: 20,
+                    until_s: until,
+                });
+                simulate(&cfg, progress).map(|o| (ff, o))
+            })
+            .collect::<Result<_, _>>()?;
+        let mut series = Vec::new();
+        let mut errors = Vec::new();
+        let mut reference_done = false;
+        let colours = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40)];
+        let mut c = 0;
+        for (ff, outcome) in &outcomes {
+            for d in &outcome.dips {
+                // STC sits e_STC off the minimum by design: plot it corrected,
+                // as the image is.
+                let shift = d.record.stc_offset_v.unwrap_or(0.0);
+                let pts: Vec<(f64, f64)> = d
+                    .scan
+                    .trace
+                    .iter()
+                    .filter(|p| p.t >= from)
+                    .map(|p| (p.t, p.vb as f64 - shift))
+                    .collect();
+                if !reference_done {
+                    let r: Vec<(f64, f64)> = d
+                        .scan
+                        .trace
+                        .iter()
+                        .filter(|p| p.t >= from)
+                        .map(|p| (p.t, p.reference as f64))
+                        .collect();
+                    series.push(
+                        Series::new("reference (spectrum minimum)", r)
+                            .with_style(SeriesStyle::dashed().with_color(0, 0, 0)),
+                    );
+                    reference_done = true;
+                }
+                let name = format!(
+                    "{}{}",
+                    if d.controller == ControllerKind::Esc {
+                        "ESC"
+                    } else {
+                        "STC"
+                    },
+                    if *ff { "+FF" } else { "" }
+                );
+                let (r, g, b) = colours[c % colours.len()];
+                c += 1;
+                let err: Vec<(f64, f64)> = d
+                    .scan
+                    .trace
+                    .iter()
+                    .filter(|p| p.t >= from)
+                    .map(|p| (p.t, (p.vb as f64 - shift - p.reference as f64) * 1e3))
+                    .collect();
+                series.push(
+                    Series::new(name.clone(), pts)
+                        .with_style(SeriesStyle::line().with_color(r, g, b)),
+                );
+                errors.push(
+                    Series::new(name, err).with_style(SeriesStyle::line().with_color(r, g, b)),
+                );
+                runs.push(d.record.clone());
+            }
+        }
+        let label = if dip == Dip::Negative { "V⁻" } else { "V⁺" };
+        plot_lines(
+            dir.join(format!("evolution_{}.png", dip.name())),
+            &format!(
+                "{label}: Vb against the reference ({} per dip map)",
+                hours(base.scan_time_s)
+            ),
+            "t (s)",
+            "Vb (V)",
+            &series,
+        )
+        .map_err(io_err)?;
+        plot_lines(
+            dir.join(format!("evolution_{}_error.png", dip.name())),
+            &format!("{label}: Vb − reference"),
+            "t (s)",
+            "error (mV)",
+            &errors,
+        )
+        .map_err(io_err)?;
+    }
+    write_report(
+        dir,
+        &runs,
+        serde_json::json!({ "experiment": "evolution", "window_s": [from, until] }),
+    )?;
+    Ok(runs)
+}
+
+fn hours(s: f64) -> String {
+    format!("{} h", s / 3600.0)
+}
+
+/// Φ* images of ESC+FF and STC+FF (and, in `table`, their figures).
+pub fn images(
+    base: &SimConfig,
+    dir: &Path,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<Vec<RunRecord>, SimError> {
+    mkdir(dir)?;
+    let mut cfg = base.clone();
+    cfg.feedforward = true;
+    let outcome = simulate(&cfg, progress)?;
+    write_outcome(dir, &outcome, true)?;
+    let runs = outcome.records();
+    write_report(dir, &runs, serde_json::json!({ "experiment": "images" }))?;
+    Ok(runs)
+}
+
+/// Tab. IV: the Φ* figures next to the paper's.
+pub fn table_experiment(
+    base: &SimConfig,
+    dir: &Path,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<(Vec<RunRecord>, String), SimError> {
+    let runs = images(base, dir, progress)?;
+    let mut text = String::from("Tab. IV (Φ* images)   MSE [mV²]  PSNR [dB]   paper: MSE  PSNR\n");
+    for r in runs.iter().filter(|r| r.dip == "potential") {
+        let (pm, pp) = match r.controller {
+            ControllerKind::Esc => (0.427, 63.7),
+            ControllerKind::Stc => (0.346, 64.6),
+        };
+        text.push_str(&format!(
+            "{:<21} {:>10.4} {:>10.2}   {:>10.3} {:>5.1}{}\n",
+            if r.controller == ControllerKind::Esc {
+                "ESC+FF"
+            } else {
+                "STC+FF"
+            },
+            r.mse_mv2,
+            r.psnr_db,
+            pm,
+            pp,
+            if r.lost { "   (dip lost)" } else { "" }
+        ));
+    }
+    std::fs::write(dir.join("table.txt"), &text).map_err(io_err)?;
+    Ok((runs, text))
+}
+
+/// MSE/PSNR of the Φ* images over scan times.
+pub fn scan_time(
+    base: &SimConfig,
+    dir: &Path,
+    times_h: &[f64],
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<Vec<RunRecord>, SimError> {
+    mkdir(dir)?;
+    let results: Vec<Vec<RunRecord>> = times_h
+        .par_iter()
+        .map(|&h| {
+            let mut cfg = base.clone();
+            cfg.scan_time_s = h * 3600.0;
+            cfg.feedforward = true;
+            simulate(&cfg, progress).map(|o| o.records())
+        })
+        .collect::<Result<_, _>>()?;
+    let runs: Vec<RunRecord> = results.into_iter().flatten().collect();
+    let mut mse = Vec::new();
+    let mut psnr = Vec::new();
+    for (kind, name, (r, g, b)) in [
+        (ControllerKind::Esc, "ESC+FF", (31, 119, 180)),
+        (ControllerKind::Stc, "STC+FF", (214, 39, 40)),
+    ] {
+        let pts: Vec<&RunRecord> = runs
+            .iter()
+            .filter(|x| x.dip == "potential" && x.controller == kind)
+            .collect();
+        let style = SeriesStyle::line_markers().with_color(r, g, b);
+        mse.push(
+            Series::new(
+                name,
+                pts.iter()
+                    .map(|x| (x.scan_time_s / 3600.0, x.mse_mv2))
+                    .collect(),
+            )
+            .with_style(style),
+        );
+        psnr.push(
+            Series::new(
+                name,
+                pts.iter()
+                    .map(|x| (x.scan_time_s / 3600.0, x.psnr_db))
+                    .collect(),
+            )
+            .with_style(style),
+        );
+    }
+    plot_sweep(
+        dir.join("scan_time.png"),
+        "Φ* image quality over scan time per dip map",
+        "T_scan (h)",
+        &[
+            Panel::new("MSE (mV²)", mse).log_y(),
+            Panel::new("PSNR (dB)", psnr),
+        ],
+    )
+    .map_err(io_err)?;
+    write_report(
+        dir,
+        &runs,
+        serde_json::json!({ "experiment": "scan-time", "times_h": times_h }),
+    )?;
+    Ok(runs)
+}
+
+/// One dip-shape run: ESC on the negative dip at a fixed position.
+#[derive(Clone, Debug, Serialize)]
+pub struct ShapeRun {
+    /// `depth` or `width`.
+    pub scaled: String,
+    /// The scale factor m.
+    pub m: f64,
+    /// Time after the kick until the 0.5 s mean of Vb − V_min first falls
+    /// below kick/e, s (None: not within the run).
+    pub settle_s: Option<f64>,
+    /// Vb over time (decimated), V.
+    pub trace: Vec<(f64, f64)>,
+    /// The spectrum minimum, V.
+    pub v_min: f64,
+}
+
+/// Kick time and run length of the dip-shape experiment, s.
+pub const SHAPE_KICK_S: f64 = 10.0;
+/// Run length of the dip-shape experiment, s.
+pub const SHAPE_RUN_S: f64 = 60.0;
+
+/// ESC with gain `k` on the negative dip of `plant`, fixed dips, started at
+/// the minimum and moved by `kick` V at t = 10 s; the same noise seed for
+/// every call (the paper uses one noise realization for all curves).
+pub fn shape_run(
+    plant: &PlantParams,
+    esc: &EscParams,
+    ts: f64,
+    kick: f64,
+    seed: u64,
+) -> Result<(Vec<(f64, f64)>, f64, Option<f64>), SimError> {
+    let dips = DipPositions {
+        v_neg: -1.3,
+        v_pos: 4.3,
+    };
+    let spectrum = Spectrum::new(plant.spectrum)?;
+    let v_min = spectrum.dip_minimum(Dip::Negative, dips)?;
+    let params = ControllerParams {
+        ts: ts as f32,
+        dip: Dip::Negative,
+        feedback: FeedbackParams::Esc(*esc),
+        feedforward: FeedforwardParams::per_pixel(600.0, 200, 5),
+        limits: LimitParams::default(),
+    };
+    let ctrl = TwoDof::<f32>::new(&params, &spectrum, dips, 256)?;
+    let mut st = TwoDofState::<f32, 256>::new(v_min as f32);
+    let mut p = Plant::new(plant, ts as f32, seed, v_min as f32, dips)?;
+    let steps = (SHAPE_RUN_S / ts).round() as usize;
+    let kick_at = (SHAPE_KICK_S / ts).round() as usize;
+    let mut trace = Vec::new();
+    // Settling: the first time after the kick that the 0.5 s moving mean
+    // of the error falls below kick/e (noise makes "stays within" useless
+    // at these gains; the mean follows the loop's own decay).
+    let window = (0.5 / ts).round().max(1.0) as usize;
+    let mut recent = std::collections::VecDeque::with_capacity(window);
+    let mut sum = 0.0f64;
+    let mut settle = None;
+    for n in 0..steps {
+        if n == kick_at {
+            ctrl.set_bias(&mut st, (v_min + kick) as f32);
+        }
+        let out = ctrl.step(&mut st, p.measure(), 300.0);
+        p.apply(out.vb_mod, dips);
+        let t = n as f64 * ts;
+        if n % 10 == 0 {
+            trace.push((t, out.vb as f64));
+        }
+        if n >= kick_at {
+            let e = out.vb as f64 - v_min;
+            recent.push_back(e);
+            sum += e;
+            if recent.len() > window {
+                sum -= recent.pop_front().unwrap_or(0.0);
+            }
+            if settle.is_none()
+                && recent.len() == window
+                && (sum / window as f64).abs() < kick.abs() / std::f64::consts::E
+            {
+                // The moving mean lags its window by half.
+                settle = Some(t - SHAPE_KICK_S - 0.5 * window as f64 * ts);
+            }
+        }
+    }
+    Ok((trace, v_min, settle))
+}
+
+/// Depth and width influence: m·d⁻ and m·w⁻ for m in `factors`; ESC gain
+/// k = 10⁻⁵ (the paper's figure), bias moved half a width onto the right
+/// slope at t = 10 s.
+pub fn dip_shape(base: &SimConfig, dir: &Path, factors: &[f64]) -> Result<Vec<ShapeRun>, SimError> {
+    mkdir(dir)?;
+    let mut esc = base.params.neg.esc;
+    esc.gain = 1e-5;
+    let jobs: Vec<(&str, f64)> = ["depth", "width"]
+        .iter()
+        .flat_map(|&s| factors.iter().map(move |&m| (s, m)))
+        .collect();
+    let runs: Vec<ShapeRun> = jobs
+        .par_iter()
+        .map(|&(scaled, m)| {
+            let mut plant = base.plant;
+            if scaled == "depth" {
+                plant.spectrum.d_neg *= m as f32;
+            } else {
+                plant.spectrum.w_neg *= m as f32;
+            }
+            let kick = 0.5 * base.plant.spectrum.w_neg as f64;
+            let (trace, v_min, settle_s) = shape_run(&plant, &esc, base.ts, kick, base.seed)?;
+            Ok(ShapeRun {
+                scaled: scaled.into(),
+                m,
+                settle_s,
+                trace,
+                v_min,
+            })
+        })
+        .collect::<Result<_, SimError>>()?;
+    for scaled in ["depth", "width"] {
+        let series: Vec<Series> = runs
+            .iter()
+            .filter(|r| r.scaled == scaled)
+            .map(|r| {
+                Series::new(
+                    format!("m = {}", r.m),
+                    r.trace
+                        .iter()
+                        .map(|&(t, v)| (t, (v - r.v_min) * 1e3))
+                        .collect(),
+                )
+            })
+            .collect();
+        plot_lines(
+            dir.join(format!("dip_{scaled}.png")),
+            &format!("ESC (k = 1e-5) after a kick at t = 10 s, dip {scaled} × m"),
+            "t (s)",
+            "Vb − V_min (mV)",
+            &series,
+        )
+        .map_err(io_err)?;
+    }
+    let text = serde_json::to_string_pretty(
+        &serde_json::json!({ "experiment": "dip-shape", "runs": runs }),
+    )
+    .map_err(io_err)?;
+    std::fs::write(dir.join("report.json"), text).map_err(io_err)?;
+    Ok(runs)
+}
+
+/// Runs `which` into `dir` (sub-folders per experiment for `all`).
+pub fn run_experiment(
+    which: Experiment,
+    base: &SimConfig,
+    dir: &Path,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<String, SimError> {
+    let mut summary = String::new();
+    let all = which == Experiment::All;
+    let sub = |name: &str| {
+        if all {
+            dir.join(name)
+        } else {
+            dir.to_path_buf()
+        }
+    };
+    if all || which == Experiment::Evolution {
+        let runs = evolution(base, &sub("evolution"), progress)?;
+        summary.push_str(&format!(
+            "evolution (dip maps of the runs):\n{}",
+            table(&runs)
+        ));
+    }
+    if all || which == Experiment::Images {
+        images(base, &sub("images"), progress)?;
+        summary.push_str("images: written\n");
+    }
+    if all || which == Experiment::Table {
+        let (_, text) = table_experiment(base, &sub("table"), progress)?;
+        summary.push_str(&text);
+    }
+    if all || which == Experiment::ScanTime {
+        let runs = scan_time(
+            base,
+            &sub("scan-time"),
+            &[2.0, 3.0, 4.0, 5.0, 6.0],
+            progress,
+        )?;
+        let pot: Vec<RunRecord> = runs.into_iter().filter(|r| r.dip == "potential").collect();
+        summary.push_str("scan time (Φ*):\n");
+        for r in &pot {
+            summary.push_str(&format!(
+                "  {:>4} h {:?}: MSE {:.4} mV², PSNR {:.2} dB{}\n",
+                r.scan_time_s / 3600.0,
+                r.controller,
+                r.mse_mv2,
+                r.psnr_db,
+                if r.lost { " (dip lost)" } else { "" }
+            ));
+        }
+    }
+    if all || which == Experiment::DipShape {
+        let runs = dip_shape(base, &sub("dip-shape"), &[0.5, 0.75, 1.0, 1.5, 2.0])?;
+        summary.push_str("dip shape (ESC settling time after the kick):\n");
+        for r in &runs {
+            summary.push_str(&format!(
+                "  {} × {:<4}: {}\n",
+                r.scaled,
+                r.m,
+                r.settle_s
+                    .map_or("not settled".to_string(), |s| format!("{s:.2} s"))
+            ));
+        }
+    }
+    Ok(summary)
+}

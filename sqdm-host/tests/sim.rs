@@ -1,0 +1,120 @@
+//! Simulator tests against independent expectations.
+
+use sqdm_core::{Dip, PlantParams, PotentialReference, Spectrum, SpectrumParams, Stc};
+use sqdm_host::io::Map2;
+use sqdm_host::sim::experiments::shape_run;
+use sqdm_host::sim::run::{simulate, ControllerKind, ParamSet, SimConfig};
+use sqdm_host::sim::sample::{BuiltIn, Sample};
+
+fn constant_sample(n: usize) -> Sample {
+    let m = 600e-10;
+    let p = SpectrumParams::paper_positions();
+    Sample {
+        name: "constant".into(),
+        v_neg: Map2::filled(n, n, p.v_neg as f64, m, m).unwrap(),
+        v_pos: Map2::filled(n, n, p.v_pos as f64, m, m).unwrap(),
+        phi: None,
+    }
+}
+
+#[test]
+fn noise_free_constant_map_is_reproduced_by_every_controller() {
+    let spectrum = Spectrum::paper();
+    let dips = SpectrumParams::paper_positions();
+    for ff in [false, true] {
+        let mut cfg = SimConfig::paper(constant_sample(12));
+        cfg.plant = PlantParams {
+            noise_sigma: 0.0,
+            ..PlantParams::paper()
+        };
+        cfg.scan_time_s = 12.0 * 2.0 * 6.0; // 6 s per pass
+        cfg.feedforward = ff;
+        let out = simulate(&cfg, &|_| {}).unwrap();
+        assert_eq!(out.dips.len(), 4);
+        for d in &out.dips {
+            // Independent expectation: the spectrum minimum by Newton's
+            // method on the model (the STC map has its offset removed).
+            let vmin = spectrum.dip_minimum(d.dip, dips).unwrap();
+            for &v in d.map.data() {
+                assert!(
+                    (v - vmin).abs() < 0.1e-3,
+                    "{:?} {:?} ff {ff}: {v} vs {vmin}",
+                    d.dip,
+                    d.controller
+                );
+            }
+            if d.controller == ControllerKind::Stc {
+                let stc = Stc::<f32>::new(&cfg.params.dip(d.dip).stc, &spectrum, d.dip, dips, 5e-3)
+                    .unwrap();
+                assert!((d.record.stc_offset_v.unwrap() - stc.offset() as f64).abs() < 1e-9);
+            }
+        }
+        // Φ* of a constant map at the reference point is 0 up to the
+        // minima's offset from the dip parameters.
+        let r = PotentialReference::paper();
+        let vn = spectrum.dip_minimum(Dip::Negative, dips).unwrap();
+        let vp = spectrum.dip_minimum(Dip::Positive, dips).unwrap();
+        for p in &out.potentials {
+            for &v in p.image.data() {
+                assert!((v - r.phi_star(vn, vp)).abs() < 0.2e-3);
+            }
+        }
+    }
+}
+
+#[test]
+fn feedforward_lowers_the_potential_error_on_the_island() {
+    // The paper's claim, with fixed seeds, on a reduced island scan.
+    let r = PotentialReference::paper();
+    let sample = BuiltIn::Island.build(100, 600.0, &r).unwrap();
+    let mut mse = std::collections::HashMap::new();
+    for ff in [false, true] {
+        let mut cfg = SimConfig::paper(sample.clone());
+        cfg.scan_time_s = 7200.0;
+        cfg.feedforward = ff;
+        cfg.seed = 3;
+        let out = simulate(&cfg, &|_| {}).unwrap();
+        for p in &out.potentials {
+            mse.insert((p.controller, ff), p.record.mse_v2);
+        }
+    }
+    for c in [ControllerKind::Esc, ControllerKind::Stc] {
+        let (off, on) = (mse[&(c, false)], mse[&(c, true)]);
+        assert!(on < off, "{c:?}: with FF {on} V², without {off} V²");
+    }
+}
+
+#[test]
+fn deeper_and_narrower_dips_make_the_esc_converge_faster() {
+    let base = ParamSet::paper();
+    let mut esc = base.neg.esc;
+    esc.gain = 1e-5;
+    let settle = |depth: f32, width: f32| {
+        let mut plant = PlantParams::paper();
+        plant.spectrum.d_neg *= depth;
+        plant.spectrum.w_neg *= width;
+        let (_, _, s) = shape_run(&plant, &esc, 5e-3, 0.011, 1).unwrap();
+        s.unwrap()
+    };
+    let depths: Vec<f64> = [0.5, 1.0, 2.0].iter().map(|&m| settle(m, 1.0)).collect();
+    let widths: Vec<f64> = [0.5, 1.0, 2.0].iter().map(|&m| settle(1.0, m)).collect();
+    assert!(
+        depths[0] > depths[1] && depths[1] > depths[2],
+        "depth: {depths:?}"
+    );
+    assert!(
+        widths[0] < widths[1] && widths[1] < widths[2],
+        "width: {widths:?}"
+    );
+}
+
+#[test]
+fn bad_inputs_give_errors_not_panics() {
+    let mut cfg = SimConfig::paper(constant_sample(12));
+    cfg.scan_time_s = 1.0; // fewer samples than pixels per pass
+    assert!(simulate(&cfg, &|_| {}).is_err());
+    let mut cfg = SimConfig::paper(constant_sample(12));
+    cfg.params.neg.stc.gain = -0.04; // wrong sign for the negative dip
+    let e = simulate(&cfg, &|_| {}).unwrap_err().to_string();
+    assert!(e.contains("stc.gain"), "{e}");
+}
