@@ -1,32 +1,37 @@
 #![allow(missing_docs)] // criterion_group! generates undocumented items
-//! Per-sample cost of the control path: one ESC step, one STC step, one
-//! feedforward lookup and one full 2DOF step (f32, host).
+//! Per-sample cost of the control path on the host, `f32` and fixed point
+//! (`Fx`): one ESC step, one STC step, one feedforward lookup and record,
+//! one full 2DOF step, and one fixed-point multiplication.
 //!
 //! `cargo bench -p sqdm-core --bench step`
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use sqdm_core::feedforward::Direction;
+use sqdm_core::num::Real;
 use sqdm_core::*;
 
 const N: usize = 256;
 
-fn bench(c: &mut Criterion) {
+/// The benchmarks of one numeric type; names get the suffix `suffix`.
+fn bench_numeric<T: Real>(c: &mut Criterion, suffix: &str) {
     let dips = SpectrumParams::paper_positions();
     let spectrum = Spectrum::paper();
     let ts = 5e-3;
+    let name = |base: &str| format!("{base}{suffix}");
 
-    let esc = Esc::<f32>::new(&EscParams::paper(Dip::Negative), ts).unwrap();
+    let esc = Esc::<T>::new(&EscParams::paper(Dip::Negative), ts).unwrap();
     let mut esc_state = EscState::new();
-    let mut df = -1.5f32;
-    c.bench_function("esc_step", |b| {
+    let base = T::from_f32(-1.5);
+    let mut df = base;
+    c.bench_function(&name("esc_step"), |b| {
         b.iter(|| {
             let s = esc.step(&mut esc_state, black_box(df));
-            df = -1.5 + s.dither;
+            df = base + s.dither;
             s.dvb
         })
     });
 
-    let stc = Stc::<f32>::new(
+    let stc = Stc::<T>::new(
         &StcParams::paper(Dip::Negative),
         &spectrum,
         Dip::Negative,
@@ -34,31 +39,36 @@ fn bench(c: &mut Criterion) {
         ts,
     )
     .unwrap();
-    c.bench_function("stc_step", |b| b.iter(|| stc.step(black_box(df)).dvb));
+    c.bench_function(&name("stc_step"), |b| {
+        b.iter(|| stc.step(black_box(df)).dvb)
+    });
 
     let ffp = FeedforwardParams::per_pixel(600.0, 200, 5);
-    let ff = Feedforward::<f32>::new(&ffp, N).unwrap();
-    let mut ff_state = FeedforwardState::<f32, N>::new();
+    let ff = Feedforward::<T>::new(&ffp, N).unwrap();
+    let mut ff_state = FeedforwardState::<T, N>::new();
     ff.begin_pass(&mut ff_state, Direction::Forward);
     for i in 0..6000 {
-        ff.record(&mut ff_state, i as f32 * 0.1, -1.3 + 1e-5 * i as f32);
+        let (x, vb) = (i as f32 * 0.1, -1.3 + 1e-5 * i as f32);
+        ff.record(&mut ff_state, T::from_f32(x), T::from_f32(vb));
     }
     ff.begin_pass(&mut ff_state, Direction::Backward);
-    let mut x = 0.0f32;
-    c.bench_function("feedforward_predict", |b| {
+    let (zero, end, dx) = (T::ZERO, T::from_f32(600.0), T::from_f32(0.37));
+    let mut x = zero;
+    c.bench_function(&name("feedforward_predict"), |b| {
         b.iter(|| {
-            x = if x > 600.0 { 0.0 } else { x + 0.37 };
+            x = if x > end { zero } else { x + dx };
             ff.predict(&ff_state, black_box(x))
         })
     });
-    c.bench_function("feedforward_record", |b| {
+    let vb = T::from_f32(-1.3);
+    c.bench_function(&name("feedforward_record"), |b| {
         b.iter(|| {
-            x = if x > 600.0 { 0.0 } else { x + 0.37 };
-            ff.record(&mut ff_state, black_box(x), -1.3)
+            x = if x > end { zero } else { x + dx };
+            ff.record(&mut ff_state, black_box(x), vb)
         })
     });
 
-    for (name, feedback) in [
+    for (base_name, feedback) in [
         (
             "twodof_step_esc",
             FeedbackParams::Esc(EscParams::paper(Dip::Negative)),
@@ -75,23 +85,32 @@ fn bench(c: &mut Criterion) {
             feedforward: ffp,
             limits: LimitParams::default(),
         };
-        let ctrl = TwoDof::<f32>::new(&p, &spectrum, dips, N).unwrap();
-        let mut st = TwoDofState::<f32, N>::new(-1.3);
+        let ctrl = TwoDof::<T>::new(&p, &spectrum, dips, N).unwrap();
+        let mut st = TwoDofState::<T, N>::new(T::from_f32(-1.3));
         ctrl.begin_pass(&mut st, Direction::Forward);
         for i in 0..2000 {
-            ctrl.step(&mut st, -1.5, i as f32 * 0.3);
+            ctrl.step(&mut st, base, T::from_f32(i as f32 * 0.3));
         }
         ctrl.begin_pass(&mut st, Direction::Backward);
         ctrl.set_feedforward(&mut st, true);
-        c.bench_function(name, |b| {
+        c.bench_function(&name(base_name), |b| {
             b.iter(|| {
-                x = if x > 600.0 { 0.0 } else { x + 0.37 };
-                ctrl.step(&mut st, black_box(-1.5), black_box(x)).vb_mod
+                x = if x > end { zero } else { x + dx };
+                ctrl.step(&mut st, black_box(base), black_box(x)).vb_mod
             })
         });
     }
+}
 
-    let mut plant = Plant::new(&PlantParams::paper(), ts, 1, -1.3, dips).unwrap();
+fn bench(c: &mut Criterion) {
+    bench_numeric::<f32>(c, "");
+    bench_numeric::<Fx>(c, "_fx");
+
+    let (a, b) = (Fx::from_f32(1.2345), Fx::from_f32(-0.987));
+    c.bench_function("fx_mul", |bench| bench.iter(|| black_box(a) * black_box(b)));
+
+    let dips = SpectrumParams::paper_positions();
+    let mut plant = Plant::new(&PlantParams::paper(), 5e-3, 1, -1.3, dips).unwrap();
     c.bench_function("plant_step", |b| {
         b.iter(|| plant.step(black_box(-1.3), dips))
     });

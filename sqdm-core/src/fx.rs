@@ -9,9 +9,9 @@
 //! * Storage, constants, comparisons, conversions and the saturating
 //!   `+`, `−`, negation come from the [`fixed`] crate.
 //! * Multiplication is this module's own kernel ([`Fx::mul_bits`]): the
-//!   exact signed 64×64-bit product assembled from four 32×32→64-bit
-//!   partial products, **rounded to nearest** (ties towards +∞) and
-//!   saturated. `fixed`'s `saturating_mul` truncates towards −∞ (a bias of
+//!   exact signed 64×64-bit product (on 32-bit targets assembled from four
+//!   32×32→64-bit partial products), **rounded to nearest** (ties towards
+//!   +∞) and saturated. `fixed`'s `saturating_mul` truncates towards −∞ (a bias of
 //!   −½ LSB per product) and forms a full 128×128-bit product: on
 //!   `thumbv6m-none-eabi` it compiles to about 300 instructions and 20
 //!   calls of `__aeabi_lmul`, this kernel to about 120 instructions and 4.
@@ -100,11 +100,38 @@ impl Fx {
     /// The product kernel on raw representations: `round(a·b·2⁻⁴⁰)`,
     /// rounding to nearest (ties towards +∞), saturated to `i64`.
     ///
-    /// The 128-bit product is assembled from four 32×32→64-bit partial
-    /// products (one `UMULL`/`SMULL`-class multiply each on ARMv7-M, one
-    /// `__aeabi_lmul` each on ARMv6-M); no 128-bit multiply is formed.
+    /// On 32-bit targets the 128-bit product is assembled from four
+    /// 32×32→64-bit partial products (one `UMULL`/`SMULL`-class multiply
+    /// each on ARMv7-M, one `__aeabi_lmul` each on ARMv6-M); no 128-bit
+    /// multiply is formed. On 64-bit targets, where a 64×64→128-bit
+    /// multiply is one or two instructions, the product is formed in
+    /// `i128`. Both give identical results (tested against each other).
     #[inline]
     pub const fn mul_bits(a: i64, b: i64) -> i64 {
+        if cfg!(target_pointer_width = "64") {
+            Self::mul_bits_wide(a, b)
+        } else {
+            Self::mul_bits_limbs(a, b)
+        }
+    }
+
+    /// [`Self::mul_bits`] through a native 128-bit product.
+    #[inline]
+    const fn mul_bits_wide(a: i64, b: i64) -> i64 {
+        let p = a as i128 * b as i128; // |p| ≤ 2¹²⁶: exact
+        let r = (p + (1 << (Self::FRAC_BITS - 1))) >> Self::FRAC_BITS;
+        if r > i64::MAX as i128 {
+            i64::MAX
+        } else if r < i64::MIN as i128 {
+            i64::MIN
+        } else {
+            r as i64
+        }
+    }
+
+    /// [`Self::mul_bits`] from four 32×32→64-bit partial products.
+    #[inline]
+    const fn mul_bits_limbs(a: i64, b: i64) -> i64 {
         // a = a1·2³² + a0, b = b1·2³² + b0 with a0, b0 unsigned 32-bit and
         // a1, b1 signed 32-bit (kept in i64).
         let (a1, a0) = (a >> 32, a & LOW);
@@ -305,7 +332,8 @@ mod tests {
         ];
         for &a in &edges {
             for &b in &edges {
-                assert_eq!(Fx::mul_bits(a, b), reference(a, b), "{a} * {b}");
+                assert_eq!(Fx::mul_bits_limbs(a, b), reference(a, b), "{a} * {b}");
+                assert_eq!(Fx::mul_bits_wide(a, b), reference(a, b), "{a} * {b}");
             }
         }
     }
@@ -314,10 +342,12 @@ mod tests {
         #![proptest_config(ProptestConfig::with_cases(20_000))]
         #[test]
         fn mul_kernel_matches_i128(a in any::<i64>(), b in any::<i64>(), s in 0u32..63) {
-            prop_assert_eq!(Fx::mul_bits(a, b), reference(a, b));
+            prop_assert_eq!(Fx::mul_bits_limbs(a, b), reference(a, b));
+            prop_assert_eq!(Fx::mul_bits_wide(a, b), reference(a, b));
             // Smaller magnitudes too (where no saturation happens).
             let (a, b) = (a >> s, b >> (62 - s.min(62)));
-            prop_assert_eq!(Fx::mul_bits(a, b), reference(a, b));
+            prop_assert_eq!(Fx::mul_bits_limbs(a, b), reference(a, b));
+            prop_assert_eq!(Fx::mul_bits_wide(a, b), reference(a, b));
         }
 
         #[test]
