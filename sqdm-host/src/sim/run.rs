@@ -40,6 +40,9 @@ pub enum Numeric {
     /// IEEE single precision.
     #[default]
     F32,
+    /// The core's fixed-point type (`sqdm_core::Fx`, I24F40), as a board
+    /// without FPU runs it.
+    Fixed,
 }
 
 /// Controller parameters of one dip.
@@ -376,6 +379,9 @@ pub fn run_dip(
     let scan = match cfg.numeric {
         Numeric::F32 => {
             scan_dip::<f32>(&params, &cfg.plant, &dips, &reference, vb0, &spec, progress)?
+        }
+        Numeric::Fixed => {
+            scan_dip::<sqdm_core::Fx>(&params, &cfg.plant, &dips, &reference, vb0, &spec, progress)?
         }
     };
     let (w, h) = cfg.sample.v_neg.shape();

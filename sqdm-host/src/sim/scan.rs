@@ -274,7 +274,7 @@ pub fn scan_dip<T: Real>(
                         ctrl.set_bias(&mut st, kicked);
                     }
                 }
-                let out = ctrl.step(&mut st, T::from_f32(df), T::from_f32(x as f32));
+                let out = ctrl.step_f32(&mut st, df, x as f32);
                 plant_sim.apply(out.vb_mod.to_f32(), here);
                 let vb = out.vb.to_f32() as f64;
                 sum[pixel] += vb;
