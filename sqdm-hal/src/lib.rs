@@ -3,4 +3,6 @@
 #![forbid(unsafe_code)]
 
 pub mod drivers;
+pub mod emulation;
 pub mod frontend;
+pub mod sample_loop;

@@ -1,0 +1,950 @@
+//! The microscope as a front end: [`PlantFrontEnd`] implements
+//! [`AnalogFrontEnd`] over sqdm-core's [`Plant`], a raster
+//! [`ScanGenerator`] and a [`DipMap`], so the firmware can emulate the
+//! microscope and the host can run the very same [`SampleLoop`] on it.
+//!
+//! # Timing (the one-sample loop delay)
+//!
+//! Each call of [`DeltaFInput::read_delta_f`] is one **sample instant**,
+//! exactly as the [`AnalogFrontEnd`] call order (`read_delta_f`,
+//! `read_position`, `write_bias`, once per tick) implies. At the instant
+//! of tick n (n ≥ 1) the front end first finishes period n−1 — the PLL
+//! follows the spectrum at the bias the DAC held during it, with the dips
+//! of the pixel the tip was over ([`Plant::apply`]) — then moves the scan
+//! to sample n and reads the PLL ([`Plant::measure`]). So a bias written at
+//! tick n is first seen by the read at tick n+1, and a tick that writes
+//! nothing (SafeHold) leaves the DAC's last value applied. For the same
+//! seed the readings are bit-identical to `Plant::step(v[n-1], dips[n-1])`
+//! driven by the written biases `v` (tested).
+//!
+//! # Exact or quantised
+//!
+//! Without converters the readings are the plant's `f32` values and a
+//! bias is applied as requested (after the safe-window check). With
+//! [`Converters`] every value goes through the code scales and
+//! calibrations of [`crate::frontend`]: Δf and x/y are converted to the
+//! voltage the PLL or scan monitor would output, rounded to an ADC code
+//! (an end code is reported as [`ReadError::Saturated`], as the ADS8688
+//! glue does) and back; a bias is rounded to a DAC code, and the plant sees
+//! that code's voltage.
+//!
+//! [`SampleLoop`]: crate::sample_loop::SampleLoop
+//! [`AnalogFrontEnd`]: crate::frontend::AnalogFrontEnd
+#![cfg_attr(
+    not(test),
+    deny(
+        clippy::unwrap_used,
+        clippy::expect_used,
+        clippy::panic,
+        clippy::indexing_slicing
+    )
+)]
+
+use sqdm_core::{DipPositions, ParamError, Plant, PlantParams};
+
+use crate::frontend::{
+    AxisCalibration, BiasError, BiasOutput, BiasRange, CalibrationError, CodeScale,
+    DeltaFCalibration, DeltaFInput, Direction, Position, PositionCalibration, PositionInput,
+    ReadError, Saturated, Signal, ToCodeError,
+};
+
+// ---- scan -----------------------------------------------------------------
+
+/// A square raster: `lines` lines of `pixels` pixels over `length` Å, each
+/// line scanned forward (x increasing) then backward, one pass per
+/// `pass_time`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+#[derive(serde::Serialize, serde::Deserialize)]
+pub struct ScanParams {
+    /// Side L of the square, Å.
+    pub length: f32,
+    /// Pixels per line (fast axis).
+    pub pixels: u16,
+    /// Lines (slow axis).
+    pub lines: u16,
+    /// Time per pass (one direction of one line), s.
+    pub pass_time: f32,
+    /// Speed variation v within a pass, `0 ≤ v ≤ 0.9`: the fast-axis speed
+    /// is proportional to `1 − v·(1 − 6p(1−p))` at pass phase p ∈ [0, 1),
+    /// from `1 − v` at the turns to `1 + v/2` mid-line (a scanner slowing
+    /// down near the turns). `0` is a constant speed.
+    pub speed_variation: f32,
+}
+
+impl ScanParams {
+    /// A constant-speed raster.
+    pub const fn new(length: f32, pixels: u16, lines: u16, pass_time: f32) -> Self {
+        Self {
+            length,
+            pixels,
+            lines,
+            pass_time,
+            speed_variation: 0.0,
+        }
+    }
+}
+
+/// Where the tip is at one sample.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct ScanPoint {
+    /// Fast-axis position, Å (0 … L).
+    pub x: f32,
+    /// Slow-axis position, Å: the centre of the current line.
+    pub y: f32,
+    /// Pixel column under the tip, `0..pixels`.
+    pub px: u16,
+    /// Pixel row (the line), `0..lines`.
+    pub py: u16,
+    /// Pass index in the frame (`2·line` forward, `2·line + 1` backward).
+    pub pass: u32,
+    /// Direction of the pass.
+    pub direction: Direction,
+    /// Sample index within the pass.
+    pub sample_in_pass: u32,
+    /// The frame is complete; the tip stays at the last sample's position.
+    pub finished: bool,
+}
+
+/// The raster scan, advanced one sample at a time.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct ScanGenerator {
+    params: ScanParams,
+    ts: f32,
+    samples_per_pass: u32,
+    pass: u32,
+    k: u32,
+}
+
+impl ScanGenerator {
+    /// A raster sampled every `ts` s, at its first sample. Errors name the
+    /// field: `scan.length` (1e-3 … 1e7 Å), `scan.pixels`, `scan.lines`
+    /// (≥ 1), `scan.pass_time` (at least 2 samples, at most 2³¹),
+    /// `scan.speed_variation` (0 … 0.9), `ts` (10 µs … 1 s).
+    pub fn new(params: ScanParams, ts: f32) -> Result<Self, ParamError> {
+        ParamError::check("ts", ts, 1e-5, 1.0)?;
+        ParamError::check("scan.length", params.length, 1e-3, 1e7)?;
+        ParamError::check("scan.pixels", f32::from(params.pixels), 1.0, 65535.0)?;
+        ParamError::check("scan.lines", f32::from(params.lines), 1.0, 65535.0)?;
+        ParamError::check("scan.speed_variation", params.speed_variation, 0.0, 0.9)?;
+        let samples = f64::from(params.pass_time) / f64::from(ts);
+        if !(samples.is_finite() && (2.0..=2_147_483_648.0).contains(&samples)) {
+            return Err(ParamError::range(
+                "scan.pass_time",
+                params.pass_time,
+                2.0 * ts,
+                2_147_483_648.0 * ts,
+            ));
+        }
+        Ok(Self {
+            params,
+            ts,
+            samples_per_pass: round_half_up(samples) as u32,
+            pass: 0,
+            k: 0,
+        })
+    }
+
+    /// The raster parameters.
+    pub fn params(&self) -> &ScanParams {
+        &self.params
+    }
+
+    /// The sample period, s.
+    pub fn ts(&self) -> f32 {
+        self.ts
+    }
+
+    /// Samples per pass, `round(pass_time / ts)`.
+    pub fn samples_per_pass(&self) -> u32 {
+        self.samples_per_pass
+    }
+
+    /// Passes per frame, `2·lines`.
+    pub fn passes(&self) -> u32 {
+        2 * u32::from(self.params.lines)
+    }
+
+    /// Samples per frame.
+    pub fn samples_per_frame(&self) -> u64 {
+        u64::from(self.passes()) * u64::from(self.samples_per_pass)
+    }
+
+    /// Whether the frame is complete.
+    pub fn is_finished(&self) -> bool {
+        self.pass >= self.passes()
+    }
+
+    /// Back to the first sample of the frame.
+    pub fn restart(&mut self) {
+        self.pass = 0;
+        self.k = 0;
+    }
+
+    /// Moves to the next sample (stays put once the frame is complete).
+    pub fn advance(&mut self) {
+        if self.is_finished() {
+            return;
+        }
+        self.k += 1;
+        if self.k >= self.samples_per_pass {
+            self.k = 0;
+            self.pass += 1;
+        }
+    }
+
+    /// The tip position at the current sample.
+    pub fn point(&self) -> ScanPoint {
+        let finished = self.is_finished();
+        let (pass, k) = if finished {
+            (self.passes() - 1, self.samples_per_pass - 1)
+        } else {
+            (self.pass, self.k)
+        };
+        let p = k as f32 / self.samples_per_pass as f32;
+        let v = self.params.speed_variation;
+        // ∫ 1 − v(1 − 6p + 6p²) dp = p − v·p(1 − p)(1 − 2p); monotonic for v < 1.
+        let s = p - v * p * (1.0 - p) * (1.0 - 2.0 * p);
+        let l = self.params.length;
+        let direction = if pass % 2 == 0 {
+            Direction::Forward
+        } else {
+            Direction::Backward
+        };
+        let x = match direction {
+            Direction::Forward => l * s,
+            Direction::Backward => l * (1.0 - s),
+        };
+        let pixels = self.params.pixels;
+        let column = (x / l * f32::from(pixels)) as u32; // `as` saturates, x ≥ 0
+        let px = column.min(u32::from(pixels) - 1) as u16;
+        let py = (pass / 2).min(u32::from(self.params.lines) - 1) as u16;
+        let y = (f32::from(py) + 0.5) * l / f32::from(self.params.lines);
+        ScanPoint {
+            x,
+            y,
+            px,
+            py,
+            pass,
+            direction,
+            sample_in_pass: k,
+            finished,
+        }
+    }
+}
+
+/// Rounds a non-negative `f64` (≤ 2³¹) to the nearest integer, ties up.
+fn round_half_up(x: f64) -> f64 {
+    ((x + 0.5) as u64) as f64
+}
+
+// ---- dip maps -------------------------------------------------------------
+
+/// The sample: the dip positions V∓ under each pixel.
+pub trait DipMap {
+    /// The dip positions at pixel column `px`, row `py`.
+    fn dips_at(&self, px: u16, py: u16) -> DipPositions;
+}
+
+/// Any `Fn(px, py) -> DipPositions` is a map.
+impl<F: Fn(u16, u16) -> DipPositions> DipMap for F {
+    fn dips_at(&self, px: u16, py: u16) -> DipPositions {
+        self(px, py)
+    }
+}
+
+/// The same dip positions everywhere.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct ConstantMap(pub DipPositions);
+
+impl DipMap for ConstantMap {
+    fn dips_at(&self, _px: u16, _py: u16) -> DipPositions {
+        self.0
+    }
+}
+
+/// A small `W × H` pixel map embedded in flash, repeated over the scan (a
+/// periodic surface): pixel `(px, py)` has `cells[py % H][px % W]`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PeriodicMap<const W: usize, const H: usize> {
+    /// Rows of the unit cell, `cells[row][column]`.
+    pub cells: [[DipPositions; W]; H],
+}
+
+impl<const W: usize, const H: usize> DipMap for PeriodicMap<W, H> {
+    fn dips_at(&self, px: u16, py: u16) -> DipPositions {
+        let row = usize::from(py)
+            .checked_rem(H)
+            .and_then(|r| self.cells.get(r));
+        let cell = row.and_then(|row| usize::from(px).checked_rem(W).and_then(|c| row.get(c)));
+        // W or H = 0 has no cell; the paper's positions stand in.
+        cell.copied()
+            .unwrap_or(sqdm_core::SpectrumParams::paper_positions())
+    }
+}
+
+// ---- converters -----------------------------------------------------------
+
+/// The converter model of a quantised [`PlantFrontEnd`]: code scales and
+/// calibrations of the Δf and position ADC channels and of the bias DAC.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct Converters {
+    /// ADC scale of the Δf channel.
+    pub delta_f_scale: CodeScale<16>,
+    /// PLL output calibration, Hz/V.
+    pub delta_f: DeltaFCalibration,
+    /// ADC scale of the x monitor channel.
+    pub x_scale: CodeScale<16>,
+    /// ADC scale of the y monitor channel.
+    pub y_scale: CodeScale<16>,
+    /// Scan monitor calibrations, Å/V.
+    pub position: PositionCalibration,
+    /// DAC scale of the bias output.
+    pub bias_scale: CodeScale<20>,
+}
+
+impl Converters {
+    /// The intended board: ADS8688 inputs at ±2.5·4.096 V = ±10.24 V
+    /// (LSB 312.5 µV) and an AD5791 with ±10 V references (LSB ≈ 19.07 µV).
+    pub fn ads8688_ad5791(
+        delta_f: DeltaFCalibration,
+        position: PositionCalibration,
+    ) -> Result<Self, CalibrationError> {
+        let adc = CodeScale::bipolar(10.24)?;
+        Ok(Self {
+            delta_f_scale: adc,
+            delta_f,
+            x_scale: adc,
+            y_scale: adc,
+            position,
+            bias_scale: CodeScale::from_end_codes(-10.0, 10.0)?,
+        })
+    }
+}
+
+/// An ADC conversion of `volts`: the nearest code (clipped to the end code
+/// beyond the span), back to volts; an end code is reported as saturated.
+fn adc<const B: u32>(scale: &CodeScale<B>, volts: f32) -> Result<f32, Saturated<f32>> {
+    let code = match scale.to_code(volts) {
+        Ok(code) => code,
+        Err(ToCodeError::Saturated(s)) => s.nearest,
+        // No voltage, no code: let the NaN through (only an injection or a
+        // broken model produces one).
+        Err(ToCodeError::NotANumber) => return Ok(f32::NAN),
+    };
+    scale.to_volts_checked(code)
+}
+
+fn read_channel<const B: u32, E>(
+    scale: &CodeScale<B>,
+    volts: f32,
+    signal: Signal,
+    to_unit: impl Fn(f32) -> f32,
+) -> Result<f32, ReadError<E>> {
+    adc(scale, volts)
+        .map(&to_unit)
+        .map_err(|s| ReadError::Saturated {
+            signal,
+            end: s.end,
+            clipped: to_unit(s.nearest),
+        })
+}
+
+fn axis_volts(cal: &AxisCalibration, angstrom: f32) -> f32 {
+    (angstrom - cal.offset_angstrom()) / cal.angstrom_per_volt()
+}
+
+// ---- the front end --------------------------------------------------------
+
+/// The error an injected converter failure reports.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct EmulatedBusError;
+
+/// A one-shot failure for the next matching call (see
+/// [`PlantFrontEnd::inject`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum Injection {
+    /// The next Δf read fails with a bus error (the sample instant still
+    /// passes).
+    DeltaFBusError,
+    /// The next Δf read returns NaN (a broken PLL or driver).
+    DeltaFNotANumber,
+    /// The next position read fails with a bus error.
+    PositionBusError,
+    /// The next bias write fails with a bus error (nothing is applied).
+    BiasBusError,
+}
+
+impl Injection {
+    const fn bit(self) -> u8 {
+        match self {
+            Injection::DeltaFBusError => 1 << 0,
+            Injection::DeltaFNotANumber => 1 << 1,
+            Injection::PositionBusError => 1 << 2,
+            Injection::BiasBusError => 1 << 3,
+        }
+    }
+}
+
+/// The emulated microscope behind converters: plant, scan and dip map as
+/// an [`AnalogFrontEnd`](crate::frontend::AnalogFrontEnd) (see the module
+/// docs for the timing).
+#[derive(Clone, Debug)]
+pub struct PlantFrontEnd<M> {
+    plant: Plant,
+    scan: ScanGenerator,
+    map: M,
+    window: BiasRange,
+    converters: Option<Converters>,
+    point: ScanPoint,
+    dips: DipPositions,
+    applied: f32,
+    started: bool,
+    samples: u64,
+    injected: u8,
+}
+
+impl<M: DipMap> PlantFrontEnd<M> {
+    /// An exact (unquantised) front end at the scan's first sample, the DAC
+    /// holding `vb0` (V, inside `window`) and the PLL settled there; noise
+    /// seed `seed`, sample period the scan's.
+    pub fn new(
+        plant: &PlantParams,
+        seed: u64,
+        vb0: f32,
+        scan: ScanGenerator,
+        map: M,
+        window: BiasRange,
+    ) -> Result<Self, ParamError> {
+        if !window.contains(vb0) {
+            return Err(ParamError::range(
+                "vb0",
+                vb0,
+                window.min_v(),
+                window.max_v(),
+            ));
+        }
+        let point = scan.point();
+        let dips = map.dips_at(point.px, point.py);
+        Ok(Self {
+            plant: Plant::new(plant, scan.ts(), seed, vb0, dips)?,
+            scan,
+            map,
+            window,
+            converters: None,
+            point,
+            dips,
+            applied: vb0,
+            started: false,
+            samples: 0,
+            injected: 0,
+        })
+    }
+
+    /// Quantises every value through `converters` from now on. The window
+    /// must fit the DAC scale (`OutsideConverterSpan`); the bias already
+    /// held is rounded to its DAC code.
+    pub fn with_converters(mut self, converters: Converters) -> Result<Self, CalibrationError> {
+        self.window = self.window.check_within(&converters.bias_scale)?;
+        if let Ok(code) = converters.bias_scale.to_code(self.applied) {
+            self.applied = converters.bias_scale.to_volts(code);
+        }
+        self.converters = Some(converters);
+        Ok(self)
+    }
+
+    /// Arms a one-shot failure of the next matching call (several kinds
+    /// may be armed at once).
+    pub fn inject(&mut self, injection: Injection) {
+        self.injected |= injection.bit();
+    }
+
+    fn take(&mut self, injection: Injection) -> bool {
+        let armed = self.injected & injection.bit() != 0;
+        self.injected &= !injection.bit();
+        armed
+    }
+
+    /// The plant (spectrum, noise-free PLL output).
+    pub fn plant(&self) -> &Plant {
+        &self.plant
+    }
+
+    /// The scan generator.
+    pub fn scan(&self) -> &ScanGenerator {
+        &self.scan
+    }
+
+    /// The dip map.
+    pub fn map(&self) -> &M {
+        &self.map
+    }
+
+    /// The converter model, if quantised.
+    pub fn converters(&self) -> Option<&Converters> {
+        self.converters.as_ref()
+    }
+
+    /// The tip position at the current sample.
+    pub fn point(&self) -> ScanPoint {
+        self.point
+    }
+
+    /// The dip positions under the tip at the current sample.
+    pub fn dips(&self) -> DipPositions {
+        self.dips
+    }
+
+    /// The bias the DAC holds (applied during the current period), V.
+    pub fn applied_bias(&self) -> f32 {
+        self.applied
+    }
+
+    /// The noise-free PLL output at the current sample instant, Hz.
+    pub fn true_delta_f(&self) -> f32 {
+        self.plant.pll_output()
+    }
+
+    /// Sample instants so far (calls of `read_delta_f`).
+    pub fn samples(&self) -> u64 {
+        self.samples
+    }
+}
+
+impl<M: DipMap> DeltaFInput for PlantFrontEnd<M> {
+    type Error = EmulatedBusError;
+
+    /// A sample instant: finishes the previous period, moves the scan on,
+    /// reads the PLL (see the module docs).
+    fn read_delta_f(&mut self) -> Result<f32, ReadError<EmulatedBusError>> {
+        if self.started {
+            self.plant.apply(self.applied, self.dips);
+            self.scan.advance();
+            self.point = self.scan.point();
+            self.dips = self.map.dips_at(self.point.px, self.point.py);
+        }
+        self.started = true;
+        self.samples += 1;
+        // Always drawn, so injections do not shift the noise sequence.
+        let hz = self.plant.measure();
+        if self.take(Injection::DeltaFBusError) {
+            return Err(ReadError::Converter(EmulatedBusError));
+        }
+        if self.take(Injection::DeltaFNotANumber) {
+            return Ok(f32::NAN);
+        }
+        match &self.converters {
+            None => Ok(hz),
+            Some(c) => {
+                let cal = c.delta_f;
+                let volts = (hz - cal.offset_hz()) / cal.hz_per_volt();
+                read_channel(&c.delta_f_scale, volts, Signal::DeltaF, |v| cal.hz(v))
+            }
+        }
+    }
+}
+
+impl<M: DipMap> PositionInput for PlantFrontEnd<M> {
+    type Error = EmulatedBusError;
+
+    fn read_position(&mut self) -> Result<Position, ReadError<EmulatedBusError>> {
+        if self.take(Injection::PositionBusError) {
+            return Err(ReadError::Converter(EmulatedBusError));
+        }
+        let (x, y) = (self.point.x, self.point.y);
+        match &self.converters {
+            None => Ok(Position {
+                x_angstrom: x,
+                y_angstrom: y,
+            }),
+            Some(c) => {
+                let (cx, cy) = (c.position.x, c.position.y);
+                Ok(Position {
+                    x_angstrom: read_channel(&c.x_scale, axis_volts(&cx, x), Signal::X, |v| {
+                        cx.angstrom(v)
+                    })?,
+                    y_angstrom: read_channel(&c.y_scale, axis_volts(&cy, y), Signal::Y, |v| {
+                        cy.angstrom(v)
+                    })?,
+                })
+            }
+        }
+    }
+}
+
+impl<M: DipMap> BiasOutput for PlantFrontEnd<M> {
+    type Error = EmulatedBusError;
+
+    /// Checks the window (refusing, never clamping), rounds to a DAC code
+    /// if quantised, and holds the result from this sample instant to the
+    /// next.
+    fn write_bias(&mut self, volts: f32) -> Result<f32, BiasError<EmulatedBusError>> {
+        if self.take(Injection::BiasBusError) {
+            return Err(BiasError::Converter(EmulatedBusError));
+        }
+        let volts = self.window.check(volts)?;
+        let actual = match &self.converters {
+            None => volts,
+            Some(c) => match c.bias_scale.to_code(volts) {
+                Ok(code) => c.bias_scale.to_volts(code),
+                Err(ToCodeError::Saturated(s)) => return Err(BiasError::Saturated(s.end)),
+                Err(ToCodeError::NotANumber) => return Err(BiasError::NotANumber),
+            },
+        };
+        self.applied = actual;
+        Ok(actual)
+    }
+
+    fn bias_range(&self) -> BiasRange {
+        self.window
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::float_cmp)]
+mod tests {
+    extern crate std;
+
+    use super::*;
+    use crate::frontend::RangeEnd;
+    use sqdm_core::SpectrumParams;
+    use std::vec::Vec;
+
+    const TS: f32 = 5e-3;
+
+    fn window() -> BiasRange {
+        BiasRange::new(
+            -5.0,
+            5.0,
+            &CodeScale::<20>::from_end_codes(-10.0, 10.0).unwrap(),
+        )
+        .unwrap()
+    }
+
+    fn scan(pixels: u16, lines: u16, pass_time: f32) -> ScanGenerator {
+        ScanGenerator::new(ScanParams::new(100.0, pixels, lines, pass_time), TS).unwrap()
+    }
+
+    /// Dips that move with the pixel, so a wrong pixel/period pairing shows.
+    fn moving(px: u16, py: u16) -> DipPositions {
+        DipPositions {
+            v_neg: -1.3 + 1e-3 * f32::from(px) - 2e-3 * f32::from(py),
+            v_pos: 4.3,
+        }
+    }
+
+    #[test]
+    fn readings_equal_plant_step_with_the_written_bias_one_sample_later() {
+        let params = PlantParams::paper(); // with noise
+        let s = scan(8, 2, 0.1);
+        let mut fe = PlantFrontEnd::new(&params, 42, -1.29, s, moving, window()).unwrap();
+        let first = fe.dips();
+        let mut reference = Plant::new(&params, TS, 42, -1.29, first).unwrap();
+        let mut held = -1.29f32;
+        let mut dips = first;
+        for n in 0..400u32 {
+            let y = fe.read_delta_f().unwrap();
+            let expected = if n == 0 {
+                reference.measure()
+            } else {
+                // The bias held during period n−1, over the pixel of n−1.
+                reference.step(held, dips)
+            };
+            assert_eq!(y.to_bits(), expected.to_bits(), "sample {n}");
+            let pos = fe.read_position().unwrap();
+            assert_eq!(pos.x_angstrom, fe.point().x);
+            dips = fe.dips();
+            assert_eq!(dips, moving(fe.point().px, fe.point().py));
+            // Some periods without a write: the DAC keeps its value.
+            if n % 7 != 3 {
+                held = -1.29 + 1e-3 * (n as f32 * 0.1).sin();
+                assert_eq!(fe.write_bias(held), Ok(held));
+            }
+            assert_eq!(fe.applied_bias(), held);
+        }
+        assert_eq!(fe.samples(), 400);
+    }
+
+    #[test]
+    fn a_bias_step_is_first_seen_at_the_next_sample() {
+        let params = PlantParams {
+            noise_sigma: 0.0,
+            ..PlantParams::paper()
+        };
+        let map = ConstantMap(SpectrumParams::paper_positions());
+        let mut fe = PlantFrontEnd::new(&params, 1, 0.0, scan(4, 1, 1.0), map, window()).unwrap();
+        let spectrum = *fe.plant().spectrum();
+        let f0 = spectrum.delta_f(0.0f32, map.0);
+        let f1 = spectrum.delta_f(1.0f32, map.0);
+        assert_eq!(fe.read_delta_f().unwrap(), f0); // tick 0, nothing written
+        assert_eq!(fe.read_delta_f().unwrap(), f0); // tick 1: DAC still at 0 V
+        fe.write_bias(1.0).unwrap(); // tick 1 writes
+        let y1 = fe.read_delta_f().unwrap(); // tick 2 sees one period of it
+        let a = (-10.0f64 * f64::from(TS)).exp();
+        let expected = f64::from(f1) + (f64::from(f0) - f64::from(f1)) * a;
+        assert!(
+            (f64::from(y1) - expected).abs() < 1e-5,
+            "{y1} vs {expected}"
+        );
+    }
+
+    #[test]
+    fn raster_geometry_directions_and_pixels() {
+        let mut s = scan(10, 3, 0.2); // 40 samples per pass
+        assert_eq!(s.samples_per_pass(), 40);
+        assert_eq!(s.passes(), 6);
+        assert_eq!(s.samples_per_frame(), 240);
+        let mut points = Vec::new();
+        while !s.is_finished() {
+            points.push(s.point());
+            s.advance();
+        }
+        assert_eq!(points.len(), 240);
+        for (pass, chunk) in points.chunks(40).enumerate() {
+            let forward = pass % 2 == 0;
+            for w in chunk.windows(2) {
+                assert!(if forward {
+                    w[1].x > w[0].x
+                } else {
+                    w[1].x < w[0].x
+                });
+            }
+            for p in chunk {
+                assert_eq!(p.pass, pass as u32);
+                assert_eq!(p.py, (pass / 2) as u16);
+                assert_eq!(p.y, (p.py as f32 + 0.5) * 100.0 / 3.0);
+                assert_eq!(p.px, ((p.x / 10.0) as u16).min(9));
+                assert!(!p.finished);
+            }
+            let cols: Vec<u16> = chunk.iter().map(|p| p.px).collect();
+            assert!(
+                (0..10).all(|c| cols.contains(&c)),
+                "pass {pass} misses a pixel"
+            );
+        }
+        assert_eq!(points[0].x, 0.0);
+        assert_eq!(points[40].x, 100.0);
+        let last = s.point();
+        assert!(last.finished);
+        assert_eq!(last.x, points[239].x);
+        s.advance();
+        assert_eq!(s.point(), last);
+        s.restart();
+        assert_eq!(s.point(), points[0]);
+    }
+
+    #[test]
+    fn speed_varies_within_a_pass() {
+        let v = 0.6;
+        let params = ScanParams {
+            speed_variation: v,
+            ..ScanParams::new(100.0, 10, 1, 1.0)
+        };
+        let mut s = ScanGenerator::new(params, TS).unwrap(); // 200 samples
+        let xs: Vec<f32> = (0..200)
+            .map(|_| {
+                let x = s.point().x;
+                s.advance();
+                x
+            })
+            .collect();
+        let speed_at_turn = xs[1] - xs[0];
+        let speed_mid = xs[101] - xs[100];
+        let mean = 100.0 / 200.0;
+        assert!((speed_at_turn / mean - (1.0 - v)).abs() < 0.01);
+        assert!((speed_mid / mean - (1.0 + v / 2.0)).abs() < 0.01);
+        assert!(xs.windows(2).all(|w| w[1] > w[0]));
+    }
+
+    #[test]
+    fn scan_parameters_are_validated_by_name() {
+        let bad = |p: ScanParams, ts: f32| ScanGenerator::new(p, ts).unwrap_err().field;
+        let ok = ScanParams::new(100.0, 10, 2, 1.0);
+        assert_eq!(bad(ScanParams { length: 0.0, ..ok }, TS), "scan.length");
+        assert_eq!(bad(ScanParams { pixels: 0, ..ok }, TS), "scan.pixels");
+        assert_eq!(bad(ScanParams { lines: 0, ..ok }, TS), "scan.lines");
+        assert_eq!(
+            bad(
+                ScanParams {
+                    pass_time: 0.005,
+                    ..ok
+                },
+                TS
+            ),
+            "scan.pass_time"
+        );
+        assert_eq!(
+            bad(
+                ScanParams {
+                    pass_time: f32::NAN,
+                    ..ok
+                },
+                TS
+            ),
+            "scan.pass_time"
+        );
+        let fast = ScanParams {
+            speed_variation: 1.0,
+            ..ok
+        };
+        assert_eq!(bad(fast, TS), "scan.speed_variation");
+        assert_eq!(bad(ok, 0.0), "ts");
+    }
+
+    #[test]
+    fn periodic_map_repeats_its_cell() {
+        let a = DipPositions {
+            v_neg: -1.3,
+            v_pos: 4.3,
+        };
+        let b = DipPositions {
+            v_neg: -1.2,
+            v_pos: 4.2,
+        };
+        let map = PeriodicMap::<2, 1> { cells: [[a, b]] };
+        assert_eq!(map.dips_at(0, 0), a);
+        assert_eq!(map.dips_at(1, 5), b);
+        assert_eq!(map.dips_at(6, 3), a);
+    }
+
+    fn quantised(noise: f32) -> PlantFrontEnd<ConstantMap> {
+        let params = PlantParams {
+            noise_sigma: noise,
+            ..PlantParams::paper()
+        };
+        let axis = AxisCalibration::new(10.0, 0.0).unwrap(); // 10 Å/V
+        let conv = Converters::ads8688_ad5791(
+            DeltaFCalibration::new(1.0, 0.0).unwrap(), // 1 Hz/V
+            PositionCalibration::new(axis, axis),
+        )
+        .unwrap();
+        let map = ConstantMap(SpectrumParams::paper_positions());
+        PlantFrontEnd::new(&params, 3, -1.3, scan(10, 2, 0.5), map, window())
+            .unwrap()
+            .with_converters(conv)
+            .unwrap()
+    }
+
+    #[test]
+    fn quantised_readings_and_writes_go_through_the_code_scales() {
+        let mut fe = quantised(0.0);
+        let lsb_hz = 312.5e-6; // 1 Hz/V
+        let lsb_v = 20.0 / 1_048_575.0;
+        for n in 0..300 {
+            let y = fe.read_delta_f().unwrap();
+            let truth = fe.true_delta_f();
+            assert!((y - truth).abs() <= 0.5 * lsb_hz + 1e-6, "{y} vs {truth}");
+            let code = (y + 10.24) / lsb_hz;
+            assert!((code - code.round()).abs() < 1e-2, "not on a code: {y}");
+            let p = fe.read_position().unwrap();
+            assert!((p.x_angstrom - fe.point().x).abs() <= 0.5 * 312.5e-6 * 10.0 + 1e-4);
+            let want = -1.3 + 1e-3 * (n as f32 * 0.37).sin();
+            let got = fe.write_bias(want).unwrap();
+            assert!((got - want).abs() <= 0.5 * lsb_v + 1e-6);
+            assert_eq!(fe.applied_bias(), got);
+        }
+        // The window refuses, the DAC keeps its value.
+        let held = fe.applied_bias();
+        assert!(matches!(
+            fe.write_bias(7.0),
+            Err(BiasError::OutsideSafeRange { .. })
+        ));
+        assert_eq!(fe.write_bias(f32::NAN), Err(BiasError::NotANumber));
+        assert_eq!(fe.applied_bias(), held);
+    }
+
+    #[test]
+    fn a_clipped_delta_f_is_reported_as_saturated() {
+        // 0.1 Hz/V: the ±10.24 V ADC spans ±1.024 Hz, Δf ≈ −4.8 Hz clips.
+        let params = PlantParams {
+            noise_sigma: 0.0,
+            ..PlantParams::paper()
+        };
+        let axis = AxisCalibration::new(10.0, 0.0).unwrap();
+        let conv = Converters::ads8688_ad5791(
+            DeltaFCalibration::new(0.1, 0.0).unwrap(),
+            PositionCalibration::new(axis, axis),
+        )
+        .unwrap();
+        let map = ConstantMap(SpectrumParams::paper_positions());
+        let mut fe = PlantFrontEnd::new(&params, 3, -1.3, scan(10, 2, 0.5), map, window())
+            .unwrap()
+            .with_converters(conv)
+            .unwrap();
+        match fe.read_delta_f() {
+            Err(ReadError::Saturated {
+                signal: Signal::DeltaF,
+                end: RangeEnd::Low,
+                clipped,
+            }) => assert!((clipped + 1.024).abs() < 1e-4),
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn injections_fail_once() {
+        let mut fe = quantised(0.03);
+        fe.inject(Injection::DeltaFBusError);
+        fe.inject(Injection::PositionBusError);
+        fe.inject(Injection::BiasBusError);
+        assert_eq!(
+            fe.read_delta_f(),
+            Err(ReadError::Converter(EmulatedBusError))
+        );
+        assert_eq!(
+            fe.read_position(),
+            Err(ReadError::Converter(EmulatedBusError))
+        );
+        let before = fe.applied_bias();
+        assert_eq!(
+            fe.write_bias(-1.2),
+            Err(BiasError::Converter(EmulatedBusError))
+        );
+        assert_eq!(fe.applied_bias(), before);
+        assert!(fe.read_delta_f().unwrap().is_finite());
+        assert!(fe.read_position().is_ok());
+        assert!(fe.write_bias(-1.2).is_ok());
+        fe.inject(Injection::DeltaFNotANumber);
+        assert!(fe.read_delta_f().unwrap().is_nan());
+        assert!(fe.read_delta_f().unwrap().is_finite());
+    }
+
+    #[test]
+    fn initial_bias_and_window_are_checked() {
+        let map = ConstantMap(SpectrumParams::paper_positions());
+        let e = PlantFrontEnd::new(
+            &PlantParams::paper(),
+            1,
+            6.0,
+            scan(4, 1, 1.0),
+            map,
+            window(),
+        )
+        .unwrap_err();
+        assert_eq!(e.field, "vb0");
+        let wide = BiasRange::new(
+            -12.0,
+            12.0,
+            &CodeScale::<20>::from_end_codes(-12.0, 12.0).unwrap(),
+        )
+        .unwrap();
+        let fe =
+            PlantFrontEnd::new(&PlantParams::paper(), 1, 0.0, scan(4, 1, 1.0), map, wide).unwrap();
+        let axis = AxisCalibration::new(10.0, 0.0).unwrap();
+        let conv = Converters::ads8688_ad5791(
+            DeltaFCalibration::new(1.0, 0.0).unwrap(),
+            PositionCalibration::new(axis, axis),
+        )
+        .unwrap();
+        assert!(matches!(
+            fe.with_converters(conv),
+            Err(CalibrationError::OutsideConverterSpan(_))
+        ));
+    }
+}

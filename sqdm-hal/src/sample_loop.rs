@@ -1,0 +1,891 @@
+//! The sample loop: the one function a timer interrupt calls every Ts.
+//!
+//! ```text
+//! SampleLoop::tick(fe, deadline)
+//!   read_delta_f()  → Δf, Hz          (every mode)
+//!   read_position() → x, y, Å         (every mode)
+//!   LineDetector(x) → begin_pass(dir) (every mode: the feedforward follows the scan)
+//!   Running only:  TwoDof::step_f32(Δf, x) → write_bias(Vb_mod)
+//!   entry into SafeHold: write_bias(held Vb) once
+//!   deadline.missed() → overrun count / policy
+//!   → TickReport (Copy, for telemetry)
+//! ```
+//!
+//! # Settings and state are kept apart
+//!
+//! The configuration is a [`TwoDof`] (immutable, validated by
+//! [`TwoDof::new`] *outside* the interrupt: Newton iterations, range checks
+//! and parameter parsing never run in the tick). The running state is the
+//! [`TwoDofState`] owned by the loop. [`SampleLoop::swap`] replaces the
+//! configuration whole between two ticks and keeps the state, so the bias
+//! is continuous (bumpless); see its docs for what it checks and when the
+//! feedforward buffers are cleared. This is the quartiq-stabilizer
+//! pattern: settings are built and validated by the main context and
+//! swapped in, never interpreted inside the interrupt.
+//!
+//! # Modes
+//!
+//! * [`Mode::Idle`] (after [`SampleLoop::new`]): inputs are read (telemetry,
+//!   line tracking), the controller is not stepped, **nothing is written**:
+//!   the DAC keeps whatever the board initialised it to (initialise it to
+//!   the `vb0` given to [`SampleLoop::new`], e.g. with
+//!   [`Ad5791Bias::init`](crate::drivers::ad5791::Ad5791Bias::init), so the
+//!   first controlled sample does not jump). [`SampleLoop::resume`] starts
+//!   the loop.
+//! * [`Mode::Running`]: the controller is stepped and `Vb_mod` written
+//!   every tick.
+//! * [`Mode::SafeHold`]: Vb held, controller frozen (not stepped). Entered
+//!   on **any** converter error or controller fault, on the overrun policy,
+//!   or by [`SampleLoop::hold`]. Left **only** by an explicit
+//!   [`SampleLoop::resume`] (good samples alone never leave it).
+//!
+//! # What the DAC sees in SafeHold (the decision)
+//!
+//! On entry the held Vb — the controller's image bias, *without dither*,
+//! inside `[vb_min, vb_max]` — is written **once**; afterwards **nothing
+//! is written** while held. Reasons: the dither is switched off (the output
+//! sits on the tracked bias, not somewhere on the dither swing), and a
+//! possibly failing bus is not hammered every Ts. Exceptions and timing:
+//!
+//! * A failed bias write (bus error, [`ConverterFault::BiasWrite`]) is not
+//!   retried: the DAC keeps the last value it accepted.
+//! * An entry caused in the tick itself (converter error, fault, refused
+//!   write) writes in that tick; an entry at the end of a tick (overrun) or
+//!   from outside ([`SampleLoop::hold`]) writes in the next tick.
+//!
+//! So the DAC always holds the last value a `write_bias` accepted, and
+//! every value the loop ever asks for lies inside the controller's clamp
+//! `[vb_min, vb_max]`, which [`SampleLoop::new`] and [`SampleLoop::swap`]
+//! check lies inside the front end's safe window ([`BiasRange`]).
+//!
+//! | event (while Running)                   | mode after                                   | counter            | DAC              |
+//! |-----------------------------------------|----------------------------------------------|--------------------|------------------|
+//! | Δf / position bus error                 | `SafeHold(Converter(DeltaFRead/PositionRead))` | `delta_f_errors` / `position_errors` | held Vb, this tick |
+//! | ADC end code (clipped input)            | `SafeHold(Converter(…Saturated))`            | `…_saturations`    | held Vb, this tick |
+//! | bias write bus error                    | `SafeHold(Converter(BiasWrite))`             | `bias_errors`      | last accepted value |
+//! | bias write refused (NaN, outside window)| `SafeHold(Converter(BiasRefused))`           | `bias_refusals`    | held Vb, this tick |
+//! | NaN/∞ or out-of-range Δf, NaN/∞ x       | `SafeHold(Fault(f))`, `f` latched in the controller | `faults`     | held Vb, this tick |
+//! | overrun                                 | `Running` (policy: `SafeHold(Overrun)` at the K-th consecutive) | `overruns` | held Vb, next tick |
+//! | [`SampleLoop::hold`]                    | `SafeHold(Commanded)`                        | –                  | held Vb, next tick |
+//!
+//! Every entry into SafeHold also counts in `holds`. Converter errors are
+//! counted in every mode (inputs are read in every mode); faults are
+//! counted only while Running (only a running controller judges inputs).
+//!
+//! # Overruns
+//!
+//! A `&mut self` tick cannot re-enter itself, so a late tick is detected by
+//! the timer: [`Deadline::missed`] is asked at the end of every tick whether
+//! the next period already began (on Cortex-M: the SysTick pending bit set
+//! again during the handler, `SCB::is_pendst_pending()`, or `COUNTFLAG`).
+//! Policy ([`OverrunPolicy`], default `HoldAfter(3)`): every overrun is
+//! counted and flagged in the report; an isolated late sample only delays
+//! one DAC update and the loop continues, but K consecutive ones mean the
+//! processor cannot keep Ts, on which the ESC phase compensation and every
+//! gain per sample rest, so the loop enters `SafeHold(Overrun)`.
+//!
+//! # Firmware: sharing the loop with the main context
+//!
+//! The loop and the front end live in a `critical_section::Mutex`; the
+//! SysTick handler ticks it, the main context builds a new [`TwoDof`]
+//! *outside* the critical section (that is the slow part) and swaps it in
+//! inside one (a copy of the configuration, microseconds). Works on
+//! thumbv6m, which has no atomic read-modify-write.
+//!
+//! ```
+//! use core::cell::RefCell;
+//! use critical_section::Mutex;
+//! use sqdm_core::{ControllerParams, Spectrum, SpectrumParams, TwoDof};
+//! use sqdm_hal::frontend::AnalogFrontEnd;
+//! use sqdm_hal::sample_loop::{Deadline, SampleLoop};
+//!
+//! const N: usize = 64;
+//! static LOOP: Mutex<RefCell<Option<SampleLoop<f32, N>>>> = Mutex::new(RefCell::new(None));
+//!
+//! // SysTick handler body (`fe` is the board's front end, `late` reads the
+//! // SysTick pending bit).
+//! fn on_systick<F: AnalogFrontEnd, D: Deadline>(fe: &mut F, late: &mut D) {
+//!     critical_section::with(|cs| {
+//!         if let Some(l) = LOOP.borrow_ref_mut(cs).as_mut() {
+//!             let report = l.tick(fe, late);
+//!             let _ = report; // telemetry ring buffer, log, ...
+//!         }
+//!     });
+//! }
+//!
+//! // Main context: build and validate outside the critical section, swap
+//! // inside it. Errors are reported, the running configuration stays.
+//! fn retune(p: &ControllerParams) -> bool {
+//!     let dips = SpectrumParams::paper_positions();
+//!     let Ok(new) = TwoDof::<f32>::new(p, &Spectrum::paper(), dips, N) else {
+//!         return false;
+//!     };
+//!     critical_section::with(|cs| match LOOP.borrow_ref_mut(cs).as_mut() {
+//!         Some(l) => l.swap(new).is_ok(),
+//!         None => false,
+//!     })
+//! }
+//! ```
+//!
+//! A variant that keeps the critical section of the main context to a word
+//! is a pending slot, `Mutex<Cell<Option<TwoDof<T>>>>`: main `set`s it,
+//! the handler `take`s it at the start of its tick and calls
+//! [`SampleLoop::swap`] there (reporting the result back the same way).
+#![cfg_attr(
+    not(test),
+    deny(
+        clippy::unwrap_used,
+        clippy::expect_used,
+        clippy::panic,
+        clippy::indexing_slicing
+    )
+)]
+
+use core::fmt;
+
+use sqdm_core::{Faults, Feedback, FeedforwardParams, Real, Status, TwoDof, TwoDofState};
+
+use crate::frontend::{
+    AnalogFrontEnd, BiasError, BiasRange, Direction, LineDetector, Position, ReadError,
+};
+
+/// Which converter operation failed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum ConverterFault {
+    /// The Δf converter or its bus failed.
+    DeltaFRead,
+    /// The Δf converter returned an end code (input possibly clipped).
+    DeltaFSaturated,
+    /// A position converter or its bus failed.
+    PositionRead,
+    /// A position converter returned an end code.
+    PositionSaturated,
+    /// The DAC or its bus failed during a bias write.
+    BiasWrite,
+    /// The front end refused a bias request (NaN, outside its safe window,
+    /// or not producible by the DAC). Nothing was written.
+    BiasRefused,
+}
+
+/// Why the loop is in [`Mode::SafeHold`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum HoldReason {
+    /// A converter failed (see the module docs for what was written).
+    Converter(ConverterFault),
+    /// The controller latched these faults (not-finite or out-of-range Δf,
+    /// not-finite x).
+    Fault(Faults),
+    /// The overrun policy's limit of consecutive overruns was reached.
+    Overrun,
+    /// [`SampleLoop::hold`] was called.
+    Commanded,
+}
+
+/// The loop's operating mode.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum Mode {
+    /// Not started: inputs read, controller not stepped, nothing written.
+    Idle,
+    /// Controller stepped and `Vb_mod` written every tick.
+    Running,
+    /// Vb held (written once on entry), controller frozen, until
+    /// [`SampleLoop::resume`].
+    SafeHold(HoldReason),
+}
+
+impl Mode {
+    /// Whether the controller is being stepped.
+    pub fn is_running(self) -> bool {
+        self == Mode::Running
+    }
+
+    /// Why the loop holds, if it does.
+    pub fn hold_reason(self) -> Option<HoldReason> {
+        match self {
+            Mode::SafeHold(reason) => Some(reason),
+            Mode::Idle | Mode::Running => None,
+        }
+    }
+}
+
+/// What to do about overruns (see the module docs).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum OverrunPolicy {
+    /// Count and flag every overrun, never leave Running because of them.
+    CountOnly,
+    /// Count, and enter `SafeHold(Overrun)` at this many consecutive
+    /// overrun ticks (`0` behaves as `1`).
+    HoldAfter(u16),
+}
+
+impl Default for OverrunPolicy {
+    /// `HoldAfter(3)`.
+    fn default() -> Self {
+        OverrunPolicy::HoldAfter(3)
+    }
+}
+
+/// The timer's answer to "did this tick run past the start of the next
+/// sample period?", asked once at the end of every tick.
+pub trait Deadline {
+    /// `true` if the next period already began (the tick overran).
+    fn missed(&mut self) -> bool;
+}
+
+/// A deadline that is never missed (host simulation, tests).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct NoDeadline;
+
+impl Deadline for NoDeadline {
+    #[inline]
+    fn missed(&mut self) -> bool {
+        false
+    }
+}
+
+/// Any `FnMut() -> bool` is a deadline, e.g.
+/// `&mut || cortex_m::peripheral::SCB::is_pendst_pending()`.
+impl<F: FnMut() -> bool> Deadline for F {
+    #[inline]
+    fn missed(&mut self) -> bool {
+        self()
+    }
+}
+
+/// Loop settings other than the controller, given at construction (build
+/// it with the front end's [`BiasOutput::bias_range`](crate::frontend::BiasOutput::bias_range)).
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct LoopConfig {
+    /// The front end's safe bias window ([`BiasOutput::bias_range`](crate::frontend::BiasOutput::bias_range));
+    /// every controller clamp must lie inside it.
+    pub window: BiasRange,
+    /// Pass detection from the measured x (its hysteresis a few times the
+    /// x noise).
+    pub detector: LineDetector,
+    /// Overrun policy.
+    pub overruns: OverrunPolicy,
+}
+
+impl LoopConfig {
+    /// A configuration with the default overrun policy (`HoldAfter(3)`).
+    pub fn new(window: BiasRange, detector: LineDetector) -> Self {
+        Self {
+            window,
+            detector,
+            overruns: OverrunPolicy::default(),
+        }
+    }
+}
+
+/// Why a configuration was refused by [`SampleLoop::new`] or
+/// [`SampleLoop::swap`] (the running configuration, if any, stays).
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum ConfigError {
+    /// The feedforward needs more bins than the state's capacity `N`.
+    CapacityTooSmall {
+        /// Bins configured.
+        bins: u16,
+        /// The loop's capacity `N`.
+        capacity: usize,
+    },
+    /// The controller clamp `[vb_min, vb_max]` is not inside the safe window.
+    ClampOutsideWindow {
+        /// Configured lower clamp, V.
+        vb_min: f32,
+        /// Configured upper clamp, V.
+        vb_max: f32,
+        /// The front end's window.
+        window: BiasRange,
+    },
+    /// The bias (initial, or the running one at a swap) is not finite or
+    /// lies outside the clamp, so the loop would start with a jump.
+    BiasOutsideClamp {
+        /// The bias, V.
+        vb: f32,
+        /// Lower clamp, V.
+        vb_min: f32,
+        /// Upper clamp, V.
+        vb_max: f32,
+    },
+    /// A swap would change the sample period, which the timer sets.
+    SamplePeriodChanged {
+        /// Ts of the running configuration, s.
+        active: f32,
+        /// Ts of the refused one, s.
+        new: f32,
+    },
+}
+
+impl fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match *self {
+            ConfigError::CapacityTooSmall { bins, capacity } => write!(
+                f,
+                "feedforward.bins = {bins} exceeds the loop's buffer capacity {capacity}"
+            ),
+            ConfigError::ClampOutsideWindow {
+                vb_min,
+                vb_max,
+                window,
+            } => write!(
+                f,
+                "bias clamp [{vb_min}, {vb_max}] V is not inside the safe window [{}, {}] V",
+                window.min_v(),
+                window.max_v()
+            ),
+            ConfigError::BiasOutsideClamp { vb, vb_min, vb_max } => write!(
+                f,
+                "bias {vb} V lies outside the clamp [{vb_min}, {vb_max}] V (it would jump)"
+            ),
+            ConfigError::SamplePeriodChanged { active, new } => write!(
+                f,
+                "ts = {new} s differs from the running ts = {active} s (set by the timer)"
+            ),
+        }
+    }
+}
+
+/// Per-tick loop events (bits, not latched), in [`TickReport::events`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct Events(pub u16);
+
+impl Events {
+    /// The controller was stepped.
+    pub const STEPPED: u16 = 1 << 0;
+    /// A bias write was accepted by the front end.
+    pub const WROTE: u16 = 1 << 1;
+    /// A scan pass started (the controller's `begin_pass` was called).
+    pub const PASS_START: u16 = 1 << 2;
+    /// The tick overran its period.
+    pub const OVERRUN: u16 = 1 << 3;
+    /// The Δf read failed (bus error or end code).
+    pub const DELTA_F_ERROR: u16 = 1 << 4;
+    /// The position read failed (bus error or end code).
+    pub const POSITION_ERROR: u16 = 1 << 5;
+    /// A bias write failed or was refused.
+    pub const BIAS_ERROR: u16 = 1 << 6;
+    /// The loop entered SafeHold during this tick.
+    pub const ENTERED_HOLD: u16 = 1 << 7;
+
+    /// Whether `bit` is set.
+    pub fn has(self, bit: u16) -> bool {
+        self.0 & bit != 0
+    }
+}
+
+/// Event counters (saturating at `u32::MAX`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct Counters {
+    /// Ticks run, in any mode.
+    pub ticks: u32,
+    /// Controller steps (samples actually controlled).
+    pub steps: u32,
+    /// Ticks that overran their period.
+    pub overruns: u32,
+    /// Δf reads that failed on the converter or bus.
+    pub delta_f_errors: u32,
+    /// Δf reads that returned an end code.
+    pub delta_f_saturations: u32,
+    /// Position reads that failed on the converter or bus.
+    pub position_errors: u32,
+    /// Position reads that returned an end code.
+    pub position_saturations: u32,
+    /// Bias writes that failed on the DAC or bus.
+    pub bias_errors: u32,
+    /// Bias writes the front end refused.
+    pub bias_refusals: u32,
+    /// Controller faults (samples that latched a fault while Running).
+    pub faults: u32,
+    /// Steps where the output clamp acted (controller saturation).
+    pub clamped: u32,
+    /// Steps where the slew limit acted.
+    pub slew_limited: u32,
+    /// Scan passes detected.
+    pub passes: u32,
+    /// Entries into SafeHold.
+    pub holds: u32,
+    /// Configurations swapped in.
+    pub swaps: u32,
+}
+
+#[inline]
+fn bump(counter: &mut u32) {
+    *counter = counter.saturating_add(1);
+}
+
+/// What one tick did: small and `Copy`, for telemetry.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct TickReport {
+    /// Tick index (0 for the first tick after [`SampleLoop::new`]).
+    pub t: u64,
+    /// The mode after this tick.
+    pub mode: Mode,
+    /// Image bias Vb after this tick (no dither; the held Vb in hold), V.
+    pub vb: f32,
+    /// The bias on the DAC after this tick: the last value a `write_bias`
+    /// accepted (as quantised by the DAC), V; NaN before the first write.
+    pub vb_mod: f32,
+    /// Δf read this tick, Hz; NaN if the read failed.
+    pub delta_f: f32,
+    /// Fast-axis position read this tick, Å; NaN if the read failed.
+    pub x: f32,
+    /// Slow-axis position read this tick, Å; NaN if the read failed.
+    pub y: f32,
+    /// Controller error signal (ESC: gradient estimate, Hz/V; STC: e_f,
+    /// Hz); 0 when not stepped.
+    pub error: f32,
+    /// Feedforward part of `vb`, V; 0 when not stepped.
+    pub feedforward: f32,
+    /// Controller status of this tick's step (empty if not stepped), with
+    /// `HOLDING` set whenever the mode after the tick is SafeHold.
+    pub status: Status,
+    /// Latched controller faults after this tick.
+    pub faults: Faults,
+    /// Loop events of this tick.
+    pub events: Events,
+    /// Scan passes detected so far.
+    pub passes: u32,
+}
+
+/// What [`SampleLoop::swap`] did to the running state.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct SwapReport {
+    /// The feedforward bin layout or source changed, so its buffers were
+    /// emptied (recording restarts with the current pass).
+    pub feedforward_cleared: bool,
+    /// The ESC state was restarted (re-primed): the law changed to ESC, or
+    /// the state was rebuilt with the feedforward. In Idle or SafeHold this
+    /// happens at [`SampleLoop::resume`] anyway.
+    pub feedback_restarted: bool,
+}
+
+/// The sample loop: active configuration, running state, pass detection,
+/// counters and mode. See the module docs.
+#[derive(Clone, Debug)]
+pub struct SampleLoop<T, const N: usize> {
+    controller: TwoDof<T>,
+    state: TwoDofState<T, N>,
+    config: LoopConfig,
+    mode: Mode,
+    counters: Counters,
+    ticks: u64,
+    consecutive_overruns: u16,
+    hold_write_pending: bool,
+    dac_v: f32,
+    vb_min: T,
+    vb_max: T,
+}
+
+/// The feedforward's sqdm-core direction for a detected pass.
+fn core_direction(d: Direction) -> sqdm_core::Direction {
+    match d {
+        Direction::Forward => sqdm_core::Direction::Forward,
+        Direction::Backward => sqdm_core::Direction::Backward,
+    }
+}
+
+/// The parts of the feedforward configuration that give kept data its
+/// meaning (a window change only affects future smoothing).
+fn same_feedforward_layout(a: &FeedforwardParams, b: &FeedforwardParams) -> bool {
+    a.x_start.to_bits() == b.x_start.to_bits()
+        && a.x_end.to_bits() == b.x_end.to_bits()
+        && a.bins == b.bins
+        && a.source == b.source
+}
+
+fn is_esc<T>(f: &Feedback<T>) -> bool {
+    matches!(f, Feedback::Esc(_))
+}
+
+impl<T: Real, const N: usize> SampleLoop<T, N> {
+    /// A loop in [`Mode::Idle`] with `controller` and the running state at
+    /// bias `vb0` (V; feedforward off and empty).
+    ///
+    /// Errors: the feedforward needs more than `N` bins; the clamp is not
+    /// inside `config.window`; `vb0` is not inside the clamp.
+    pub fn new(controller: TwoDof<T>, vb0: f32, config: LoopConfig) -> Result<Self, ConfigError> {
+        Self::check(&controller, config.window)?;
+        Self::check_bias(&controller, vb0)?;
+        let limits = controller.params().limits;
+        Ok(Self {
+            controller,
+            state: TwoDofState::new(T::from_f32(vb0)),
+            config,
+            mode: Mode::Idle,
+            counters: Counters::default(),
+            ticks: 0,
+            consecutive_overruns: 0,
+            hold_write_pending: false,
+            dac_v: f32::NAN,
+            vb_min: T::from_f32(limits.vb_min),
+            vb_max: T::from_f32(limits.vb_max),
+        })
+    }
+
+    fn check(controller: &TwoDof<T>, window: BiasRange) -> Result<(), ConfigError> {
+        let bins = controller.feedforward().params().bins;
+        if usize::from(bins) > N {
+            return Err(ConfigError::CapacityTooSmall { bins, capacity: N });
+        }
+        let limits = controller.params().limits;
+        if !(window.contains(limits.vb_min) && window.contains(limits.vb_max)) {
+            return Err(ConfigError::ClampOutsideWindow {
+                vb_min: limits.vb_min,
+                vb_max: limits.vb_max,
+                window,
+            });
+        }
+        Ok(())
+    }
+
+    fn check_bias(controller: &TwoDof<T>, vb: f32) -> Result<(), ConfigError> {
+        let limits = controller.params().limits;
+        if vb >= limits.vb_min && vb <= limits.vb_max {
+            Ok(())
+        } else {
+            Err(ConfigError::BiasOutsideClamp {
+                vb,
+                vb_min: limits.vb_min,
+                vb_max: limits.vb_max,
+            })
+        }
+    }
+
+    /// One sample (see the module docs for the sequence, the modes and the
+    /// state after each kind of error). Never panics, never blocks, never
+    /// allocates; calls `read_delta_f`, `read_position` once each and
+    /// `write_bias` at most once.
+    pub fn tick<F: AnalogFrontEnd, D: Deadline>(
+        &mut self,
+        fe: &mut F,
+        deadline: &mut D,
+    ) -> TickReport {
+        let t = self.ticks;
+        self.ticks = self.ticks.wrapping_add(1);
+        bump(&mut self.counters.ticks);
+        let was_holding = matches!(self.mode, Mode::SafeHold(_));
+        let mut events = 0u16;
+
+        // Inputs, in every mode.
+        let delta_f = fe.read_delta_f().map_err(|e| {
+            events |= Events::DELTA_F_ERROR;
+            match e {
+                ReadError::Converter(_) => {
+                    bump(&mut self.counters.delta_f_errors);
+                    ConverterFault::DeltaFRead
+                }
+                ReadError::Saturated { .. } => {
+                    bump(&mut self.counters.delta_f_saturations);
+                    ConverterFault::DeltaFSaturated
+                }
+            }
+        });
+        let position = fe.read_position().map_err(|e| {
+            events |= Events::POSITION_ERROR;
+            match e {
+                ReadError::Converter(_) => {
+                    bump(&mut self.counters.position_errors);
+                    ConverterFault::PositionRead
+                }
+                ReadError::Saturated { .. } => {
+                    bump(&mut self.counters.position_saturations);
+                    ConverterFault::PositionSaturated
+                }
+            }
+        });
+
+        // Pass detection, in every mode, before the step: the sample at
+        // the turn is recorded into the new pass.
+        if let Ok(p) = position {
+            if let Some(start) = self.config.detector.update(p.x_angstrom) {
+                self.controller
+                    .begin_pass(&mut self.state, core_direction(start.direction));
+                bump(&mut self.counters.passes);
+                events |= Events::PASS_START;
+            }
+        }
+
+        // Control, only while running.
+        let mut output = None;
+        if self.mode == Mode::Running {
+            match (delta_f, position) {
+                (Err(kind), _) | (Ok(_), Err(kind)) => {
+                    self.enter_hold(HoldReason::Converter(kind));
+                }
+                (Ok(df), Ok(Position { x_angstrom, .. })) => {
+                    let out = self.controller.step_f32(&mut self.state, df, x_angstrom);
+                    events |= Events::STEPPED;
+                    bump(&mut self.counters.steps);
+                    if out.status.has(Status::CLAMPED) {
+                        bump(&mut self.counters.clamped);
+                    }
+                    if out.status.has(Status::SLEW_LIMITED) {
+                        bump(&mut self.counters.slew_limited);
+                    }
+                    if out.status.has(Status::HOLDING) {
+                        // The controller latched a fault; its output is the
+                        // held bias, written below as the entry write.
+                        bump(&mut self.counters.faults);
+                        self.enter_hold(HoldReason::Fault(self.state.faults()));
+                    } else {
+                        match fe.write_bias(out.vb_mod.to_f32()) {
+                            Ok(v) => {
+                                self.dac_v = v;
+                                events |= Events::WROTE;
+                            }
+                            Err(e) => {
+                                events |= Events::BIAS_ERROR;
+                                let kind = self.count_bias_error(&e);
+                                self.enter_hold(HoldReason::Converter(kind));
+                            }
+                        }
+                    }
+                    output = Some(out);
+                }
+            }
+        }
+
+        // The one write of the held bias on entry into SafeHold.
+        if self.hold_write_pending {
+            self.hold_write_pending = false;
+            match fe.write_bias(self.held_vb().to_f32()) {
+                Ok(v) => {
+                    self.dac_v = v;
+                    events |= Events::WROTE;
+                }
+                Err(e) => {
+                    events |= Events::BIAS_ERROR;
+                    self.count_bias_error(&e);
+                }
+            }
+        }
+
+        // Overrun: did this tick run into the next period?
+        if deadline.missed() {
+            events |= Events::OVERRUN;
+            bump(&mut self.counters.overruns);
+            self.consecutive_overruns = self.consecutive_overruns.saturating_add(1);
+            if let OverrunPolicy::HoldAfter(limit) = self.config.overruns {
+                if self.mode == Mode::Running && self.consecutive_overruns >= limit.max(1) {
+                    self.enter_hold(HoldReason::Overrun);
+                }
+            }
+        } else {
+            self.consecutive_overruns = 0;
+        }
+
+        if !was_holding && matches!(self.mode, Mode::SafeHold(_)) {
+            events |= Events::ENTERED_HOLD;
+        }
+        let (mut status, error, feedforward) = match output {
+            Some(o) => (o.status, o.error.to_f32(), o.feedforward.to_f32()),
+            None => (Status::default(), 0.0, 0.0),
+        };
+        if matches!(self.mode, Mode::SafeHold(_)) {
+            status.0 |= Status::HOLDING;
+        }
+        let (x, y) = match position {
+            Ok(p) => (p.x_angstrom, p.y_angstrom),
+            Err(_) => (f32::NAN, f32::NAN),
+        };
+        TickReport {
+            t,
+            mode: self.mode,
+            vb: self.state.vb().to_f32(),
+            vb_mod: self.dac_v,
+            delta_f: delta_f.unwrap_or(f32::NAN),
+            x,
+            y,
+            error,
+            feedforward,
+            status,
+            faults: self.state.faults(),
+            events: Events(events),
+            passes: self.config.detector.pass_count(),
+        }
+    }
+
+    fn count_bias_error<E>(&mut self, e: &BiasError<E>) -> ConverterFault {
+        match e {
+            BiasError::Converter(_) => {
+                bump(&mut self.counters.bias_errors);
+                ConverterFault::BiasWrite
+            }
+            BiasError::NotANumber
+            | BiasError::OutsideSafeRange { .. }
+            | BiasError::Saturated(_) => {
+                bump(&mut self.counters.bias_refusals);
+                ConverterFault::BiasRefused
+            }
+        }
+    }
+
+    fn enter_hold(&mut self, reason: HoldReason) {
+        self.mode = Mode::SafeHold(reason);
+        bump(&mut self.counters.holds);
+        // A DAC that just failed a write keeps its last accepted value.
+        self.hold_write_pending = reason != HoldReason::Converter(ConverterFault::BiasWrite);
+    }
+
+    /// The bias held in SafeHold: the controller's image bias (no dither),
+    /// clamped.
+    fn held_vb(&self) -> T {
+        self.state.vb().clamp_to(self.vb_min, self.vb_max)
+    }
+
+    /// Starts (from Idle) or resumes (from SafeHold) the loop: clears the
+    /// controller's latched faults, re-primes the ESC and continues from
+    /// the held bias at the next tick. Returns the mode it left (`Running`
+    /// if it was running: then nothing changes). If the cause persists the
+    /// next tick holds again.
+    pub fn resume(&mut self) -> Mode {
+        let previous = self.mode;
+        if previous != Mode::Running {
+            self.controller.clear_faults(&mut self.state);
+            self.mode = Mode::Running;
+            self.hold_write_pending = false;
+            self.consecutive_overruns = 0;
+        }
+        previous
+    }
+
+    /// Enters `SafeHold(Commanded)` if running (the held bias is written at
+    /// the next tick); otherwise does nothing. Returns the mode after.
+    pub fn hold(&mut self) -> Mode {
+        if self.mode == Mode::Running {
+            self.enter_hold(HoldReason::Commanded);
+        }
+        self.mode
+    }
+
+    /// Replaces the configuration whole, between two ticks, keeping the
+    /// running state (bumpless: Vb continues from where it is; the new gains
+    /// act from the next step).
+    ///
+    /// Refused, with the running configuration left in place, if `new`:
+    /// changes Ts (the timer's period); needs more than `N` feedforward
+    /// bins; has a clamp outside the safe window; or has a clamp that does
+    /// not contain the current Vb (it would jump).
+    ///
+    /// Effects on the state:
+    /// * feedforward bin layout (`x_start`, `x_end`, `bins`) or `source`
+    ///   changed: the kept passes no longer mean the same, so the state is
+    ///   rebuilt at the current Vb with the feedforward emptied (still
+    ///   switched on or off as before; recording restarts in the current
+    ///   pass direction) — this restarts the ESC too (its dither restarts at
+    ///   phase zero: `Vb_mod` moves within the dither amplitude, Vb does
+    ///   not). A `window`-only change keeps the data.
+    /// * feedback law changed to ESC: the ESC is re-primed (its filters
+    ///   start from the current Δf).
+    /// * otherwise everything is kept (integrator, ESC phase and filters).
+    ///
+    /// Works in every mode; a SafeHold stays until [`Self::resume`].
+    pub fn swap(&mut self, new: TwoDof<T>) -> Result<SwapReport, ConfigError> {
+        let active = self.controller.params();
+        let proposed = new.params();
+        if active.ts.to_bits() != proposed.ts.to_bits() {
+            return Err(ConfigError::SamplePeriodChanged {
+                active: active.ts,
+                new: proposed.ts,
+            });
+        }
+        Self::check(&new, self.config.window)?;
+        Self::check_bias(&new, self.state.vb().to_f32())?;
+
+        let layout_kept = same_feedforward_layout(&active.feedforward, &proposed.feedforward);
+        let to_esc = is_esc(new.feedback()) && !is_esc(self.controller.feedback());
+        let limits = proposed.limits;
+        self.controller = new;
+        self.vb_min = T::from_f32(limits.vb_min);
+        self.vb_max = T::from_f32(limits.vb_max);
+
+        let mut report = SwapReport {
+            feedforward_cleared: false,
+            feedback_restarted: false,
+        };
+        if !layout_kept {
+            let enabled = self.state.feedforward_enabled();
+            self.state = TwoDofState::new(self.state.vb());
+            self.controller.set_feedforward(&mut self.state, enabled);
+            if let Some(d) = self.config.detector.direction() {
+                self.controller
+                    .begin_pass(&mut self.state, core_direction(d));
+            }
+            report.feedforward_cleared = true;
+            report.feedback_restarted = is_esc(self.controller.feedback());
+        } else if to_esc {
+            if self.mode == Mode::Running {
+                // Running implies no latched fault: this only re-primes.
+                self.controller.clear_faults(&mut self.state);
+            }
+            report.feedback_restarted = true;
+        }
+        bump(&mut self.counters.swaps);
+        Ok(report)
+    }
+
+    /// Switches the feedforward on or off (bumpless), from the next step.
+    pub fn set_feedforward(&mut self, enabled: bool) {
+        self.controller.set_feedforward(&mut self.state, enabled);
+    }
+
+    /// The current mode.
+    pub fn mode(&self) -> Mode {
+        self.mode
+    }
+
+    /// The counters.
+    pub fn counters(&self) -> &Counters {
+        &self.counters
+    }
+
+    /// Zeroes the counters (the tick index [`TickReport::t`] keeps running).
+    pub fn reset_counters(&mut self) {
+        self.counters = Counters::default();
+    }
+
+    /// The active configuration.
+    pub fn controller(&self) -> &TwoDof<T> {
+        &self.controller
+    }
+
+    /// The running controller state (read-only).
+    pub fn state(&self) -> &TwoDofState<T, N> {
+        &self.state
+    }
+
+    /// The loop settings.
+    pub fn config(&self) -> &LoopConfig {
+        &self.config
+    }
+
+    /// The pass detector.
+    pub fn detector(&self) -> &LineDetector {
+        &self.config.detector
+    }
+
+    /// Image bias Vb (no dither), V.
+    pub fn vb(&self) -> f32 {
+        self.state.vb().to_f32()
+    }
+
+    /// The last bias a `write_bias` accepted, V (NaN before the first).
+    pub fn dac_volts(&self) -> f32 {
+        self.dac_v
+    }
+
+    /// Number of ticks run (the next tick's index).
+    pub fn tick_count(&self) -> u64 {
+        self.ticks
+    }
+}

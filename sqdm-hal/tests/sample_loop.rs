@@ -1,0 +1,1110 @@
+//! Host tests of the sample loop with mock converters: every converter
+//! error, a NaN Δf, overruns and parameter swaps leave Vb inside the clamp
+//! and produce the documented state; and end to end on the emulated
+//! microscope, the loop tracks the negative dip with STC and ESC to within
+//! 0.1 mV of independent expectations.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::float_cmp)]
+
+use std::cell::{Cell, RefCell};
+use std::collections::VecDeque;
+use std::rc::Rc;
+
+use embedded_hal::spi::{ErrorKind, ErrorType, Operation, SpiDevice};
+use proptest::prelude::*;
+use sqdm_core::{
+    ControllerParams, Dip, EscParams, Faults, FeedbackParams, FeedforwardParams, Fx, LimitParams,
+    PlantParams, Real, Spectrum, SpectrumParams, Status, Stc, StcParams, StcReference, TwoDof,
+};
+use sqdm_hal::drivers::ad5791::{Ad5791, Ad5791Bias, Ad5791Config};
+use sqdm_hal::drivers::ads8688::{
+    Ads8688, Ads8688Config, Ads8688Inputs, Channel, InputChannels, InputRange,
+};
+use sqdm_hal::emulation::{
+    ConstantMap, Converters, Injection, PlantFrontEnd, ScanGenerator, ScanParams,
+};
+use sqdm_hal::frontend::{
+    AxisCalibration, BiasError, BiasOutput, BiasRange, CodeScale, DeltaFCalibration, DeltaFInput,
+    Direction, FrontEnd, LineDetector, Position, PositionCalibration, PositionInput, RangeEnd,
+    ReadError, Signal,
+};
+use sqdm_hal::sample_loop::{
+    ConfigError, ConverterFault, Events, HoldReason, LoopConfig, Mode, NoDeadline, OverrunPolicy,
+    SampleLoop, TickReport,
+};
+
+const N: usize = 64;
+const TS: f32 = 5e-3;
+
+fn dac_scale() -> CodeScale<20> {
+    CodeScale::from_end_codes(-10.0, 10.0).unwrap()
+}
+
+fn window() -> BiasRange {
+    BiasRange::new(-5.0, 5.0, &dac_scale()).unwrap()
+}
+
+fn limits(vb_min: f32, vb_max: f32) -> LimitParams {
+    LimitParams {
+        vb_min,
+        vb_max,
+        ..LimitParams::default()
+    }
+}
+
+fn params(feedback: FeedbackParams, limits: LimitParams) -> ControllerParams {
+    ControllerParams {
+        ts: TS,
+        dip: Dip::Negative,
+        feedback,
+        // The paper's mean filter over 7 bins: without smoothing the
+        // feedforward replays a start transient pass after pass.
+        feedforward: FeedforwardParams::per_pixel(100.0, 20, 7),
+        limits,
+    }
+}
+
+fn stc(gain: f32) -> FeedbackParams {
+    FeedbackParams::Stc(StcParams {
+        reference: StcReference::DipWidths(1.0),
+        gain,
+    })
+}
+
+fn esc() -> FeedbackParams {
+    FeedbackParams::Esc(EscParams::paper(Dip::Negative))
+}
+
+fn build<T: Real>(p: &ControllerParams) -> TwoDof<T> {
+    TwoDof::new(p, &Spectrum::paper(), SpectrumParams::paper_positions(), N).unwrap()
+}
+
+fn config() -> LoopConfig {
+    LoopConfig::new(window(), LineDetector::new(0.5).unwrap())
+}
+
+fn running(p: &ControllerParams, vb0: f32) -> SampleLoop<f32, N> {
+    let mut l = SampleLoop::new(build(p), vb0, config()).unwrap();
+    assert_eq!(l.resume(), Mode::Idle);
+    l
+}
+
+// ---- a hand mock of the front end -------------------------------------
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Bus;
+
+/// Δf from a static function of the DAC output (no PLL), x from a
+/// function of the tick, one-shot scripted failures, and a log of every
+/// accepted write.
+struct Mock {
+    delta_f: Box<dyn FnMut(f32) -> f32>,
+    x: Box<dyn FnMut(u64) -> f32>,
+    tick: u64,
+    dac: f32,
+    writes: Vec<(u64, f32)>,
+    window: BiasRange,
+    next_delta_f: Option<Result<f32, ReadError<Bus>>>,
+    next_position: Option<Result<Position, ReadError<Bus>>>,
+    next_write: Option<BiasError<Bus>>,
+}
+
+impl Mock {
+    fn new(dac: f32, delta_f: impl FnMut(f32) -> f32 + 'static) -> Self {
+        Self {
+            delta_f: Box::new(delta_f),
+            x: Box::new(|_| 50.0),
+            tick: 0,
+            dac,
+            writes: Vec::new(),
+            window: window(),
+            next_delta_f: None,
+            next_position: None,
+            next_write: None,
+        }
+    }
+
+    /// The negative dip of the paper's spectrum, seen without PLL lag.
+    fn spectrum(dac: f32) -> Self {
+        let s = Spectrum::paper();
+        let dips = SpectrumParams::paper_positions();
+        Self::new(dac, move |v| s.delta_f(v, dips))
+    }
+
+    fn writes_since(&self, tick: u64) -> Vec<f32> {
+        self.writes
+            .iter()
+            .filter(|(t, _)| *t >= tick)
+            .map(|&(_, v)| v)
+            .collect()
+    }
+}
+
+impl DeltaFInput for Mock {
+    type Error = Bus;
+    fn read_delta_f(&mut self) -> Result<f32, ReadError<Bus>> {
+        self.tick += 1;
+        self.next_delta_f
+            .take()
+            .unwrap_or_else(|| Ok((self.delta_f)(self.dac)))
+    }
+}
+
+impl PositionInput for Mock {
+    type Error = Bus;
+    fn read_position(&mut self) -> Result<Position, ReadError<Bus>> {
+        let x = (self.x)(self.tick - 1);
+        self.next_position.take().unwrap_or(Ok(Position {
+            x_angstrom: x,
+            y_angstrom: 0.0,
+        }))
+    }
+}
+
+impl BiasOutput for Mock {
+    type Error = Bus;
+    fn write_bias(&mut self, volts: f32) -> Result<f32, BiasError<Bus>> {
+        if let Some(e) = self.next_write.take() {
+            return Err(e);
+        }
+        let v = self.window.check(volts)?;
+        self.dac = v;
+        self.writes.push((self.tick - 1, v));
+        Ok(v)
+    }
+    fn bias_range(&self) -> BiasRange {
+        self.window
+    }
+}
+
+fn run(l: &mut SampleLoop<f32, N>, fe: &mut Mock, ticks: usize) -> TickReport {
+    let mut last = None;
+    for _ in 0..ticks {
+        last = Some(l.tick(fe, &mut NoDeadline));
+    }
+    last.unwrap()
+}
+
+fn assert_in_clamp(v: f32, p: &ControllerParams) {
+    assert!(
+        v >= p.limits.vb_min && v <= p.limits.vb_max,
+        "{v} outside [{}, {}]",
+        p.limits.vb_min,
+        p.limits.vb_max
+    );
+}
+
+// ---- converter errors --------------------------------------------------
+
+#[derive(Clone, Copy, Debug)]
+enum Failure {
+    DeltaFBus,
+    DeltaFClipped,
+    PositionBus,
+    PositionClipped,
+    BiasBus,
+    BiasRefused,
+}
+
+fn arm(fe: &mut Mock, f: Failure) {
+    let clipped = |signal| ReadError::Saturated {
+        signal,
+        end: RangeEnd::High,
+        clipped: 10.0,
+    };
+    match f {
+        Failure::DeltaFBus => fe.next_delta_f = Some(Err(ReadError::Converter(Bus))),
+        Failure::DeltaFClipped => fe.next_delta_f = Some(Err(clipped(Signal::DeltaF))),
+        Failure::PositionBus => fe.next_position = Some(Err(ReadError::Converter(Bus))),
+        Failure::PositionClipped => fe.next_position = Some(Err(clipped(Signal::X))),
+        Failure::BiasBus => fe.next_write = Some(BiasError::Converter(Bus)),
+        Failure::BiasRefused => fe.next_write = Some(BiasError::NotANumber),
+    }
+}
+
+#[test]
+fn every_converter_error_holds_vb_inside_the_clamp_until_resumed() {
+    use ConverterFault::*;
+    let cases = [
+        (Failure::DeltaFBus, DeltaFRead),
+        (Failure::DeltaFClipped, DeltaFSaturated),
+        (Failure::PositionBus, PositionRead),
+        (Failure::PositionClipped, PositionSaturated),
+        (Failure::BiasBus, BiasWrite),
+        (Failure::BiasRefused, BiasRefused),
+    ];
+    for (failure, kind) in cases {
+        // ESC near the dip: Vb_mod carries the 1 mV dither, Vb does not.
+        let p = params(esc(), limits(-1.4, -1.2));
+        let mut l = running(&p, -1.295);
+        let mut fe = Mock::spectrum(-1.295);
+        let before = run(&mut l, &mut fe, 300);
+        assert_eq!(before.mode, Mode::Running);
+        let last_accepted = fe.dac;
+
+        arm(&mut fe, failure);
+        let t = fe.tick;
+        let r = l.tick(&mut fe, &mut NoDeadline);
+        assert_eq!(
+            r.mode,
+            Mode::SafeHold(HoldReason::Converter(kind)),
+            "{failure:?}"
+        );
+        assert!(r.events.has(Events::ENTERED_HOLD));
+        assert!(r.status.has(Status::HOLDING));
+        assert_eq!(
+            r.events.has(Events::STEPPED),
+            matches!(kind, BiasWrite | BiasRefused)
+        );
+        let c = *l.counters();
+        let count = match kind {
+            DeltaFRead => c.delta_f_errors,
+            DeltaFSaturated => c.delta_f_saturations,
+            PositionRead => c.position_errors,
+            PositionSaturated => c.position_saturations,
+            BiasWrite => c.bias_errors,
+            BiasRefused => c.bias_refusals,
+        };
+        assert_eq!((count, c.holds), (1, 1), "{failure:?}: {c:?}");
+        let held = l.vb();
+        assert_in_clamp(held, &p);
+        let entry = fe.writes_since(t);
+        if kind == BiasWrite {
+            // Not retried: the DAC keeps the last value it accepted.
+            assert!(entry.is_empty(), "{failure:?}: {entry:?}");
+            assert_eq!(fe.dac, last_accepted);
+            assert_eq!(r.vb_mod, last_accepted);
+        } else {
+            // One write: the held Vb, without dither.
+            assert_eq!(entry, [held], "{failure:?}");
+            assert!((last_accepted - held).abs() > 1e-5, "dither removed");
+            assert_eq!(r.vb_mod, held);
+        }
+        assert_in_clamp(fe.dac, &p);
+
+        // Frozen: good samples change nothing and nothing is written.
+        let t = fe.tick;
+        let steps = l.counters().steps;
+        let r = run(&mut l, &mut fe, 100);
+        assert_eq!(r.mode, Mode::SafeHold(HoldReason::Converter(kind)));
+        assert!(fe.writes_since(t).is_empty());
+        assert_eq!((l.vb(), l.counters().steps), (held, steps));
+
+        // Explicit resume: continues from the held bias.
+        assert_eq!(l.resume(), Mode::SafeHold(HoldReason::Converter(kind)));
+        let r = l.tick(&mut fe, &mut NoDeadline);
+        assert_eq!(r.mode, Mode::Running);
+        let a_d = 1e-3;
+        let max_step = p.limits.slew_rate * TS;
+        assert!((r.vb - held).abs() <= max_step);
+        assert!((r.vb_mod - held).abs() <= max_step + a_d * 1.001);
+    }
+}
+
+#[test]
+fn nan_delta_f_latches_a_fault_and_holds_at_the_clamp() {
+    // STC pushed against vb_max (Δf far below the reference).
+    let p = params(stc(0.04), limits(-1.4, -1.29));
+    let mut l = running(&p, -1.295);
+    let mut fe = Mock::new(-1.295, |_| -6.0);
+    let r = run(&mut l, &mut fe, 200);
+    assert!(r.status.has(Status::CLAMPED), "{r:?}");
+    assert_eq!(r.vb, -1.29);
+    let clamped = l.counters().clamped;
+    assert!(clamped > 0);
+
+    fe.next_delta_f = Some(Ok(f32::NAN));
+    let t = fe.tick;
+    let r = l.tick(&mut fe, &mut NoDeadline);
+    let fault = Faults(Faults::DELTA_F_NOT_FINITE);
+    assert_eq!(r.mode, Mode::SafeHold(HoldReason::Fault(fault)));
+    assert!(r.faults.has(Faults::DELTA_F_NOT_FINITE));
+    assert!(r.delta_f.is_nan());
+    assert_eq!(l.counters().faults, 1);
+    assert_eq!(fe.writes_since(t), [-1.29]);
+    assert_in_clamp(fe.dac, &p);
+
+    let t = fe.tick;
+    let r = run(&mut l, &mut fe, 50);
+    assert_eq!(r.mode, Mode::SafeHold(HoldReason::Fault(fault)));
+    assert!(r.faults.has(Faults::DELTA_F_NOT_FINITE), "latched");
+    assert!(fe.writes_since(t).is_empty());
+
+    l.resume();
+    let r = l.tick(&mut fe, &mut NoDeadline);
+    assert_eq!(r.mode, Mode::Running);
+    assert!(r.faults.is_clear());
+    assert_eq!(r.vb, -1.29);
+}
+
+#[test]
+fn implausible_inputs_fault_with_their_own_flag() {
+    let cases: [(Option<f32>, Option<f32>, u8); 4] = [
+        (Some(f32::INFINITY), None, Faults::DELTA_F_NOT_FINITE),
+        (Some(1e3), None, Faults::DELTA_F_OUT_OF_RANGE),
+        (None, Some(f32::NAN), Faults::POSITION_NOT_FINITE),
+        (None, Some(f32::NEG_INFINITY), Faults::POSITION_NOT_FINITE),
+    ];
+    for (df, x, bit) in cases {
+        let p = params(stc(0.04), limits(-1.4, -1.2));
+        let mut l = running(&p, -1.28);
+        let mut fe = Mock::spectrum(-1.28);
+        run(&mut l, &mut fe, 20);
+        let held_before = l.vb();
+        if let Some(df) = df {
+            fe.next_delta_f = Some(Ok(df));
+        }
+        if let Some(x) = x {
+            fe.next_position = Some(Ok(Position {
+                x_angstrom: x,
+                y_angstrom: 0.0,
+            }));
+        }
+        let t = fe.tick;
+        let r = l.tick(&mut fe, &mut NoDeadline);
+        assert_eq!(
+            r.mode,
+            Mode::SafeHold(HoldReason::Fault(Faults(bit))),
+            "{df:?} {x:?}"
+        );
+        assert_eq!(fe.writes_since(t), [held_before]);
+        assert_eq!(l.counters().faults, 1);
+    }
+}
+
+// ---- overruns -----------------------------------------------------------
+
+/// A deadline that answers from a script (then "in time").
+fn script(pattern: &[bool]) -> impl FnMut() -> bool {
+    let mut q: VecDeque<bool> = pattern.iter().copied().collect();
+    move || q.pop_front().unwrap_or(false)
+}
+
+#[test]
+fn overruns_are_counted_and_hold_after_the_configured_streak() {
+    let p = params(esc(), limits(-1.4, -1.2));
+    let cfg = LoopConfig {
+        overruns: OverrunPolicy::HoldAfter(3),
+        ..config()
+    };
+    let mut l = SampleLoop::<f32, N>::new(build(&p), -1.3, cfg).unwrap();
+    l.resume();
+    let mut fe = Mock::spectrum(-1.3);
+    run(&mut l, &mut fe, 50);
+    let mut late = script(&[true, false, true, true, false, true, true, true]);
+    let mut modes = Vec::new();
+    for _ in 0..8 {
+        let r = l.tick(&mut fe, &mut late);
+        modes.push(r.mode);
+        // Every tick still wrote its own sample.
+        assert!(r.events.has(Events::WROTE) && r.events.has(Events::STEPPED));
+    }
+    assert!(modes[..7].iter().all(|m| *m == Mode::Running), "{modes:?}");
+    assert_eq!(modes[7], Mode::SafeHold(HoldReason::Overrun));
+    assert_eq!(l.counters().overruns, 6);
+    assert_eq!(l.counters().holds, 1);
+
+    // The held bias is written at the next tick, then nothing.
+    let held = l.vb();
+    let t = fe.tick;
+    let r = l.tick(&mut fe, &mut NoDeadline);
+    assert!(!r.events.has(Events::STEPPED));
+    assert_eq!(fe.writes_since(t), [held]);
+    assert_in_clamp(held, &p);
+    let t = fe.tick;
+    let mut always_late = || true;
+    for _ in 0..10 {
+        let r = l.tick(&mut fe, &mut always_late);
+        assert!(r.events.has(Events::OVERRUN));
+        assert_eq!(r.mode, Mode::SafeHold(HoldReason::Overrun));
+    }
+    assert_eq!(l.counters().overruns, 16, "counted in hold too");
+    assert!(fe.writes_since(t).is_empty());
+    l.resume();
+    assert_eq!(l.tick(&mut fe, &mut NoDeadline).mode, Mode::Running);
+}
+
+#[test]
+fn count_only_policy_keeps_running() {
+    let p = params(stc(0.04), limits(-1.4, -1.2));
+    let cfg = LoopConfig {
+        overruns: OverrunPolicy::CountOnly,
+        ..config()
+    };
+    let mut l = SampleLoop::<f32, N>::new(build(&p), -1.28, cfg).unwrap();
+    l.resume();
+    let mut fe = Mock::spectrum(-1.28);
+    let mut late = || true;
+    for _ in 0..100 {
+        let r = l.tick(&mut fe, &mut late);
+        assert_eq!(r.mode, Mode::Running);
+        assert!(r.events.has(Events::OVERRUN));
+    }
+    assert_eq!(l.counters().overruns, 100);
+    assert_eq!(fe.writes.len(), 100);
+}
+
+#[test]
+fn commanded_hold_and_idle_write_nothing_but_the_entry() {
+    let p = params(stc(0.04), limits(-1.4, -1.2));
+    let mut l = SampleLoop::<f32, N>::new(build(&p), -1.28, config()).unwrap();
+    let mut fe = Mock::spectrum(-1.28);
+    let r = run(&mut l, &mut fe, 20);
+    assert_eq!(r.mode, Mode::Idle);
+    assert!(fe.writes.is_empty(), "idle writes nothing");
+    assert!(r.vb_mod.is_nan());
+    assert_eq!(l.hold(), Mode::Idle, "hold does nothing when idle");
+    l.resume();
+    run(&mut l, &mut fe, 20);
+    assert_eq!(l.hold(), Mode::SafeHold(HoldReason::Commanded));
+    let held = l.vb();
+    let t = fe.tick;
+    run(&mut l, &mut fe, 10);
+    assert_eq!(fe.writes_since(t), [held]);
+}
+
+// ---- parameter swaps ------------------------------------------------------
+
+#[test]
+fn swapping_gains_mid_run_is_bumpless_and_takes_effect_at_the_next_step() {
+    // Constant Δf: every STC increment is K·Ts·e with the same e.
+    let p1 = params(stc(0.02), limits(-1.4, -1.0));
+    let mut l = running(&p1, -1.3);
+    let mut fe = Mock::new(-1.3, |_| -5.0);
+    let a = run(&mut l, &mut fe, 10).vb;
+    let b = run(&mut l, &mut fe, 1).vb;
+    let step1 = b - a;
+    assert!(step1 > 0.0);
+
+    let p2 = params(stc(0.04), limits(-1.4, -1.0));
+    let report = l.swap(build(&p2)).unwrap();
+    assert!(!report.feedforward_cleared && !report.feedback_restarted);
+    assert_eq!(l.vb(), b, "the swap itself moves nothing");
+    let c = l.tick(&mut fe, &mut NoDeadline).vb;
+    let step2 = c - b;
+    // (f32 rounding of a −1.3 V output: ~1e-7 V on ~1e-4 V steps)
+    assert!((step2 / step1 - 2.0).abs() < 1e-2, "{step1} then {step2}");
+    assert_eq!(l.counters().swaps, 1);
+    assert_eq!(l.controller().params(), &p2);
+}
+
+#[test]
+fn esc_swap_keeps_the_dither_phase() {
+    let p = params(esc(), limits(-1.4, -1.2));
+    let mut a = running(&p, -1.296);
+    let mut b = running(&p, -1.296);
+    let mut fa = Mock::spectrum(-1.296);
+    let mut fb = Mock::spectrum(-1.296);
+    run(&mut a, &mut fa, 500);
+    run(&mut b, &mut fb, 500);
+    let mut faster = EscParams::paper(Dip::Negative);
+    faster.gain *= 2.0;
+    let report = b
+        .swap(build(&params(
+            FeedbackParams::Esc(faster),
+            limits(-1.4, -1.2),
+        )))
+        .unwrap();
+    assert!(!report.feedback_restarted);
+    let prev = a.vb();
+    assert_eq!(b.vb(), prev);
+    let (ra, rb) = (
+        a.tick(&mut fa, &mut NoDeadline),
+        b.tick(&mut fb, &mut NoDeadline),
+    );
+    // The same gradient estimate, twice the gain: twice the step, no jump.
+    let (step_a, step_b) = (f64::from(ra.vb - prev), f64::from(rb.vb - prev));
+    assert!(step_a.abs() > 1e-6);
+    assert!((step_b / step_a - 2.0).abs() < 0.05, "{step_a} vs {step_b}");
+    for _ in 0..20 {
+        let ra = a.tick(&mut fa, &mut NoDeadline);
+        let rb = b.tick(&mut fb, &mut NoDeadline);
+        // The same dither, sample for sample.
+        let (da, db) = (ra.vb_mod - ra.vb, rb.vb_mod - rb.vb);
+        assert!((da - db).abs() < 1e-6, "dither {da} vs {db}");
+    }
+}
+
+#[test]
+fn switching_stc_to_esc_restarts_the_esc_without_a_jump() {
+    let p = params(stc(0.04), limits(-1.4, -1.2));
+    let mut l = running(&p, -1.28);
+    let mut fe = Mock::spectrum(-1.28);
+    let before = run(&mut l, &mut fe, 100);
+    let report = l.swap(build(&params(esc(), limits(-1.4, -1.2)))).unwrap();
+    assert!(report.feedback_restarted && !report.feedforward_cleared);
+    let after = l.tick(&mut fe, &mut NoDeadline);
+    assert!(
+        (after.vb - before.vb).abs() < 1e-6,
+        "{} -> {}",
+        before.vb,
+        after.vb
+    );
+    assert!((after.vb_mod - after.vb).abs() <= 1e-3 * 1.001);
+}
+
+#[test]
+fn changing_the_bin_layout_clears_the_feedforward_bumplessly() {
+    let p = params(stc(0.04), limits(-1.4, -1.2));
+    let mut l = running(&p, -1.28);
+    let mut fe = Mock::spectrum(-1.28);
+    // A triangle scan over 0..100 Å, 100 samples per pass.
+    fe.x = Box::new(|t| {
+        let k = (t % 200) as f32;
+        if k < 100.0 {
+            k
+        } else {
+            200.0 - k
+        }
+    });
+    l.set_feedforward(true);
+    let r = run(&mut l, &mut fe, 450);
+    assert!(l.state().feedforward().has_data());
+    assert!(r.status.has(Status::FEEDFORWARD));
+    let one_step = 0.04 * TS * 2.0; // |e| < 2 Hz here
+    let before = r.vb;
+
+    // A window-only change keeps the data.
+    let mut smoother = p;
+    smoother.feedforward.window = 5;
+    let report = l.swap(build(&smoother)).unwrap();
+    assert!(!report.feedforward_cleared);
+    assert!(l.state().feedforward().has_data());
+
+    let mut finer = smoother;
+    finer.feedforward.bins = 40;
+    let report = l.swap(build(&finer)).unwrap();
+    assert!(report.feedforward_cleared);
+    assert!(!l.state().feedforward().has_data());
+    assert!(l.state().feedforward_enabled());
+    let current = match l.detector().direction().unwrap() {
+        Direction::Forward => sqdm_core::Direction::Forward,
+        Direction::Backward => sqdm_core::Direction::Backward,
+    };
+    assert_eq!(
+        l.state().feedforward().recording(),
+        Some(current),
+        "recording restarts in the current pass"
+    );
+    let after = l.tick(&mut fe, &mut NoDeadline);
+    assert!(
+        (after.vb - before).abs() < one_step,
+        "{before} -> {}",
+        after.vb
+    );
+}
+
+#[test]
+fn swaps_that_would_jump_or_break_the_loop_are_refused() {
+    let p = params(stc(0.04), limits(-1.4, -1.2));
+    let mut l = running(&p, -1.28);
+    let mut fe = Mock::spectrum(-1.28);
+    run(&mut l, &mut fe, 10);
+    let vb = l.vb();
+
+    let mut other_ts = p;
+    other_ts.ts = 1e-3;
+    assert!(matches!(
+        l.swap(build(&other_ts)),
+        Err(ConfigError::SamplePeriodChanged { .. })
+    ));
+    assert!(matches!(
+        l.swap(build(&params(stc(0.04), limits(-1.25, -1.0)))),
+        Err(ConfigError::BiasOutsideClamp { .. })
+    ));
+    assert!(matches!(
+        l.swap(build(&params(stc(0.04), limits(-6.0, -1.0)))),
+        Err(ConfigError::ClampOutsideWindow { .. })
+    ));
+    let mut wide = p;
+    wide.feedforward.bins = 200;
+    let too_big = TwoDof::new(
+        &wide,
+        &Spectrum::paper(),
+        SpectrumParams::paper_positions(),
+        256,
+    )
+    .unwrap();
+    assert_eq!(
+        l.swap(too_big),
+        Err(ConfigError::CapacityTooSmall {
+            bins: 200,
+            capacity: N
+        })
+    );
+    // Nothing changed.
+    assert_eq!(l.controller().params(), &p);
+    assert_eq!((l.vb(), l.counters().swaps), (vb, 0));
+    assert_eq!(l.mode(), Mode::Running);
+}
+
+#[test]
+fn swap_in_hold_keeps_holding() {
+    let p = params(stc(0.04), limits(-1.4, -1.2));
+    let mut l = running(&p, -1.28);
+    let mut fe = Mock::spectrum(-1.28);
+    run(&mut l, &mut fe, 10);
+    fe.next_delta_f = Some(Err(ReadError::Converter(Bus)));
+    run(&mut l, &mut fe, 1);
+    let t = fe.tick;
+    l.swap(build(&params(stc(0.02), limits(-1.4, -1.2))))
+        .unwrap();
+    let r = run(&mut l, &mut fe, 10);
+    assert_eq!(
+        r.mode,
+        Mode::SafeHold(HoldReason::Converter(ConverterFault::DeltaFRead))
+    );
+    assert!(fe.writes_since(t).is_empty());
+}
+
+#[test]
+fn construction_checks_capacity_window_and_initial_bias() {
+    let p = params(stc(0.04), limits(-1.4, -1.2));
+    assert!(matches!(
+        SampleLoop::<f32, N>::new(build(&p), -1.1, config()),
+        Err(ConfigError::BiasOutsideClamp { .. })
+    ));
+    assert!(matches!(
+        SampleLoop::<f32, N>::new(build(&p), f32::NAN, config()),
+        Err(ConfigError::BiasOutsideClamp { .. })
+    ));
+    let narrow = LoopConfig::new(
+        BiasRange::new(-1.3, 0.0, &dac_scale()).unwrap(),
+        LineDetector::new(0.5).unwrap(),
+    );
+    assert!(matches!(
+        SampleLoop::<f32, N>::new(build(&p), -1.28, narrow),
+        Err(ConfigError::ClampOutsideWindow { .. })
+    ));
+    assert!(matches!(
+        SampleLoop::<f32, 8>::new(build(&p), -1.28, config()),
+        Err(ConfigError::CapacityTooSmall {
+            bins: 20,
+            capacity: 8
+        })
+    ));
+}
+
+// ---- pass detection -----------------------------------------------------
+
+#[test]
+fn turns_start_passes_in_the_right_direction() {
+    let p = params(stc(0.04), limits(-1.4, -1.2));
+    let mut l = running(&p, -1.28);
+    let mut fe = Mock::spectrum(-1.28);
+    fe.x = Box::new(|t| {
+        let k = (t % 200) as f32;
+        if k < 100.0 {
+            k
+        } else {
+            200.0 - k
+        }
+    });
+    let mut starts = Vec::new();
+    for _ in 0..1000 {
+        let r = l.tick(&mut fe, &mut NoDeadline);
+        if r.events.has(Events::PASS_START) {
+            let d = l.detector().direction().unwrap();
+            let core = l.state().feedforward().recording().unwrap();
+            assert_eq!(
+                core,
+                match d {
+                    Direction::Forward => sqdm_core::Direction::Forward,
+                    Direction::Backward => sqdm_core::Direction::Backward,
+                }
+            );
+            starts.push((r.t, d));
+        }
+    }
+    // Detected once x moved more than the 0.5 Å hysteresis past a turn.
+    let expected: Vec<(u64, Direction)> = (0..10)
+        .map(|i| {
+            let d = if i % 2 == 0 {
+                Direction::Forward
+            } else {
+                Direction::Backward
+            };
+            (if i == 0 { 1 } else { 100 * i + 1 }, d)
+        })
+        .collect();
+    assert_eq!(starts, expected);
+    assert_eq!(l.counters().passes, 10);
+}
+
+// ---- end to end on the emulated microscope -------------------------------
+
+fn emulated(noise: f32, vb0: f32, quantised: bool) -> PlantFrontEnd<ConstantMap> {
+    // 8 lines of 16 pixels over 100 Å, 2 s per pass: 32 s, 6400 samples.
+    let scan = ScanGenerator::new(ScanParams::new(100.0, 16, 8, 2.0), TS).unwrap();
+    let plant = PlantParams {
+        noise_sigma: noise,
+        ..PlantParams::paper()
+    };
+    let map = ConstantMap(SpectrumParams::paper_positions());
+    let fe = PlantFrontEnd::new(&plant, 7, vb0, scan, map, window()).unwrap();
+    if !quantised {
+        return fe;
+    }
+    let axis = AxisCalibration::new(10.0, 0.0).unwrap();
+    let conv = Converters::ads8688_ad5791(
+        DeltaFCalibration::new(1.0, 0.0).unwrap(),
+        PositionCalibration::new(axis, axis),
+    )
+    .unwrap();
+    fe.with_converters(conv).unwrap()
+}
+
+/// Runs a whole frame; returns Vb over the last line (its two passes).
+fn scan_frame<T: Real>(
+    p: &ControllerParams,
+    vb0: f32,
+    noise: f32,
+    quantised: bool,
+    feedforward: bool,
+) -> Vec<f64> {
+    let mut fe = emulated(noise, vb0, quantised);
+    let mut l = SampleLoop::<T, N>::new(build::<T>(p), vb0, config()).unwrap();
+    l.set_feedforward(feedforward);
+    l.resume();
+    let frame = fe.scan().samples_per_frame() as usize;
+    let last_line = 2 * fe.scan().samples_per_pass() as usize;
+    let mut vb = Vec::with_capacity(frame);
+    for _ in 0..frame {
+        let r = l.tick(&mut fe, &mut NoDeadline);
+        assert_eq!(r.mode, Mode::Running, "{r:?}");
+        vb.push(f64::from(r.vb));
+    }
+    assert!(fe.scan().point().pass == fe.scan().passes() - 1);
+    // Every turn was seen: 16 passes, the last backward one included.
+    assert_eq!(l.counters().passes, 16);
+    vb.split_off(frame - last_line)
+}
+
+fn worst(vb: &[f64], target: f64) -> f64 {
+    vb.iter().fold(0.0f64, |a, v| a.max((v - target).abs()))
+}
+
+fn mean_error(vb: &[f64], target: f64) -> f64 {
+    vb.iter().map(|v| v - target).sum::<f64>() / vb.len() as f64
+}
+
+#[test]
+fn esc_tracks_the_dip_minimum_over_a_scan() {
+    let spectrum = Spectrum::paper();
+    let dips = SpectrumParams::paper_positions();
+    // Independent expectation: Newton on Δf′ of the model.
+    let vmin = spectrum.dip_minimum(Dip::Negative, dips).unwrap();
+    let p = params(esc(), limits(-1.4, -1.2));
+    let vb0 = (vmin + 2e-3) as f32;
+    for quantised in [false, true] {
+        let vb = scan_frame::<f32>(&p, vb0, 0.0, quantised, false);
+        let w = worst(&vb, vmin);
+        assert!(w < 0.1e-3, "quantised {quantised}: worst error {w}");
+    }
+    // With the paper's 0.03 Hz noise the paper-tuned ESC wanders by
+    // ~1–2 mV (its gradient noise is integrated at a 0.23 s⁻¹ loop rate),
+    // but keeps the dip (22 mV wide).
+    let noisy = scan_frame::<f32>(&p, vb0, 0.03, true, false);
+    let w = worst(&noisy, vmin);
+    assert!(w < 5e-3, "noisy: worst error {w}");
+}
+
+#[test]
+fn stc_tracks_its_operating_point_over_a_scan() {
+    let spectrum = Spectrum::paper();
+    let dips = SpectrumParams::paper_positions();
+    // Independent expectations: the minimum plus one dip width, and the
+    // operating point the STC itself reports.
+    let v_ref = spectrum.dip_minimum(Dip::Negative, dips).unwrap() + 0.022;
+    let sp = StcParams::paper(Dip::Negative);
+    let op = Stc::<f32>::new(&sp, &spectrum, Dip::Negative, dips, TS)
+        .unwrap()
+        .operating_point() as f64;
+    assert!((op - v_ref).abs() < 1e-6);
+    let p = params(FeedbackParams::Stc(sp), limits(-1.4, -1.2));
+    let vb0 = (v_ref + 5e-3) as f32;
+    for feedforward in [false, true] {
+        for quantised in [false, true] {
+            let vb = scan_frame::<f32>(&p, vb0, 0.0, quantised, feedforward);
+            let w = worst(&vb, op);
+            assert!(w < 0.1e-3, "ff {feedforward} q {quantised}: worst {w}");
+        }
+        // With the paper's noise: on average, and never far.
+        let vb = scan_frame::<f32>(&p, vb0, 0.03, true, feedforward);
+        let (m, w) = (mean_error(&vb, op), worst(&vb, op));
+        assert!(
+            m.abs() < 0.1e-3 && w < 0.5e-3,
+            "ff {feedforward}: mean {m}, worst {w}"
+        );
+    }
+}
+
+#[test]
+fn the_fixed_point_loop_tracks_too() {
+    let spectrum = Spectrum::paper();
+    let dips = SpectrumParams::paper_positions();
+    let vmin = spectrum.dip_minimum(Dip::Negative, dips).unwrap();
+    let sp = StcParams::paper(Dip::Negative);
+    let p = params(FeedbackParams::Stc(sp), limits(-1.4, -1.2));
+    let stc = scan_frame::<Fx>(&p, (vmin + 0.027) as f32, 0.0, true, true);
+    let w = worst(&stc, vmin + 0.022);
+    assert!(w < 0.1e-3, "STC: {w}");
+    let p = params(esc(), limits(-1.4, -1.2));
+    let esc = scan_frame::<Fx>(&p, (vmin + 2e-3) as f32, 0.0, true, false);
+    let w = worst(&esc, vmin);
+    assert!(w < 0.1e-3, "ESC: {w}");
+}
+
+#[test]
+fn injected_failures_on_the_emulator_hold_and_resume() {
+    let p = params(esc(), limits(-1.4, -1.2));
+    let mut fe = emulated(0.03, -1.3, true);
+    let mut l = SampleLoop::<f32, N>::new(build(&p), -1.3, config()).unwrap();
+    l.resume();
+    for _ in 0..100 {
+        l.tick(&mut fe, &mut NoDeadline);
+    }
+    fe.inject(Injection::DeltaFNotANumber);
+    let r = l.tick(&mut fe, &mut NoDeadline);
+    assert_eq!(
+        r.mode,
+        Mode::SafeHold(HoldReason::Fault(Faults(Faults::DELTA_F_NOT_FINITE)))
+    );
+    assert_eq!(fe.applied_bias(), r.vb_mod);
+    assert!(
+        (fe.applied_bias() - l.vb()).abs() <= 20.0 / 1_048_575.0,
+        "held, DAC-rounded"
+    );
+    for _ in 0..50 {
+        l.tick(&mut fe, &mut NoDeadline);
+    }
+    assert_eq!(
+        fe.applied_bias(),
+        r.vb_mod,
+        "the DAC holds while the plant runs on"
+    );
+    l.resume();
+    fe.inject(Injection::BiasBusError);
+    let r = l.tick(&mut fe, &mut NoDeadline);
+    assert_eq!(
+        r.mode,
+        Mode::SafeHold(HoldReason::Converter(ConverterFault::BiasWrite))
+    );
+    l.resume();
+    assert_eq!(l.tick(&mut fe, &mut NoDeadline).mode, Mode::Running);
+}
+
+// ---- on the real drivers, over a fake SPI bus ---------------------------
+
+/// An ADS8688 stand-in: answers every `MAN_Ch_n` frame with the code of
+/// the previously selected channel; fails every transaction while `fail`.
+struct FakeAdc {
+    codes: [u16; 8],
+    selected: usize,
+    fail: Rc<Cell<bool>>,
+}
+
+impl ErrorType for FakeAdc {
+    type Error = ErrorKind;
+}
+
+impl SpiDevice for FakeAdc {
+    fn transaction(&mut self, ops: &mut [Operation<'_, u8>]) -> Result<(), ErrorKind> {
+        if self.fail.get() {
+            return Err(ErrorKind::Other);
+        }
+        for op in ops {
+            if let Operation::TransferInPlace(buf) = op {
+                if buf.len() != 4 {
+                    continue;
+                }
+                let [hi, lo] = self.codes[self.selected].to_be_bytes();
+                if buf[0] & 0xC0 == 0xC0 {
+                    self.selected = usize::from((buf[0] - 0xC0) >> 2);
+                }
+                buf[2] = hi;
+                buf[3] = lo;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// An AD5791 stand-in that logs every 24-bit frame.
+struct FakeDac {
+    frames: Rc<RefCell<Vec<u32>>>,
+}
+
+impl ErrorType for FakeDac {
+    type Error = ErrorKind;
+}
+
+impl SpiDevice for FakeDac {
+    fn transaction(&mut self, ops: &mut [Operation<'_, u8>]) -> Result<(), ErrorKind> {
+        for op in ops {
+            if let Operation::Write(bytes) = op {
+                let w = bytes.iter().fold(0u32, |a, &b| a << 8 | u32::from(b));
+                self.frames.borrow_mut().push(w);
+            }
+        }
+        Ok(())
+    }
+}
+
+#[test]
+fn an_spi_failure_through_the_real_drivers_holds_the_dac() {
+    let fail = Rc::new(Cell::new(false));
+    let frames = Rc::new(RefCell::new(Vec::new()));
+    let adc_config =
+        Ads8688Config::with_internal_reference([InputRange::PlusMinus2_5Vref; 8]).unwrap();
+    let adc_scale = *adc_config.scale(Channel::Ch0);
+    // Δf channel at −5 Hz (1 Hz/V), x at 50 Å (10 Å/V).
+    let code = |v: f32| adc_scale.to_code(v).unwrap().raw() as u16;
+    let mut codes = [code(0.0); 8];
+    codes[0] = code(-5.0);
+    codes[1] = code(5.0);
+    let adc = Ads8688::new(
+        FakeAdc {
+            codes,
+            selected: 0,
+            fail: fail.clone(),
+        },
+        adc_config,
+    );
+    let axis = AxisCalibration::new(10.0, 0.0).unwrap();
+    let inputs = Ads8688Inputs::new(
+        adc,
+        InputChannels {
+            delta_f: Channel::Ch0,
+            x: Channel::Ch1,
+            y: Channel::Ch2,
+        },
+        DeltaFCalibration::new(1.0, 0.0).unwrap(),
+        PositionCalibration::new(axis, axis),
+    );
+    let dac = Ad5791::new(
+        FakeDac {
+            frames: frames.clone(),
+        },
+        Ad5791Config::new(10.0, -10.0).unwrap(),
+    );
+    let mut bias = Ad5791Bias::new(dac, window()).unwrap();
+    bias.init(-1.28).unwrap();
+    let mut fe = FrontEnd::new(inputs, bias);
+    let p = params(stc(0.04), limits(-1.4, -1.2));
+    let mut l = SampleLoop::<f32, N>::new(build(&p), -1.28, config()).unwrap();
+    l.resume();
+    for _ in 0..20 {
+        assert_eq!(l.tick(&mut fe, &mut NoDeadline).mode, Mode::Running);
+    }
+    let dac_volts = |w: u32| dac_scale().to_volts(sqdm_hal::frontend::Code::<20>::from_low_bits(w));
+    let written = frames.borrow().len();
+    fail.set(true);
+    let r = l.tick(&mut fe, &mut NoDeadline);
+    assert_eq!(
+        r.mode,
+        Mode::SafeHold(HoldReason::Converter(ConverterFault::DeltaFRead))
+    );
+    // Both reads failed on the shared failure; one DAC frame: the held Vb.
+    assert_eq!(
+        (l.counters().delta_f_errors, l.counters().position_errors),
+        (1, 1)
+    );
+    let new: Vec<u32> = frames.borrow()[written..].to_vec();
+    assert_eq!(new.len(), 1);
+    assert_eq!(new[0] >> 20, 0b001, "a DAC register write");
+    let held = dac_volts(new[0]);
+    assert!((held - l.vb()).abs() <= 20.0 / 1_048_575.0);
+    assert_in_clamp(held, &p);
+    for _ in 0..20 {
+        l.tick(&mut fe, &mut NoDeadline);
+    }
+    assert_eq!(frames.borrow().len(), written + 1, "nothing more written");
+    assert_eq!(l.counters().delta_f_errors, 21, "still counted while held");
+}
+
+// ---- property: whatever happens, the DAC never leaves the clamp ----------
+
+#[derive(Clone, Copy, Debug)]
+enum Step {
+    Good,
+    Fail(u8),
+    NanDeltaF,
+    HugeDeltaF,
+    NanX,
+    Late,
+    Resume,
+    Hold,
+    Swap { gain: f32, lo: f32, hi: f32 },
+}
+
+fn step_strategy() -> impl Strategy<Value = Step> {
+    prop_oneof![
+        10 => Just(Step::Good),
+        2 => (0u8..6).prop_map(Step::Fail),
+        1 => Just(Step::NanDeltaF),
+        1 => Just(Step::HugeDeltaF),
+        1 => Just(Step::NanX),
+        2 => Just(Step::Late),
+        3 => Just(Step::Resume),
+        1 => Just(Step::Hold),
+        1 => (0.005f32..0.08, -1.5f32..-1.3, -1.25f32..-1.1)
+            .prop_map(|(gain, lo, hi)| Step::Swap { gain, lo, hi }),
+    ]
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(64))]
+
+    #[test]
+    fn writes_stay_in_the_clamp_and_holds_write_at_most_once(
+        steps in proptest::collection::vec(step_strategy(), 1..400),
+    ) {
+        let p = params(stc(0.04), limits(-1.4, -1.2));
+        let mut l = SampleLoop::<f32, N>::new(build(&p), -1.28, config()).unwrap();
+        let mut fe = Mock::spectrum(-1.28);
+        fe.x = Box::new(|t| (t % 100) as f32);
+        let mut writes_in_this_hold = 0usize;
+        for step in steps {
+            let mut late = false;
+            match step {
+                Step::Good => {}
+                Step::Fail(k) => arm(&mut fe, [
+                    Failure::DeltaFBus, Failure::DeltaFClipped, Failure::PositionBus,
+                    Failure::PositionClipped, Failure::BiasBus, Failure::BiasRefused,
+                ][usize::from(k)]),
+                Step::NanDeltaF => fe.next_delta_f = Some(Ok(f32::NAN)),
+                Step::HugeDeltaF => fe.next_delta_f = Some(Ok(-1e4)),
+                Step::NanX => fe.next_position = Some(Ok(Position { x_angstrom: f32::NAN, y_angstrom: 0.0 })),
+                Step::Late => late = true,
+                Step::Resume => { l.resume(); }
+                Step::Hold => { l.hold(); }
+                Step::Swap { gain, lo, hi } => {
+                    let _ = l.swap(build(&params(stc(gain), limits(lo, hi))));
+                }
+            }
+            let start = l.mode();
+            let n_before = fe.writes.len();
+            let r = l.tick(&mut fe, &mut || late);
+            let new = &fe.writes[n_before..];
+            prop_assert!(new.len() <= 1);
+            let lim = l.controller().params().limits;
+            for &(_, v) in new {
+                prop_assert!(v >= lim.vb_min && v <= lim.vb_max, "{} outside [{}, {}]", v, lim.vb_min, lim.vb_max);
+            }
+            match start {
+                Mode::Idle => prop_assert!(new.is_empty()),
+                Mode::SafeHold(_) => {
+                    writes_in_this_hold += new.len();
+                    prop_assert!(writes_in_this_hold <= 1);
+                    for &(_, v) in new {
+                        prop_assert_eq!(v, l.vb());
+                    }
+                }
+                Mode::Running => writes_in_this_hold = 0,
+            }
+            if r.mode == Mode::Running {
+                prop_assert!(r.faults.is_clear());
+            }
+        }
+    }
+}
