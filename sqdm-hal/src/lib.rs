@@ -5,4 +5,5 @@
 pub mod drivers;
 pub mod emulation;
 pub mod frontend;
+pub mod protocol;
 pub mod sample_loop;

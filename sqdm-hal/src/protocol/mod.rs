@@ -1,0 +1,86 @@
+//! The board link's wire protocol, shared by the firmware and the host.
+//!
+//! # Layers
+//!
+//! * [`frame`]: a frame is `version | channel | seq (u16 LE) | payload |
+//!   CRC-16 (LE)`, COBS-encoded and terminated by `0x00`. The decoder is
+//!   streaming, bounded ([`MAX_WIRE`] bytes) and resynchronises at the
+//!   next delimiter after any corruption.
+//! * [`messages`]: postcard-encoded [`Request`], [`Response`] and
+//!   [`Event`] enums, bounded (`heapless`) and versioned by
+//!   [`PROTOCOL_VERSION`].
+//! * [`board`]: the board's side — [`Core`] for the sample interrupt
+//!   (loop, telemetry ring with drop counting, line recorder, sweep) and
+//!   [`Handler`] for the main context (decode, validate with sqdm-core,
+//!   swap, answer, stream).
+//!
+//! # Byte layout
+//!
+//! ```text
+//! offset  size  field
+//! 0       1     version   = 1
+//! 1       1     channel   1 request (host→board), 2 response, 3 event (board→host)
+//! 2       2     seq       u16 little-endian; a response echoes its request's seq,
+//!                         events are numbered on their own (gaps = frames lost)
+//! 4       n     payload   postcard: Request / Response / Event, n ≤ 480
+//! 4+n     2     crc       CRC-16/IBM-SDLC (X.25) of bytes 0 .. 4+n, little-endian
+//! ```
+//!
+//! The `4+n+2` bytes are COBS-encoded (no zero byte remains; ≤ 489 bytes)
+//! and followed by one `0x00`. Postcard encodes integers as LEB128
+//! varints (`u16`/`u32`/`u64`; `u8` as one byte), `f32` as 4 bytes
+//! little-endian, `bool` as one byte, an enum as its variant index
+//! (varint) followed by its fields in order, a `heapless::Vec`/`String`
+//! as a varint length and its elements. For example `Ping { nonce: 7 }`
+//! is the payload `00 07`, its frame `01 01 2A 00 00 07 crc crc` (seq 42).
+//!
+//! # Requests and their answers
+//!
+//! | request | answer | notes |
+//! |---|---|---|
+//! | `Ping{nonce}` | `Pong{nonce}` | |
+//! | `Identify` | `Identity` | magic `SQDM`, protocol and firmware version, capabilities, capacities |
+//! | `GetParams` | `Params(BoardParams)` | ESC, STC, feedforward, limits, Ts, dip, law |
+//! | `SetParams(BoardParams)` | `Applied` or `Error(Param/…)` | validated by sqdm-core; swapped bumplessly; Ts only while stopped |
+//! | `Select{dip, controller}` | as `SetParams` | |
+//! | `Arm{vb}` | `Mode` | stopped only: new run at `vb`, lines and sweep cleared |
+//! | `Start` / `Stop` | `Mode` | resume (clears faults) / commanded SafeHold (aborts a sweep) |
+//! | `SetFeedforward{enabled}` | `Ack` | bumpless |
+//! | `Sweep(SweepRequest)` | `Ack`, then `Event::Sweep` ×n, `Event::SweepEnd` | stopped only |
+//! | `AbortSweep` | `Ack` | |
+//! | `GetSweep{offset}` | `Sweep(SweepChunk)` | ≤ 32 points |
+//! | `Subscribe{decimation}` | `Ack`, then `Event::Telemetry` | ≤ 12 samples per frame; 0 = off |
+//! | `Status` | `Status(BoardStatus)` | mode, loop counters, link counters, drops |
+//! | `GetLine{pass, offset}` | `Line(LineChunk)` | ≤ 64 pixels; the last `L` passes are kept |
+//! | `ResetCounters` | `Ack` | |
+//!
+//! Any request can be answered with `Error(WireError)` instead; the board
+//! then changed nothing. A CRC-valid frame whose payload is no known
+//! request is answered `Error(UnknownRequest)`; a frame of another
+//! version `Error(VersionMismatch)`; a corrupt frame is not answered but
+//! counted ([`LinkCounters`]).
+
+#![cfg_attr(
+    not(test),
+    deny(
+        clippy::unwrap_used,
+        clippy::expect_used,
+        clippy::panic,
+        clippy::indexing_slicing
+    )
+)]
+
+pub mod board;
+pub mod frame;
+pub mod messages;
+
+pub use board::{board, Core, Handler, Lock, EVENTS_PER_POLL, SWEEP_CAPACITY, TELEMETRY_RING};
+pub use frame::{
+    cobs_decode_in_place, cobs_encode, crc16, encode_frame, encode_message, Channel, EncodeError,
+    FrameDecoder, FrameError, Header, CRC_LEN, HEADER_LEN, MAX_COBS, MAX_FRAME, MAX_PAYLOAD,
+    MAX_WIRE, PROTOCOL_VERSION,
+};
+pub use messages::*;
+
+#[cfg(test)]
+mod tests;

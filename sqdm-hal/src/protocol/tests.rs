@@ -1,0 +1,626 @@
+//! Protocol tests: the frame decoder fuzzed (proptest; the case count is
+//! `SQDM_FUZZ_CASES`, default 2 000, CI runs 100 000), corruption of valid
+//! frames, and the board handler against an emulated microscope.
+#![allow(clippy::unwrap_used, clippy::float_cmp, clippy::indexing_slicing)]
+
+extern crate std;
+
+use std::vec::Vec;
+
+use proptest::prelude::*;
+use sqdm_core::{Dip, Problem, Spectrum, SpectrumParams};
+
+use super::*;
+use crate::emulation::{ConstantMap, PlantFrontEnd, ScanGenerator, ScanParams};
+use crate::frontend::{BiasRange, CodeScale, LineDetector};
+use crate::sample_loop::{LoopConfig, Mode, NoDeadline};
+
+fn cases() -> u32 {
+    std::env::var("SQDM_FUZZ_CASES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(2_000)
+}
+
+fn frames_of(bytes: &[u8]) -> Vec<(Result<Header, FrameError>, Vec<u8>)> {
+    let mut d = FrameDecoder::new();
+    let mut out = Vec::new();
+    for &b in bytes {
+        if let Some(r) = d.push(b) {
+            let p = if r.is_ok() {
+                d.payload().to_vec()
+            } else {
+                Vec::new()
+            };
+            out.push((r, p));
+        }
+    }
+    out
+}
+
+fn wire(channel: Channel, seq: u16, payload: &[u8]) -> Vec<u8> {
+    let mut w = [0u8; MAX_WIRE];
+    let n = encode_frame(
+        Header {
+            version: PROTOCOL_VERSION,
+            channel,
+            seq,
+        },
+        payload,
+        &mut w,
+    )
+    .unwrap();
+    w[..n].to_vec()
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: cases(), ..ProptestConfig::default() })]
+
+    /// The fuzz target: any byte stream. Never panics; whatever it accepts
+    /// is bounded and re-encodes to the same bytes.
+    #[test]
+    fn decoder_accepts_any_bytes(bytes in proptest::collection::vec(any::<u8>(), 0..1500)) {
+        for (r, payload) in frames_of(&bytes) {
+            if let Ok(h) = r {
+                prop_assert!(payload.len() <= MAX_PAYLOAD);
+                let again = wire(h.channel, h.seq, &payload);
+                let back = frames_of(&again);
+                prop_assert_eq!(back.len(), 1);
+                prop_assert_eq!(&back[0].1, &payload);
+            }
+        }
+    }
+
+    /// A valid frame corrupted by 1–3 bit flips, a truncation or a dropped
+    /// byte is never accepted as a different frame, and the clean frame
+    /// after it is always decoded (resynchronisation).
+    #[test]
+    fn corruption_is_detected_and_the_next_frame_survives(
+        payload in proptest::collection::vec(any::<u8>(), 0..MAX_PAYLOAD),
+        seq in any::<u16>(),
+        kind in 0u8..3,
+        flips in proptest::collection::vec((any::<usize>(), 0u8..8), 1..4),
+        cut in any::<usize>(),
+    ) {
+        let good = wire(Channel::Request, seq, &payload);
+        let body = good.len() - 1; // without the delimiter
+        let mut bad = good.clone();
+        match kind {
+            0 => {
+                // Distinct bits, inside the encoded body.
+                let mut seen = Vec::new();
+                for (pos, bit) in flips {
+                    let key = (pos % body, bit);
+                    if !seen.contains(&key) {
+                        seen.push(key);
+                        bad[key.0] ^= 1 << key.1;
+                    }
+                }
+            }
+            1 => {
+                bad.truncate(cut % body);
+                bad.push(0);
+            }
+            _ => {
+                bad.remove(cut % body);
+            }
+        }
+        let next = wire(Channel::Request, seq.wrapping_add(1), b"next");
+        let mut stream = bad.clone();
+        stream.push(0); // the sender's leading delimiter
+        stream.extend_from_slice(&next);
+        let frames = frames_of(&stream);
+        let accepted: Vec<_> = frames.iter().filter(|(r, _)| r.is_ok()).collect();
+        let last = accepted.last().unwrap();
+        prop_assert_eq!(last.0.unwrap().seq, seq.wrapping_add(1));
+        prop_assert_eq!(&last.1, &b"next".to_vec());
+        for (r, p) in &accepted[..accepted.len() - 1] {
+            // Only the original frame itself may come through (a flip
+            // that cancels out cannot happen with distinct bits, but a
+            // flipped delimiter can leave the frame intact before it).
+            let h = r.unwrap();
+            prop_assert_eq!(h.seq, seq);
+            prop_assert_eq!(p, &payload);
+        }
+    }
+
+    /// Random bytes and random valid-CRC payloads into a running board:
+    /// no panic, every request answered or counted, the loop keeps its
+    /// mode and Vb stays inside the clamp.
+    #[test]
+    fn handler_survives_garbage(
+        chunks in proptest::collection::vec(proptest::collection::vec(any::<u8>(), 0..300), 1..6),
+        payloads in proptest::collection::vec(proptest::collection::vec(any::<u8>(), 0..64), 0..6),
+    ) {
+        let mut b = TestBoard::new();
+        b.request(Request::Start);
+        b.run(50);
+        let before = b.core.sample_loop().mode();
+        for c in &chunks {
+            b.feed(c);
+            b.run(3);
+        }
+        for p in &payloads {
+            // A random payload that happens to be a valid request is no garbage.
+            if matches!(postcard::take_from_bytes::<Request>(p), Ok((_, []))) {
+                continue;
+            }
+            let w = wire(Channel::Request, 9, p);
+            b.feed(&w);
+            b.run(3);
+        }
+        prop_assert_eq!(b.core.sample_loop().mode(), before);
+        let vb = b.core.sample_loop().vb();
+        prop_assert!((-3.0..=1.0).contains(&vb), "vb {}", vb);
+        // The link still works.
+        prop_assert_eq!(b.request(Request::Ping { nonce: 5 }), Response::Pong { nonce: 5 });
+    }
+}
+
+const N: usize = 32;
+const L: usize = 8;
+
+struct TestBoard {
+    core: Core<f32, N, L>,
+    handler: Handler<f32, N, L>,
+    fe: PlantFrontEnd<ConstantMap>,
+    out: Vec<u8>,
+    seq: u16,
+}
+
+pub(crate) fn identity() -> Identity {
+    Identity {
+        magic: MAGIC,
+        protocol: PROTOCOL_VERSION,
+        firmware: heapless::String::try_from("sqdm-test").unwrap(),
+        version: [0, 1, 0],
+        board: heapless::String::try_from("unit test").unwrap(),
+        capabilities: Capabilities::SWEEP | Capabilities::TELEMETRY | Capabilities::LINES,
+        bins: N as u16,
+        lines: L as u16,
+        telemetry: TELEMETRY_RING as u16,
+        sweep_points: SWEEP_CAPACITY as u16,
+        numeric: heapless::String::try_from("f32").unwrap(),
+    }
+}
+
+fn params() -> BoardParams {
+    let mut p = BoardParams::paper(Dip::Negative, ControllerKind::Stc, 100.0, 10);
+    p.limits.vb_min = -3.0;
+    p.limits.vb_max = 1.0;
+    p
+}
+
+impl TestBoard {
+    fn new() -> Self {
+        let dac = CodeScale::<20>::from_end_codes(-10.0, 10.0).unwrap();
+        let window = BiasRange::new(-5.0, 5.0, &dac).unwrap();
+        let config = LoopConfig::new(window, LineDetector::new(0.5).unwrap());
+        let dips = SpectrumParams::paper_positions();
+        let vb0 = -1.1;
+        let (core, handler) =
+            board::<f32, N, L>(params(), Spectrum::paper(), dips, config, vb0, identity()).unwrap();
+        let scan = ScanGenerator::new(ScanParams::new(100.0, 10, 3, 0.1), 5e-3).unwrap();
+        let fe = PlantFrontEnd::new(
+            &sqdm_core::PlantParams::paper(),
+            7,
+            vb0,
+            scan,
+            ConstantMap(dips),
+            window,
+        )
+        .unwrap();
+        Self {
+            core,
+            handler,
+            fe,
+            out: Vec::new(),
+            seq: 0,
+        }
+    }
+
+    fn feed(&mut self, bytes: &[u8]) {
+        let out = &mut self.out;
+        self.handler
+            .receive(bytes, &mut self.core, &mut |f: &[u8]| {
+                out.extend_from_slice(f);
+                true
+            });
+    }
+
+    fn run(&mut self, ticks: usize) {
+        for _ in 0..ticks {
+            self.core.tick(&mut self.fe, &mut NoDeadline);
+        }
+    }
+
+    fn request(&mut self, r: Request) -> Response {
+        self.seq = self.seq.wrapping_add(1);
+        let mut w = [0u8; MAX_WIRE];
+        let n = encode_message(
+            Header {
+                version: PROTOCOL_VERSION,
+                channel: Channel::Request,
+                seq: self.seq,
+            },
+            &r,
+            &mut w,
+        )
+        .unwrap();
+        self.out.clear();
+        // Lead with a delimiter, as the host does: it ends any garbage.
+        self.feed(&[0]);
+        self.feed(&w[..n]);
+        let frames = frames_of(&self.out);
+        let (h, p) = frames
+            .iter()
+            .find(
+                |(h, _)| matches!(h, Ok(h) if h.channel == Channel::Response && h.seq == self.seq),
+            )
+            .expect("no response");
+        assert!(h.is_ok());
+        postcard::from_bytes(p).unwrap()
+    }
+
+    fn events(&mut self) -> Vec<Event> {
+        self.out.clear();
+        let out = &mut self.out;
+        while self.handler.poll(&mut self.core, &mut |f: &[u8]| {
+            out.extend_from_slice(f);
+            true
+        }) > 0
+        {}
+        frames_of(&self.out)
+            .into_iter()
+            .filter(|(h, _)| matches!(h, Ok(h) if h.channel == Channel::Event))
+            .map(|(_, p)| postcard::from_bytes(&p).unwrap())
+            .collect()
+    }
+}
+
+#[test]
+fn every_request_is_answered() {
+    let mut b = TestBoard::new();
+    assert_eq!(
+        b.request(Request::Ping { nonce: 1 }),
+        Response::Pong { nonce: 1 }
+    );
+    let Response::Identity(id) = b.request(Request::Identify) else {
+        panic!()
+    };
+    assert_eq!(id.magic, MAGIC);
+    assert_eq!(b.request(Request::GetParams), Response::Params(params()));
+    let mut p = params();
+    p.stc.gain = 0.05;
+    assert!(matches!(
+        b.request(Request::SetParams(p)),
+        Response::Applied(_)
+    ));
+    assert_eq!(b.request(Request::GetParams), Response::Params(p));
+    assert_eq!(
+        b.core.sample_loop().controller().params().feedback,
+        sqdm_core::FeedbackParams::Stc(p.stc)
+    );
+    assert!(matches!(
+        b.request(Request::Select {
+            dip: Dip::Negative,
+            controller: ControllerKind::Esc
+        }),
+        Response::Applied(_)
+    ));
+    assert_eq!(
+        b.request(Request::Arm { vb: -1.2 }),
+        Response::Mode(Mode::Idle)
+    );
+    b.run(2);
+    assert_eq!(b.fe.applied_bias(), -1.2);
+    assert_eq!(b.request(Request::Start), Response::Mode(Mode::Running));
+    assert_eq!(
+        b.request(Request::SetFeedforward { enabled: true }),
+        Response::Ack
+    );
+    assert_eq!(
+        b.request(Request::Subscribe { decimation: 2 }),
+        Response::Ack
+    );
+    b.run(40);
+    let ev = b.events();
+    let samples: usize = ev
+        .iter()
+        .map(|e| match e {
+            Event::Telemetry { samples, .. } => samples.len(),
+            _ => 0,
+        })
+        .sum();
+    assert_eq!(samples, 20);
+    let Response::Status(st) = b.request(Request::Status) else {
+        panic!()
+    };
+    assert_eq!(st.mode, Mode::Running);
+    assert!(st.feedforward);
+    assert_eq!(st.telemetry.sent, 20);
+    assert_eq!(st.link.requests, 11);
+    assert!(matches!(
+        b.request(Request::Stop),
+        Response::Mode(Mode::SafeHold(crate::sample_loop::HoldReason::Commanded))
+    ));
+    // Some passes of 20 samples are complete, the current one is not.
+    let completed = st.lines.completed;
+    assert!(completed >= 1);
+    assert!(matches!(
+        b.request(Request::GetLine { pass: 0, offset: 0 }),
+        Response::Line(_)
+    ));
+    assert_eq!(
+        b.request(Request::GetLine {
+            pass: completed,
+            offset: 0
+        }),
+        Response::Error(WireError::LineUnavailable {
+            pass: completed,
+            oldest: 0,
+            completed
+        })
+    );
+    assert!(matches!(
+        b.request(Request::GetSweep { offset: 0 }),
+        Response::Sweep(_)
+    ));
+    assert_eq!(b.request(Request::AbortSweep), Response::Ack);
+    assert_eq!(b.request(Request::ResetCounters), Response::Ack);
+    let Response::Status(st) = b.request(Request::Status) else {
+        panic!()
+    };
+    assert_eq!(st.counters.ticks, 0);
+    assert_eq!(st.link.requests, 1);
+}
+
+#[test]
+fn a_rejected_set_names_the_field_and_leaves_the_loop_alone() {
+    let mut b = TestBoard::new();
+    b.request(Request::Start);
+    b.run(100);
+    let active = *b.core.sample_loop().controller().params();
+    let mut p = params();
+    p.esc.dither_amplitude = 2.0;
+    p.controller = ControllerKind::Esc;
+    let r = b.request(Request::SetParams(p));
+    let Response::Error(WireError::Param {
+        field,
+        value,
+        problem,
+    }) = r
+    else {
+        panic!("{r:?}")
+    };
+    assert_eq!(field.as_str(), "esc.dither_amplitude");
+    assert_eq!(value, 2.0);
+    assert_eq!(
+        problem,
+        Problem::OutOfRange {
+            min: 1e-6,
+            max: 1.0
+        }
+    );
+    // Gain of the wrong sign for the negative dip's inner slope.
+    let mut p = params();
+    p.stc.gain = -0.04;
+    let Response::Error(WireError::Param { field, problem, .. }) = b.request(Request::SetParams(p))
+    else {
+        panic!()
+    };
+    assert_eq!(
+        (field.as_str(), problem),
+        ("stc.gain", Problem::WrongGainSign)
+    );
+    // A clamp that excludes the running bias: the loop's own check.
+    let mut p = params();
+    p.limits.vb_min = 0.0;
+    assert!(matches!(
+        b.request(Request::SetParams(p)),
+        Response::Error(WireError::BiasOutsideClamp { .. })
+    ));
+    // Ts while running.
+    let mut p = params();
+    p.ts = 1e-3;
+    assert!(matches!(
+        b.request(Request::SetParams(p)),
+        Response::Error(WireError::SamplePeriodChanged { .. })
+    ));
+    assert_eq!(*b.core.sample_loop().controller().params(), active);
+    assert_eq!(b.core.sample_loop().mode(), Mode::Running);
+    assert_eq!(b.request(Request::GetParams), Response::Params(params()));
+    // Out-of-range requests of other kinds.
+    assert_eq!(
+        b.request(Request::Arm { vb: 0.0 }),
+        Response::Error(WireError::NotWhileRunning)
+    );
+    let r = b.request(Request::Sweep(SweepRequest {
+        from: -2.0,
+        to: 0.0,
+        points: 10,
+        settle: 0,
+        average: 1,
+    }));
+    assert_eq!(r, Response::Error(WireError::NotWhileRunning));
+    b.request(Request::Stop);
+    let r = b.request(Request::Sweep(SweepRequest {
+        from: -9.0,
+        to: 0.0,
+        points: 10,
+        settle: 0,
+        average: 1,
+    }));
+    assert!(
+        matches!(r, Response::Error(WireError::Param { ref field, .. }) if field.as_str() == "sweep.from")
+    );
+    let r = b.request(Request::Arm { vb: 7.0 });
+    assert!(
+        matches!(r, Response::Error(WireError::Param { ref field, .. }) if field.as_str() == "vb")
+    );
+    // Ts while stopped is accepted and rebuilds the loop in Idle.
+    let mut p = params();
+    p.ts = 1e-3;
+    let Response::Applied(a) = b.request(Request::SetParams(p)) else {
+        panic!()
+    };
+    assert!(a.ts_changed);
+    assert_eq!(b.core.ts(), 1e-3);
+    assert_eq!(b.core.sample_loop().mode(), Mode::Idle);
+}
+
+#[test]
+fn sweep_measures_the_spectrum_and_returns_the_bias() {
+    let mut b = TestBoard::new();
+    let vb = b.core.sample_loop().vb();
+    let req = SweepRequest {
+        from: -2.0,
+        to: 0.0,
+        points: 21,
+        settle: 100,
+        average: 20,
+    };
+    assert_eq!(b.request(Request::Sweep(req)), Response::Ack);
+    assert_eq!(
+        b.request(Request::Start),
+        Response::Error(WireError::SweepRunning)
+    );
+    b.run(21 * 120 + 5);
+    let ev = b.events();
+    let points: Vec<SweepPoint> = ev
+        .iter()
+        .filter_map(|e| match e {
+            Event::Sweep(p) => Some(*p),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(points.len(), 21);
+    assert!(matches!(ev.last(), Some(Event::SweepEnd(s)) if s.state == SweepState::Done));
+    let spectrum = Spectrum::paper();
+    let dips = SpectrumParams::paper_positions();
+    for (i, p) in points.iter().enumerate() {
+        assert_eq!(p.index as usize, i);
+        assert!((p.vb - (-2.0 + 0.1 * i as f32)).abs() < 1e-5);
+        // 100 samples = 0.5 s = 5 PLL time constants settled; 20-sample
+        // mean of σ = 30 mHz noise: 4σ ≈ 27 mHz, plus e⁻⁵ of a step.
+        let truth = spectrum.delta_f(p.vb, dips);
+        assert!(
+            (p.delta_f - truth).abs() < 0.06,
+            "{i}: {} vs {truth}",
+            p.delta_f
+        );
+    }
+    let Response::Sweep(chunk) = b.request(Request::GetSweep { offset: 16 }) else {
+        panic!()
+    };
+    assert_eq!(chunk.points.len(), 5);
+    assert_eq!(chunk.points[0], points[16]);
+    b.run(1);
+    assert_eq!(b.fe.applied_bias(), vb);
+}
+
+#[test]
+fn lines_are_recorded_and_fetched() {
+    let mut b = TestBoard::new();
+    b.request(Request::Start);
+    // 3 lines × 2 passes × 20 samples.
+    b.run(6 * 20);
+    b.core.end_pass();
+    let Response::Status(st) = b.request(Request::Status) else {
+        panic!()
+    };
+    assert_eq!(st.lines.completed, 6);
+    let Response::Line(line) = b.request(Request::GetLine { pass: 1, offset: 0 }) else {
+        panic!()
+    };
+    assert_eq!(line.pixels, 10);
+    assert_eq!(line.direction, sqdm_core::Direction::Backward);
+    assert!(line.values.iter().all(|v| (-3.0..=1.0).contains(v)));
+    let Response::Line(part) = b.request(Request::GetLine { pass: 1, offset: 8 }) else {
+        panic!()
+    };
+    assert_eq!(&part.values[..], &line.values[8..]);
+    let ev = b.events();
+    assert_eq!(
+        ev.iter()
+            .filter(|e| matches!(e, Event::LineDone { .. }))
+            .count(),
+        6
+    );
+}
+
+#[test]
+fn telemetry_drops_are_counted_not_waited_for() {
+    let mut b = TestBoard::new();
+    b.request(Request::Subscribe { decimation: 1 });
+    b.run(TELEMETRY_RING + 100);
+    let Response::Status(st) = b.request(Request::Status) else {
+        panic!()
+    };
+    assert_eq!(st.telemetry.dropped, 100);
+    assert_eq!(st.telemetry.queued as usize, TELEMETRY_RING);
+    let ev = b.events();
+    let mut ticks = Vec::new();
+    for e in ev {
+        if let Event::Telemetry { dropped, samples } = e {
+            assert_eq!(dropped, 100);
+            ticks.extend(samples.iter().map(|s| s.tick));
+        }
+    }
+    // The oldest samples were kept, in order, the newest dropped.
+    assert_eq!(ticks, (0..TELEMETRY_RING as u32).collect::<Vec<_>>());
+}
+
+#[test]
+fn unknown_version_and_corrupt_frames_are_typed_or_counted() {
+    let mut b = TestBoard::new();
+    // Unknown request variant (index 200).
+    b.out.clear();
+    b.feed(&wire(Channel::Request, 3, &[200, 1]));
+    let f = frames_of(&b.out);
+    assert_eq!(
+        postcard::from_bytes::<Response>(&f[0].1).unwrap(),
+        Response::Error(WireError::UnknownRequest)
+    );
+    // Trailing bytes after a valid request.
+    b.out.clear();
+    b.feed(&wire(Channel::Request, 4, &[0, 7, 99]));
+    let f = frames_of(&b.out);
+    assert_eq!(
+        postcard::from_bytes::<Response>(&f[0].1).unwrap(),
+        Response::Error(WireError::UnknownRequest)
+    );
+    // Another protocol version: answered with the seq.
+    let body = [9u8, 1, 5, 0, 0, 7];
+    let mut raw = body.to_vec();
+    raw.extend_from_slice(&crc16(&body).to_le_bytes());
+    let mut enc = [0u8; 32];
+    let n = cobs_encode(&raw, &mut enc).unwrap();
+    let mut w = enc[..n].to_vec();
+    w.push(0);
+    b.out.clear();
+    b.feed(&w);
+    let f = frames_of(&b.out);
+    assert_eq!(f[0].0.unwrap().seq, 5);
+    assert_eq!(
+        postcard::from_bytes::<Response>(&f[0].1).unwrap(),
+        Response::Error(WireError::VersionMismatch {
+            board: PROTOCOL_VERSION,
+            host: 9
+        })
+    );
+    // Wrong CRC, oversize, a response-channel frame: counted, not answered.
+    let mut bad = wire(Channel::Request, 6, &[0, 7]);
+    bad[2] ^= 0x10;
+    b.out.clear();
+    b.feed(&bad);
+    b.feed(&[0x33; MAX_WIRE + 10]);
+    b.feed(&[0]);
+    b.feed(&wire(Channel::Response, 7, &[0, 7]));
+    assert!(b.out.is_empty());
+    let c = b.handler.link_counters();
+    assert_eq!(
+        (c.crc_errors, c.oversize, c.unknown, c.version_mismatch),
+        (1, 1, 3, 1)
+    );
+}
