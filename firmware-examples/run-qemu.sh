@@ -3,13 +3,17 @@
 #   ./run-qemu.sh [an386|an385|all]      (default: all)
 # Per board:
 #   1. cargo build --release             -> flash/RAM sizes via llvm-size
-#   2. run on QEMU                        -> must PASS (exit 0)
-#   3. --features broken-params           -> must FAIL (exit 1): the check can fail
-#   4. --features force-panic             -> must FAIL (exit 1) with the panic text:
+#   2. run on QEMU                        -> must PASS (exit 0): the emulated raster
+#                                            scan's image is within the self-check bounds
+#   3. --features broken-params           -> must FAIL (exit 1): STC gain 1000x, the
+#                                            loop loses the dip, the image check fails
+#   4. --features broken-sign             -> must FAIL (exit 1): wrong gain sign,
+#                                            rejected by TwoDof::new, a failed run (no panic)
+#   5. --features force-panic             -> must FAIL (exit 1) with the panic text:
 #                                            a panic ends the run, it does not hang
-#   5. --features force-hang              -> must be detected as a hang (timeout 5 s,
+#   6. --features force-hang              -> must be detected as a hang (timeout 5 s,
 #                                            exit 124): the script cannot wait forever
-# A hang (timeout, exit 124) is an error everywhere except in step 5. Exit status: 0 iff every
+# A hang (timeout, exit 124) is an error everywhere except in step 6. Exit status: 0 iff every
 # expectation held.
 # Env: QEMU_TIMEOUT (s, default 120); FW_NO_INSTALL=1 to never install tools
 # (otherwise missing rustup targets/llvm-tools, defmt-print and, as root,
@@ -89,7 +93,8 @@ run_variant() { # board features expect(pass|fail|hang) [must-contain] [timeout]
 
 for b in "${boards[@]}"; do
   run_variant "$b" "" pass "SELF-CHECK PASS"
-  run_variant "$b" broken-params fail "SELF-CHECK FAIL"
+  run_variant "$b" broken-params fail "vb_rms: true"
+  run_variant "$b" broken-sign fail "controller parameters rejected"
   run_variant "$b" force-panic fail "deliberate panic"
   run_variant "$b" force-hang hang "QEMU HUNG" 5
 done

@@ -1,76 +1,271 @@
-//! sqdm firmware skeleton for a real STM32F407 board (STM32F4DISCOVERY):
-//! the same SysTick-driven sample loop as the QEMU examples, with defmt over
-//! RTT (probe-rs) instead of semihosting. Register-level, no HAL: the clock
-//! tree is left at reset (HSI 16 MHz); the green LED PD12 toggles every
-//! 100 samples. Build-only on the dev/CI machines.
+//! sqdm on a real STM32F407 board (e.g. STM32F4DISCOVERY with the converter
+//! boards wired to its headers): **build-only** on the dev/CI machines — it
+//! needs the hardware and a probe (probe-rs), neither of which exists there.
+//!
+//! * Clocks: HSE 8 MHz → SYSCLK = HCLK = 168 MHz, APB1 42 MHz, APB2 84 MHz
+//!   (stm32f4xx-hal).
+//! * Bias DAC: AD5791 (sqdm-hal `Ad5791Bias`, ±10 V references) on SPI1,
+//!   mode 1, 21 MHz: PA5 SCK, PA6 MISO (SDO), PA7 MOSI (SDIN), PA4 `SYNC`;
+//!   `LDAC` tied low, `CLR`/`RESET` high.
+//! * ADC: ADS8688 (sqdm-hal `Ads8688Inputs`, internal 4.096 V reference,
+//!   ±10.24 V on every channel) on SPI2, mode 1, 10.5 MHz: PB13 SCK, PB14
+//!   MISO, PB15 MOSI, PB12 `CS`. CH0 = PLL Δf output, CH1/CH2 = scan
+//!   monitor x/y.
+//! * Each `SpiDevice` is an embedded-hal-bus `ExclusiveDevice` (the HAL's
+//!   `SpiBus` + a GPIO chip select): one device per bus, no sharing.
+//! * TIM2 interrupts every Ts = 5 ms and runs sqdm-hal's
+//!   `SampleLoop::tick` on the converter front end; the overrun deadline is
+//!   the TIM2 interrupt pending again at the end of the tick. The DWT cycle
+//!   counter times every tick (the silicon number behind the README's
+//!   estimate).
+//! * `main` logs a status line once per second over defmt-RTT and sleeps.
+//!
+//! The STC reference is resolved against the paper's spectrum (Tab. I):
+//! on an instrument, fit the spectrum first and build the controller from
+//! the fit (the host tools do that).
 #![no_std]
 #![no_main]
 
 use core::cell::RefCell;
+use core::sync::atomic::{AtomicU32, Ordering};
 
-use cortex_m::peripheral::syst::SystClkSource;
-use cortex_m_rt::{entry, exception};
+use cortex_m::peripheral::{DWT, NVIC};
+use cortex_m_rt::entry;
 use critical_section::Mutex;
 use defmt_rtt as _;
+use embedded_hal_bus::spi::{ExclusiveDevice, NoDelay};
 use panic_probe as _;
-use sqdm_core as _; // linked, not used yet
+use stm32f4xx_hal::gpio::{Output, PushPull, PA4, PB12};
+use stm32f4xx_hal::pac::{self, interrupt, Interrupt, SPI1, SPI2, TIM2};
+use stm32f4xx_hal::prelude::*;
+use stm32f4xx_hal::rcc::Config;
+use stm32f4xx_hal::spi::{Mode, Phase, Polarity, Spi};
+use stm32f4xx_hal::timer::{CounterHz, Event, Flag};
 
-use fw_common::lowpass::LowPassF32;
-use fw_common::{FilterParams, TS_US};
+use fw_common::config::{self, Variant, FF_BINS, TS_US};
+use sqdm_core::{Feedback, Spectrum, SpectrumParams, TwoDof};
+use sqdm_hal::drivers::ad5791::{Ad5791, Ad5791Bias, Ad5791Config};
+use sqdm_hal::drivers::ads8688::{
+    Ads8688, Ads8688Config, Ads8688Inputs, Channel, InputChannels, InputRange,
+};
+use sqdm_hal::frontend::{
+    AxisCalibration, BiasRange, DeltaFCalibration, FrontEnd, LineDetector, PositionCalibration,
+};
+use sqdm_hal::sample_loop::{LoopConfig, SampleLoop, TickReport};
 
-/// Core clock after reset: HSI, 16 MHz (no PLL set up).
-const HCLK_HZ: u32 = 16_000_000;
-const RELOAD: u32 = HCLK_HZ / 1_000_000 * TS_US - 1;
+/// Core clock, Hz.
+const HCLK_HZ: u32 = 168_000_000;
+/// Sample rate, Hz (Ts = 5 ms).
+const SAMPLE_HZ: u32 = 1_000_000 / TS_US;
 
-const RCC_AHB1ENR: *mut u32 = 0x4002_3830 as *mut u32;
-const GPIOD_MODER: *mut u32 = 0x4002_0C00 as *mut u32;
-const GPIOD_ODR: *mut u32 = 0x4002_0C14 as *mut u32;
-const LED_PIN: u32 = 12;
+/// SPI mode 1 (CPOL = 0, CPHA = 1), what both converters use.
+const MODE_1: Mode = Mode {
+    polarity: Polarity::IdleLow,
+    phase: Phase::CaptureOnSecondTransition,
+};
 
-static FILTER: Mutex<RefCell<Option<LowPassF32>>> = Mutex::new(RefCell::new(None));
+type DacSpi = ExclusiveDevice<Spi<SPI1>, PA4<Output<PushPull>>, NoDelay>;
+type AdcSpi = ExclusiveDevice<Spi<SPI2>, PB12<Output<PushPull>>, NoDelay>;
+/// The board's analog front end: ADS8688 inputs, AD5791 bias.
+type Board = FrontEnd<Ads8688Inputs<AdcSpi>, Ad5791Bias<DacSpi>>;
 
-fn sample_tick(f: &mut LowPassF32, k: u32) {
-    let y = f.step(1.0);
-    if k % 100 == 0 {
-        // SAFETY: GPIOD ODR, only written here.
-        unsafe { GPIOD_ODR.write_volatile(GPIOD_ODR.read_volatile() ^ (1 << LED_PIN)) };
-        defmt::info!("tick {=u32}: y = {=f32}", k, y);
-    }
+/// Everything the TIM2 handler owns.
+struct Shared {
+    lp: SampleLoop<f32, FF_BINS>,
+    fe: Board,
+    timer: CounterHz<TIM2>,
+    last: Option<TickReport>,
 }
 
-#[exception]
-fn SysTick() {
-    static mut K: u32 = 0;
-    *K = K.wrapping_add(1);
-    let k = *K;
+static SHARED: Mutex<RefCell<Option<Shared>>> = Mutex::new(RefCell::new(None));
+/// Longest tick in core cycles (DWT), and the latest.
+static MAX_CYCLES: AtomicU32 = AtomicU32::new(0);
+static LAST_CYCLES: AtomicU32 = AtomicU32::new(0);
+/// Ticks run (single writer: TIM2).
+static TICKS: AtomicU32 = AtomicU32::new(0);
+
+defmt::timestamp!("{=u32:us}", TICKS.load(Ordering::Relaxed) * TS_US);
+
+#[interrupt]
+fn TIM2() {
+    let start = DWT::cycle_count();
     critical_section::with(|cs| {
-        if let Some(f) = FILTER.borrow_ref_mut(cs).as_mut() {
-            sample_tick(f, k);
-        }
+        let mut guard = SHARED.borrow_ref_mut(cs);
+        let Some(s) = guard.as_mut() else { return };
+        s.timer.clear_flags(Flag::Update);
+        // Overrun: the next update already pending at the end of the tick.
+        let mut late = || NVIC::is_pending(Interrupt::TIM2);
+        s.last = Some(s.lp.tick(&mut s.fe, &mut late));
     });
+    let cycles = DWT::cycle_count().wrapping_sub(start);
+    LAST_CYCLES.store(cycles, Ordering::Relaxed);
+    if cycles > MAX_CYCLES.load(Ordering::Relaxed) {
+        MAX_CYCLES.store(cycles, Ordering::Relaxed);
+    }
+    TICKS.store(
+        TICKS.load(Ordering::Relaxed).wrapping_add(1),
+        Ordering::Relaxed,
+    );
+}
+
+/// Logs why set-up stopped and parks the core (the DAC keeps whatever it
+/// holds: its power-on clear code, or the initial bias if already written).
+fn halt(why: &str) -> ! {
+    defmt::error!("set-up failed: {=str}; halted", why);
+    loop {
+        cortex_m::asm::wfi();
+    }
 }
 
 #[entry]
 fn main() -> ! {
-    let Some(mut cp) = cortex_m::Peripherals::take() else {
-        defmt::panic!("core peripherals already taken")
+    let (Some(dp), Some(mut cp)) = (pac::Peripherals::take(), cortex_m::Peripherals::take()) else {
+        halt("peripherals already taken")
     };
-    // SAFETY: reset-state RCC/GPIOD, single-threaded init.
-    unsafe {
-        RCC_AHB1ENR.write_volatile(RCC_AHB1ENR.read_volatile() | (1 << 3)); // GPIODEN
-        let m = GPIOD_MODER.read_volatile() & !(0b11 << (2 * LED_PIN));
-        GPIOD_MODER.write_volatile(m | (0b01 << (2 * LED_PIN))); // output
+    let mut rcc = dp.RCC.freeze(
+        Config::hse(8.MHz())
+            .sysclk(HCLK_HZ.Hz())
+            .pclk1(42.MHz())
+            .pclk2(84.MHz()),
+    );
+    cp.DCB.enable_trace();
+    cp.DWT.enable_cycle_counter();
+
+    let gpioa = dp.GPIOA.split(&mut rcc);
+    let gpiob = dp.GPIOB.split(&mut rcc);
+
+    // AD5791 on SPI1 (APB2 84 MHz / 4 = 21 MHz; writes only at speed).
+    let dac_bus = Spi::new(
+        dp.SPI1,
+        (
+            Some(gpioa.pa5.into_alternate()),
+            Some(gpioa.pa6.into_alternate()),
+            Some(gpioa.pa7.into_alternate()),
+        ),
+        MODE_1,
+        21.MHz(),
+        &mut rcc,
+    );
+    // Chip selects are push-pull GPIOs: setting them cannot fail (Infallible).
+    let Ok(dac_dev) = ExclusiveDevice::new_no_delay(dac_bus, gpioa.pa4.into_push_pull_output());
+    // ADS8688 on SPI2 (APB1 42 MHz / 4 = 10.5 MHz ≤ 17 MHz).
+    let adc_bus = Spi::new(
+        dp.SPI2,
+        (
+            Some(gpiob.pb13.into_alternate()),
+            Some(gpiob.pb14.into_alternate()),
+            Some(gpiob.pb15.into_alternate()),
+        ),
+        MODE_1,
+        10500.kHz(),
+        &mut rcc,
+    );
+    let Ok(adc_dev) = ExclusiveDevice::new_no_delay(adc_bus, gpiob.pb12.into_push_pull_output());
+
+    // The controller, validated outside any interrupt.
+    let params = config::controller_params(Variant::Nominal);
+    let dips = SpectrumParams::paper_positions();
+    let Ok(controller) = TwoDof::<f32>::new(&params, &Spectrum::paper(), dips, FF_BINS) else {
+        halt("controller parameters")
+    };
+    let vb0 = match controller.feedback() {
+        Feedback::Stc(stc) => stc.operating_point(),
+        _ => dips.v_neg,
+    };
+
+    // Converters.
+    let Ok(dac_config) = Ad5791Config::new(10.0, -10.0) else {
+        halt("AD5791 references")
+    };
+    let (lo, hi) = config::BIAS_LIMITS_V;
+    let Ok(window) = BiasRange::new(lo, hi, dac_config.scale()) else {
+        halt("bias window")
+    };
+    let Ok(mut bias) = Ad5791Bias::new(Ad5791::new(dac_dev, dac_config), window) else {
+        halt("bias window vs DAC span")
+    };
+    if bias.init(vb0).is_err() {
+        halt("AD5791 init");
     }
+    let Ok(adc_config) = Ads8688Config::with_internal_reference([InputRange::PlusMinus2_5Vref; 8])
+    else {
+        halt("ADS8688 ranges")
+    };
+    let mut adc = Ads8688::new(adc_dev, adc_config);
+    if adc.init().is_err() || adc.verify_ranges().is_err() {
+        halt("ADS8688 init");
+    }
+    let (Ok(df_cal), Ok(axis)) = (
+        DeltaFCalibration::new(config::DELTA_F_HZ_PER_VOLT, 0.0),
+        AxisCalibration::new(config::POSITION_ANGSTROM_PER_VOLT, 0.0),
+    ) else {
+        halt("calibrations")
+    };
+    let channels = InputChannels {
+        delta_f: Channel::Ch0,
+        x: Channel::Ch1,
+        y: Channel::Ch2,
+    };
+    let inputs = Ads8688Inputs::new(adc, channels, df_cal, PositionCalibration::new(axis, axis));
+    let fe = FrontEnd::new(inputs, bias);
+
+    let Ok(detector) = LineDetector::new(config::LINE_HYSTERESIS_ANGSTROM) else {
+        halt("line detector")
+    };
+    let Ok(mut lp) = SampleLoop::new(controller, vb0, LoopConfig::new(window, detector)) else {
+        halt("sample loop configuration")
+    };
+    lp.resume();
+
+    // TIM2 (APB1 timer clock 84 MHz) at the sample rate.
+    let mut timer = dp.TIM2.counter_hz(&mut rcc);
+    if timer.start(SAMPLE_HZ.Hz()).is_err() {
+        halt("TIM2 period");
+    }
+    timer.listen(Event::Update);
     critical_section::with(|cs| {
-        FILTER.borrow_ref_mut(cs).replace(LowPassF32::new(FilterParams::NOMINAL));
+        SHARED.borrow_ref_mut(cs).replace(Shared {
+            lp,
+            fe,
+            timer,
+            last: None,
+        });
     });
-    defmt::info!("board-stm32f4: Ts = {=u32} us, reload = {=u32}", TS_US, RELOAD);
-    cp.SYST.set_clock_source(SystClkSource::Core);
-    cp.SYST.set_reload(RELOAD);
-    cp.SYST.clear_current();
-    cp.SYST.enable_interrupt();
-    cp.SYST.enable_counter();
+    defmt::info!(
+        "board-stm32f4: {=u32} MHz, Ts = {=u32} us, Vb0 = {=f32} V; {}",
+        HCLK_HZ / 1_000_000,
+        TS_US,
+        vb0,
+        params
+    );
+    // SAFETY: the handler's state is in place; unmasking cannot break a
+    // critical section (none is active here).
+    unsafe { NVIC::unmask(Interrupt::TIM2) };
+
+    let mut logged = 0u32;
     loop {
         cortex_m::asm::wfi();
+        let ticks = TICKS.load(Ordering::Relaxed);
+        if ticks.wrapping_sub(logged) >= SAMPLE_HZ {
+            logged = ticks;
+            let last = critical_section::with(|cs| {
+                SHARED
+                    .borrow_ref(cs)
+                    .as_ref()
+                    .map(|s| (s.last, *s.lp.counters()))
+            });
+            if let Some((Some(r), counters)) = last {
+                defmt::info!(
+                    "Vb {=f32} V, df {=f32} Hz, x {=f32} A, mode {}; tick {=u32} cycles (max {=u32}); {}",
+                    r.vb,
+                    r.delta_f,
+                    r.x,
+                    r.mode,
+                    LAST_CYCLES.load(Ordering::Relaxed),
+                    MAX_CYCLES.load(Ordering::Relaxed),
+                    counters
+                );
+            }
+        }
     }
 }

@@ -1,69 +1,164 @@
 //! End-of-run self-check. QEMU's exit status is the result of [`evaluate`].
+//!
+//! The image the loop produced is compared with the one precomputed on the
+//! host by `build.rs` from the spectrum model alone (see [`crate::map`]):
+//!
+//! * **checked: Vb image vs the STC operating point** (`EXPECTED_VB`),
+//!   RMS and max over the pixels within [`BOUNDS`]: tests the loop itself —
+//!   tracking lag, feedforward, noise, numerics;
+//! * **reported: Φ\* image vs the sample's potential** (`PHI_MEAN`): the
+//!   end-to-end measurement, `Φ*_img = VMIN_REF − (Vb − e_STC)`. Its error
+//!   is the Vb error plus the STC's systematic error (e_STC is constant only
+//!   to first order over the map; `build.rs` computes that part exactly as
+//!   `PHI_STC_SYSTEMATIC_*`), so a bound on it would add nothing to the Vb
+//!   check;
+//!
+//! plus the run's integrity: exactly the raster's samples ran, in the right
+//! virtual time, without overrun or latched fault.
 
-use crate::{analytic_step, mps2, CHECKPOINT_TICK, N_TICKS, TS_US};
+use crate::config::TS_US;
+use crate::geometry::{LINES, PIXELS, TOTAL_SAMPLES};
+use crate::mps2;
 
-/// What one run recorded (filled by the firmware's SysTick handler).
+/// Error statistics of an image against its expectation, V.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct MapError {
+    /// Root mean square over all pixels (NaN if any pixel is NaN).
+    pub rms: f32,
+    /// Largest |error| (NaN if any pixel is NaN).
+    pub max: f32,
+    /// Mean (signed) error.
+    pub mean: f32,
+    /// Pixel `(column, line)` of the largest |error|.
+    pub worst: (u8, u8),
+}
+
+/// Compares `got` with `expected` pixel by pixel (`got − expected`).
+pub fn map_error(got: &[[f32; PIXELS]; LINES], expected: &[[f32; PIXELS]; LINES]) -> MapError {
+    let (mut s1, mut s2, mut max) = (0.0f32, 0.0f32, 0.0f32);
+    let mut worst = (0, 0);
+    let mut nan = false;
+    for (j, (g, e)) in got.iter().zip(expected).enumerate() {
+        for (i, (g, e)) in g.iter().zip(e).enumerate() {
+            let d = g - e;
+            nan |= d.is_nan();
+            s1 += d;
+            s2 += d * d;
+            if d.abs() > max {
+                max = d.abs();
+                worst = (i as u8, j as u8);
+            }
+        }
+    }
+    let n = (PIXELS * LINES) as f32;
+    MapError {
+        rms: if nan { f32::NAN } else { libm::sqrtf(s2 / n) },
+        max: if nan { f32::NAN } else { max },
+        mean: s1 / n,
+        worst,
+    }
+}
+
+/// Pass bounds of the image checks, V.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct Bounds {
+    /// RMS of Vb − EXPECTED_VB.
+    pub vb_rms: f32,
+    /// Max |Vb − EXPECTED_VB|.
+    pub vb_max: f32,
+}
+
+/// The bounds the firmware checks: 1.0 mV RMS, 2.5 mV max.
+///
+/// The error is tracking lag of the slow STC (K·Δf′ ≈ 1.7 s⁻¹ against
+/// 0.5 s per pixel) behind what the feedforward from the previous line
+/// cannot predict; measured 0.58 mV RMS / 1.42 mV max (identical on both
+/// QEMU images, 0.1 % off on the host). The bounds leave ~1.7× margin and
+/// still fail clearly when the feedforward is off (2.55 / 7.6 mV, host) or
+/// the loop is unstable (`Variant::GainTooHigh`: ~75 mV). Both are a small
+/// fraction of the dip width w⁻ = 22 mV.
+pub const BOUNDS: Bounds = Bounds {
+    vb_rms: 1.0e-3,
+    vb_max: 2.5e-3,
+};
+
+/// What one run recorded.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub struct RunRecord {
-    /// Number of `sample_tick()` calls.
+    /// Number of samples (SysTick ticks) run.
     pub ticks: u32,
-    /// Filter output after [`CHECKPOINT_TICK`] samples (t = tau).
-    pub y_checkpoint: f32,
-    /// Filter output after [`N_TICKS`] samples.
-    pub y_final: f32,
     /// FPGAIO CLK100HZ at the first tick.
     pub clk100_start: u32,
     /// FPGAIO CLK100HZ at the last tick.
     pub clk100_end: u32,
-    /// Longest `sample_tick()` (incl. handler overhead) in SysTick counts
-    /// (25 MHz virtual clock; with `-icount shift=4` one instruction = 16 ns
-    /// = 0.4 counts, so this is an instruction budget, not silicon timing).
+    /// Longest SysTick handler in SysTick counts (25 MHz virtual clock).
     pub max_tick_counts: u32,
+    /// Latched controller faults at the end (bits of `sqdm_core::Faults`).
+    pub faults: u8,
+    /// Entries of the sample loop into SafeHold (converter error, fault,
+    /// overrun policy).
+    pub holds: u32,
+    /// Overruns the sample loop counted (SysTick pending again at the end
+    /// of a tick).
+    pub overruns: u32,
+    /// Vb image − EXPECTED_VB (checked).
+    pub vb: MapError,
+    /// Φ* image − PHI_MEAN (reported).
+    pub phi: MapError,
 }
 
 /// Which checks failed (all `false` = pass).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub struct Verdict {
-    /// Not exactly [`N_TICKS`] ticks were run.
+    /// Not exactly `TOTAL_SAMPLES` ticks ran.
     pub tick_count: bool,
-    /// Mid-transient sample off the analytic value by more than the tolerance.
-    pub checkpoint: bool,
-    /// Final sample off the analytic (converged) value.
-    pub converged: bool,
     /// Virtual time between first and last tick (FPGAIO 100 Hz counter)
-    /// differs from `(N_TICKS - 1) * Ts` by more than one 10 ms count.
+    /// differs from `(TOTAL_SAMPLES − 1)·Ts` by more than one 10 ms count.
     pub timing: bool,
-    /// A tick took longer than one sample period (overrun).
+    /// A tick took longer than one sample period.
     pub overrun: bool,
+    /// The controller latched a fault or the loop entered SafeHold.
+    pub faults: bool,
+    /// Vb image RMS error above bound (or NaN).
+    pub vb_rms: bool,
+    /// Vb image max error above bound (or NaN).
+    pub vb_max: bool,
 }
 
 impl Verdict {
     /// `true` if every check passed.
     pub fn passed(&self) -> bool {
-        !(self.tick_count || self.checkpoint || self.converged || self.timing || self.overrun)
+        !(self.tick_count
+            || self.timing
+            || self.overrun
+            || self.faults
+            || self.vb_rms
+            || self.vb_max)
     }
 }
 
-/// Judge a run. `tol` is the absolute tolerance on the filter output
-/// (1e-4 suits f32, 1e-3 suits Q16.16).
-pub fn evaluate(r: &RunRecord, tol: f32) -> Verdict {
-    let expect_cs = ((N_TICKS - 1) as u64 * TS_US as u64 / 10_000) as i64;
+/// Judges a run against `b`.
+pub fn evaluate(r: &RunRecord, b: &Bounds) -> Verdict {
+    let expect_cs = ((TOTAL_SAMPLES - 1) as u64 * TS_US as u64 / 10_000) as i64;
     let got_cs = r.clk100_end.wrapping_sub(r.clk100_start) as i64;
     Verdict {
-        tick_count: r.ticks != N_TICKS,
-        checkpoint: !within(r.y_checkpoint, analytic_step(CHECKPOINT_TICK), tol),
-        converged: !within(r.y_final, analytic_step(N_TICKS), tol),
+        tick_count: r.ticks != TOTAL_SAMPLES,
         timing: (got_cs - expect_cs).abs() > 1,
-        overrun: r.max_tick_counts > mps2::systick_reload(TS_US),
+        overrun: r.max_tick_counts > mps2::systick_reload(TS_US) || r.overruns != 0,
+        faults: r.faults != 0 || r.holds != 0,
+        vb_rms: !within(r.vb.rms, b.vb_rms),
+        vb_max: !within(r.vb.max, b.vb_max),
     }
 }
 
-/// `|y - expect| <= tol`; false for NaN (a NaN output must fail the check).
-fn within(y: f32, expect: f32, tol: f32) -> bool {
+/// `0 <= x <= bound`; false for NaN (a NaN image must fail the check).
+fn within(x: f32, bound: f32) -> bool {
     matches!(
-        (y - expect).abs().partial_cmp(&tol),
+        x.partial_cmp(&bound),
         Some(core::cmp::Ordering::Less | core::cmp::Ordering::Equal)
     )
 }
@@ -73,37 +168,77 @@ mod tests {
     use super::*;
 
     fn good() -> RunRecord {
+        let ok = MapError {
+            rms: 1e-4,
+            max: 2e-4,
+            mean: 0.0,
+            worst: (0, 0),
+        };
         RunRecord {
-            ticks: N_TICKS,
-            y_checkpoint: analytic_step(CHECKPOINT_TICK),
-            y_final: analytic_step(N_TICKS),
-            clk100_start: 0,
-            clk100_end: 99,
-            max_tick_counts: 100,
+            ticks: TOTAL_SAMPLES,
+            clk100_start: 3,
+            clk100_end: 3 + (TOTAL_SAMPLES - 1) * TS_US / 10_000,
+            max_tick_counts: 1000,
+            faults: 0,
+            holds: 0,
+            overruns: 0,
+            vb: ok,
+            phi: ok,
         }
     }
 
     #[test]
     fn pass() {
-        assert!(evaluate(&good(), 1e-4).passed());
+        assert!(evaluate(&good(), &BOUNDS).passed());
     }
 
     #[test]
     fn each_failure_is_seen() {
+        let b = &BOUNDS;
         let mut r = good();
         r.ticks -= 1;
-        assert!(evaluate(&r, 1e-4).tick_count);
+        assert!(evaluate(&r, b).tick_count);
         let mut r = good();
-        r.y_checkpoint += 1e-3;
-        assert!(evaluate(&r, 1e-4).checkpoint);
-        let mut r = good();
-        r.y_final = f32::NAN;
-        assert!(evaluate(&r, 1e-4).converged);
-        let mut r = good();
-        r.clk100_end = 200;
-        assert!(evaluate(&r, 1e-4).timing);
+        r.clk100_end += 2 * (TOTAL_SAMPLES - 1) * TS_US / 10_000;
+        assert!(evaluate(&r, b).timing);
         let mut r = good();
         r.max_tick_counts = 200_000;
-        assert!(evaluate(&r, 1e-4).overrun);
+        assert!(evaluate(&r, b).overrun);
+        let mut r = good();
+        r.overruns = 1;
+        assert!(evaluate(&r, b).overrun);
+        let mut r = good();
+        r.faults = 1;
+        assert!(evaluate(&r, b).faults);
+        let mut r = good();
+        r.holds = 1;
+        assert!(evaluate(&r, b).faults);
+        let mut r = good();
+        r.vb.rms = f32::NAN;
+        assert!(evaluate(&r, b).vb_rms);
+        let mut r = good();
+        r.vb.max = 1.0;
+        assert!(evaluate(&r, b).vb_max);
+        let mut r = good();
+        r.vb.max = f32::INFINITY;
+        assert!(evaluate(&r, b).vb_max);
+        // The Φ* figures are reported, not checked.
+        let mut r = good();
+        r.phi.rms = 1.0;
+        assert!(evaluate(&r, b).passed());
+    }
+
+    #[test]
+    fn map_error_statistics() {
+        let e = [[1.0f32; PIXELS]; LINES];
+        let mut g = e;
+        g[3][5] = 1.5;
+        let m = map_error(&g, &e);
+        assert_eq!(m.worst, (5, 3));
+        assert!((m.max - 0.5).abs() < 1e-6);
+        let n = (PIXELS * LINES) as f32;
+        assert!((m.rms - (0.25f32 / n).sqrt()).abs() < 1e-6);
+        g[0][0] = f32::NAN;
+        assert!(map_error(&g, &e).rms.is_nan());
     }
 }
