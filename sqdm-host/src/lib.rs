@@ -1,5 +1,7 @@
 //! sqdm-host: simulator, emulated board, serial client and tuning console.
 #![forbid(unsafe_code)]
 pub mod cli;
+pub mod console;
 pub mod io;
+pub mod link;
 pub mod sim;

@@ -606,10 +606,16 @@ impl<T: Real, const N: usize, const L: usize> Handler<T, N, L> {
         }
     }
 
-    /// Validates `params` with sqdm-core's constructors (outside any lock).
+    /// Validates `params` with sqdm-core's constructors (outside any lock)
+    /// and builds the selected law's controller. The ESC parameters are
+    /// validated even while STC runs (their ranges do not depend on the
+    /// dip); the STC parameters are validated against the dip they run on
+    /// whenever STC is selected (a gain sign is only right for one dip).
     pub fn build(&self, params: &BoardParams) -> Result<TwoDof<T>, WireError> {
         let cp = params.controller_params();
-        Ok(TwoDof::new(&cp, &self.spectrum, self.dips, N)?)
+        let controller = TwoDof::new(&cp, &self.spectrum, self.dips, N)?;
+        sqdm_core::Esc::<T>::new(&params.esc, params.ts)?;
+        Ok(controller)
     }
 
     /// The active parameters.

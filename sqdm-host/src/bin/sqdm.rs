@@ -28,6 +28,14 @@ enum Command {
     Simulate(SimulateArgs),
     /// Run one of the paper's experiments (or all), writing PNG and JSON.
     Experiment(ExperimentArgs),
+    /// Run an emulated board (controller, plant and scan) on a pseudo-terminal or TCP port.
+    Emulate(sqdm_host::console::EmulateArgs),
+    /// One-shot board commands that print JSON (status, get, set, sweep, start, stop, record, …).
+    Ctl(sqdm_host::console::CtlArgs),
+    /// The tuning console: live plots, sweep view, parameter editing.
+    Console(sqdm_host::console::ConsoleArgs),
+    /// Φ* image from recorded V⁻ and V⁺ maps (eq. SQDM).
+    Potential(sqdm_host::console::PotentialArgs),
 }
 
 /// Options of `sqdm experiment`.
@@ -314,6 +322,10 @@ fn main() -> std::process::ExitCode {
         Command::Demo => demo().map_err(SimError::from),
         Command::Simulate(a) => simulate_cmd(a),
         Command::Experiment(a) => experiment_cmd(a),
+        Command::Emulate(a) => return sqdm_host::console::run_emulate(a),
+        Command::Ctl(a) => return sqdm_host::console::run_ctl(a),
+        Command::Console(a) => return sqdm_host::console::run_console(a),
+        Command::Potential(a) => return sqdm_host::console::run_potential(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -1,0 +1,13 @@
+//! The tuning console and the scriptable commands.
+//!
+//! * [`commands`]: `sqdm emulate`, `sqdm ctl …` (one-shot, JSON on
+//!   stdout) and `sqdm potential`.
+
+pub mod commands;
+pub mod tui;
+
+pub use commands::potential;
+pub use commands::{
+    run_ctl, run_emulate, run_potential, CtlArgs, CtlCommand, EmulateArgs, PotentialArgs,
+};
+pub use tui::{run_console, ConsoleArgs};

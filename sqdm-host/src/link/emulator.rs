@@ -1,0 +1,713 @@
+//! The emulated board: the firmware's logic — sqdm-core's controller in
+//! sqdm-hal's [`SampleLoop`](sqdm_hal::sample_loop::SampleLoop), the
+//! protocol [`Core`] and [`Handler`] — running on the host against the
+//! plant model and a raster scan, in real time, faster, or as fast as
+//! possible, and served over a pseudo-terminal, a TCP port or an
+//! in-process pipe.
+//!
+//! ```text
+//! tick thread (every Ts/speedup)         link thread (per served transport)
+//!   lock core ─ Core::tick(front end) ─┐    read bytes (1 ms timeout)
+//!   unlock                             │    Handler::receive → lock core (µs) → answer
+//!   latency stats (lock wait, tick)    │    Handler::poll    → lock core (µs) → events
+//!                                      └── the only shared state: Mutex<Core>
+//! ```
+//!
+//! The scan: after `Arm` the tip is parked at the first pixel (the sweep
+//! measures the spectrum there); the first `Start` after an arm starts
+//! the raster frame from its first sample, with the noise seed of the
+//! configuration, at the bias the DAC holds. When the frame ends the last
+//! pass is closed into the line store.
+
+use std::net::{SocketAddr, TcpListener};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use sqdm_core::{Dip, DipPositions, ParamError, PlantParams, PotentialReference, Spectrum, Stc};
+use sqdm_hal::emulation::{
+    ConstantMap, DipMap, EmulatedBusError, Injection, PlantFrontEnd, ScanGenerator, ScanParams,
+};
+use sqdm_hal::frontend::{
+    BiasError, BiasOutput, BiasRange, CodeScale, DeltaFInput, LineDetector, Position,
+    PositionInput, ReadError,
+};
+use sqdm_hal::protocol::{
+    board, BoardParams, Capabilities, ControllerKind, Core, Handler, Identity, Lock, WireError,
+    MAGIC, PROTOCOL_VERSION, SWEEP_CAPACITY, TELEMETRY_RING,
+};
+use sqdm_hal::sample_loop::{LoopConfig, NoDeadline, OverrunPolicy};
+
+use serialport::SerialPort;
+
+use super::transport::{pipe, PipeTransport, SerialTransport, TcpTransport, Transport};
+use crate::sim::sample::BuiltIn;
+use crate::sim::SimError;
+
+/// Feedforward and line capacity of the emulated board, bins.
+pub const BINS: usize = 256;
+/// Completed lines the emulated board keeps.
+pub const LINES: usize = 128;
+/// The emulated board's core.
+pub type EmuCore = Core<f32, BINS, LINES>;
+/// The emulated board's handler.
+pub type EmuHandler = Handler<f32, BINS, LINES>;
+
+/// How fast the emulated time runs.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Pace {
+    /// One tick every Ts.
+    RealTime,
+    /// One tick every Ts / factor.
+    Speedup(f64),
+    /// Ticks back to back (the link threads still get the lock between
+    /// ticks).
+    Fast,
+}
+
+impl std::str::FromStr for Pace {
+    type Err = String;
+    /// `real`, `fast`, or `xN` (e.g. `x10`).
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "real" => Ok(Pace::RealTime),
+            "fast" => Ok(Pace::Fast),
+            _ => s
+                .strip_prefix('x')
+                .and_then(|f| f.parse::<f64>().ok())
+                .filter(|f| f.is_finite() && *f > 0.0)
+                .map(Pace::Speedup)
+                .ok_or_else(|| format!("{s:?}: use real, fast or xN (e.g. x10)")),
+        }
+    }
+}
+
+/// A dip map on a pixel grid (row-major, rows = lines).
+#[derive(Clone, Debug)]
+pub struct DipGrid {
+    width: u16,
+    height: u16,
+    dips: Arc<Vec<DipPositions>>,
+}
+
+impl DipGrid {
+    /// A grid of `width × height` dip positions (row-major).
+    pub fn new(width: u16, height: u16, dips: Vec<DipPositions>) -> Result<Self, SimError> {
+        if width == 0 || height == 0 || dips.len() != usize::from(width) * usize::from(height) {
+            return Err(SimError::Invalid(format!(
+                "dip grid {width}×{height} needs {} values, has {}",
+                usize::from(width) * usize::from(height),
+                dips.len()
+            )));
+        }
+        Ok(Self {
+            width,
+            height,
+            dips: Arc::new(dips),
+        })
+    }
+
+    /// The dips of a built-in sample on an `n×n` grid of side `size` Å.
+    pub fn built_in(sample: BuiltIn, n: u16, size: f64) -> Result<Self, SimError> {
+        let s = sample.build(usize::from(n), size, &PotentialReference::paper())?;
+        let dips = s
+            .v_neg
+            .data()
+            .iter()
+            .zip(s.v_pos.data())
+            .map(|(&n, &p)| DipPositions {
+                v_neg: n as f32,
+                v_pos: p as f32,
+            })
+            .collect();
+        Self::new(n, n, dips)
+    }
+
+    /// Width, pixels.
+    pub fn width(&self) -> u16 {
+        self.width
+    }
+
+    /// Height, lines.
+    pub fn height(&self) -> u16 {
+        self.height
+    }
+}
+
+impl DipMap for DipGrid {
+    fn dips_at(&self, px: u16, py: u16) -> DipPositions {
+        let (x, y) = (px.min(self.width - 1), py.min(self.height - 1));
+        self.dips
+            .get(usize::from(y) * usize::from(self.width) + usize::from(x))
+            .copied()
+            .unwrap_or(sqdm_core::SpectrumParams::paper_positions())
+    }
+}
+
+/// Everything the emulated board is made of.
+#[derive(Clone, Debug)]
+pub struct EmulatorConfig {
+    /// Initial controller parameters.
+    pub params: BoardParams,
+    /// The microscope.
+    pub plant: PlantParams,
+    /// Noise seed of the scan (the parked tip uses another stream).
+    pub seed: u64,
+    /// The raster.
+    pub scan: ScanParams,
+    /// The sample.
+    pub map: DipGrid,
+    /// Bias at power-up, V.
+    pub vb0: f32,
+    /// The front end's safe bias window, V.
+    pub window: (f32, f32),
+    /// Line detector hysteresis, Å.
+    pub hysteresis: f32,
+    /// Pace of emulated time.
+    pub pace: Pace,
+}
+
+impl EmulatorConfig {
+    /// A `pixels × pixels` scan of a built-in sample of side 600 Å, one
+    /// pass per `pass_time` s, Ts = 5 ms, Tab. III STC on the negative dip
+    /// with the feedforward binned per pixel, starting at the STC
+    /// operating point of the first pixel.
+    pub fn small(
+        sample: BuiltIn,
+        pixels: u16,
+        pass_time: f32,
+        pace: Pace,
+    ) -> Result<Self, SimError> {
+        let length = 600.0f32;
+        let map = DipGrid::built_in(sample, pixels, f64::from(length))?;
+        let params = BoardParams::paper(Dip::Negative, ControllerKind::Stc, length, pixels);
+        let mut cfg = Self {
+            params,
+            plant: PlantParams::paper(),
+            seed: 1,
+            scan: ScanParams::new(length, pixels, pixels, pass_time),
+            map,
+            vb0: 0.0,
+            window: (-10.0, 10.0),
+            hysteresis: 0.5,
+            pace,
+        };
+        cfg.vb0 = cfg.operating_point()?;
+        Ok(cfg)
+    }
+
+    /// The bias the selected law settles at on the first pixel (STC: its
+    /// operating point; ESC: the dip minimum).
+    pub fn operating_point(&self) -> Result<f32, ParamError> {
+        let spectrum = Spectrum::new(self.plant.spectrum)?;
+        let dips = self.map.dips_at(0, 0);
+        let p = &self.params;
+        Ok(match p.controller {
+            ControllerKind::Stc => {
+                Stc::<f32>::new(&p.stc, &spectrum, p.dip, dips, p.ts)?.operating_point()
+            }
+            ControllerKind::Esc => spectrum.dip_minimum(p.dip, dips)? as f32,
+        })
+    }
+}
+
+/// The emulator's identity.
+pub fn identity() -> Identity {
+    let mut version = [0u16; 3];
+    for (v, part) in version.iter_mut().zip(env!("CARGO_PKG_VERSION").split('.')) {
+        *v = part.parse().unwrap_or(0);
+    }
+    fn text<const C: usize>(s: &str) -> heapless::String<C> {
+        let mut h = heapless::String::new();
+        for c in s.chars() {
+            if h.push(c).is_err() {
+                break;
+            }
+        }
+        h
+    }
+    Identity {
+        magic: MAGIC,
+        protocol: PROTOCOL_VERSION,
+        firmware: text("sqdm-emulator"),
+        version,
+        board: text("host emulation"),
+        capabilities: Capabilities::SWEEP
+            | Capabilities::TELEMETRY
+            | Capabilities::LINES
+            | Capabilities::EMULATED,
+        bins: BINS as u16,
+        lines: LINES as u16,
+        telemetry: TELEMETRY_RING as u16,
+        sweep_points: SWEEP_CAPACITY as u16,
+        numeric: text("f32"),
+    }
+}
+
+// ---- front end ------------------------------------------------------------
+
+enum Front {
+    Parked(PlantFrontEnd<ConstantMap>),
+    Scanning(PlantFrontEnd<DipGrid>),
+}
+
+impl Front {
+    fn applied(&self) -> f32 {
+        match self {
+            Front::Parked(f) => f.applied_bias(),
+            Front::Scanning(f) => f.applied_bias(),
+        }
+    }
+
+    fn inject(&mut self, i: Injection) {
+        match self {
+            Front::Parked(f) => f.inject(i),
+            Front::Scanning(f) => f.inject(i),
+        }
+    }
+
+    fn finished(&self) -> bool {
+        match self {
+            Front::Parked(_) => false,
+            Front::Scanning(f) => f.scan().is_finished(),
+        }
+    }
+}
+
+impl DeltaFInput for Front {
+    type Error = EmulatedBusError;
+    fn read_delta_f(&mut self) -> Result<f32, ReadError<EmulatedBusError>> {
+        match self {
+            Front::Parked(f) => f.read_delta_f(),
+            Front::Scanning(f) => f.read_delta_f(),
+        }
+    }
+}
+
+impl PositionInput for Front {
+    type Error = EmulatedBusError;
+    fn read_position(&mut self) -> Result<Position, ReadError<EmulatedBusError>> {
+        match self {
+            Front::Parked(f) => f.read_position(),
+            Front::Scanning(f) => f.read_position(),
+        }
+    }
+}
+
+impl BiasOutput for Front {
+    type Error = EmulatedBusError;
+    fn write_bias(&mut self, volts: f32) -> Result<f32, BiasError<EmulatedBusError>> {
+        match self {
+            Front::Parked(f) => f.write_bias(volts),
+            Front::Scanning(f) => f.write_bias(volts),
+        }
+    }
+    fn bias_range(&self) -> BiasRange {
+        match self {
+            Front::Parked(f) => f.bias_range(),
+            Front::Scanning(f) => f.bias_range(),
+        }
+    }
+}
+
+fn window(cfg: &EmulatorConfig) -> Result<BiasRange, SimError> {
+    let dac = CodeScale::<20>::from_end_codes(-10.0, 10.0)
+        .map_err(|e| SimError::Invalid(format!("{e:?}")))?;
+    BiasRange::new(cfg.window.0, cfg.window.1, &dac)
+        .map_err(|e| SimError::Invalid(format!("bias window: {e:?}")))
+}
+
+fn parked(cfg: &EmulatorConfig, ts: f32, vb: f32) -> Result<Front, SimError> {
+    // A one-pixel "scan" that would take 2³⁰ samples: the tip stays put.
+    let scan = ScanGenerator::new(
+        ScanParams::new(cfg.scan.length, 1, 1, ts * (1u32 << 30) as f32),
+        ts,
+    )?;
+    let here = ConstantMap(cfg.map.dips_at(0, 0));
+    Ok(Front::Parked(PlantFrontEnd::new(
+        &cfg.plant,
+        cfg.seed ^ 0x9E37_79B9_7F4A_7C15,
+        vb,
+        scan,
+        here,
+        window(cfg)?,
+    )?))
+}
+
+fn scanning(cfg: &EmulatorConfig, ts: f32, vb: f32) -> Result<Front, SimError> {
+    let scan = ScanGenerator::new(cfg.scan, ts)?;
+    Ok(Front::Scanning(PlantFrontEnd::new(
+        &cfg.plant,
+        cfg.seed,
+        vb,
+        scan,
+        cfg.map.clone(),
+        window(cfg)?,
+    )?))
+}
+
+// ---- statistics -------------------------------------------------------------
+
+/// Timing of the tick thread (nanoseconds, since start or reset).
+#[derive(Debug, Default)]
+struct Timing {
+    ticks: AtomicU64,
+    tick_ns_max: AtomicU64,
+    tick_ns_sum: AtomicU64,
+    lock_wait_ns_max: AtomicU64,
+    lock_wait_ns_sum: AtomicU64,
+    late_ns_max: AtomicU64,
+    late_ticks: AtomicU64,
+}
+
+/// A snapshot of the tick thread's timing.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct TimingSnapshot {
+    /// Ticks run.
+    pub ticks: u64,
+    /// Longest tick (lock held by the tick thread), µs.
+    pub tick_us_max: f64,
+    /// Mean tick, µs.
+    pub tick_us_mean: f64,
+    /// Longest wait for the core lock at a tick (the link side holding
+    /// it): the latency link handling adds to the loop, µs.
+    pub lock_wait_us_max: f64,
+    /// Mean lock wait, µs.
+    pub lock_wait_us_mean: f64,
+    /// Largest lateness of a tick start against its schedule, µs
+    /// (real-time paces only; includes OS scheduling).
+    pub late_us_max: f64,
+    /// Ticks that started more than one period late.
+    pub late_ticks: u64,
+}
+
+impl Timing {
+    fn snapshot(&self) -> TimingSnapshot {
+        let ticks = self.ticks.load(Ordering::Relaxed);
+        let n = ticks.max(1) as f64;
+        let us = |a: &AtomicU64| a.load(Ordering::Relaxed) as f64 / 1e3;
+        TimingSnapshot {
+            ticks,
+            tick_us_max: us(&self.tick_ns_max),
+            tick_us_mean: us(&self.tick_ns_sum) / n,
+            lock_wait_us_max: us(&self.lock_wait_ns_max),
+            lock_wait_us_mean: us(&self.lock_wait_ns_sum) / n,
+            late_us_max: us(&self.late_ns_max),
+            late_ticks: self.late_ticks.load(Ordering::Relaxed),
+        }
+    }
+
+    fn reset(&self) {
+        for a in [
+            &self.ticks,
+            &self.tick_ns_max,
+            &self.tick_ns_sum,
+            &self.lock_wait_ns_max,
+            &self.lock_wait_ns_sum,
+            &self.late_ns_max,
+            &self.late_ticks,
+        ] {
+            a.store(0, Ordering::Relaxed);
+        }
+    }
+}
+
+// ---- the board ------------------------------------------------------------------
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// [`Lock`] over the emulator's mutex.
+#[derive(Clone, Copy)]
+pub struct CoreLock<'a>(pub &'a Mutex<EmuCore>);
+
+impl Lock<EmuCore> for CoreLock<'_> {
+    fn with<R>(&mut self, f: impl FnOnce(&mut EmuCore) -> R) -> R {
+        f(&mut lock(self.0))
+    }
+}
+
+struct Shared {
+    core: Mutex<EmuCore>,
+    handler: Mutex<EmuHandler>,
+    stop: AtomicBool,
+    timing: Timing,
+    injections: Mutex<Vec<Injection>>,
+    frame_done: AtomicBool,
+    clients: AtomicU64,
+}
+
+/// A running emulated board. Dropping it stops its threads.
+pub struct EmulatedBoard {
+    shared: Arc<Shared>,
+    config: EmulatorConfig,
+    threads: Vec<JoinHandle<()>>,
+}
+
+impl EmulatedBoard {
+    /// Builds the board from `config` and starts its tick thread.
+    pub fn start(config: EmulatorConfig) -> Result<Self, SimError> {
+        let spectrum = Spectrum::new(config.plant.spectrum)?;
+        let dips = config.map.dips_at(0, 0);
+        let detector = LineDetector::new(config.hysteresis)
+            .map_err(|e| SimError::Invalid(format!("hysteresis: {e:?}")))?;
+        let mut loop_config = LoopConfig::new(window(&config)?, detector);
+        // The host's scheduler, not the loop, is late: never hold for it.
+        loop_config.overruns = OverrunPolicy::CountOnly;
+        let (core, handler) = board::<f32, BINS, LINES>(
+            config.params,
+            spectrum,
+            dips,
+            loop_config,
+            config.vb0,
+            identity(),
+        )
+        .map_err(|e: WireError| SimError::Invalid(e.to_string()))?;
+        let front = parked(&config, config.params.ts, config.vb0)?;
+        let shared = Arc::new(Shared {
+            core: Mutex::new(core),
+            handler: Mutex::new(handler),
+            stop: AtomicBool::new(false),
+            timing: Timing::default(),
+            injections: Mutex::new(Vec::new()),
+            frame_done: AtomicBool::new(false),
+            clients: AtomicU64::new(0),
+        });
+        let s = shared.clone();
+        let cfg = config.clone();
+        let tick = std::thread::Builder::new()
+            .name("sqdm-emu-tick".into())
+            .spawn(move || tick_thread(&s, &cfg, front))
+            .map_err(|e| SimError::Io(e.to_string()))?;
+        Ok(Self {
+            shared,
+            config,
+            threads: vec![tick],
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &EmulatorConfig {
+        &self.config
+    }
+
+    /// Serves the protocol on `transport` in a new thread until the
+    /// transport fails or the board stops.
+    pub fn serve(&mut self, transport: Box<dyn Transport>) {
+        let s = self.shared.clone();
+        if let Ok(h) = std::thread::Builder::new()
+            .name("sqdm-emu-link".into())
+            .spawn(move || {
+                let _ = serve_loop(&s, transport);
+            })
+        {
+            self.threads.push(h);
+        }
+    }
+
+    /// An in-process link: the returned end talks to the board.
+    pub fn connect_in_process(&mut self) -> PipeTransport {
+        let (board_end, host_end) = pipe("in-process");
+        self.serve(Box::new(board_end));
+        host_end
+    }
+
+    /// Serves on a new pseudo-terminal; returns the path a client opens
+    /// (like a USB serial device).
+    pub fn serve_pty(&mut self) -> Result<String, SimError> {
+        let (master, slave) =
+            serialport::TTYPort::pair().map_err(|e| SimError::Io(format!("pty: {e}")))?;
+        let path = slave
+            .name()
+            .ok_or_else(|| SimError::Io("pty without a name".into()))?;
+        let s = self.shared.clone();
+        let name = path.clone();
+        let h = std::thread::Builder::new()
+            .name("sqdm-emu-pty".into())
+            .spawn(move || {
+                // Keeping the slave open keeps the master readable while no
+                // client has the device open (no EIO between clients).
+                let _keep = slave;
+                let t = SerialTransport::new(Box::new(master), name);
+                let _ = serve_loop(&s, Box::new(t));
+            })
+            .map_err(|e| SimError::Io(e.to_string()))?;
+        self.threads.push(h);
+        Ok(path)
+    }
+
+    /// Serves on a TCP port (one client at a time; the next one is
+    /// accepted when it leaves); returns the bound address.
+    pub fn serve_tcp(&mut self, addr: &str) -> Result<SocketAddr, SimError> {
+        let listener = TcpListener::bind(addr).map_err(|e| SimError::Io(format!("{addr}: {e}")))?;
+        let local = listener
+            .local_addr()
+            .map_err(|e| SimError::Io(e.to_string()))?;
+        listener
+            .set_nonblocking(true)
+            .map_err(|e| SimError::Io(e.to_string()))?;
+        let s = self.shared.clone();
+        let h = std::thread::Builder::new()
+            .name("sqdm-emu-tcp".into())
+            .spawn(move || {
+                while !s.stop.load(Ordering::Relaxed) {
+                    match listener.accept() {
+                        Ok((stream, peer)) => {
+                            let _ = stream.set_nonblocking(false);
+                            if let Ok(t) = TcpTransport::from_stream(stream, &peer.to_string()) {
+                                let _ = serve_loop(&s, Box::new(t));
+                            }
+                        }
+                        Err(_) => std::thread::sleep(Duration::from_millis(5)),
+                    }
+                }
+            })
+            .map_err(|e| SimError::Io(e.to_string()))?;
+        self.threads.push(h);
+        Ok(local)
+    }
+
+    /// Runs `f` on the core (tests: inspect the loop directly).
+    pub fn with_core<R>(&self, f: impl FnOnce(&mut EmuCore) -> R) -> R {
+        f(&mut lock(&self.shared.core))
+    }
+
+    /// Arms a one-shot converter failure of the emulated front end.
+    pub fn inject(&self, injection: Injection) {
+        lock(&self.shared.injections).push(injection);
+    }
+
+    /// Whether the raster frame since the last arm is complete.
+    pub fn frame_done(&self) -> bool {
+        self.shared.frame_done.load(Ordering::Relaxed)
+    }
+
+    /// Links served so far (connections accepted, pty or pipe threads).
+    pub fn clients(&self) -> u64 {
+        self.shared.clients.load(Ordering::Relaxed)
+    }
+
+    /// Tick timing since start or the last reset.
+    pub fn timing(&self) -> TimingSnapshot {
+        self.shared.timing.snapshot()
+    }
+
+    /// Zeroes the timing statistics.
+    pub fn reset_timing(&self) {
+        self.shared.timing.reset();
+    }
+
+    /// Stops the threads (also on drop).
+    pub fn shutdown(&mut self) {
+        self.shared.stop.store(true, Ordering::Relaxed);
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for EmulatedBoard {
+    fn drop(&mut self) {
+        self.shutdown();
+    }
+}
+
+fn max_into(a: &AtomicU64, v: u64) {
+    a.fetch_max(v, Ordering::Relaxed);
+}
+
+fn tick_thread(s: &Shared, cfg: &EmulatorConfig, mut front: Front) {
+    let mut arms_seen = lock(&s.core).arms();
+    let mut ts = cfg.params.ts;
+    let mut scanning_started = false;
+    let mut next = Instant::now();
+    let mut n: u64 = 0;
+    while !s.stop.load(Ordering::Relaxed) {
+        let want = Instant::now();
+        let mut core = lock(&s.core);
+        let got = Instant::now();
+        // Front-end transitions (arm, start, Ts change).
+        if core.arms() != arms_seen || core.ts() != ts {
+            arms_seen = core.arms();
+            ts = core.ts();
+            if let Ok(f) = parked(cfg, ts, front.applied()) {
+                front = f;
+            }
+            scanning_started = false;
+            s.frame_done.store(false, Ordering::Relaxed);
+        }
+        if !scanning_started && core.sample_loop().mode().is_running() {
+            if let Ok(f) = scanning(cfg, ts, front.applied()) {
+                front = f;
+                scanning_started = true;
+            }
+        }
+        if let Ok(mut pending) = s.injections.try_lock() {
+            for i in pending.drain(..) {
+                front.inject(i);
+            }
+        }
+        core.tick(&mut front, &mut NoDeadline);
+        if front.finished() && !s.frame_done.load(Ordering::Relaxed) {
+            core.end_pass();
+            s.frame_done.store(true, Ordering::Relaxed);
+        }
+        drop(core);
+        let done = Instant::now();
+        let t = &s.timing;
+        t.ticks.fetch_add(1, Ordering::Relaxed);
+        let tick_ns = (done - got).as_nanos() as u64;
+        let wait_ns = (got - want).as_nanos() as u64;
+        max_into(&t.tick_ns_max, tick_ns);
+        t.tick_ns_sum.fetch_add(tick_ns, Ordering::Relaxed);
+        max_into(&t.lock_wait_ns_max, wait_ns);
+        t.lock_wait_ns_sum.fetch_add(wait_ns, Ordering::Relaxed);
+        n += 1;
+        let period = match cfg.pace {
+            Pace::RealTime => Some(f64::from(ts)),
+            Pace::Speedup(k) => Some(f64::from(ts) / k),
+            Pace::Fast => None,
+        };
+        match period {
+            Some(p) => {
+                let period = Duration::from_secs_f64(p);
+                let late = want.saturating_duration_since(next);
+                max_into(&t.late_ns_max, late.as_nanos() as u64);
+                if late > period {
+                    t.late_ticks.fetch_add(1, Ordering::Relaxed);
+                }
+                next += period;
+                let now = Instant::now();
+                if now < next {
+                    std::thread::sleep(next - now);
+                } else if now > next + 20 * period {
+                    // Far behind (a suspended process): do not race to catch up.
+                    next = now;
+                }
+            }
+            None => {
+                if n % 64 == 0 {
+                    std::thread::yield_now();
+                }
+            }
+        }
+    }
+}
+
+fn serve_loop(s: &Shared, mut transport: Box<dyn Transport>) -> std::io::Result<()> {
+    s.clients.fetch_add(1, Ordering::Relaxed);
+    transport.set_timeout(Duration::from_millis(1))?;
+    let mut buf = [0u8; 4096];
+    while !s.stop.load(Ordering::Relaxed) {
+        let n = transport.read_some(&mut buf)?;
+        let mut handler = lock(&s.handler);
+        let mut send = |frame: &[u8]| transport.write_all_bytes(frame).is_ok();
+        if n > 0 {
+            handler.receive(buf.get(..n).unwrap_or(&[]), CoreLock(&s.core), &mut send);
+        }
+        handler.poll(CoreLock(&s.core), &mut send);
+    }
+    Ok(())
+}

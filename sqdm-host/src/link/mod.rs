@@ -1,0 +1,18 @@
+//! The board link on the host: transports (serial ports, pseudo-terminals,
+//! TCP, in-process pipes), the protocol client with timeouts and retries,
+//! the emulated board, and scan recording.
+//!
+//! The wire protocol itself is [`sqdm_hal::protocol`], shared with the
+//! firmware.
+
+pub mod client;
+pub mod emulator;
+pub mod error;
+pub mod record;
+pub mod transport;
+
+pub use client::{parameter_names, with_field, Client, ClientStats, Line};
+pub use emulator::{DipGrid, EmulatedBoard, EmulatorConfig, Pace, TimingSnapshot};
+pub use error::LinkError;
+pub use record::{record, RecordOptions, Recording};
+pub use transport::{open_port, pipe, PipeTransport, SerialTransport, TcpTransport, Transport};

@@ -1,0 +1,215 @@
+//! Recording a scan from a board: completed lines into forward and
+//! backward dip maps (`.npy` and `.gsf`, the simulator's writers) and the
+//! telemetry into CSV. Survives link drops: it reconnects and fetches the
+//! lines completed meanwhile from the board's line store.
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use sqdm_core::Direction;
+use sqdm_hal::protocol::{TelemetrySample, WireError};
+
+use super::client::{Client, Line};
+use super::error::LinkError;
+use crate::io::{write_gsf, write_npy, GsfMeta, Map2};
+
+/// What to record.
+#[derive(Clone, Debug)]
+pub struct RecordOptions {
+    /// Output directory.
+    pub out: PathBuf,
+    /// Image lines to wait for (each a forward and a backward pass).
+    pub lines: u32,
+    /// Telemetry decimation (0: no telemetry).
+    pub decimation: u16,
+    /// Give up after this long.
+    pub limit: Duration,
+    /// Send `Start` first.
+    pub start: bool,
+}
+
+/// A finished recording.
+#[derive(Clone, Debug)]
+pub struct Recording {
+    /// Forward passes, one row per line, V.
+    pub forward: Map2,
+    /// Backward passes, V.
+    pub backward: Map2,
+    /// Telemetry received.
+    pub telemetry: Vec<TelemetrySample>,
+    /// Telemetry samples the board dropped (its count at the end).
+    pub telemetry_dropped: u32,
+    /// Passes fetched.
+    pub passes: usize,
+    /// Reconnections after a link failure.
+    pub reconnects: u32,
+    /// The dip recorded (`neg`/`pos`), from the board's parameters.
+    pub dip: String,
+    /// Files written.
+    pub files: Vec<PathBuf>,
+}
+
+fn invalid(e: impl std::fmt::Display) -> LinkError {
+    LinkError::Invalid(e.to_string())
+}
+
+/// Records `opts.lines` lines over `client`; after a link failure the
+/// client is closed and `reconnect` called until it succeeds or
+/// `opts.limit` runs out (the board keeps the completed lines meanwhile).
+pub fn record(
+    client: &mut Client,
+    reconnect: &mut dyn FnMut() -> Result<Client, LinkError>,
+    opts: &RecordOptions,
+) -> Result<Recording, LinkError> {
+    let started = Instant::now();
+    let params = client.get_params()?;
+    let pixels = usize::from(params.feedforward.bins);
+    let length_a = f64::from(params.feedforward.x_end - params.feedforward.x_start);
+    if opts.decimation > 0 {
+        client.subscribe(opts.decimation)?;
+    }
+    if opts.start {
+        client.start()?;
+    }
+    let wanted = 2 * opts.lines;
+    let mut lines: BTreeMap<u32, Line> = BTreeMap::new();
+    let mut next = 0u32;
+    let mut telemetry = Vec::new();
+    let mut dropped = 0;
+    let mut reconnects = 0;
+    while (lines.len() as u32) < wanted {
+        if started.elapsed() > opts.limit {
+            return Err(LinkError::Invalid(format!(
+                "recording timed out after {:.0} s with {} of {wanted} passes",
+                opts.limit.as_secs_f64(),
+                lines.len()
+            )));
+        }
+        let step = (|| -> Result<(), LinkError> {
+            let status = client.status()?;
+            next = next.max(status.lines.oldest);
+            while next < status.lines.completed && next < wanted {
+                match client.get_line(next) {
+                    Ok(line) => {
+                        lines.insert(next, line);
+                    }
+                    // Overwritten before we came back: lost, go on.
+                    Err(LinkError::Board(WireError::LineUnavailable { .. })) => {}
+                    Err(e) => return Err(e),
+                }
+                next += 1;
+            }
+            let (mut samples, d) = client.take_telemetry();
+            telemetry.append(&mut samples);
+            dropped = dropped.max(d);
+            client.poll(Duration::from_millis(30))
+        })();
+        match step {
+            Ok(()) => {}
+            Err(e) if e.is_link_failure() => {
+                // Reconnect until the limit: the board keeps scanning and
+                // keeps the completed lines.
+                // The old port must be closed first (serial ports are
+                // opened exclusively).
+                client.close();
+                loop {
+                    if started.elapsed() > opts.limit {
+                        return Err(e);
+                    }
+                    std::thread::sleep(Duration::from_millis(100));
+                    if let Ok(mut c) = reconnect() {
+                        if opts.decimation > 0 && c.subscribe(opts.decimation).is_err() {
+                            continue;
+                        }
+                        *client = c;
+                        reconnects += 1;
+                        break;
+                    }
+                }
+            }
+            Err(e) => return Err(e),
+        }
+    }
+    let (forward, backward) = maps(&lines, pixels, opts.lines as usize, length_a)?;
+    let mut rec = Recording {
+        forward,
+        backward,
+        telemetry,
+        telemetry_dropped: dropped,
+        passes: lines.len(),
+        reconnects,
+        dip: params.dip.name().to_string(),
+        files: Vec::new(),
+    };
+    rec.files = write_recording(&opts.out, &rec)?;
+    Ok(rec)
+}
+
+/// The forward and backward maps of passes `0 .. 2·rows` (pass `2k` and
+/// `2k+1` are line `k`; a missing pass leaves its row NaN).
+pub fn maps(
+    lines: &BTreeMap<u32, Line>,
+    pixels: usize,
+    rows: usize,
+    length_angstrom: f64,
+) -> Result<(Map2, Map2), LinkError> {
+    let mut fwd = vec![f64::NAN; pixels * rows];
+    let mut bwd = vec![f64::NAN; pixels * rows];
+    for (pass, line) in lines {
+        let row = (*pass / 2) as usize;
+        if row >= rows {
+            continue;
+        }
+        let target = match line.direction {
+            Direction::Forward => &mut fwd,
+            Direction::Backward => &mut bwd,
+        };
+        for (i, v) in line.values.iter().take(pixels).enumerate() {
+            target[row * pixels + i] = f64::from(*v);
+        }
+    }
+    let x_m = length_angstrom * 1e-10;
+    let y_m = x_m * rows as f64 / pixels.max(1) as f64;
+    Ok((
+        Map2::new(pixels, rows, fwd, x_m, y_m).map_err(invalid)?,
+        Map2::new(pixels, rows, bwd, x_m, y_m).map_err(invalid)?,
+    ))
+}
+
+/// Writes `{dip}_forward/backward.{npy,gsf}` and `telemetry.csv`.
+pub fn write_recording(dir: &Path, rec: &Recording) -> Result<Vec<PathBuf>, LinkError> {
+    std::fs::create_dir_all(dir).map_err(|e| invalid(format!("{}: {e}", dir.display())))?;
+    let mut files = Vec::new();
+    for (name, map) in [("forward", &rec.forward), ("backward", &rec.backward)] {
+        let stem = format!("{}_{name}", rec.dip);
+        let npy = dir.join(format!("{stem}.npy"));
+        let gsf = dir.join(format!("{stem}.gsf"));
+        write_npy(&npy, map).map_err(invalid)?;
+        let title = format!(
+            "V{} ({name}), recorded",
+            if rec.dip == "neg" { "-" } else { "+" }
+        );
+        write_gsf(&gsf, map, &GsfMeta::titled(title)).map_err(invalid)?;
+        files.push(npy);
+        files.push(gsf);
+    }
+    let csv = dir.join("telemetry.csv");
+    let mut f = std::io::BufWriter::new(
+        std::fs::File::create(&csv).map_err(|e| invalid(format!("{}: {e}", csv.display())))?,
+    );
+    let w = |e: std::io::Error| invalid(format!("{}: {e}", csv.display()));
+    writeln!(f, "tick,vb,vb_mod,delta_f,x,y,error,state,faults").map_err(w)?;
+    for s in &rec.telemetry {
+        writeln!(
+            f,
+            "{},{},{},{},{},{},{},{},{}",
+            s.tick, s.vb, s.vb_mod, s.delta_f, s.x, s.y, s.error, s.state, s.faults
+        )
+        .map_err(w)?;
+    }
+    f.flush().map_err(w)?;
+    files.push(csv);
+    Ok(files)
+}
