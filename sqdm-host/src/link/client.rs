@@ -134,6 +134,14 @@ impl Client {
         self.transport = Box::new(Closed(self.port.clone()));
     }
 
+    /// Writes raw bytes to the link (fault injection in tests: noise,
+    /// corrupt or foreign frames).
+    pub fn send_raw(&mut self, bytes: &[u8]) -> Result<(), LinkError> {
+        self.transport
+            .write_all_bytes(bytes)
+            .map_err(|e| self.io(e))
+    }
+
     /// Per-attempt timeout.
     pub fn set_timeout(&mut self, timeout: Duration) {
         self.timeout = timeout;
