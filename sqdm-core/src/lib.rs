@@ -26,6 +26,7 @@ pub mod potential;
 pub mod probe;
 pub mod spectrum;
 pub mod stc;
+pub mod tracker;
 pub mod twodof;
 
 pub use error::{Guideline, Guidelines, ParamError, Problem};
@@ -40,6 +41,7 @@ pub use plant::{Plant, PlantParams};
 pub use potential::PotentialReference;
 pub use spectrum::{Dip, DipPositions, Spectrum, SpectrumParams};
 pub use stc::{Stc, StcParams, StcReference};
+pub use tracker::{Tracker, TrackerParams, TrackerState};
 pub use twodof::{
     ControllerParams, Faults, Feedback, FeedbackParams, LimitParams, Output, Status, TwoDof,
     TwoDofState,

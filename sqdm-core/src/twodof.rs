@@ -31,6 +31,7 @@ use crate::feedforward::{Direction, Feedforward, FeedforwardParams, FeedforwardS
 use crate::num::{coefficient, level, Accumulator, Real};
 use crate::spectrum::{Dip, DipPositions, Spectrum};
 use crate::stc::{Stc, StcParams};
+use crate::tracker::{Tracker, TrackerParams, TrackerState};
 
 /// Which feedback law, with its parameters.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -42,6 +43,9 @@ pub enum FeedbackParams {
     Esc(EscParams),
     /// Slope tracking.
     Stc(StcParams),
+    /// Background-compensated slope tracking with a PLL-cancelling PI and
+    /// dip-loss recovery (beyond the paper; see [`crate::tracker`]).
+    Tracker(TrackerParams),
 }
 
 /// Output limits and input plausibility limits.
@@ -101,6 +105,8 @@ pub enum Feedback<T> {
     Esc(Esc<T>),
     /// Slope tracking.
     Stc(Stc<T>),
+    /// Background-compensated dip tracker.
+    Tracker(Tracker<T>),
 }
 
 /// Latched fault flags (bits).
@@ -143,6 +149,9 @@ impl Status {
     pub const HOLDING: u8 = 1 << 2;
     /// The feedforward contributed this sample.
     pub const FEEDFORWARD: u8 = 1 << 3;
+    /// The loop had left the dip and is re-acquiring it (the tracker's
+    /// recovery); the sample's bias is not a measurement.
+    pub const RECOVERING: u8 = 1 << 4;
 
     /// Whether `bit` is set.
     pub fn has(self, bit: u8) -> bool {
@@ -161,6 +170,9 @@ pub struct Output<T> {
     pub feedforward: T,
     /// ESC: gradient estimate ĝ (Hz/V); STC: error e_f (Hz).
     pub error: T,
+    /// The loop's estimate of the dip parameter V∓ for the image, V: the
+    /// tracker's model-based estimate; for ESC and STC the image bias `vb`.
+    pub estimate: T,
     /// Status flags of this sample.
     pub status: Status,
 }
@@ -175,6 +187,7 @@ pub struct TwoDof<T> {
     vb_max: T,
     max_step: T,
     delta_f_limit: T,
+    recover_after: u32,
     params: ControllerParams,
 }
 
@@ -182,6 +195,12 @@ pub struct TwoDof<T> {
 #[derive(Clone, Debug)]
 pub struct TwoDofState<T, const N: usize> {
     esc: EscState<T>,
+    tracker: TrackerState<T>,
+    vb_mod: T,
+    off_dip_samples: u32,
+    recover_target: Option<T>,
+    attempt: u8,
+    recoveries: u32,
     feedforward: FeedforwardState<T, N>,
     integrator: Accumulator<T>,
     vb: T,
@@ -204,6 +223,12 @@ impl<T: Real, const N: usize> TwoDofState<T, N> {
             ff_generation: 0,
             ff_enabled: false,
             ff_was_used: false,
+            tracker: TrackerState::new(),
+            vb_mod: vb0,
+            off_dip_samples: 0,
+            recover_target: None,
+            attempt: 0,
+            recoveries: 0,
             faults: Faults::default(),
         }
     }
@@ -254,6 +279,10 @@ impl<T: Real> TwoDof<T> {
         let feedback = match &params.feedback {
             FeedbackParams::Esc(p) => Feedback::Esc(Esc::new(p, ts)?),
             FeedbackParams::Stc(p) => Feedback::Stc(Stc::new(p, spectrum, params.dip, dips, ts)?),
+            FeedbackParams::Tracker(p) => {
+                ParamError::check("tracker.recover_after_s", p.recover_after_s, 0.0, 100.0)?;
+                Feedback::Tracker(Tracker::new(p, spectrum, params.dip, dips, ts)?)
+            }
         };
         let feedforward = Feedforward::new(&params.feedforward, capacity)?;
         let l = &params.limits;
@@ -268,6 +297,12 @@ impl<T: Real> TwoDof<T> {
             vb_max: level("limits.vb_max", l.vb_max, l.vb_max)?,
             max_step: coefficient("limits.slew_rate", l.slew_rate, l.slew_rate * ts)?,
             delta_f_limit: level("limits.delta_f_limit", l.delta_f_limit, l.delta_f_limit)?,
+            recover_after: match &params.feedback {
+                FeedbackParams::Tracker(p) if p.recover_after_s > 0.0 => {
+                    ((p.recover_after_s / ts) as u32).max(1)
+                }
+                _ => 0,
+            },
             params: *params,
         })
     }
@@ -303,6 +338,7 @@ impl<T: Real> TwoDof<T> {
     pub fn clear_faults<const N: usize>(&self, state: &mut TwoDofState<T, N>) {
         state.faults = Faults::default();
         state.esc.reprime();
+        state.tracker.reprime();
     }
 
     /// Sets the bias (e.g. procedure step 2: move to the reference point),
@@ -321,6 +357,7 @@ impl<T: Real> TwoDof<T> {
             vb_mod: held,
             feedforward: state.ff_value,
             error: T::ZERO,
+            estimate: held,
             status: Status(Status::HOLDING),
         }
     }
@@ -373,14 +410,22 @@ impl<T: Real> TwoDof<T> {
             return self.hold(state, 0);
         }
 
-        let (dvb, dither, error) = match &self.feedback {
+        let (dvb, dither, error, estimate) = match &self.feedback {
             Feedback::Esc(esc) => {
                 let s = esc.step(&mut state.esc, delta_f);
-                (s.dvb, s.dither, s.gradient)
+                (s.dvb, s.dither, s.gradient, None)
             }
             Feedback::Stc(stc) => {
                 let s = stc.step(delta_f);
-                (s.dvb, T::ZERO, s.error)
+                (s.dvb, T::ZERO, s.error, None)
+            }
+            Feedback::Tracker(t) => {
+                let s = t.step(&mut state.tracker, delta_f, state.vb_mod);
+                let mut dvb = s.dvb;
+                if self.recover_after > 0 {
+                    dvb = self.recover(state, t, s.off_dip, x, dvb);
+                }
+                (dvb, T::ZERO, s.error, Some(s.estimate))
             }
         };
 
@@ -431,13 +476,77 @@ impl<T: Real> TwoDof<T> {
             status |= Status::CLAMPED;
         }
         state.vb = vb;
-        self.feedforward.record(&mut state.feedforward, x, vb);
+        state.vb_mod = vb_mod;
+        if state.recover_target.is_some() {
+            status |= Status::RECOVERING;
+        } else {
+            // Only measured biases teach the feedforward.
+            self.feedforward.record(&mut state.feedforward, x, vb);
+        }
         Output {
             vb,
             vb_mod,
             feedforward: ff,
             error,
+            estimate: estimate.unwrap_or(vb),
             status: Status(status),
         }
+    }
+
+    /// Dip-loss detection and re-acquisition (tracker only). Off the dip the
+    /// tracked dip term is ≈ 0 on either side, so the loop cannot tell which
+    /// way to go; after `recover_after` such samples it moves the bias to
+    /// where the previous pass had the dip at this x (the feedforward
+    /// prediction, even if the feedforward is switched off), then ±1, ±2
+    /// dip widths around it on later attempts, through the slew limit. The
+    /// scan goes on; the samples meanwhile are flagged `RECOVERING`.
+    /// Returns the integrator increment to use.
+    fn recover<const N: usize>(
+        &self,
+        state: &mut TwoDofState<T, N>,
+        tracker: &Tracker<T>,
+        off_dip: bool,
+        x: T,
+        dvb: T,
+    ) -> T {
+        if let Some(target) = state.recover_target {
+            if (state.vb - target).abs_val() <= self.max_step {
+                state.recover_target = None;
+                state.tracker.reprime();
+                state.off_dip_samples = 0;
+            } else {
+                // Head for the target; the slew limit paces the move.
+                state.integrator.set(target - state.ff_value);
+                return T::ZERO;
+            }
+        }
+        if !off_dip {
+            state.off_dip_samples = 0;
+            state.attempt = 0;
+            return dvb;
+        }
+        state.off_dip_samples = state.off_dip_samples.saturating_add(1);
+        if state.off_dip_samples <= self.recover_after {
+            return dvb;
+        }
+        let base = self
+            .feedforward
+            .predict(&state.feedforward, x)
+            .unwrap_or(state.vb);
+        let step = tracker.search_step();
+        let offset = match state.attempt % 5 {
+            0 => T::ZERO,
+            1 => step,
+            2 => -step,
+            3 => step + step,
+            _ => -(step + step),
+        };
+        state.attempt = state.attempt.wrapping_add(1);
+        state.recoveries = state.recoveries.saturating_add(1);
+        state.off_dip_samples = 0;
+        let target = (base + offset).clamp_to(self.vb_min, self.vb_max);
+        state.recover_target = Some(target);
+        state.integrator.set(target - state.ff_value);
+        T::ZERO
     }
 }

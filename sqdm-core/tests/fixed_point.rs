@@ -254,6 +254,10 @@ fn scan<T: Real>(dip: Dip, feedback: FeedbackParams) -> Scan {
     let (vb0, offset) = match ctrl.feedback() {
         Feedback::Esc(_) => (spectrum.dip_minimum(dip, start).unwrap() as f32, 0.0),
         Feedback::Stc(s) => (s.operating_point(), s.offset() as f64),
+        Feedback::Tracker(t) => {
+            let offset = t.operating_offset();
+            (start.get(dip) + offset, offset as f64)
+        }
     };
     let mut st = TwoDofState::<T, N>::new(T::from_f32(vb0));
     let mut plant = Plant::new(&PlantParams::paper(), TS, 2024, vb0, start).unwrap();

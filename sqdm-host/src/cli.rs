@@ -111,7 +111,7 @@ mod tests {
         assert_eq!(parse_duration("30min"), Ok(1800.0));
         assert_eq!(parse_duration("1.5h"), Ok(5400.0));
         assert_eq!(parse_duration("5ms"), Ok(0.005));
-        assert_eq!(parse_duration("50us"), Ok(50e-6));
+        assert!((parse_duration("50us").unwrap() - 50e-6).abs() < 1e-18);
         assert_eq!(parse_duration("90"), Ok(90.0));
         assert!(parse_duration("2 fortnights").is_err());
         assert!(parse_duration("-1h").is_err());

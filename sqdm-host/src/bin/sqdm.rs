@@ -5,7 +5,9 @@ use sqdm_core::*;
 use sqdm_host::cli::{parse_duration, progress_bar, user_sample};
 use sqdm_host::sim::experiments::{run_experiment, Experiment};
 use sqdm_host::sim::output::{table, write_outcome, write_report};
-use sqdm_host::sim::run::{simulate, ControllerKind, Method, Numeric, ParamSet, SimConfig};
+use sqdm_host::sim::run::{
+    simulate, ControllerKind, ImageSource, Method, Numeric, ParamSet, SimConfig,
+};
 use sqdm_host::sim::sample::BuiltIn;
 use sqdm_host::sim::scan::Interpolation;
 use sqdm_host::sim::SimError;
@@ -168,6 +170,10 @@ struct SimulateArgs {
     /// Relative scan-speed variation within a pass (0 = constant).
     #[arg(long, default_value_t = 0.0)]
     speed_variation: f64,
+    /// What `--method sqdm` images: the bias or the tracker's model-based
+    /// dip estimate.
+    #[arg(long, value_enum, default_value_t = ImageSource::Bias)]
+    image: ImageSource,
     /// Output directory.
     #[arg(long, default_value = "sqdm-out")]
     out: PathBuf,
@@ -195,6 +201,7 @@ fn simulate_cmd(a: SimulateArgs) -> Result<(), SimError> {
     cfg.numeric = a.numeric;
     cfg.interpolation = a.interpolation;
     cfg.speed_variation = a.speed_variation;
+    cfg.image_source = a.image;
     cfg.feedforward = a.feedforward == OnOff::On;
     cfg.dips = match a.dip {
         Which::Neg => vec![Dip::Negative],

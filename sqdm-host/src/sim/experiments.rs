@@ -302,6 +302,10 @@ pub struct ShapeRun {
     pub v_min: f64,
 }
 
+/// A dip-shape run's result: the (t, Vb) trace, the spectrum minimum and
+/// the settling time after the kick.
+pub type ShapeTrace = (Vec<(f64, f64)>, f64, Option<f64>);
+
 /// Kick time and run length of the dip-shape experiment, s.
 pub const SHAPE_KICK_S: f64 = 10.0;
 /// Run length of the dip-shape experiment, s.
@@ -316,7 +320,7 @@ pub fn shape_run(
     ts: f64,
     kick: f64,
     seed: u64,
-) -> Result<(Vec<(f64, f64)>, f64, Option<f64>), SimError> {
+) -> Result<ShapeTrace, SimError> {
     let dips = DipPositions {
         v_neg: -1.3,
         v_pos: 4.3,

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 use sqdm_core::{
     ControllerParams, Dip, DipPositions, EscParams, FeedbackParams, FeedforwardParams,
     FeedforwardSource, GainCompensation, LimitParams, PlantParams, PotentialReference, Spectrum,
-    Stc, StcParams,
+    Stc, StcParams, Tracker, TrackerParams,
 };
 
 /// Which feedback law.
@@ -31,6 +31,11 @@ pub enum Method {
     /// The paper's 2DOF controller as published: Tab. III, one-pass mean
     /// feedforward, nothing added.
     Paper,
+    /// Beyond the paper: background-compensated slope tracking with a
+    /// PLL-cancelling PI and dip-loss recovery (`sqdm_core::tracker`), the
+    /// image from the mean of the forward and backward passes (ESC runs as
+    /// in `paper`).
+    Sqdm,
 }
 
 /// Numeric type the loop runs on.
@@ -45,6 +50,17 @@ pub enum Numeric {
     Fixed,
 }
 
+/// What the `sqdm` method images.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum ImageSource {
+    /// The bias Vb (minus the operating offset), mean of both passes.
+    #[default]
+    Bias,
+    /// The tracker's model-based dip estimate, mean of both passes.
+    Estimate,
+}
+
 /// Controller parameters of one dip.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct DipParams {
@@ -52,6 +68,18 @@ pub struct DipParams {
     pub esc: EscParams,
     /// STC parameters.
     pub stc: StcParams,
+    /// Tracker parameters of `--method sqdm` (absent: the defaults of
+    /// [`default_tracker`]).
+    #[serde(default)]
+    pub tracker: Option<TrackerParams>,
+}
+
+/// Closed-loop bandwidth of the `sqdm` tracker by default, s⁻¹.
+pub const TRACKER_BANDWIDTH: f32 = 20.0;
+
+/// The `sqdm` tracker of `dip` with the default bandwidth.
+pub fn default_tracker(dip: Dip) -> TrackerParams {
+    TrackerParams::for_dip(dip, TRACKER_BANDWIDTH)
 }
 
 /// A full parameter set (`--params FILE` reads this as JSON).
@@ -87,10 +115,12 @@ impl ParamSet {
             neg: DipParams {
                 esc: esc(Dip::Negative),
                 stc: StcParams::paper(Dip::Negative),
+                tracker: None,
             },
             pos: DipParams {
                 esc: esc(Dip::Positive),
                 stc: StcParams::paper(Dip::Positive),
+                tracker: None,
             },
             feedforward_window: 5,
             feedforward_source: FeedforwardSource::PreviousPass,
@@ -155,6 +185,8 @@ pub struct SimConfig {
     pub numeric: Numeric,
     /// Optional time-evolution recording.
     pub trace: Option<TraceSpec>,
+    /// What the `sqdm` method images.
+    pub image_source: ImageSource,
 }
 
 impl SimConfig {
@@ -177,6 +209,7 @@ impl SimConfig {
             seed: 1,
             numeric: Numeric::F32,
             trace: None,
+            image_source: ImageSource::Bias,
         }
     }
 
@@ -254,6 +287,8 @@ pub struct RunRecord {
     pub longest_off_dip_samples: Option<usize>,
     /// Fraction of samples off the dip (beyond 3 dip widths; dip maps only).
     pub off_dip_fraction: Option<f64>,
+    /// Pixels touched by a dip-loss recovery (dip maps only).
+    pub recovered_pixels: Option<usize>,
 }
 
 /// A finished dip-map run.
@@ -322,9 +357,12 @@ fn dip_positions(sample: &Sample) -> Vec<DipPositions> {
 /// The controller parameters of one run.
 pub fn controller_params(cfg: &SimConfig, dip: Dip, kind: ControllerKind) -> ControllerParams {
     let p = cfg.params.dip(dip);
-    let feedback = match kind {
-        ControllerKind::Esc => FeedbackParams::Esc(p.esc),
-        ControllerKind::Stc => FeedbackParams::Stc(p.stc),
+    let feedback = match (kind, cfg.method) {
+        (ControllerKind::Esc, _) => FeedbackParams::Esc(p.esc),
+        (ControllerKind::Stc, Method::Paper) => FeedbackParams::Stc(p.stc),
+        (ControllerKind::Stc, Method::Sqdm) => {
+            FeedbackParams::Tracker(p.tracker.unwrap_or_else(|| default_tracker(dip)))
+        }
     };
     let mut ff = FeedforwardParams::per_pixel(
         cfg.size_angstrom() as f32,
@@ -353,8 +391,24 @@ pub fn run_dip(
     let reference = minima(&spectrum, dip, &dips)?;
     let params = controller_params(cfg, dip, kind);
     // Procedure step 2: start at the reference point of the first pixel.
+    let tracker = match &params.feedback {
+        FeedbackParams::Tracker(t) => Some(Tracker::<f32>::new(
+            t,
+            &spectrum,
+            dip,
+            dips[0],
+            cfg.ts as f32,
+        )?),
+        _ => None,
+    };
     let (vb0, offset) = match kind {
         ControllerKind::Esc => (reference[0], None),
+        ControllerKind::Stc if tracker.is_some() => {
+            let t = tracker
+                .as_ref()
+                .map_or(0.0, |t| t.operating_offset() as f64);
+            (dips[0].get(dip) as f64 + t, Some(t))
+        }
         ControllerKind::Stc => {
             let stc = Stc::<f32>::new(
                 &cfg.params.dip(dip).stc,
@@ -389,8 +443,38 @@ pub fn run_dip(
     let reference =
         Map2::new(w, h, reference, xr, yr).map_err(|e| SimError::Invalid(e.to_string()))?;
     let shift = offset.unwrap_or(0.0);
-    let map = scan.forward.map_values(|v| v - shift);
-    let backward = scan.backward.map_values(|v| v - shift);
+    let (map, backward) = if tracker.is_some() {
+        // The tracker holds Vb − V∓ at its operating offset: the image of
+        // the dip parameter is Vb − offset, averaged over both passes (their
+        // lags cancel to first order), and the reported dip position is the
+        // model's spectrum minimum next to it.
+        let to_minimum = |v: f64| {
+            let mut d = dips[0];
+            match dip {
+                Dip::Negative => d.v_neg = v as f32,
+                Dip::Positive => d.v_pos = v as f32,
+            }
+            spectrum.dip_minimum(dip, d).unwrap_or(f64::NAN)
+        };
+        // The estimate is the dip parameter already; the bias sits the
+        // operating offset from it.
+        let (fwd, bwd, off) = match cfg.image_source {
+            ImageSource::Bias => (&scan.forward, &scan.backward, shift),
+            ImageSource::Estimate => (&scan.forward_estimate, &scan.backward_estimate, 0.0),
+        };
+        let both = fwd
+            .zip_with(bwd, |f, b| 0.5 * (f + b))
+            .map_err(|e| SimError::Invalid(e.to_string()))?;
+        (
+            both.map_values(|v| to_minimum(v - off)),
+            bwd.map_values(|v| to_minimum(v - off)),
+        )
+    } else {
+        (
+            scan.forward.map_values(|v| v - shift),
+            scan.backward.map_values(|v| v - shift),
+        )
+    };
     let input = match dip {
         Dip::Negative => &cfg.sample.v_neg,
         Dip::Positive => &cfg.sample.v_pos,
@@ -417,6 +501,7 @@ pub fn run_dip(
         stc_offset_v: offset,
         longest_off_dip_samples: Some(scan.longest_off_dip),
         off_dip_fraction: Some(scan.off_dip_samples as f64 / scan.samples.max(1) as f64),
+        recovered_pixels: Some(scan.recovered_pixels),
     };
     Ok(DipResult {
         dip,
@@ -467,6 +552,7 @@ fn potential(
         stc_offset_v: None,
         longest_off_dip_samples: None,
         off_dip_fraction: None,
+        recovered_pixels: None,
     };
     Ok(PotentialResult {
         controller: neg.controller,

@@ -57,6 +57,7 @@ pub const HEIGHT_ANGSTROM: f64 = 20.0;
 /// Total Φ* variation of the island sample, V (paper: 190.5 mV).
 pub const ISLAND_VARIATION_V: f64 = 0.1905;
 
+#[derive(Clone, Copy)]
 struct Dipole {
     x: f64,
     y: f64,
@@ -142,14 +143,23 @@ fn island_phi(n: usize, size: f64, scale: f64) -> Result<(Map2, Map2), MapError>
             HEIGHT_ANGSTROM,
         )
     })?;
-    let mask = Map2::from_fn(n, n, m, m, |i, j| {
-        let (x, y) = ((i as f64 + 0.5) * px, (j as f64 + 0.5) * px);
-        if in_island(x, y, size) {
-            1.0
-        } else {
-            0.0
-        }
+    // The island's height changes the dip separation smoothly: the same
+    // dipole kernel over the island's molecules only, normalised to 1.
+    let island: Vec<Dipole> = d
+        .iter()
+        .filter(|m| in_island(m.x, m.y, size))
+        .map(|m| Dipole { p: 1.0, ..*m })
+        .collect();
+    let raw = Map2::from_fn(n, n, m, m, |i, j| {
+        dipole_potential(
+            &island,
+            (i as f64 + 0.5) * px,
+            (j as f64 + 0.5) * px,
+            HEIGHT_ANGSTROM,
+        )
     })?;
+    let peak = raw.max().unwrap_or(1.0).max(1e-300);
+    let mask = raw.map_values(|v| v / peak);
     Ok((phi, mask))
 }
 

@@ -161,6 +161,16 @@ pub struct DipScan {
     pub forward: Map2,
     /// Pixel mean of Vb over the backward passes, V.
     pub backward: Map2,
+    /// Pixel mean of the loop's dip estimate over the forward passes, V
+    /// (equal to `forward` for ESC and STC).
+    pub forward_estimate: Map2,
+    /// The same over the backward passes, V.
+    pub backward_estimate: Map2,
+    /// Pixels where the loop was re-acquiring the dip (recovery) for at
+    /// least one sample, either pass.
+    pub recovered_pixels: usize,
+    /// Number of samples spent re-acquiring the dip.
+    pub recovering_samples: u64,
     /// The time evolution, if requested.
     pub trace: Vec<TracePoint>,
     /// The longest run of consecutive samples more than [`LOST_WIDTHS`] dip
@@ -222,7 +232,10 @@ pub fn scan_dip<T: Real>(
 
     let spp = raster.samples_per_pass();
     let mut sums = [vec![0.0f64; n * lines], vec![0.0f64; n * lines]];
+    let mut est_sums = [vec![0.0f64; n * lines], vec![0.0f64; n * lines]];
     let mut counts = [vec![0u32; n * lines], vec![0u32; n * lines]];
+    let mut recovered = vec![false; n * lines];
+    let mut recovering_samples = 0u64;
     let mut trace = Vec::new();
     let mut run = 0usize;
     let mut off_dip = 0u64;
@@ -245,11 +258,11 @@ pub fn scan_dip<T: Real>(
                 ctrl.set_feedforward(&mut st, true);
             }
             let row = line * n;
-            let (sum, count) = (&mut sums[d], &mut counts[d]);
-            for k in 0..spp {
+            let (sum, count, est) = (&mut sums[d], &mut counts[d], &mut est_sums[d]);
+            for &x_forward in &xs_forward {
                 let x = match direction {
-                    Direction::Forward => xs_forward[k],
-                    Direction::Backward => raster.size_angstrom - xs_forward[k],
+                    Direction::Forward => x_forward,
+                    Direction::Backward => raster.size_angstrom - x_forward,
                 };
                 let col = raster.column(x);
                 let pixel = row + col;
@@ -278,7 +291,12 @@ pub fn scan_dip<T: Real>(
                 plant_sim.apply(out.vb_mod.to_f32(), here);
                 let vb = out.vb.to_f32() as f64;
                 sum[pixel] += vb;
+                est[pixel] += out.estimate.to_f32() as f64;
                 count[pixel] += 1;
+                if out.status.has(sqdm_core::Status::RECOVERING) {
+                    recovered[pixel] = true;
+                    recovering_samples += 1;
+                }
                 if (vb - reference[pixel]).abs() > off_limit {
                     off_dip += 1;
                     run += 1;
@@ -305,8 +323,8 @@ pub fn scan_dip<T: Real>(
         raster.size_angstrom * 1e-10,
         raster.pitch() * lines as f64 * 1e-10,
     );
-    let to_map = |d: usize| {
-        let data = sums[d]
+    let to_map = |sums: &[f64], d: usize| {
+        let data = sums
             .iter()
             .zip(&counts[d])
             .map(|(&s, &c)| if c > 0 { s / c as f64 } else { f64::NAN })
@@ -314,8 +332,12 @@ pub fn scan_dip<T: Real>(
         Map2::new(n, lines, data, xm, ym).map_err(|e| SimError::Invalid(e.to_string()))
     };
     Ok(DipScan {
-        forward: to_map(0)?,
-        backward: to_map(1)?,
+        forward: to_map(&sums[0], 0)?,
+        backward: to_map(&sums[1], 1)?,
+        forward_estimate: to_map(&est_sums[0], 0)?,
+        backward_estimate: to_map(&est_sums[1], 1)?,
+        recovered_pixels: recovered.iter().filter(|&&r| r).count(),
+        recovering_samples,
         trace,
         longest_off_dip: longest,
         samples_per_pass: spp,
