@@ -1,11 +1,35 @@
-//! The tuning console (placeholder until the terminal UI lands).
+//! The tuning console: a terminal UI (ratatui) on a board link, with live
+//! plots of Vb, Δf and the controller error, the spectrum sweep view,
+//! parameter editing with the board's validation messages, start/stop,
+//! the feedforward switch and the fault display.
+//!
+//! Keys: `s` start, `x` stop, `f` feedforward on/off, `a` arm at the
+//! current Vb, `w` sweep ±`SWEEP_SPAN` around Vb (loop stopped), `r`
+//! reset counters, `↑`/`↓` select a parameter, `Enter` edit it (type the
+//! value, `Enter` applies, `Esc` cancels), `q` quit.
 
+use std::collections::VecDeque;
 use std::process::ExitCode;
+use std::time::{Duration, Instant};
 
 use clap::Args;
+use ratatui::crossterm::event::{self, Event as TermEvent, KeyCode, KeyEventKind};
+use ratatui::layout::{Constraint, Layout, Rect};
+use ratatui::style::{Color, Modifier, Style};
+use ratatui::symbols::Marker;
+use ratatui::text::{Line, Span};
+use ratatui::widgets::{
+    Axis, Block, Chart, Dataset, GraphType, List, ListItem, ListState, Paragraph,
+};
+use ratatui::Frame;
+use sqdm_hal::protocol::{BoardParams, BoardStatus, Event, Identity, StateCode, SweepRequest};
+use sqdm_hal::sample_loop::Mode;
 
-use super::commands::PortArgs;
-use crate::link::Pace;
+use super::commands::{to_json, PortArgs};
+use crate::link::{
+    parameter_names, with_field, Client, EmulatedBoard, EmulatorConfig, LinkError, Pace,
+};
+use crate::sim::sample::BuiltIn;
 
 /// Options of `sqdm console`.
 #[derive(Args, Debug, Clone)]
@@ -14,7 +38,7 @@ pub struct ConsoleArgs {
     #[arg(long, required_unless_present = "emulated")]
     pub port: Option<String>,
     /// Run an emulated board in-process instead.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "port")]
     pub emulated: bool,
     /// Pace of the in-process emulated board.
     #[arg(long, default_value = "real")]
@@ -22,6 +46,510 @@ pub struct ConsoleArgs {
     /// Pixels per line of the in-process emulated board.
     #[arg(long, default_value_t = 20)]
     pub pixels: u16,
+    /// Seconds of telemetry shown.
+    #[arg(long, default_value_t = 10.0)]
+    pub window: f64,
+}
+
+/// Half width of the sweep started with `w`, V.
+pub const SWEEP_SPAN: f32 = 0.1;
+
+/// The console's state (independent of the terminal, so it can be drawn
+/// into a test buffer).
+pub struct Console {
+    client: Client,
+    identity: Identity,
+    params: BoardParams,
+    names: Vec<String>,
+    selected: usize,
+    editing: Option<String>,
+    message: (String, bool),
+    status: Option<BoardStatus>,
+    /// (t, Vb, Δf, error).
+    samples: VecDeque<(f64, f64, f64, f64)>,
+    sweep: Vec<(f64, f64)>,
+    window: f64,
+    last_status: Instant,
+    rate: f64,
+    rate_count: usize,
+    rate_since: Instant,
+}
+
+impl Console {
+    /// A console on a connected client; subscribes to ~100 samples/s.
+    pub fn new(mut client: Client, window: f64) -> Result<Self, LinkError> {
+        let identity = client.identify()?;
+        let params = client.get_params()?;
+        let decimation = ((0.01 / f64::from(params.ts)).round() as u16).max(1);
+        client.subscribe(decimation)?;
+        let now = Instant::now();
+        Ok(Self {
+            names: parameter_names(&params),
+            client,
+            identity,
+            params,
+            selected: 0,
+            editing: None,
+            message: ("ready".into(), false),
+            status: None,
+            samples: VecDeque::new(),
+            sweep: Vec::new(),
+            window,
+            last_status: now - Duration::from_secs(1),
+            rate: 0.0,
+            rate_count: 0,
+            rate_since: now,
+        })
+    }
+
+    fn say(&mut self, text: impl Into<String>, error: bool) {
+        self.message = (text.into(), error);
+    }
+
+    fn report<T>(&mut self, what: &str, r: Result<T, LinkError>) -> Option<T> {
+        match r {
+            Ok(v) => {
+                self.say(format!("{what}: ok"), false);
+                Some(v)
+            }
+            Err(e) => {
+                self.say(format!("{what}: {e}"), true);
+                None
+            }
+        }
+    }
+
+    /// Reads the link for up to `wait` and updates plots and status.
+    pub fn update(&mut self, wait: Duration) -> Result<(), LinkError> {
+        self.client.poll(wait)?;
+        let ts = f64::from(self.params.ts);
+        for e in self.client.take_events() {
+            match e {
+                Event::Telemetry { samples, .. } => {
+                    for s in samples {
+                        self.rate_count += 1;
+                        self.samples.push_back((
+                            f64::from(s.tick) * ts,
+                            f64::from(s.vb),
+                            f64::from(s.delta_f),
+                            f64::from(s.error),
+                        ));
+                    }
+                }
+                Event::Sweep(p) => self.sweep.push((f64::from(p.vb), f64::from(p.delta_f))),
+                Event::SweepEnd(s) => {
+                    self.say(format!("sweep {:?}: {} points", s.state, s.done), false)
+                }
+                Event::LineDone { .. } => {}
+            }
+        }
+        if let Some(&(t_last, ..)) = self.samples.back() {
+            while self
+                .samples
+                .front()
+                .is_some_and(|s| s.0 < t_last - self.window)
+            {
+                self.samples.pop_front();
+            }
+        }
+        let dt = self.rate_since.elapsed().as_secs_f64();
+        if dt >= 1.0 {
+            self.rate = self.rate_count as f64 / dt;
+            self.rate_count = 0;
+            self.rate_since = Instant::now();
+        }
+        if self.last_status.elapsed() > Duration::from_millis(250) {
+            self.last_status = Instant::now();
+            self.status = Some(self.client.status()?);
+        }
+        Ok(())
+    }
+
+    fn value_of(&self, name: &str) -> String {
+        let tree = to_json(&self.params);
+        let mut node = &tree;
+        for k in name.split('.') {
+            match node.get(k) {
+                Some(n) => node = n,
+                None => return String::new(),
+            }
+        }
+        match node {
+            serde_json::Value::String(s) => s.clone(),
+            other => other.to_string(),
+        }
+    }
+
+    /// Handles one key; returns `false` to quit.
+    pub fn key(&mut self, code: KeyCode) -> bool {
+        if let Some(buf) = &mut self.editing {
+            match code {
+                KeyCode::Esc => {
+                    self.editing = None;
+                    self.say("edit cancelled", false);
+                }
+                KeyCode::Enter => {
+                    let value = buf.clone();
+                    self.editing = None;
+                    self.apply_edit(&value);
+                }
+                KeyCode::Backspace => {
+                    buf.pop();
+                }
+                KeyCode::Char(c) => buf.push(c),
+                _ => {}
+            }
+            return true;
+        }
+        match code {
+            KeyCode::Char('q') | KeyCode::Esc => return false,
+            KeyCode::Char('s') => {
+                let r = self.client.start();
+                self.report("start", r);
+            }
+            KeyCode::Char('x') => {
+                let r = self.client.stop();
+                self.report("stop", r);
+            }
+            KeyCode::Char('f') => {
+                let on = !self.status.as_ref().is_some_and(|s| s.feedforward);
+                let r = self.client.set_feedforward(on);
+                self.report(
+                    if on {
+                        "feedforward on"
+                    } else {
+                        "feedforward off"
+                    },
+                    r,
+                );
+            }
+            KeyCode::Char('a') => {
+                let vb = self.status.as_ref().map(|s| s.vb).unwrap_or(0.0);
+                let r = self.client.arm(vb);
+                self.report(&format!("arm at {vb:.4} V"), r);
+            }
+            KeyCode::Char('w') => {
+                let vb = self.status.as_ref().map(|s| s.vb).unwrap_or(0.0);
+                self.sweep.clear();
+                let r = self.client.start_sweep(SweepRequest {
+                    from: vb - SWEEP_SPAN,
+                    to: vb + SWEEP_SPAN,
+                    points: 41,
+                    settle: 60,
+                    average: 10,
+                });
+                self.report("sweep", r);
+            }
+            KeyCode::Char('r') => {
+                let r = self.client.reset_counters();
+                self.report("reset counters", r);
+            }
+            KeyCode::Up => self.selected = self.selected.saturating_sub(1),
+            KeyCode::Down => {
+                self.selected = (self.selected + 1).min(self.names.len().saturating_sub(1))
+            }
+            KeyCode::Enter => {
+                if let Some(name) = self.names.get(self.selected) {
+                    self.editing = Some(self.value_of(name));
+                }
+            }
+            _ => {}
+        }
+        true
+    }
+
+    fn apply_edit(&mut self, value: &str) {
+        let Some(name) = self.names.get(self.selected).cloned() else {
+            return;
+        };
+        let result = with_field(&self.params, &name, value).and_then(|p| {
+            let applied = self.client.set_params(p)?;
+            Ok((p, applied))
+        });
+        match result {
+            Ok((p, a)) => {
+                self.params = p;
+                self.say(
+                    format!(
+                        "{name} = {value} applied{}{}",
+                        if a.feedforward_cleared {
+                            ", feedforward cleared"
+                        } else {
+                            ""
+                        },
+                        if a.ts_changed { ", Ts changed" } else { "" }
+                    ),
+                    false,
+                );
+            }
+            Err(e) => self.say(format!("{name} = {value} refused: {e}"), true),
+        }
+    }
+
+    /// Draws the whole console into `frame`.
+    pub fn draw(&self, frame: &mut Frame) {
+        let area = frame.area();
+        let rows = Layout::vertical([
+            Constraint::Length(4),
+            Constraint::Min(10),
+            Constraint::Length(3),
+        ])
+        .split(area);
+        frame.render_widget(self.header(), rows[0]);
+        let cols = Layout::horizontal([Constraint::Percentage(60), Constraint::Percentage(40)])
+            .split(rows[1]);
+        let plots = Layout::vertical([
+            Constraint::Ratio(1, 3),
+            Constraint::Ratio(1, 3),
+            Constraint::Ratio(1, 3),
+        ])
+        .split(cols[0]);
+        let series: [(&str, &str, fn(&(f64, f64, f64, f64)) -> f64, Color); 3] = [
+            ("Vb", "V", |s| s.1, Color::Yellow),
+            ("Δf", "Hz", |s| s.2, Color::Cyan),
+            ("error", "", |s| s.3, Color::Magenta),
+        ];
+        for (i, (name, unit, f, color)) in series.iter().enumerate() {
+            let pts: Vec<(f64, f64)> = self
+                .samples
+                .iter()
+                .map(|s| (s.0, f(s)))
+                .filter(|p| p.1.is_finite())
+                .collect();
+            self.time_plot(frame, plots[i], name, unit, &pts, *color);
+        }
+        let right = Layout::vertical([Constraint::Percentage(45), Constraint::Percentage(55)])
+            .split(cols[1]);
+        self.sweep_plot(frame, right[0]);
+        self.param_list(frame, right[1]);
+        frame.render_widget(self.footer(), rows[2]);
+    }
+
+    fn header(&self) -> Paragraph<'_> {
+        let id = &self.identity;
+        let mut spans = vec![Span::styled(
+            format!(
+                " {} {}.{}.{} ",
+                id.firmware, id.version[0], id.version[1], id.version[2]
+            ),
+            Style::default().add_modifier(Modifier::BOLD),
+        )];
+        if let Some(s) = &self.status {
+            let (mode, color) = match s.mode {
+                Mode::Idle => ("IDLE".to_string(), Color::Gray),
+                Mode::Running => ("RUNNING".to_string(), Color::Green),
+                Mode::SafeHold(r) => (format!("HOLD ({r:?})"), Color::Red),
+            };
+            let sweeping = matches!(s.sweep.state, sqdm_hal::protocol::SweepState::Running);
+            spans.push(Span::styled(
+                format!(
+                    " {} ",
+                    if sweeping {
+                        "SWEEPING".to_string()
+                    } else {
+                        mode
+                    }
+                ),
+                Style::default()
+                    .fg(Color::Black)
+                    .bg(if sweeping { Color::Cyan } else { color }),
+            ));
+            spans.push(Span::raw(format!(
+                "  Vb {:+.5} V  DAC {:+.5} V  FF {}  {:?}/{:?}  passes {}  lines {}",
+                s.vb,
+                s.dac_v,
+                if s.feedforward { "on" } else { "off" },
+                self.params.dip,
+                self.params.controller,
+                s.passes,
+                s.lines.completed,
+            )));
+            let faults = if s.faults.is_clear() {
+                "none".to_string()
+            } else {
+                format!("{:#04x}", s.faults.0)
+            };
+            let c = &s.counters;
+            let l = &s.link;
+            let line2 = format!(
+                " faults {faults}  holds {}  Δf err {}  bias err {}  overruns {}  | link: req {} crc {} framing {} oversize {} unknown {}  telemetry {:.0}/s dropped {}",
+                c.holds, c.delta_f_errors + c.delta_f_saturations, c.bias_errors + c.bias_refusals, c.overruns,
+                l.requests, l.crc_errors, l.framing_errors, l.oversize, l.unknown, self.rate, s.telemetry.dropped
+            );
+            let fault_style = if s.faults.is_clear() && c.holds == 0 {
+                Style::default()
+            } else {
+                Style::default().fg(Color::Red)
+            };
+            return Paragraph::new(vec![Line::from(spans), Line::styled(line2, fault_style)])
+                .block(
+                    Block::bordered().title(format!(" sqdm console — {} ", self.client.port())),
+                );
+        }
+        Paragraph::new(Line::from(spans)).block(Block::bordered().title(" sqdm console "))
+    }
+
+    fn time_plot(
+        &self,
+        frame: &mut Frame,
+        area: Rect,
+        name: &str,
+        unit: &str,
+        pts: &[(f64, f64)],
+        color: Color,
+    ) {
+        let (t0, t1) = match (pts.first(), pts.last()) {
+            (Some(a), Some(b)) if b.0 > a.0 => (a.0, b.0.max(a.0 + 1e-3)),
+            _ => (0.0, 1.0),
+        };
+        let (lo, hi) = bounds(pts.iter().map(|p| p.1));
+        let last = pts.last().map(|p| p.1).unwrap_or(f64::NAN);
+        let data = [Dataset::default()
+            .marker(Marker::Braille)
+            .graph_type(GraphType::Line)
+            .style(Style::default().fg(color))
+            .data(pts)];
+        let chart = Chart::new(data.to_vec())
+            .block(Block::bordered().title(format!(" {name} = {last:+.5} {unit} ")))
+            .x_axis(
+                Axis::default()
+                    .bounds([t0, t1])
+                    .labels([format!("{t0:.1} s"), format!("{t1:.1} s")]),
+            )
+            .y_axis(
+                Axis::default()
+                    .bounds([lo, hi])
+                    .labels([format!("{lo:+.4}"), format!("{hi:+.4}")]),
+            );
+        frame.render_widget(chart, area);
+    }
+
+    fn sweep_plot(&self, frame: &mut Frame, area: Rect) {
+        let (x0, x1) = bounds(self.sweep.iter().map(|p| p.0));
+        let (y0, y1) = bounds(self.sweep.iter().map(|p| p.1));
+        let data = [Dataset::default()
+            .marker(Marker::Braille)
+            .graph_type(GraphType::Line)
+            .style(Style::default().fg(Color::Green))
+            .data(&self.sweep)];
+        let title = match self.sweep.iter().min_by(|a, b| a.1.total_cmp(&b.1)) {
+            Some(m) => format!(
+                " sweep Δf(Vb): {} points, min {:+.4} V ",
+                self.sweep.len(),
+                m.0
+            ),
+            None => " sweep Δf(Vb): press w (loop stopped) ".to_string(),
+        };
+        let chart = Chart::new(data.to_vec())
+            .block(Block::bordered().title(title))
+            .x_axis(
+                Axis::default()
+                    .bounds([x0, x1])
+                    .labels([format!("{x0:+.3} V"), format!("{x1:+.3} V")]),
+            )
+            .y_axis(
+                Axis::default()
+                    .bounds([y0, y1])
+                    .labels([format!("{y0:+.2}"), format!("{y1:+.2}")]),
+            );
+        frame.render_widget(chart, area);
+    }
+
+    fn param_list(&self, frame: &mut Frame, area: Rect) {
+        let items: Vec<ListItem> = self
+            .names
+            .iter()
+            .enumerate()
+            .map(|(i, n)| {
+                let value = match (&self.editing, i == self.selected) {
+                    (Some(buf), true) => format!("{buf}▏"),
+                    _ => self.value_of(n),
+                };
+                ListItem::new(format!("{n:<26} {value}"))
+            })
+            .collect();
+        let mut state = ListState::default().with_selected(Some(self.selected));
+        let list = List::new(items)
+            .block(Block::bordered().title(" parameters (↑↓, Enter edits) "))
+            .highlight_style(Style::default().add_modifier(Modifier::REVERSED));
+        frame.render_stateful_widget(list, area, &mut state);
+    }
+
+    fn footer(&self) -> Paragraph<'_> {
+        let style = if self.message.1 {
+            Style::default().fg(Color::Red)
+        } else {
+            Style::default().fg(Color::Green)
+        };
+        Paragraph::new(vec![
+            Line::styled(format!(" {}", self.message.0), style),
+            Line::raw(" s start  x stop  f feedforward  a arm  w sweep  r reset counters  ↑↓/Enter edit  q quit"),
+        ])
+        .block(Block::new())
+    }
+}
+
+/// Axis bounds with a margin (a flat or empty series still gets a range).
+fn bounds(values: impl Iterator<Item = f64>) -> (f64, f64) {
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for v in values.filter(|v| v.is_finite()) {
+        lo = lo.min(v);
+        hi = hi.max(v);
+    }
+    if !lo.is_finite() {
+        return (0.0, 1.0);
+    }
+    let pad = ((hi - lo) * 0.05).max(1e-6);
+    (lo - pad, hi + pad)
+}
+
+/// Runs `sqdm console` until `q`.
+pub fn run_console(a: ConsoleArgs) -> ExitCode {
+    let mut board = None;
+    let client = match (&a.port, a.emulated) {
+        (Some(port), _) => a.port_args(port).connect(),
+        (None, _) => (|| {
+            let cfg = EmulatorConfig::small(BuiltIn::Island, a.pixels, 1.0, a.pace)
+                .map_err(|e| LinkError::Invalid(e.to_string()))?;
+            let mut b = EmulatedBoard::start(cfg).map_err(|e| LinkError::Invalid(e.to_string()))?;
+            let pipe = b.connect_in_process();
+            board = Some(b);
+            Client::connect(Box::new(pipe))
+        })(),
+    };
+    let console = client.and_then(|c| Console::new(c, a.window));
+    let mut console = match console {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::from(3);
+        }
+    };
+    let mut terminal = ratatui::init();
+    let result = (|| -> Result<(), LinkError> {
+        loop {
+            console.update(Duration::from_millis(30))?;
+            terminal
+                .draw(|f| console.draw(f))
+                .map_err(|e| LinkError::Invalid(e.to_string()))?;
+            while event::poll(Duration::ZERO).unwrap_or(false) {
+                if let Ok(TermEvent::Key(k)) = event::read() {
+                    if k.kind == KeyEventKind::Press && !console.key(k.code) {
+                        return Ok(());
+                    }
+                }
+            }
+        }
+    })();
+    ratatui::restore();
+    drop(board);
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(3)
+        }
+    }
 }
 
 impl ConsoleArgs {
@@ -36,8 +564,13 @@ impl ConsoleArgs {
     }
 }
 
-/// Runs `sqdm console`.
-pub fn run_console(_a: ConsoleArgs) -> ExitCode {
-    eprintln!("error: the console is not built yet");
-    ExitCode::FAILURE
+/// Which state code a telemetry sample has, as text.
+pub fn state_name(code: u8) -> &'static str {
+    match code {
+        StateCode::IDLE => "idle",
+        StateCode::RUNNING => "running",
+        StateCode::HOLD => "hold",
+        StateCode::SWEEP => "sweep",
+        _ => "?",
+    }
 }

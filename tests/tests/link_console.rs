@@ -1,0 +1,108 @@
+//! The tuning console drawn into a test terminal against an in-process
+//! emulated board: live status, sweep view, parameter editing with the
+//! board's validation message, start/stop and the feedforward switch.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::time::{Duration, Instant};
+
+use ratatui::backend::TestBackend;
+use ratatui::crossterm::event::KeyCode;
+use ratatui::Terminal;
+use sqdm_hal::sample_loop::Mode;
+use sqdm_host::console::Console;
+use sqdm_host::link::{Client, EmulatedBoard, EmulatorConfig, Pace};
+use sqdm_host::sim::sample::BuiltIn;
+
+fn screen(console: &Console, term: &mut Terminal<TestBackend>) -> String {
+    term.draw(|f| console.draw(f)).unwrap();
+    let buf = term.backend().buffer();
+    let area = buf.area;
+    let mut out = String::new();
+    for y in 0..area.height {
+        for x in 0..area.width {
+            out.push_str(buf[(x, y)].symbol());
+        }
+        out.push('\n');
+    }
+    out
+}
+
+fn run_for(console: &mut Console, d: Duration) {
+    let t = Instant::now();
+    while t.elapsed() < d {
+        console.update(Duration::from_millis(20)).unwrap();
+    }
+}
+
+#[test]
+fn console_drives_the_board_and_shows_its_answers() {
+    let cfg = EmulatorConfig::small(BuiltIn::Island, 20, 1.0, Pace::Speedup(10.0)).unwrap();
+    let mut board = EmulatedBoard::start(cfg).unwrap();
+    let pipe = board.connect_in_process();
+    let mut console = Console::new(Client::connect(Box::new(pipe)).unwrap(), 10.0).unwrap();
+    let mut term = Terminal::new(TestBackend::new(150, 46)).unwrap();
+
+    run_for(&mut console, Duration::from_millis(300));
+    assert!(screen(&console, &mut term).contains("IDLE"));
+
+    // Sweep (loop stopped): the sweep view fills.
+    console.key(KeyCode::Char('w'));
+    let t = Instant::now();
+    while !screen(&console, &mut term).contains("41 points") {
+        assert!(
+            t.elapsed() < Duration::from_secs(20),
+            "sweep never finished"
+        );
+        console.update(Duration::from_millis(20)).unwrap();
+    }
+
+    // Start, feedforward on.
+    console.key(KeyCode::Char('s'));
+    run_for(&mut console, Duration::from_millis(300));
+    console.key(KeyCode::Char('f'));
+    run_for(&mut console, Duration::from_millis(400));
+    let s = screen(&console, &mut term);
+    assert!(s.contains("RUNNING"), "{s}");
+    assert!(s.contains("FF on"), "{s}");
+    assert_eq!(board.with_core(|k| k.sample_loop().mode()), Mode::Running);
+    assert!(board.with_core(|k| k.sample_loop().state().feedforward_enabled()));
+    assert!(s.contains("Vb = "));
+
+    // Edit a parameter out of range: the board's typed error is shown and
+    // nothing changes.
+    let names = sqdm_host::link::parameter_names(&board.config().params);
+    let i = names
+        .iter()
+        .position(|n| n == "esc.dither_amplitude")
+        .unwrap();
+    for _ in 0..i {
+        console.key(KeyCode::Down);
+    }
+    console.key(KeyCode::Enter);
+    for _ in 0..10 {
+        console.key(KeyCode::Backspace);
+    }
+    console.key(KeyCode::Char('2'));
+    console.key(KeyCode::Enter);
+    let s = screen(&console, &mut term);
+    assert!(
+        s.contains("esc.dither_amplitude = 2: must lie in [0.000001, 1]"),
+        "{s}"
+    );
+    // A valid one is applied on the board.
+    console.key(KeyCode::Enter);
+    for _ in 0..10 {
+        console.key(KeyCode::Backspace);
+    }
+    for c in "0.002".chars() {
+        console.key(KeyCode::Char(c));
+    }
+    console.key(KeyCode::Enter);
+    assert!(screen(&console, &mut term).contains("esc.dither_amplitude = 0.002 applied"));
+
+    // Stop: SafeHold (commanded).
+    console.key(KeyCode::Char('x'));
+    run_for(&mut console, Duration::from_millis(400));
+    assert!(screen(&console, &mut term).contains("HOLD (Commanded)"));
+    assert!(!console.key(KeyCode::Char('q')));
+}
