@@ -297,9 +297,7 @@ fn a_link_that_drops_mid_scan_comes_back_with_its_lines() {
     for pass in 0..40 {
         let line = c.get_line(pass).unwrap();
         assert_eq!(line.values.len(), 20);
-        assert!(line.values[1..19]
-            .iter()
-            .all(|v| (lo..=hi).contains(&(*v as f32))));
+        assert!(line.values[1..19].iter().all(|v| (lo..=hi).contains(v)));
     }
     drop(c);
 
@@ -321,9 +319,7 @@ fn a_link_that_drops_mid_scan_comes_back_with_its_lines() {
     };
     let p = path.clone();
     let mut reconnect = || -> Result<Client, LinkError> {
-        Ok(Client::connect(Box::new(SerialTransport::open(
-            &p, 115_200,
-        )?))?)
+        Client::connect(Box::new(SerialTransport::open(&p, 115_200)?))
     };
     let rec = record(&mut first, &mut reconnect, &opts).unwrap();
     assert_eq!(rec.reconnects, 1);

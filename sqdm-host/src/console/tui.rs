@@ -51,6 +51,11 @@ pub struct ConsoleArgs {
     pub window: f64,
 }
 
+/// A telemetry point of the plots: (t, Vb, Δf, error).
+type Point = (f64, f64, f64, f64);
+/// A plot: title, unit, which value, colour.
+type Series = (&'static str, &'static str, fn(&Point) -> f64, Color);
+
 /// Half width of the sweep started with `w`, V.
 pub const SWEEP_SPAN: f32 = 0.1;
 
@@ -66,7 +71,7 @@ pub struct Console {
     message: (String, bool),
     status: Option<BoardStatus>,
     /// (t, Vb, Δf, error).
-    samples: VecDeque<(f64, f64, f64, f64)>,
+    samples: VecDeque<Point>,
     sweep: Vec<(f64, f64)>,
     window: f64,
     last_status: Instant,
@@ -304,7 +309,7 @@ impl Console {
             Constraint::Ratio(1, 3),
         ])
         .split(cols[0]);
-        let series: [(&str, &str, fn(&(f64, f64, f64, f64)) -> f64, Color); 3] = [
+        let series: [Series; 3] = [
             ("Vb", "V", |s| s.1, Color::Yellow),
             ("Δf", "Hz", |s| s.2, Color::Cyan),
             ("error", "", |s| s.3, Color::Magenta),
