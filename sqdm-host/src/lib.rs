@@ -5,3 +5,4 @@ pub mod console;
 pub mod io;
 pub mod link;
 pub mod sim;
+pub mod tune;

@@ -38,6 +38,9 @@ enum Command {
     Console(sqdm_host::console::ConsoleArgs),
     /// Φ* image from recorded V⁻ and V⁺ maps (eq. SQDM).
     Potential(sqdm_host::console::PotentialArgs),
+    /// Fit the spectrum model to a Δf(Vb) sweep and derive every controller
+    /// parameter (ESC, STC) from it.
+    Tune(sqdm_host::tune::TuneArgs),
 }
 
 /// Options of `sqdm experiment`.
@@ -261,6 +264,12 @@ fn simulate_cmd(a: SimulateArgs) -> Result<(), SimError> {
     Ok(())
 }
 
+fn tune_cmd(a: sqdm_host::tune::TuneArgs) -> Result<(), SimError> {
+    let text = sqdm_host::tune::run_tune(&a).map_err(|e| SimError::Invalid(e.to_string()))?;
+    print!("{text}");
+    Ok(())
+}
+
 fn format_duration(s: f64) -> String {
     if s >= 3600.0 && (s / 3600.0).fract() == 0.0 {
         format!("{} h", s / 3600.0)
@@ -333,6 +342,7 @@ fn main() -> std::process::ExitCode {
         Command::Ctl(a) => return sqdm_host::console::run_ctl(a),
         Command::Console(a) => return sqdm_host::console::run_console(a),
         Command::Potential(a) => return sqdm_host::console::run_potential(a),
+        Command::Tune(a) => tune_cmd(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
