@@ -56,7 +56,8 @@ pub struct TrackerParams {
     /// Fraction of the dip depth below which |y| counts as "off the dip".
     pub off_dip_fraction: f32,
     /// Time off the dip after which the 2DOF loop re-acquires it, s
-    /// (0: never).
+    /// (0: never). It must exceed the PLL's settling (≈ 3/ω_PLL), or a
+    /// search step is judged before the PLL shows where it landed.
     pub recover_after_s: f32,
 }
 
@@ -73,9 +74,29 @@ impl TrackerParams {
             pll_omega: 10.0,
             remove_background: true,
             off_dip_fraction: 0.1,
-            recover_after_s: 0.05,
+            recover_after_s: 0.3,
         }
     }
+}
+
+/// Gain scheduling with scan speed: the closed-loop bandwidth λ (s⁻¹) for
+/// a fast-axis speed in Å/s.
+///
+/// The tracking lag is speed/λ, but every unit of bandwidth lets more Δf
+/// noise into Vb. Measured with the simulator (paper plant, σ = 0.03 Hz,
+/// Ts = 5 ms, 3 Å pixels; `sqdm simulate --method sqdm --params FILE` with
+/// the tracker bandwidth set): at 33 Å/s (2 h per map) λ = 10–14 s⁻¹ is best
+/// on the smooth island but the 60 mV step needs 20; at 133 and 267 Å/s
+/// (30 and 15 min) 20 is best and 28 already loses to noise and the
+/// one-sample delay. So λ = 20 s⁻¹ from 33 Å/s up, and slower scans get
+/// `λ = 20·(v / 33.3 Å/s)^¼` (less noise where the lag allows), within
+/// 5…20 s⁻¹. Evaluated when a loop is built, not per sample.
+pub fn bandwidth_for_speed(speed_angstrom_per_s: f32) -> f32 {
+    if !(speed_angstrom_per_s.is_finite() && speed_angstrom_per_s > 0.0) {
+        return 20.0;
+    }
+    let ratio = speed_angstrom_per_s / 33.3;
+    (20.0 * libm::sqrtf(libm::sqrtf(ratio))).clamp(5.0, 20.0)
 }
 
 /// Tracker configuration in the loop's numeric type.
@@ -103,6 +124,7 @@ pub struct TrackerState<T> {
     background: T,
     bias: T,
     previous_error: T,
+    error_valid: bool,
     primed: bool,
 }
 
@@ -113,13 +135,16 @@ impl<T: Real> TrackerState<T> {
             background: T::ZERO,
             bias: T::ZERO,
             previous_error: T::ZERO,
+            error_valid: false,
             primed: false,
         }
     }
 
-    /// Forget the history (after a hold or a jump of the bias).
+    /// Forget the last error (after a hold or a jump of the bias), so the
+    /// proportional term does not kick. The PLL models keep running: they
+    /// follow the written bias, which is what the plant's PLL sees.
     pub fn reprime(&mut self) {
-        self.primed = false;
+        self.error_valid = false;
     }
 }
 
@@ -271,9 +296,10 @@ impl<T: Real> Tracker<T> {
         let vb_seen = self.pll.lowpass(&mut state.bias, vb_written);
         let y = delta_f - b_seen;
         let error = self.reference - y;
-        if !state.primed {
+        state.primed = true;
+        if !state.error_valid {
             state.previous_error = error;
-            state.primed = true;
+            state.error_valid = true;
         }
         let dvb =
             self.integral_gain * error + self.proportional_gain * (error - state.previous_error);
@@ -367,6 +393,16 @@ mod tests {
         // e(t) ≈ e0·exp(−λt): after 0.1 s and 0.2 s.
         let r1 = (errs[39] / errs[19]).ln() / -0.1;
         assert!((r1 / lambda as f64 - 1.0).abs() < 0.15, "rate {r1}");
+    }
+
+    #[test]
+    fn bandwidth_schedule_is_monotonic_and_bounded() {
+        assert_eq!(bandwidth_for_speed(33.3), 20.0);
+        assert_eq!(bandwidth_for_speed(300.0), 20.0);
+        let slow = bandwidth_for_speed(33.3 / 16.0);
+        assert!((slow - 10.0).abs() < 1e-4, "{slow}");
+        assert_eq!(bandwidth_for_speed(0.001), 5.0);
+        assert_eq!(bandwidth_for_speed(f32::NAN), 20.0);
     }
 
     #[test]

@@ -199,6 +199,8 @@ pub struct TwoDofState<T, const N: usize> {
     vb_mod: T,
     off_dip_samples: u32,
     recover_target: Option<T>,
+    search_base: Option<T>,
+    on_dip_samples: u32,
     attempt: u8,
     recoveries: u32,
     feedforward: FeedforwardState<T, N>,
@@ -227,6 +229,8 @@ impl<T: Real, const N: usize> TwoDofState<T, N> {
             vb_mod: vb0,
             off_dip_samples: 0,
             recover_target: None,
+            search_base: None,
+            on_dip_samples: 0,
             attempt: 0,
             recoveries: 0,
             faults: Faults::default(),
@@ -477,7 +481,7 @@ impl<T: Real> TwoDof<T> {
         }
         state.vb = vb;
         state.vb_mod = vb_mod;
-        if state.recover_target.is_some() {
+        if state.recover_target.is_some() || state.off_dip_samples > 0 {
             status |= Status::RECOVERING;
         } else {
             // Only measured biases teach the feedforward.
@@ -497,8 +501,8 @@ impl<T: Real> TwoDof<T> {
     /// tracked dip term is ≈ 0 on either side, so the loop cannot tell which
     /// way to go; after `recover_after` such samples it moves the bias to
     /// where the previous pass had the dip at this x (the feedforward
-    /// prediction, even if the feedforward is switched off), then ±1, ±2
-    /// dip widths around it on later attempts, through the slew limit. The
+    /// prediction, even if the feedforward is switched off), then ±1, ±2,
+    /// … ±6 dip widths around it on later attempts, through the slew limit. The
     /// scan goes on; the samples meanwhile are flagged `RECOVERING`.
     /// Returns the integrator increment to use.
     fn recover<const N: usize>(
@@ -522,25 +526,45 @@ impl<T: Real> TwoDof<T> {
         }
         if !off_dip {
             state.off_dip_samples = 0;
-            state.attempt = 0;
+            // Landing on the dip's outer slope looks "on the dip" briefly
+            // before the loop runs off it again: the search only ends after
+            // the loop has stayed on the dip for four detection periods.
+            state.on_dip_samples = state.on_dip_samples.saturating_add(1);
+            if state.on_dip_samples > 4 * self.recover_after {
+                state.attempt = 0;
+                state.search_base = None;
+            }
             return dvb;
         }
+        state.on_dip_samples = 0;
+        // Off the dip the error says nothing about the direction: hold the
+        // bias instead of letting the integrator run away.
         state.off_dip_samples = state.off_dip_samples.saturating_add(1);
         if state.off_dip_samples <= self.recover_after {
-            return dvb;
+            return T::ZERO;
         }
-        let base = self
-            .feedforward
-            .predict(&state.feedforward, x)
-            .unwrap_or(state.vb);
-        let step = tracker.search_step();
-        let offset = match state.attempt % 5 {
-            0 => T::ZERO,
-            1 => step,
-            2 => -step,
-            3 => step + step,
-            _ => -(step + step),
+        // Search around one fixed base: where the previous pass had the dip
+        // at this x, else where the loop lost it.
+        let base = match state.search_base {
+            Some(b) => b,
+            None => {
+                let b = self
+                    .feedforward
+                    .predict(&state.feedforward, x)
+                    .unwrap_or(state.vb);
+                state.search_base = Some(b);
+                b
+            }
         };
+        // A widening search: 0, +1, −1, +2, −2, … ±6 dip widths, then again.
+        let attempt = state.attempt % 13;
+        let mut offset = T::ZERO;
+        for _ in 0..attempt.div_ceil(2) {
+            offset = offset + tracker.search_step();
+        }
+        if attempt % 2 == 0 {
+            offset = -offset;
+        }
         state.attempt = state.attempt.wrapping_add(1);
         state.recoveries = state.recoveries.saturating_add(1);
         state.off_dip_samples = 0;

@@ -218,3 +218,52 @@ fn non_finite_input_holds_and_latches_until_cleared() {
     assert!(!o.status.has(Status::HOLDING));
     assert!((o.vb - held).abs() < 1e-4);
 }
+
+#[test]
+fn tracker_recovers_a_dip_that_jumped_off_the_loop() {
+    // The dip jumps 4.5 widths up, so the bias is left on the dip's outer
+    // side, where the loop alone runs away down the slope: the tracker
+    // detects that it is off the dip, holds, searches around where it lost
+    // it and re-acquires it at its operating point.
+    let spectrum = Spectrum::paper();
+    let start = SpectrumParams::paper_positions();
+    let jumped = DipPositions {
+        v_neg: -1.2,
+        v_pos: 4.3,
+    };
+    for recover in [true, false] {
+        let mut tp = TrackerParams::for_dip(Dip::Negative, 20.0);
+        if !recover {
+            tp.recover_after_s = 0.0;
+        }
+        let p = params(Dip::Negative, FeedbackParams::Tracker(tp), 5e-3);
+        let ctrl = TwoDof::<f32>::new(&p, &spectrum, start, N).unwrap();
+        let offset = match ctrl.feedback() {
+            Feedback::Tracker(t) => t.operating_offset(),
+            _ => unreachable!(),
+        };
+        let vb0 = start.v_neg + offset;
+        let mut st = TwoDofState::<f32, N>::new(vb0);
+        let mut plant = Plant::new(&plant_params(0.03), 5e-3, 5, vb0, start).unwrap();
+        let mut recovering = 0;
+        let mut vb = vb0;
+        for n in 0..4000 {
+            let dips = if n < 400 { start } else { jumped };
+            let o = ctrl.step(&mut st, plant.measure(), 300.0);
+            plant.apply(o.vb_mod, dips);
+            recovering += o.status.has(Status::RECOVERING) as usize;
+            vb = o.vb;
+        }
+        let err = (vb - (jumped.v_neg + offset)).abs();
+        if recover {
+            assert!(err < 1e-3, "recovered to {vb}, error {err}");
+            assert!(recovering > 0);
+        } else {
+            assert!(
+                err > 0.05,
+                "without recovery the loop should be lost: error {err}"
+            );
+            assert_eq!(recovering, 0);
+        }
+    }
+}

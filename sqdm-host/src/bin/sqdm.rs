@@ -86,6 +86,7 @@ fn experiment_cmd(a: ExperimentArgs) -> Result<(), SimError> {
         Experiment::Images | Experiment::Table => 1,
         Experiment::ScanTime => 10,
         Experiment::DipShape => 0,
+        Experiment::Headline => 18,
         Experiment::All => 17,
     };
     let bar = progress_bar(per_sim * sims / 2, "experiments");
@@ -146,8 +147,9 @@ struct SimulateArgs {
     /// Feedforward from the previous pass.
     #[arg(long, value_enum, default_value_t = OnOff::On)]
     feedforward: OnOff,
-    /// Control method.
-    #[arg(long, value_enum, default_value_t = Method::Paper)]
+    /// Control method: `sqdm` (beyond the paper; the default) or `paper`
+    /// (the paper's controller as published).
+    #[arg(long, value_enum, default_value_t = Method::Sqdm)]
     method: Method,
     /// Controller parameters: `paper` (Tab. III) or a JSON file.
     #[arg(long, default_value = "paper")]

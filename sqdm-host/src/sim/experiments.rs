@@ -37,6 +37,9 @@ pub enum Experiment {
     ScanTime,
     /// Dip depth and width influence (Figs. influenceDipDepth/Width).
     DipShape,
+    /// `--method sqdm` against `--method paper`: every sample at 2 h, the
+    /// island at 30 and 15 min, and the noise floor on a flat sample.
+    Headline,
     /// All of the above.
     All,
 }
@@ -489,6 +492,10 @@ pub fn run_experiment(
             ));
         }
     }
+    if which == Experiment::Headline {
+        let (_, text) = headline(base, dir, progress)?;
+        summary.push_str(&text);
+    }
     if all || which == Experiment::DipShape {
         let runs = dip_shape(base, &sub("dip-shape"), &[0.5, 0.75, 1.0, 1.5, 2.0])?;
         summary.push_str("dip shape (ESC settling time after the kick):\n");
@@ -503,4 +510,111 @@ pub fn run_experiment(
         }
     }
     Ok(summary)
+}
+
+/// One row of the headline comparison.
+#[derive(Clone, Debug, Serialize)]
+pub struct HeadlineRow {
+    /// Sample name.
+    pub sample: String,
+    /// Scan time per dip map, s.
+    pub scan_time_s: f64,
+    /// Φ* records of the paper method (ESC+FF, STC+FF).
+    pub paper: Vec<RunRecord>,
+    /// Φ* record of the sqdm method (tracker, FF).
+    pub sqdm: RunRecord,
+    /// Pixels touched by a dip-loss recovery (both dips of the sqdm run).
+    pub sqdm_recovered_pixels: usize,
+}
+
+/// `--method sqdm` against `--method paper` on the built-in samples.
+pub fn headline(
+    base: &SimConfig,
+    dir: &Path,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<(Vec<HeadlineRow>, String), SimError> {
+    use super::run::Method;
+    use super::sample::BuiltIn;
+    mkdir(dir)?;
+    let n = base.pixels();
+    let size = base.size_angstrom();
+    let cases: Vec<(BuiltIn, f64)> = vec![
+        (BuiltIn::Island, 7200.0),
+        (BuiltIn::Contrast, 7200.0),
+        (BuiltIn::Step, 7200.0),
+        (BuiltIn::Island, 1800.0),
+        (BuiltIn::Island, 900.0),
+        (BuiltIn::Flat, 7200.0),
+    ];
+    let rows: Vec<HeadlineRow> = cases
+        .par_iter()
+        .map(|&(sample, t)| {
+            let built = sample.build(n, size, &base.reference)?;
+            let mut paper = base.clone();
+            paper.sample = built.clone();
+            paper.scan_time_s = t;
+            paper.method = Method::Paper;
+            paper.feedforward = true;
+            paper.controllers = vec![ControllerKind::Esc, ControllerKind::Stc];
+            paper.trace = None;
+            let mut sq = paper.clone();
+            sq.method = Method::Sqdm;
+            sq.controllers = vec![ControllerKind::Stc];
+            let p = simulate(&paper, progress)?;
+            let s = simulate(&sq, progress)?;
+            let pot = |o: &SimOutcome| -> Vec<RunRecord> {
+                o.potentials.iter().map(|p| p.record.clone()).collect()
+            };
+            let sqdm = pot(&s)
+                .into_iter()
+                .next()
+                .ok_or_else(|| SimError::Invalid("no Φ* image".into()))?;
+            Ok(HeadlineRow {
+                sample: built.name.clone(),
+                scan_time_s: t,
+                paper: pot(&p),
+                sqdm,
+                sqdm_recovered_pixels: s
+                    .dips
+                    .iter()
+                    .map(|d| d.record.recovered_pixels.unwrap_or(0))
+                    .sum(),
+            })
+        })
+        .collect::<Result<_, SimError>>()?;
+    let mut text = String::from(
+        "Φ* PSNR [dB] (lost?)  sample    T_scan   paper ESC+FF    paper STC+FF    sqdm        recovered px\n",
+    );
+    let cell = |r: &RunRecord| {
+        format!(
+            "{:>7.2}{}",
+            r.psnr_db,
+            if r.lost { " LOST" } else { "     " }
+        )
+    };
+    for r in &rows {
+        let find = |c: ControllerKind| {
+            r.paper
+                .iter()
+                .find(|x| x.controller == c)
+                .map(cell)
+                .unwrap_or_default()
+        };
+        text.push_str(&format!(
+            "                      {:<9} {:>6} min {:<15} {:<15} {:<11} {}\n",
+            r.sample,
+            r.scan_time_s / 60.0,
+            find(ControllerKind::Esc),
+            find(ControllerKind::Stc),
+            cell(&r.sqdm),
+            r.sqdm_recovered_pixels
+        ));
+    }
+    std::fs::write(dir.join("headline.txt"), &text).map_err(io_err)?;
+    let json = serde_json::to_string_pretty(
+        &serde_json::json!({ "experiment": "headline", "rows": rows }),
+    )
+    .map_err(io_err)?;
+    std::fs::write(dir.join("headline.json"), json).map_err(io_err)?;
+    Ok((rows, text))
 }

@@ -74,12 +74,13 @@ pub struct DipParams {
     pub tracker: Option<TrackerParams>,
 }
 
-/// Closed-loop bandwidth of the `sqdm` tracker by default, s⁻¹.
-pub const TRACKER_BANDWIDTH: f32 = 20.0;
-
-/// The `sqdm` tracker of `dip` with the default bandwidth.
-pub fn default_tracker(dip: Dip) -> TrackerParams {
-    TrackerParams::for_dip(dip, TRACKER_BANDWIDTH)
+/// The `sqdm` tracker of `dip` for a fast-axis speed (Å/s), its bandwidth
+/// scheduled by `sqdm_core::tracker::bandwidth_for_speed`.
+pub fn default_tracker(dip: Dip, speed_angstrom_per_s: f64) -> TrackerParams {
+    TrackerParams::for_dip(
+        dip,
+        sqdm_core::tracker::bandwidth_for_speed(speed_angstrom_per_s as f32),
+    )
 }
 
 /// A full parameter set (`--params FILE` reads this as JSON).
@@ -361,7 +362,9 @@ pub fn controller_params(cfg: &SimConfig, dip: Dip, kind: ControllerKind) -> Con
         (ControllerKind::Esc, _) => FeedbackParams::Esc(p.esc),
         (ControllerKind::Stc, Method::Paper) => FeedbackParams::Stc(p.stc),
         (ControllerKind::Stc, Method::Sqdm) => {
-            FeedbackParams::Tracker(p.tracker.unwrap_or_else(|| default_tracker(dip)))
+            let r = cfg.raster();
+            let speed = r.size_angstrom / r.pass_time_s;
+            FeedbackParams::Tracker(p.tracker.unwrap_or_else(|| default_tracker(dip, speed)))
         }
     };
     let mut ff = FeedforwardParams::per_pixel(

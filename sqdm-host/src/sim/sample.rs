@@ -50,6 +50,8 @@ pub enum BuiltIn {
     Contrast,
     /// An abrupt substrate step of 60 mV over ~10 Å, with a few molecules.
     Step,
+    /// A flat sample (Φ* = 0 everywhere): the noise floor of a method.
+    Flat,
 }
 
 /// Height of the quantum dot above the surface, Å (paper: 20 Å).
@@ -196,6 +198,13 @@ impl BuiltIn {
                 let k = ISLAND_VARIATION_V / (hi - lo).max(1e-300);
                 let factor = if self == BuiltIn::Contrast { 3.0 } else { 1.0 };
                 (raw.map_values(|v| (v - lo) * k * factor), mask)
+            }
+            BuiltIn::Flat => {
+                let m = size * 1e-10;
+                (
+                    Map2::filled(n, n, 0.0, m, m)?,
+                    Map2::filled(n, n, 0.0, m, m)?,
+                )
             }
             BuiltIn::Step => {
                 let m = size * 1e-10;
