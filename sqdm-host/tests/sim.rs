@@ -118,3 +118,39 @@ fn bad_inputs_give_errors_not_panics() {
     let e = simulate(&cfg, &|_| {}).unwrap_err().to_string();
     assert!(e.contains("stc.gain"), "{e}");
 }
+
+fn sqdm_potential_mse(sample: BuiltIn, pixels: usize, scan_time_s: f64, seed: u64) -> (f64, bool) {
+    use sqdm_host::sim::run::Method;
+    let s = sample
+        .build(pixels, 600.0, &PotentialReference::paper())
+        .unwrap();
+    let mut cfg = SimConfig::paper(s);
+    cfg.method = Method::Sqdm;
+    cfg.controllers = vec![ControllerKind::Stc];
+    cfg.scan_time_s = scan_time_s;
+    cfg.seed = seed;
+    let out = simulate(&cfg, &|_| {}).unwrap();
+    let p = &out.potentials[0].record;
+    (p.mse_v2, p.lost)
+}
+
+#[test]
+fn sqdm_mse_falls_as_the_scan_time_rises() {
+    // The paper's Fig. image_MSE_PSNR trend, with the method that tracks
+    // (the paper method's STC error is dominated by the background slide
+    // and stays flat; see README).
+    let mse: Vec<f64> = [7200.0, 14400.0, 21600.0]
+        .iter()
+        .map(|&t| sqdm_potential_mse(BuiltIn::Island, 100, t, 2).0)
+        .collect();
+    assert!(mse[0] > mse[1] && mse[1] > mse[2], "{mse:?}");
+}
+
+#[test]
+fn sqdm_meets_the_headline_on_the_island_at_2h() {
+    // Issue target: ≥ 70 dB at 2 h on the island (200 px), no dip lost.
+    let (mse, lost) = sqdm_potential_mse(BuiltIn::Island, 200, 7200.0, 1);
+    let psnr = sqdm_host::sim::metrics::psnr_db(mse);
+    assert!(!lost);
+    assert!(psnr >= 70.0, "PSNR {psnr} dB");
+}

@@ -9,7 +9,7 @@
 //! * [`messages`]: postcard-encoded [`Request`], [`Response`] and
 //!   [`Event`] enums, bounded (`heapless`) and versioned by
 //!   [`PROTOCOL_VERSION`].
-//! * [`board`]: the board's side — [`Core`] for the sample interrupt
+//! * [`board`](mod@board): the board's side — [`Core`] for the sample interrupt
 //!   (loop, telemetry ring with drop counting, line recorder, sweep) and
 //!   [`Handler`] for the main context (decode, validate with sqdm-core,
 //!   swap, answer, stream).

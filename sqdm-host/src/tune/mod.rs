@@ -8,7 +8,7 @@
 //!    the parameters with standard errors and the spectrum minima V_min∓.
 //!    A local sweep over one dip fits the reduced model (parabola + that
 //!    dip); the other dip's parameters are reported as absent.
-//! 3. [`derive`] turns the fit into controller parameters: the paper's
+//! 3. [`derive`](mod@derive) turns the fit into controller parameters: the paper's
 //!    guidelines plus gains from target loop rates, as a
 //!    [`ParamSet`](crate::sim::run::ParamSet) for `sqdm simulate --params`.
 //!
