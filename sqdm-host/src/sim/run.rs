@@ -292,6 +292,44 @@ pub struct RunRecord {
     pub recovered_pixels: Option<usize>,
 }
 
+impl RunRecord {
+    /// The figures of `image` against `reference` (and `input`) for a run
+    /// of `cfg`; the dip-map-only fields are empty and `lost` is false.
+    fn new(
+        cfg: &SimConfig,
+        dip: &str,
+        controller: ControllerKind,
+        image: &Map2,
+        reference: &Map2,
+        input: &Map2,
+    ) -> Self {
+        let stats = error_stats(image, reference);
+        Self {
+            dip: dip.to_string(),
+            controller,
+            feedforward: cfg.feedforward,
+            method: cfg.method,
+            numeric: cfg.numeric,
+            sample: cfg.sample.name.clone(),
+            scan_time_s: cfg.scan_time_s,
+            pixels: cfg.pixels(),
+            mse_v2: stats.mse_v2,
+            mse_mv2: stats.mse_mv2,
+            psnr_db: stats.psnr_db,
+            err_min_v: stats.err_min_v,
+            err_max_v: stats.err_max_v,
+            err_mean_v: stats.err_mean_v,
+            lost: false,
+            vs_input: error_stats(image, input),
+            backward: None,
+            stc_offset_v: None,
+            longest_off_dip_samples: None,
+            off_dip_fraction: None,
+            recovered_pixels: None,
+        }
+    }
+}
+
 /// A finished dip-map run.
 #[derive(Clone, Debug)]
 pub struct DipResult {
@@ -482,29 +520,14 @@ pub fn run_dip(
         Dip::Negative => &cfg.sample.v_neg,
         Dip::Positive => &cfg.sample.v_pos,
     };
-    let stats = error_stats(&map, &reference);
     let record = RunRecord {
-        dip: dip.name().to_string(),
-        controller: kind,
-        feedforward: cfg.feedforward,
-        method: cfg.method,
-        numeric: cfg.numeric,
-        sample: cfg.sample.name.clone(),
-        scan_time_s: cfg.scan_time_s,
-        pixels: cfg.pixels(),
-        mse_v2: stats.mse_v2,
-        mse_mv2: stats.mse_mv2,
-        psnr_db: stats.psnr_db,
-        err_min_v: stats.err_min_v,
-        err_max_v: stats.err_max_v,
-        err_mean_v: stats.err_mean_v,
         lost: scan.lost(),
-        vs_input: error_stats(&map, input),
         backward: Some(error_stats(&backward, &reference)),
         stc_offset_v: offset,
         longest_off_dip_samples: Some(scan.longest_off_dip),
         off_dip_fraction: Some(scan.off_dip_samples as f64 / scan.samples.max(1) as f64),
         recovered_pixels: Some(scan.recovered_pixels),
+        ..RunRecord::new(cfg, dip.name(), kind, &map, &reference, input)
     };
     Ok(DipResult {
         dip,
@@ -533,29 +556,9 @@ fn potential(
         Some(p) => p.clone(),
         None => phi(&cfg.sample.v_neg, &cfg.sample.v_pos)?,
     };
-    let stats = error_stats(&image, &reference);
     let record = RunRecord {
-        dip: "potential".into(),
-        controller: neg.controller,
-        feedforward: cfg.feedforward,
-        method: cfg.method,
-        numeric: cfg.numeric,
-        sample: cfg.sample.name.clone(),
-        scan_time_s: cfg.scan_time_s,
-        pixels: cfg.pixels(),
-        mse_v2: stats.mse_v2,
-        mse_mv2: stats.mse_mv2,
-        psnr_db: stats.psnr_db,
-        err_min_v: stats.err_min_v,
-        err_max_v: stats.err_max_v,
-        err_mean_v: stats.err_mean_v,
         lost: neg.record.lost || pos.record.lost,
-        vs_input: error_stats(&image, &input),
-        backward: None,
-        stc_offset_v: None,
-        longest_off_dip_samples: None,
-        off_dip_fraction: None,
-        recovered_pixels: None,
+        ..RunRecord::new(cfg, "potential", neg.controller, &image, &reference, &input)
     };
     Ok(PotentialResult {
         controller: neg.controller,
