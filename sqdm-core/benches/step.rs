@@ -77,6 +77,10 @@ fn bench_numeric<T: Real>(c: &mut Criterion, suffix: &str) {
             "twodof_step_stc",
             FeedbackParams::Stc(StcParams::paper(Dip::Negative)),
         ),
+        (
+            "twodof_step_tracker",
+            FeedbackParams::Tracker(TrackerParams::for_dip(Dip::Negative, 20.0)),
+        ),
     ] {
         let p = ControllerParams {
             ts,
