@@ -292,9 +292,21 @@ impl Spectrum {
     /// the dips sit at `dips`. Newton's method from the dip parameter,
     /// kept inside ±1 dip width; fails if no minimum lies there.
     pub fn dip_minimum(&self, dip: Dip, dips: DipPositions) -> Result<f64, ParamError> {
+        self.dip_minimum_from(dip, dips, 0.0)
+    }
+
+    /// [`Self::dip_minimum`] with Newton's method started `offset` V from the
+    /// dip parameter (e.g. the previous pixel's minimum offset: two
+    /// iterations instead of six when the map is scanned pixel by pixel).
+    pub fn dip_minimum_from(
+        &self,
+        dip: Dip,
+        dips: DipPositions,
+        offset: f64,
+    ) -> Result<f64, ParamError> {
         let center = dips.get(dip) as f64;
         let w = self.params.width(dip) as f64;
-        let mut v = center;
+        let mut v = center + if offset.abs() < w { offset } else { 0.0 };
         for _ in 0..60 {
             let (_, d1, d2) = self.with_derivatives(v, dips);
             if d2 <= 0.0 {

@@ -348,8 +348,14 @@ pub fn scan_dip<T: Real>(
 
 /// The per-pixel reference: the spectrum minimum next to `dip`.
 pub fn minima(spectrum: &Spectrum, dip: Dip, dips: &[DipPositions]) -> Result<Vec<f64>, SimError> {
+    // Warm start from the previous pixel's offset from its dip parameter.
+    let mut offset = 0.0;
     dips.iter()
-        .map(|d| spectrum.dip_minimum(dip, *d).map_err(SimError::from))
+        .map(|d| {
+            let v = spectrum.dip_minimum_from(dip, *d, offset)?;
+            offset = v - d.get(dip) as f64;
+            Ok(v)
+        })
         .collect()
 }
 
