@@ -1,6 +1,11 @@
 //! sqdm-hal: analog front end, converter drivers, sample loop and wire protocol.
 #![no_std]
 #![forbid(unsafe_code)]
+// Board code must not panic: no unwrap/expect/panic outside tests.
+#![cfg_attr(
+    not(test),
+    deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)
+)]
 
 pub mod drivers;
 pub mod emulation;
