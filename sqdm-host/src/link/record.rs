@@ -64,7 +64,26 @@ pub fn record(
     opts: &RecordOptions,
 ) -> Result<Recording, LinkError> {
     let started = Instant::now();
-    let params = client.get_params()?;
+    let mut reconnects = 0;
+    // The link may drop before the first answer too: the same reconnect
+    // rule as during the recording.
+    let params = loop {
+        match client.get_params() {
+            Ok(p) => break p,
+            Err(e) if e.is_link_failure() => {
+                client.close();
+                if started.elapsed() > opts.limit {
+                    return Err(e);
+                }
+                std::thread::sleep(Duration::from_millis(100));
+                if let Ok(c) = reconnect() {
+                    *client = c;
+                    reconnects += 1;
+                }
+            }
+            Err(e) => return Err(e),
+        }
+    };
     let pixels = usize::from(params.feedforward.bins);
     let length_a = f64::from(params.feedforward.x_end - params.feedforward.x_start);
     if opts.decimation > 0 {
@@ -78,7 +97,6 @@ pub fn record(
     let mut next = 0u32;
     let mut telemetry = Vec::new();
     let mut dropped = 0;
-    let mut reconnects = 0;
     while (lines.len() as u32) < wanted {
         if started.elapsed() > opts.limit {
             return Err(LinkError::Invalid(format!(
