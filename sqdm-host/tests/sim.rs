@@ -154,3 +154,27 @@ fn sqdm_meets_the_headline_on_the_island_at_2h() {
     assert!(!lost);
     assert!(psnr >= 70.0, "PSNR {psnr} dB");
 }
+
+#[test]
+fn auto_params_fit_the_first_pixel_and_meet_the_headline() {
+    // `--params auto`: the controllers only know a fit of a simulated sweep
+    // at the first pixel; the images are still judged against the truth.
+    use sqdm_host::sim::run::{auto_params, Method};
+    let s = BuiltIn::Island
+        .build(200, 600.0, &PotentialReference::paper())
+        .unwrap();
+    let mut cfg = SimConfig::paper(s);
+    cfg.method = Method::Sqdm;
+    cfg.controllers = vec![ControllerKind::Stc];
+    let (params, model) = auto_params(&cfg).unwrap();
+    // The fit is close to, but not, the plant's spectrum.
+    let truth = cfg.plant.spectrum;
+    assert!((model.spectrum.w_neg - truth.w_neg).abs() / truth.w_neg < 0.05);
+    assert!(model.spectrum != truth);
+    cfg.params = params;
+    cfg.controller_model = Some(model);
+    let out = simulate(&cfg, &|_| {}).unwrap();
+    let p = &out.potentials[0].record;
+    assert!(!p.lost);
+    assert!(p.psnr_db >= 70.0, "PSNR {} dB", p.psnr_db);
+}

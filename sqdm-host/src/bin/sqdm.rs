@@ -151,7 +151,8 @@ struct SimulateArgs {
     /// (the paper's controller as published).
     #[arg(long, value_enum, default_value_t = Method::Sqdm)]
     method: Method,
-    /// Controller parameters: `paper` (Tab. III) or a JSON file.
+    /// Controller parameters: `paper` (Tab. III), `auto` (fit a sweep at
+    /// the first pixel and derive everything from it) or a JSON file.
     #[arg(long, default_value = "paper")]
     params: String,
     /// Scan time per dip map (e.g. 2h, 30min).
@@ -218,10 +219,14 @@ fn simulate_cmd(a: SimulateArgs) -> Result<(), SimError> {
         ControllerChoice::Stc => vec![ControllerKind::Stc],
         ControllerChoice::Both => vec![ControllerKind::Esc, ControllerKind::Stc],
     };
-    cfg.params = if a.params == "paper" {
-        ParamSet::paper()
-    } else {
-        ParamSet::from_file(std::path::Path::new(&a.params))?
+    cfg.params = match a.params.as_str() {
+        "paper" => ParamSet::paper(),
+        "auto" => {
+            let (params, model) = sqdm_host::sim::run::auto_params(&cfg)?;
+            cfg.controller_model = Some(model);
+            params
+        }
+        file => ParamSet::from_file(std::path::Path::new(file))?,
     };
     let bar = progress_bar(cfg.total_samples(), "simulating");
     let started = std::time::Instant::now();
@@ -240,6 +245,7 @@ fn simulate_cmd(a: SimulateArgs) -> Result<(), SimError> {
             "numeric": cfg.numeric,
             "params": cfg.params,
             "plant": cfg.plant,
+            "controller_model": cfg.controller_model,
             "elapsed_s": elapsed,
         }),
     )?;

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 use sqdm_core::{
     ControllerParams, Dip, DipPositions, EscParams, FeedbackParams, FeedforwardParams,
     FeedforwardSource, GainCompensation, LimitParams, PlantParams, PotentialReference, Spectrum,
-    Stc, StcParams, Tracker, TrackerParams,
+    SpectrumParams, Stc, StcParams, Tracker, TrackerParams,
 };
 
 /// Which feedback law.
@@ -188,6 +188,19 @@ pub struct SimConfig {
     pub trace: Option<TraceSpec>,
     /// What the `sqdm` method images.
     pub image_source: ImageSource,
+    /// The spectrum model the controllers are built on (`--params auto`: the
+    /// fit of a sweep at the first pixel); `None`: the plant's own.
+    pub controller_model: Option<ControllerModel>,
+}
+
+/// A spectrum model for the controllers, as a board has it after
+/// procedure step 1 (a local sweep and its fit).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct ControllerModel {
+    /// The fitted spectrum parameters.
+    pub spectrum: SpectrumParams,
+    /// The fitted dip positions at the first pixel.
+    pub first_pixel: DipPositions,
 }
 
 impl SimConfig {
@@ -211,6 +224,7 @@ impl SimConfig {
             numeric: Numeric::F32,
             trace: None,
             image_source: ImageSource::Bias,
+            controller_model: None,
         }
     }
 
@@ -427,37 +441,34 @@ pub fn run_dip(
     kind: ControllerKind,
     progress: &(dyn Fn(u64) + Sync),
 ) -> Result<DipResult, SimError> {
+    // The truth (the plant's spectrum) judges the images; the controllers
+    // only know the model they were given: the fitted one with
+    // `--params auto`, else the plant's own.
     let spectrum = Spectrum::new(cfg.plant.spectrum)?;
     let dips = dip_positions(&cfg.sample);
     let reference = minima(&spectrum, dip, &dips)?;
+    let (model, start) = match &cfg.controller_model {
+        Some(m) => (Spectrum::new(m.spectrum)?, m.first_pixel),
+        None => (spectrum, dips[0]),
+    };
     let params = controller_params(cfg, dip, kind);
     // Procedure step 2: start at the reference point of the first pixel.
     let tracker = match &params.feedback {
-        FeedbackParams::Tracker(t) => Some(Tracker::<f32>::new(
-            t,
-            &spectrum,
-            dip,
-            dips[0],
-            cfg.ts as f32,
-        )?),
+        FeedbackParams::Tracker(t) => {
+            Some(Tracker::<f32>::new(t, &model, dip, start, cfg.ts as f32)?)
+        }
         _ => None,
     };
     let (vb0, offset) = match kind {
-        ControllerKind::Esc => (reference[0], None),
+        ControllerKind::Esc => (model.dip_minimum(dip, start)?, None),
         ControllerKind::Stc if tracker.is_some() => {
             let t = tracker
                 .as_ref()
                 .map_or(0.0, |t| t.operating_offset() as f64);
-            (dips[0].get(dip) as f64 + t, Some(t))
+            (start.get(dip) as f64 + t, Some(t))
         }
         ControllerKind::Stc => {
-            let stc = Stc::<f32>::new(
-                &cfg.params.dip(dip).stc,
-                &spectrum,
-                dip,
-                dips[0],
-                cfg.ts as f32,
-            )?;
+            let stc = Stc::<f32>::new(&cfg.params.dip(dip).stc, &model, dip, start, cfg.ts as f32)?;
             (stc.operating_point() as f64, Some(stc.offset() as f64))
         }
     };
@@ -470,6 +481,7 @@ pub fn run_dip(
         seed: cfg.seed + if dip == Dip::Positive { 1 } else { 0 },
         trace: cfg.trace,
         kick: None,
+        model: Some((model.params().to_owned(), start)),
     };
     let scan = match cfg.numeric {
         Numeric::F32 => {
@@ -490,12 +502,12 @@ pub fn run_dip(
         // lags cancel to first order), and the reported dip position is the
         // model's spectrum minimum next to it.
         let to_minimum = |v: f64| {
-            let mut d = dips[0];
+            let mut d = start;
             match dip {
                 Dip::Negative => d.v_neg = v as f32,
                 Dip::Positive => d.v_pos = v as f32,
             }
-            spectrum.dip_minimum(dip, d).unwrap_or(f64::NAN)
+            model.dip_minimum(dip, d).unwrap_or(f64::NAN)
         };
         // The estimate is the dip parameter already; the bias sits the
         // operating offset from it.
@@ -593,4 +605,47 @@ pub fn simulate(cfg: &SimConfig, progress: &(dyn Fn(u64) + Sync)) -> Result<SimO
 /// Error image of a Φ* result.
 pub fn potential_error(p: &PotentialResult) -> Map2 {
     error_map(&p.image, &p.reference)
+}
+
+/// `--params auto`: procedure step 1 done by the program. A sweep of the
+/// plant at the sample's first pixel (Vb from 0.5 V below V⁻ to 0.5 V above
+/// V⁺, 2 mV steps, 0.5 s per point, the plant's noise) is fitted
+/// (`crate::tune`), and the controllers get the fitted spectrum, the fitted
+/// dip positions and the parameters derived from them. No hand-set number.
+pub fn auto_params(cfg: &SimConfig) -> Result<(ParamSet, ControllerModel), SimError> {
+    use crate::tune::{fit::FitOptions, synthetic_sweep, tune, TuneOptions};
+    let first = dip_positions(&cfg.sample)[0];
+    let range = (first.v_neg as f64 - 0.5, first.v_pos as f64 + 0.5);
+    let points = ((range.1 - range.0) / 2e-3).round() as usize + 1;
+    let dwell = 0.5;
+    let sweep = synthetic_sweep(
+        &cfg.plant.spectrum,
+        first,
+        range,
+        points,
+        dwell,
+        &cfg.plant,
+        cfg.seed + 100,
+    )
+    .map_err(|e| SimError::Invalid(format!("auto: {e}")))?;
+    let opts = TuneOptions {
+        fit: FitOptions {
+            lag: FitOptions::lag_of(cfg.plant.pll_omega as f64, dwell),
+            ..FitOptions::default()
+        },
+        ..TuneOptions::default()
+    };
+    let report = tune(&sweep, &opts, "first-pixel sweep")
+        .map_err(|e| SimError::Invalid(format!("auto: {e}")))?;
+    let mut params = report.derived.params;
+    params.feedforward_window = cfg.params.feedforward_window;
+    params.feedforward_source = cfg.params.feedforward_source;
+    params.feedforward_after_lines = cfg.params.feedforward_after_lines;
+    Ok((
+        params,
+        ControllerModel {
+            spectrum: report.fit.spectrum_params(),
+            first_pixel: report.fit.dip_positions(),
+        },
+    ))
 }

@@ -152,6 +152,9 @@ pub struct ScanSpec {
     /// An optional bias step at a given time: (t in s, ΔV in V), for the
     /// dip-shape experiments (bias moved onto the other slope).
     pub kick: Option<(f64, f64)>,
+    /// The spectrum model and first-pixel dip positions the controller is
+    /// built on (`None`: the plant's spectrum and the map's first pixel).
+    pub model: Option<(sqdm_core::SpectrumParams, DipPositions)>,
 }
 
 /// The result of one dip-map scan.
@@ -224,7 +227,11 @@ pub fn scan_dip<T: Real>(
         )));
     }
     let spectrum = Spectrum::new(plant.spectrum)?;
-    let ctrl = TwoDof::<T>::new(params, &spectrum, dips[0], FF_CAPACITY)?;
+    let (model, start) = match &spec.model {
+        Some((m, s)) => (Spectrum::new(*m)?, *s),
+        None => (spectrum, dips[0]),
+    };
+    let ctrl = TwoDof::<T>::new(params, &model, start, FF_CAPACITY)?;
     let mut st = TwoDofState::<T, FF_CAPACITY>::new(T::from_f32(vb0 as f32));
     let mut plant_sim = Plant::new(plant, params.ts, spec.seed, vb0 as f32, dips[0])?;
     let width = spectrum.params().width(params.dip) as f64;
