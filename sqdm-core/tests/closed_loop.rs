@@ -267,3 +267,59 @@ fn tracker_recovers_a_dip_that_jumped_off_the_loop() {
         }
     }
 }
+
+#[test]
+fn tracker_runs_the_same_in_fixed_point() {
+    // One implementation, two number types: the tracker's loop on the noisy
+    // plant with the dip moving gives the same bias in Fx as in f32.
+    let spectrum = Spectrum::paper();
+    let start = SpectrumParams::paper_positions();
+    let p = params(
+        Dip::Negative,
+        FeedbackParams::Tracker(TrackerParams::for_dip(Dip::Negative, 20.0)),
+        5e-3,
+    );
+    fn run<T: Real>(p: &ControllerParams, spectrum: &Spectrum, start: DipPositions) -> Vec<f32> {
+        let ctrl = TwoDof::<T>::new(p, spectrum, start, N).unwrap();
+        let offset = match ctrl.feedback() {
+            Feedback::Tracker(t) => t.operating_offset(),
+            _ => unreachable!(),
+        };
+        let vb0 = start.v_neg + offset;
+        let mut st = TwoDofState::<T, N>::new(T::from_f32(vb0));
+        let mut plant = Plant::new(&plant_params(0.03), 5e-3, 9, vb0, start).unwrap();
+        (0..6000)
+            .map(|n| {
+                // A 60 mV ramp of the dip over 10 s.
+                let dips = DipPositions {
+                    v_neg: start.v_neg - 0.06 * (n as f32 / 2000.0).min(1.0),
+                    v_pos: start.v_pos,
+                };
+                let o = ctrl.step_f32(&mut st, plant.measure(), 300.0);
+                plant.apply(o.vb_mod.to_f32(), dips);
+                o.vb.to_f32()
+            })
+            .collect()
+    }
+    let a = run::<f32>(&p, &spectrum, start);
+    let b = run::<Fx>(&p, &spectrum, start);
+    let rms = (a
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| ((x - y) as f64).powi(2))
+        .sum::<f64>()
+        / a.len() as f64)
+        .sqrt();
+    assert!(rms < 1e-6, "RMS difference {rms} V");
+    // And it tracked the ramp: the end is at the moved dip's operating point.
+    let ctrl = TwoDof::<f32>::new(&p, &spectrum, start, N).unwrap();
+    let offset = match ctrl.feedback() {
+        Feedback::Tracker(t) => t.operating_offset(),
+        _ => unreachable!(),
+    };
+    let end = *a.last().unwrap();
+    assert!(
+        (end - (start.v_neg - 0.06 + offset)).abs() < 0.5e-3,
+        "{end}"
+    );
+}
