@@ -131,20 +131,26 @@ fn island_dipoles(size: f64, scale: f64) -> Vec<Dipole> {
     d
 }
 
-/// Φ* and the island mask (1 over the island, blurred over ~z) on an
-/// `n×n` pixel grid of side `size` Å.
-fn island_phi(n: usize, size: f64, scale: f64) -> Result<(Map2, Map2), MapError> {
-    let d = island_dipoles(size, scale);
+/// The potential of `dipoles` at the pixel centres of an `n×n` grid of
+/// side `size` Å, seen from the dot's height.
+fn potential_map(dipoles: &[Dipole], n: usize, size: f64) -> Result<Map2, MapError> {
     let m = size * 1e-10;
     let px = size / n as f64;
-    let phi = Map2::from_fn(n, n, m, m, |i, j| {
+    Map2::from_fn(n, n, m, m, |i, j| {
         dipole_potential(
-            &d,
+            dipoles,
             (i as f64 + 0.5) * px,
             (j as f64 + 0.5) * px,
             HEIGHT_ANGSTROM,
         )
-    })?;
+    })
+}
+
+/// Φ* and the island mask (1 over the island, blurred over ~z) on an
+/// `n×n` pixel grid of side `size` Å.
+fn island_phi(n: usize, size: f64, scale: f64) -> Result<(Map2, Map2), MapError> {
+    let d = island_dipoles(size, scale);
+    let phi = potential_map(&d, n, size)?;
     // The island's height changes the dip separation smoothly: the same
     // dipole kernel over the island's molecules only, normalised to 1.
     let island: Vec<Dipole> = d
@@ -152,14 +158,7 @@ fn island_phi(n: usize, size: f64, scale: f64) -> Result<(Map2, Map2), MapError>
         .filter(|m| in_island(m.x, m.y, size))
         .map(|m| Dipole { p: 1.0, ..*m })
         .collect();
-    let raw = Map2::from_fn(n, n, m, m, |i, j| {
-        dipole_potential(
-            &island,
-            (i as f64 + 0.5) * px,
-            (j as f64 + 0.5) * px,
-            HEIGHT_ANGSTROM,
-        )
-    })?;
+    let raw = potential_map(&island, n, size)?;
     let peak = raw.max().unwrap_or(1.0).max(1e-300);
     let mask = raw.map_values(|v| v / peak);
     Ok((phi, mask))
@@ -217,14 +216,7 @@ impl BuiltIn {
                 })?;
                 let mut d = island_dipoles(size, 1.0);
                 d.retain(|m| !in_island(m.x, m.y, size));
-                let extra = Map2::from_fn(n, n, m, m, |i, j| {
-                    dipole_potential(
-                        &d,
-                        (i as f64 + 0.5) * px,
-                        (j as f64 + 0.5) * px,
-                        HEIGHT_ANGSTROM,
-                    )
-                })?;
+                let extra = potential_map(&d, n, size)?;
                 let extra = scale_to(&extra, 0.03);
                 let phi = step.zip_with(&extra, |a, b| a + b)?;
                 (phi, Map2::filled(n, n, 0.0, m, m)?)
