@@ -31,12 +31,14 @@ use super::frame::{
     encode_message, Channel, FrameDecoder, FrameError, Header, MAX_WIRE, PROTOCOL_VERSION,
 };
 use super::messages::{
-    Applied, BoardParams, BoardStatus, Event, Identity, LineChunk, LineStatus, LinkCounters,
-    Request, Response, StateCode, SweepChunk, SweepPoint, SweepRequest, SweepState, SweepStatus,
-    TelemetrySample, TelemetryStatus, WireError, LINE_CHUNK, SWEEP_CHUNK, TELEMETRY_BATCH,
+    Applied, BoardParams, BoardStatus, Capabilities, Event, Identity, LineChunk, LineStatus,
+    LinkCounters, PilBias, PilSample, Request, Response, StateCode, SweepChunk, SweepPoint,
+    SweepRequest, SweepState, SweepStatus, TelemetrySample, TelemetryStatus, WireError, LINE_CHUNK,
+    SWEEP_CHUNK, TELEMETRY_BATCH,
 };
+use super::pil::PilFrontEnd;
 use crate::frontend::{AnalogFrontEnd, LineDetector};
-use crate::sample_loop::{Deadline, Events, LoopConfig, Mode, SampleLoop, TickReport};
+use crate::sample_loop::{Deadline, Events, LoopConfig, Mode, NoDeadline, SampleLoop, TickReport};
 
 /// Telemetry ring capacity, samples.
 pub const TELEMETRY_RING: usize = 256;
@@ -296,6 +298,7 @@ pub struct Core<T, const N: usize, const L: usize> {
     lines: LineStore<N, L>,
     sweep: Sweep,
     arms: u32,
+    last_pil: Option<PilBias>,
 }
 
 impl<T: Real, const N: usize, const L: usize> Core<T, N, L> {
@@ -314,7 +317,32 @@ impl<T: Real, const N: usize, const L: usize> Core<T, N, L> {
             lines: LineStore::new(),
             sweep: Sweep::new(),
             arms: 0,
+            last_pil: None,
         }
+    }
+
+    /// Processor in the loop: one [`Core::tick`] on a sample measured by
+    /// the host (a [`PilFrontEnd`] over it, the loop's safe window, no
+    /// deadline: the tick runs in lockstep with the host). A sample with
+    /// the index of the one answered last is a retry and gets the same
+    /// answer without a tick; `Arm` forgets the last answer.
+    pub fn pil_tick(&mut self, sample: &PilSample) -> PilBias {
+        if let Some(last) = self.last_pil.filter(|l| l.tick == sample.tick) {
+            return last;
+        }
+        let mut fe = PilFrontEnd::new(*sample, self.sample_loop.config().window);
+        let report = self.tick(&mut fe, &mut NoDeadline);
+        let bias = PilBias {
+            tick: sample.tick,
+            wrote: fe.written().is_some(),
+            vb_mod: self.dac_v,
+            vb: report.vb,
+            state: StateCode::of(report.mode, self.sweeping()),
+            faults: report.faults.0,
+            passes: report.passes,
+        };
+        self.last_pil = Some(bias);
+        bias
     }
 
     /// One sample, called by the timer every Ts: the loop's tick, then the
@@ -799,6 +827,7 @@ impl<T: Real, const N: usize, const L: usize> Handler<T, N, L> {
                     c.sweep.done = 0;
                     c.telemetry.clear();
                     c.arms = c.arms.wrapping_add(1);
+                    c.last_pil = None;
                     Ok(())
                 })?;
                 Response::Mode(Mode::Idle)
@@ -917,6 +946,12 @@ impl<T: Real, const N: usize, const L: usize> Handler<T, N, L> {
                     c.telemetry_sent = 0;
                 });
                 Response::Ack
+            }
+            Request::PilSample(sample) => {
+                if self.identity.capabilities & Capabilities::PIL == 0 {
+                    return Err(WireError::UnknownRequest);
+                }
+                core.with(|c| Response::PilBias(c.pil_tick(&sample)))
             }
         })
     }

@@ -204,6 +204,11 @@ pub enum Request {
     },
     /// Zero the loop and link counters ([`Response::Ack`]).
     ResetCounters,
+    /// Processor in the loop (boards with [`Capabilities::PIL`]): one
+    /// sample measured by the host; the board runs one tick of its loop on
+    /// it at once and answers [`Response::PilBias`]. Others answer
+    /// [`WireError::UnknownRequest`].
+    PilSample(PilSample),
 }
 
 impl Request {
@@ -215,6 +220,58 @@ impl Request {
             Request::Arm { .. } | Request::Sweep(_) | Request::ResetCounters
         )
     }
+}
+
+/// One sample of the processor-in-the-loop link ([`Request::PilSample`]):
+/// what the board's converters would have read at this sample instant.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct PilSample {
+    /// The host's sample index, echoed in [`PilBias::tick`]. A sample with
+    /// the index of the previous one is a retry: the board answers it again
+    /// without ticking (so the request is idempotent).
+    pub tick: u32,
+    /// Δf, Hz.
+    pub delta_f: f32,
+    /// Fast-axis position, Å.
+    pub x: f32,
+    /// Slow-axis position, Å.
+    pub y: f32,
+    /// Read failures of this sample ([`PilSample::DELTA_F_FAILED`], …;
+    /// 0 = every read succeeded).
+    pub flags: u8,
+}
+
+impl PilSample {
+    /// The Δf read failed on the converter or its bus.
+    pub const DELTA_F_FAILED: u8 = 1 << 0;
+    /// The Δf converter returned an end code (`delta_f` is the clipped value).
+    pub const DELTA_F_SATURATED: u8 = 1 << 1;
+    /// The position read failed on the converter or its bus.
+    pub const POSITION_FAILED: u8 = 1 << 2;
+    /// A position converter returned an end code.
+    pub const POSITION_SATURATED: u8 = 1 << 3;
+}
+
+/// The board's answer to a [`PilSample`]: what its loop wrote to the DAC.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct PilBias {
+    /// [`PilSample::tick`] of the sample answered.
+    pub tick: u32,
+    /// Whether the tick wrote the bias (the host applies `vb_mod` from the
+    /// next sample instant on; otherwise the DAC keeps its value).
+    pub wrote: bool,
+    /// The bias on the DAC after the tick, V (NaN before the first write).
+    pub vb_mod: f32,
+    /// Image bias Vb (no dither), V.
+    pub vb: f32,
+    /// [`StateCode`] after the tick.
+    pub state: u8,
+    /// Latched fault bits ([`Faults`]).
+    pub faults: u8,
+    /// Scan passes the board's line detector has seen.
+    pub passes: u32,
 }
 
 /// What the board is and can do.
@@ -679,6 +736,8 @@ pub enum Response {
     Line(LineChunk),
     /// Any request refused: the typed reason. Nothing changed on the board.
     Error(WireError),
+    /// To `PilSample`.
+    PilBias(PilBias),
 }
 
 /// Unsolicited messages (board → host).

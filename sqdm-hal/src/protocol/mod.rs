@@ -13,6 +13,8 @@
 //!   (loop, telemetry ring with drop counting, line recorder, sweep) and
 //!   [`Handler`] for the main context (decode, validate with sqdm-core,
 //!   swap, answer, stream).
+//! * [`pil`]: processor in the loop, the front end over a sample received
+//!   from the host.
 //!
 //! # Byte layout
 //!
@@ -53,6 +55,7 @@
 //! | `Status` | `Status(BoardStatus)` | mode, loop counters, link counters, drops |
 //! | `GetLine{pass, offset}` | `Line(LineChunk)` | ≤ 64 pixels; the last `L` passes are kept |
 //! | `ResetCounters` | `Ack` | |
+//! | `PilSample(PilSample)` | `PilBias(PilBias)` | boards with capability `PIL` only: one loop tick on the host's sample ([`pil`]) |
 //!
 //! Any request can be answered with `Error(WireError)` instead; the board
 //! then changed nothing. A CRC-valid frame whose payload is no known
@@ -73,6 +76,7 @@
 pub mod board;
 pub mod frame;
 pub mod messages;
+pub mod pil;
 
 pub use board::{board, Core, Handler, Lock, EVENTS_PER_POLL, SWEEP_CAPACITY, TELEMETRY_RING};
 pub use frame::{
@@ -81,6 +85,7 @@ pub use frame::{
     MAX_WIRE, PROTOCOL_VERSION,
 };
 pub use messages::*;
+pub use pil::{HostReadError, PilFrontEnd};
 
 #[cfg(test)]
 mod tests;

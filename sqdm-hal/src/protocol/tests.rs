@@ -13,7 +13,7 @@ use sqdm_core::{Dip, Problem, Spectrum, SpectrumParams};
 use super::*;
 use crate::emulation::{ConstantMap, PlantFrontEnd, ScanGenerator, ScanParams};
 use crate::frontend::{BiasRange, CodeScale, LineDetector};
-use crate::sample_loop::{LoopConfig, Mode, NoDeadline};
+use crate::sample_loop::{ConverterFault, Events, HoldReason, LoopConfig, Mode, NoDeadline};
 
 fn cases() -> u32 {
     std::env::var("SQDM_FUZZ_CASES")
@@ -193,13 +193,17 @@ fn params() -> BoardParams {
 
 impl TestBoard {
     fn new() -> Self {
+        Self::with_identity(identity())
+    }
+
+    fn with_identity(id: Identity) -> Self {
         let dac = CodeScale::<20>::from_end_codes(-10.0, 10.0).unwrap();
         let window = BiasRange::new(-5.0, 5.0, &dac).unwrap();
         let config = LoopConfig::new(window, LineDetector::new(0.5).unwrap());
         let dips = SpectrumParams::paper_positions();
         let vb0 = -1.1;
         let (core, handler) =
-            board::<f32, N, L>(params(), Spectrum::paper(), dips, config, vb0, identity()).unwrap();
+            board::<f32, N, L>(params(), Spectrum::paper(), dips, config, vb0, id).unwrap();
         let scan = ScanGenerator::new(ScanParams::new(100.0, 10, 3, 0.1), 5e-3).unwrap();
         let fe = PlantFrontEnd::new(
             &sqdm_core::PlantParams::paper(),
@@ -342,7 +346,7 @@ fn every_request_is_answered() {
     assert_eq!(st.link.requests, 11);
     assert!(matches!(
         b.request(Request::Stop),
-        Response::Mode(Mode::SafeHold(crate::sample_loop::HoldReason::Commanded))
+        Response::Mode(Mode::SafeHold(HoldReason::Commanded))
     ));
     // Some passes of 20 samples are complete, the current one is not.
     let completed = st.lines.completed;
@@ -623,4 +627,180 @@ fn unknown_version_and_corrupt_frames_are_typed_or_counted() {
         (c.crc_errors, c.oversize, c.unknown, c.version_mismatch),
         (1, 1, 3, 1)
     );
+}
+
+// ---- processor in the loop ---------------------------------------------------
+
+fn pil_board() -> TestBoard {
+    let mut id = identity();
+    id.capabilities |= Capabilities::PIL;
+    TestBoard::with_identity(id)
+}
+
+/// The sample a board's converters would read from `fe` now (one sample
+/// instant), as the host sends it.
+fn pil_sample(fe: &mut PlantFrontEnd<ConstantMap>, tick: u32) -> PilSample {
+    use crate::frontend::{DeltaFInput, PositionInput};
+    let mut flags = 0;
+    let delta_f = fe.read_delta_f().unwrap_or_else(|_| {
+        flags |= PilSample::DELTA_F_FAILED;
+        f32::NAN
+    });
+    let (x, y) = match fe.read_position() {
+        Ok(p) => (p.x_angstrom, p.y_angstrom),
+        Err(_) => {
+            flags |= PilSample::POSITION_FAILED;
+            (f32::NAN, f32::NAN)
+        }
+    };
+    PilSample {
+        tick,
+        delta_f,
+        x,
+        y,
+        flags,
+    }
+}
+
+#[test]
+fn pil_samples_run_the_loop_the_front_end_runs() {
+    use crate::emulation::Injection;
+    use crate::frontend::BiasOutput;
+    // Reference: sqdm-hal's SampleLoop directly on the emulated microscope.
+    let reference_board = TestBoard::new();
+    let mut fe_ref = reference_board.fe.clone();
+    let controller = reference_board.handler.build(&params()).unwrap();
+    let config = *reference_board.core.sample_loop().config();
+    let mut sl = crate::sample_loop::SampleLoop::<f32, N>::new(controller, -1.1, config).unwrap();
+    sl.resume();
+    sl.set_feedforward(true);
+
+    // PIL: the same microscope on the host side of the link, the loop in
+    // the board's Core behind the Handler.
+    let mut b = pil_board();
+    let mut fe = b.fe.clone();
+    assert_eq!(b.request(Request::Start), Response::Mode(Mode::Running));
+    assert_eq!(
+        b.request(Request::SetFeedforward { enabled: true }),
+        Response::Ack
+    );
+    let mut passes = 0;
+    for k in 0..240u32 {
+        if k == 100 {
+            // A failed Δf read: both loops hold with the same reason.
+            fe.inject(Injection::DeltaFBusError);
+            fe_ref.inject(Injection::DeltaFBusError);
+        }
+        if k == 110 {
+            sl.resume();
+            assert_eq!(b.request(Request::Start), Response::Mode(Mode::Running));
+        }
+        let r = sl.tick(&mut fe_ref, &mut NoDeadline);
+        let sample = pil_sample(&mut fe, k);
+        let Response::PilBias(bias) = b.request(Request::PilSample(sample)) else {
+            panic!("no PilBias at tick {k}")
+        };
+        assert_eq!(bias.tick, k);
+        assert_eq!(bias.vb.to_bits(), r.vb.to_bits(), "vb at tick {k}");
+        assert_eq!(bias.wrote, r.events.has(Events::WROTE), "write at tick {k}");
+        assert_eq!(
+            bias.state,
+            StateCode::of(r.mode, false),
+            "state at tick {k}"
+        );
+        assert_eq!(bias.passes, r.passes);
+        if bias.wrote {
+            let applied = fe.write_bias(bias.vb_mod).unwrap();
+            assert_eq!(applied.to_bits(), r.vb_mod.to_bits(), "bias at tick {k}");
+        }
+        assert_eq!(fe.applied_bias().to_bits(), fe_ref.applied_bias().to_bits());
+        passes = bias.passes;
+    }
+    // 3 lines forward and back: 6 passes, the frame ends within the run.
+    assert_eq!(passes, 6);
+    assert_eq!(sl.counters().delta_f_errors, 1);
+    assert_eq!(b.core.sample_loop().counters().delta_f_errors, 1);
+    assert_eq!(b.core.sample_loop().counters().holds, 1);
+
+    // A retry of the last sample is answered again without a tick.
+    let ticks = b.core.ticks();
+    let again = pil_sample(&mut fe.clone(), 239);
+    let Response::PilBias(bias) = b.request(Request::PilSample(again)) else {
+        panic!()
+    };
+    assert_eq!(bias.tick, 239);
+    assert_eq!(b.core.ticks(), ticks);
+}
+
+#[test]
+fn pil_flags_are_the_converter_errors_and_boards_without_pil_refuse() {
+    let sample = PilSample {
+        tick: 0,
+        delta_f: 0.0,
+        x: 0.0,
+        y: 0.0,
+        flags: 0,
+    };
+    let mut plain = TestBoard::new();
+    assert_eq!(
+        plain.request(Request::PilSample(sample)),
+        Response::Error(WireError::UnknownRequest)
+    );
+    assert_eq!(plain.core.ticks(), 0);
+
+    for (flags, fault) in [
+        (PilSample::DELTA_F_FAILED, ConverterFault::DeltaFRead),
+        (
+            PilSample::DELTA_F_SATURATED,
+            ConverterFault::DeltaFSaturated,
+        ),
+        (PilSample::POSITION_FAILED, ConverterFault::PositionRead),
+        (
+            PilSample::POSITION_SATURATED,
+            ConverterFault::PositionSaturated,
+        ),
+    ] {
+        let mut b = pil_board();
+        b.request(Request::Start);
+        let ok = PilSample {
+            delta_f: b.fe.true_delta_f(),
+            x: 0.0,
+            y: 50.0,
+            ..sample
+        };
+        let Response::PilBias(first) = b.request(Request::PilSample(ok)) else {
+            panic!()
+        };
+        assert!(first.wrote);
+        assert_eq!(first.state, StateCode::RUNNING);
+        let Response::PilBias(bias) = b.request(Request::PilSample(PilSample {
+            tick: 1,
+            flags,
+            ..ok
+        })) else {
+            panic!()
+        };
+        assert_eq!(
+            b.core.sample_loop().mode(),
+            Mode::SafeHold(HoldReason::Converter(fault))
+        );
+        assert_eq!(bias.state, StateCode::HOLD);
+        // The held bias is written on entry: the image bias, no dither.
+        assert!(bias.wrote);
+        assert_eq!(bias.vb_mod, first.vb);
+    }
+
+    // A bias outside the window is refused by the PIL front end.
+    let window = BiasRange::new(
+        -1.0,
+        1.0,
+        &CodeScale::<20>::from_end_codes(-10.0, 10.0).unwrap(),
+    )
+    .unwrap();
+    let mut fe = PilFrontEnd::new(sample, window);
+    use crate::frontend::BiasOutput;
+    assert!(fe.write_bias(2.0).is_err());
+    assert_eq!(fe.written(), None);
+    assert_eq!(fe.write_bias(0.5), Ok(0.5));
+    assert_eq!(fe.written(), Some(0.5));
 }
