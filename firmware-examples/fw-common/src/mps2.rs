@@ -72,3 +72,85 @@ pub fn start_idle_warp_helper() {
         core::ptr::write_volatile((base + TIMER_CTRL) as *mut u32, 1);
     }
 }
+
+/// Base address of CMSDK APB UART0 on MPS2 (QEMU: the first `-serial`).
+pub const UART0_BASE: usize = 0x4000_4000;
+/// NVIC interrupt number of UART0's receive interrupt (QEMU hw/arm/mps2.c:
+/// UART n has RX IRQ `{0, 2, 4, 18, 20}[n]`, TX one above).
+pub const UART0_RX_IRQ: u16 = 0;
+/// BAUDDIV for 115 200 Bd at [`SYSCLK_HZ`] (QEMU ignores settings below 16
+/// and does not model the bit time: bytes move as fast as QEMU runs).
+pub const UART_BAUDDIV_115200: u32 = SYSCLK_HZ / 115_200;
+
+const UART_DATA: usize = 0x00;
+const UART_STATE: usize = 0x04;
+const UART_CTRL: usize = 0x08;
+const UART_INTCLEAR: usize = 0x0c;
+const UART_BAUDDIV: usize = 0x10;
+const UART_STATE_TXFULL: u32 = 1 << 0;
+const UART_STATE_RXFULL: u32 = 1 << 1;
+const UART_CTRL_TX_EN: u32 = 1 << 0;
+const UART_CTRL_RX_EN: u32 = 1 << 1;
+const UART_CTRL_RX_INTEN: u32 = 1 << 3;
+const UART_INT_RX: u32 = 1 << 1;
+
+/// A CMSDK APB UART (8N1, one-byte buffers each way, no FIFO), polled.
+/// Its receive interrupt can be enabled only to wake the core from `wfi`
+/// (see the processor-in-the-loop firmware: PRIMASK stays set, so the
+/// interrupt is never taken).
+///
+/// Only use it on an MPS2 machine.
+#[derive(Clone, Copy, Debug)]
+pub struct Uart {
+    base: usize,
+}
+
+impl Uart {
+    /// UART0.
+    pub const fn uart0() -> Self {
+        Self { base: UART0_BASE }
+    }
+
+    fn read_reg(&self, offset: usize) -> u32 {
+        // SAFETY: a CMSDK APB UART register of this MPS2 machine.
+        unsafe { core::ptr::read_volatile((self.base + offset) as *const u32) }
+    }
+
+    fn write_reg(&self, offset: usize, value: u32) {
+        // SAFETY: a CMSDK APB UART register of this MPS2 machine.
+        unsafe { core::ptr::write_volatile((self.base + offset) as *mut u32, value) }
+    }
+
+    /// Sets the baud divider and enables transmitter, receiver and (if
+    /// `rx_interrupt`) the receive interrupt.
+    pub fn init(&self, bauddiv: u32, rx_interrupt: bool) {
+        self.write_reg(UART_CTRL, 0);
+        self.write_reg(UART_BAUDDIV, bauddiv.max(16));
+        let irq = if rx_interrupt { UART_CTRL_RX_INTEN } else { 0 };
+        self.write_reg(UART_CTRL, UART_CTRL_TX_EN | UART_CTRL_RX_EN | irq);
+        self.clear_rx_interrupt();
+    }
+
+    /// The received byte, if one is waiting.
+    pub fn try_read(&self) -> Option<u8> {
+        if self.read_reg(UART_STATE) & UART_STATE_RXFULL != 0 {
+            Some((self.read_reg(UART_DATA) & 0xff) as u8)
+        } else {
+            None
+        }
+    }
+
+    /// Clears the receive interrupt status (its line goes low; the next
+    /// received byte raises it again).
+    pub fn clear_rx_interrupt(&self) {
+        self.write_reg(UART_INTCLEAR, UART_INT_RX);
+    }
+
+    /// Sends `bytes`, waiting for the transmit buffer before each.
+    pub fn write(&self, bytes: &[u8]) {
+        for &b in bytes {
+            while self.read_reg(UART_STATE) & UART_STATE_TXFULL != 0 {}
+            self.write_reg(UART_DATA, u32::from(b));
+        }
+    }
+}

@@ -17,8 +17,13 @@
 //!
 //! Logging is defmt over semihosting; the log timestamp is the control-loop
 //! time (samples × Ts).
+//!
+//! [`pil`] is the other application: the processor-in-the-loop board, whose
+//! microscope is on the host at the other end of UART0.
 #![no_std]
 #![deny(missing_docs)]
+
+pub mod pil;
 
 use core::cell::RefCell;
 use core::sync::atomic::{AtomicBool, AtomicU32, Ordering};

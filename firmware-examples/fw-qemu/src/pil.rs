@@ -1,0 +1,178 @@
+//! Processor in the loop: the controller on the emulated Cortex-M, the
+//! microscope on the host, each sample over UART0.
+//!
+//! ```text
+//! host (sqdm pil)                         this firmware (main context, no timer)
+//!   plant + scan → Δf, x, y   ──UART0──►  Handler::receive → PilSample
+//!                                           Core::pil_tick: SampleLoop::tick on a
+//!                                           PilFrontEnd over the sample
+//!   apply Vb_mod to the plant ◄──UART0──  PilBias (vb_mod, vb, state, …)
+//! ```
+//!
+//! The board is sqdm-hal's protocol [`Core`] and [`Handler`] — the same code
+//! the host's emulated board runs — with capability `PIL`: every request
+//! (identify, parameters, arm, start, feedforward, status, lines, sweep)
+//! works as on any board, and each `PilSample` runs one tick of the loop at
+//! once, in lockstep with the host instead of SysTick.
+//!
+//! UART0 is polled; its receive interrupt is enabled in the UART and the
+//! NVIC only so that `wfi` wakes when a byte arrives, while PRIMASK stays
+//! set for the whole run, so no handler ever runs (and there is no shared
+//! state). The firmware never exits on its own: the host ends QEMU.
+
+use cortex_m::interrupt::InterruptNumber;
+use cortex_m::peripheral::NVIC;
+use fw_common::config;
+use fw_common::geometry::{LINE_ANGSTROM, PIXELS, V0_NEG};
+use fw_common::mps2::{self, Uart};
+use sqdm_core::{Dip, Real, Spectrum, SpectrumParams};
+use sqdm_hal::frontend::{BiasRange, CodeScale, LineDetector};
+use sqdm_hal::protocol::{
+    board, BoardParams, Capabilities, ControllerKind, Core, Handler, Identity, MAGIC,
+    PROTOCOL_VERSION, SWEEP_CAPACITY, TELEMETRY_RING,
+};
+use sqdm_hal::sample_loop::LoopConfig;
+
+use crate::fail;
+
+/// Feedforward and line capacity of the PIL board, bins.
+pub const PIL_BINS: usize = 64;
+/// Completed lines the PIL board keeps.
+pub const PIL_LINES: usize = 8;
+/// Received bytes handled per wake-up at most.
+const RX_CHUNK: usize = 64;
+
+/// UART0's receive interrupt, as the NVIC numbers it.
+#[derive(Clone, Copy)]
+struct Uart0Rx;
+
+// SAFETY: `UART0_RX_IRQ` is the NVIC number QEMU's MPS2 machines wire
+// UART0's receive interrupt to; it is a valid interrupt of the machine.
+unsafe impl InterruptNumber for Uart0Rx {
+    fn number(self) -> u16 {
+        mps2::UART0_RX_IRQ
+    }
+}
+
+fn text<const C: usize>(s: &str) -> heapless::String<C> {
+    let mut h = heapless::String::new();
+    for c in s.chars() {
+        if h.push(c).is_err() {
+            break;
+        }
+    }
+    h
+}
+
+/// What the PIL board says it is ([`Capabilities::PIL`] set).
+pub fn identity(board_name: &str, numeric: &str) -> Identity {
+    Identity {
+        magic: MAGIC,
+        protocol: PROTOCOL_VERSION,
+        firmware: text("sqdm-pil"),
+        version: [0, 1, 0],
+        board: text(board_name),
+        capabilities: Capabilities::SWEEP
+            | Capabilities::TELEMETRY
+            | Capabilities::LINES
+            | Capabilities::PIL,
+        bins: PIL_BINS as u16,
+        lines: PIL_LINES as u16,
+        telemetry: TELEMETRY_RING as u16,
+        sweep_points: SWEEP_CAPACITY as u16,
+        numeric: text(numeric),
+    }
+}
+
+/// The parameters at power-up (the host sets its own): Tab. III STC on the
+/// negative dip, feedforward per pixel of the firmware's raster, the
+/// firmware's clamp.
+pub fn power_up_params() -> BoardParams {
+    let mut p = BoardParams::paper(
+        Dip::Negative,
+        ControllerKind::Stc,
+        LINE_ANGSTROM,
+        PIXELS as u16,
+    );
+    p.limits.vb_min = config::BIAS_LIMITS_V.0;
+    p.limits.vb_max = config::BIAS_LIMITS_V.1;
+    p
+}
+
+/// Runs the PIL board on UART0 with controller number type `T`; never
+/// returns. A set-up error is a failed run (exit 1). `board_name` and
+/// `numeric` go into the identity.
+pub fn run<T: Real>(board_name: &str, numeric: &str) -> ! {
+    let Ok(dac) = CodeScale::<20>::from_end_codes(-10.0, 10.0) else {
+        fail("PIL: DAC scale")
+    };
+    let (lo, hi) = config::BIAS_LIMITS_V;
+    let Ok(window) = BiasRange::new(lo, hi, &dac) else {
+        fail("PIL: bias window")
+    };
+    let Ok(detector) = LineDetector::new(config::LINE_HYSTERESIS_ANGSTROM) else {
+        fail("PIL: line detector")
+    };
+    let built = board::<T, PIL_BINS, PIL_LINES>(
+        power_up_params(),
+        Spectrum::paper(),
+        SpectrumParams::paper_positions(),
+        LoopConfig::new(window, detector),
+        V0_NEG,
+        identity(board_name, numeric),
+    );
+    let (mut core, mut handler): (
+        Core<T, PIL_BINS, PIL_LINES>,
+        Handler<T, PIL_BINS, PIL_LINES>,
+    ) = match built {
+        Ok(b) => b,
+        Err(e) => {
+            defmt::error!(
+                "PIL: power-up parameters rejected: {}",
+                defmt::Debug2Format(&e)
+            );
+            fail("PIL: set-up failed")
+        }
+    };
+    let uart = Uart::uart0();
+    uart.init(mps2::UART_BAUDDIV_115200, true);
+    // PRIMASK stays set from here on: the receive interrupt only wakes `wfi`.
+    cortex_m::interrupt::disable();
+    // SAFETY: unmasking cannot break a critical section: PRIMASK is set and
+    // never cleared, so the interrupt is never taken.
+    unsafe { NVIC::unmask(Uart0Rx) };
+    defmt::info!(
+        "{=str} ({=str}): processor-in-the-loop board on UART0, {=u32} bins",
+        board_name,
+        numeric,
+        PIL_BINS as u32
+    );
+    let mut send = |frame: &[u8]| {
+        uart.write(frame);
+        true
+    };
+    let mut buf = [0u8; RX_CHUNK];
+    loop {
+        // Clear first, then read until empty: a byte that arrives after
+        // the last read raises the (now low) interrupt line again and
+        // wakes the `wfi` below, so none is slept through.
+        uart.clear_rx_interrupt();
+        NVIC::unpend(Uart0Rx);
+        let mut n = 0;
+        for slot in buf.iter_mut() {
+            match uart.try_read() {
+                Some(b) => {
+                    *slot = b;
+                    n += 1;
+                }
+                None => break,
+            }
+        }
+        if n == 0 {
+            cortex_m::asm::wfi();
+            continue;
+        }
+        handler.receive(buf.get(..n).unwrap_or(&[]), &mut core, &mut send);
+        handler.poll(&mut core, &mut send);
+    }
+}
