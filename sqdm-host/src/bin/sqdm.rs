@@ -38,6 +38,10 @@ enum Command {
     Console(sqdm_host::console::ConsoleArgs),
     /// Φ* image from recorded V⁻ and V⁺ maps (eq. SQDM).
     Potential(sqdm_host::console::PotentialArgs),
+    /// Processor in the loop: the controller on QEMU's emulated Cortex-M4F,
+    /// the microscope here, every sample over the emulated UART; compared
+    /// with the same scan on the host, with the UART's throughput.
+    Pil(sqdm_host::link::pil::PilArgs),
     /// Fit the spectrum model to a Δf(Vb) sweep and derive every controller
     /// parameter (ESC, STC) from it.
     Tune(sqdm_host::tune::TuneArgs),
@@ -350,6 +354,7 @@ fn main() -> std::process::ExitCode {
         Command::Ctl(a) => return sqdm_host::console::run_ctl(a),
         Command::Console(a) => return sqdm_host::console::run_console(a),
         Command::Potential(a) => return sqdm_host::console::run_potential(a),
+        Command::Pil(a) => return sqdm_host::link::pil::run_pil_cmd(a),
         Command::Tune(a) => tune_cmd(a),
     };
     match result {

@@ -1,6 +1,7 @@
 //! The board link on the host: transports (serial ports, pseudo-terminals,
 //! TCP, in-process pipes), the protocol client with timeouts and retries,
-//! the emulated board, and scan recording.
+//! the emulated board, scan recording, and the processor-in-the-loop run
+//! against the QEMU firmware ([`pil`]).
 //!
 //! The wire protocol itself is [`sqdm_hal::protocol`], shared with the
 //! firmware.
@@ -8,6 +9,7 @@
 pub mod client;
 pub mod emulator;
 pub mod error;
+pub mod pil;
 pub mod record;
 pub mod transport;
 
