@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Build (release) and run the QEMU firmware, check the results.
-#   ./run-qemu.sh [an386|an385|all]      (default: all)
+#   ./run-qemu.sh [an386|an385|pil|all]  (default: all)
 # Per board:
 #   1. cargo build --release             -> flash/RAM sizes via llvm-size
 #   2. run on QEMU                        -> must PASS (exit 0): the emulated raster
@@ -13,19 +13,25 @@
 #                                            a panic ends the run, it does not hang
 #   6. --features force-hang              -> must be detected as a hang (timeout 5 s,
 #                                            exit 124): the script cannot wait forever
-# A hang (timeout, exit 124) is an error everywhere except in step 6. Exit status: 0 iff every
-# expectation held.
+# A hang (timeout, exit 124) is an error everywhere except in step 6.
+# `pil` (also part of `all`): builds qemu-mps2-an386-pil and runs the host's processor-in-the-loop
+# test (sqdm-host/tests/pil.rs, SQDM_PIL_ELF set): a 20x20 px scan with the controller on QEMU's
+# Cortex-M4F, the plant on the host, every sample over the emulated UART, must give the host's map
+# (max |dVb| <= 1e-6 V); prints the measured difference and the UART throughput.
+# Exit status: 0 iff every expectation held.
 # Env: QEMU_TIMEOUT (s, default 120); FW_NO_INSTALL=1 to never install tools
 # (otherwise missing rustup targets/llvm-tools, defmt-print and, as root,
 # Debian's qemu-system-arm are installed).
 set -uo pipefail
 here=$(cd "$(dirname "$0")" && pwd)
 which=${1:-all}
+pil=0
 case $which in
   an386) boards=(an386) ;;
   an385) boards=(an385) ;;
-  all) boards=(an386 an385) ;;
-  *) echo "usage: $0 [an386|an385|all]" >&2; exit 2 ;;
+  pil) boards=() pil=1 ;;
+  all) boards=(an386 an385) pil=1 ;;
+  *) echo "usage: $0 [an386|an385|pil|all]" >&2; exit 2 ;;
 esac
 
 declare -A target=([an386]=thumbv7em-none-eabihf [an385]=thumbv6m-none-eabi)
@@ -33,6 +39,7 @@ declare -A target=([an386]=thumbv7em-none-eabihf [an385]=thumbv6m-none-eabi)
 # ---- tools ------------------------------------------------------------------
 install_ok() { [ "${FW_NO_INSTALL:-0}" != 1 ]; }
 need_targets=()
+[ $pil = 1 ] && ! rustup target list --installed 2>/dev/null | grep -qx thumbv7em-none-eabihf && need_targets+=(thumbv7em-none-eabihf)
 for b in "${boards[@]}"; do
   rustup target list --installed 2>/dev/null | grep -qx "${target[$b]}" || need_targets+=("${target[$b]}")
 done
@@ -100,6 +107,29 @@ for b in "${boards[@]}"; do
 done
 # Leave the nominal ELFs in target/ (the feature runs overwrote them).
 for b in "${boards[@]}"; do (cd "$here/qemu-mps2-$b" && cargo build --release --quiet); done
+
+# Processor in the loop: the firmware here, the host test in the root workspace.
+run_pil() {
+  local name="pil: qemu-mps2-an386-pil + sqdm-host/tests/pil.rs"
+  local elf="$here/target/thumbv7em-none-eabihf/release/qemu-mps2-an386-pil"
+  echo
+  echo "==== $name (expect pass)"
+  if ! (cd "$here/qemu-mps2-an386-pil" && cargo build --release --quiet); then
+    record "$name" pass build "cargo build failed"; return
+  fi
+  echo "-- size ($LLVM_SIZE):"
+  "$LLVM_SIZE" "$elf"
+  local out rc
+  out=$(cd "$here/.." && SQDM_PIL_ELF="$elf" timeout -k 5 "${QEMU_TIMEOUT:-120}" \
+        cargo test --profile ci -p sqdm-host --test pil -- --nocapture 2>&1)
+  rc=$?
+  printf '%s\n' "$out" | grep -vE '^\s*(Compiling|Finished|Running)' || true
+  local got; got=$(exit_name $rc)
+  local must="PIL vs host: max |ΔVb|" detail
+  if grep -qF -- "$must" <<<"$out"; then detail="output has the comparison"; else detail="output LACKS '$must'"; got="$got-no-msg"; fi
+  record "$name" pass "$got" "$detail"
+}
+[ $pil = 1 ] && run_pil
 
 echo
 echo "==== summary"
