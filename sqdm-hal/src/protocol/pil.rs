@@ -5,7 +5,7 @@
 //! the converters would have read ([`PilSample`]: Δf, x, y and read
 //! failures), the board runs one [`Core::tick`](super::Core::tick) of its
 //! loop on a [`PilFrontEnd`] holding that sample, and answers the bias its
-//! loop wrote ([`PilBias`]). The host applies it to the plant from the next
+//! loop wrote ([`PilBias`](super::PilBias)). The host applies it to the plant from the next
 //! sample instant on, so the one-sample loop delay of a real board (a
 //! bias written at tick n is first seen by the read at tick n + 1) is kept
 //! exactly, and the loop runs in lockstep with the host instead of a timer.

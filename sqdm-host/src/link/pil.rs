@@ -355,9 +355,8 @@ struct Run {
 /// exactly as the emulated board ticks it.
 fn host_run(setup: &Setup, seed: u64) -> Result<Run, PilError> {
     let mut fe = setup.microscope(seed)?;
-    let mut sl =
-        SampleLoop::<f32, BINS>::new(setup.controller.clone(), setup.vb0, setup.loop_config()?)
-            .map_err(|e| PilError::Invalid(e.to_string()))?;
+    let mut sl = SampleLoop::<f32, BINS>::new(setup.controller, setup.vb0, setup.loop_config()?)
+        .map_err(|e| PilError::Invalid(e.to_string()))?;
     sl.set_feedforward(true);
     sl.resume();
     let n = setup.samples();
@@ -899,7 +898,7 @@ pub fn run_pil_cmd(a: PilArgs) -> ExitCode {
         println!("{}", format_report(&report));
     }
     match a.max_dvb {
-        Some(limit) if !(report.max_abs_dvb <= limit) => {
+        Some(limit) if report.max_abs_dvb.is_nan() || report.max_abs_dvb > limit => {
             eprintln!(
                 "error: max |ΔVb| = {:.3e} V exceeds --max-dvb {limit:.3e} V",
                 report.max_abs_dvb
