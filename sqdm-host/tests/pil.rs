@@ -49,7 +49,7 @@ fn a_scan_through_qemu_gives_the_host_map() {
         );
         return;
     };
-    let (pixels, dwell) = (20u16, 10u32);
+    let (pixels, dwell) = (20u16, 5u32);
     let o = PilOptions {
         elf: PathBuf::from(elf),
         pixels,
