@@ -35,6 +35,11 @@ case $which in
 esac
 
 declare -A target=([an386]=thumbv7em-none-eabihf [an385]=thumbv6m-none-eabi)
+# The firmware builds go to this workspace's own target/ (where the ELF paths
+# below point), whatever CARGO_TARGET_DIR the caller uses for the root
+# workspace; the PIL step's host test gets the caller's back.
+root_target_dir=${CARGO_TARGET_DIR:-}
+export CARGO_TARGET_DIR="$here/target"
 
 # ---- tools ------------------------------------------------------------------
 install_ok() { [ "${FW_NO_INSTALL:-0}" != 1 ]; }
@@ -120,8 +125,8 @@ run_pil() {
   echo "-- size ($LLVM_SIZE):"
   "$LLVM_SIZE" "$elf"
   local out rc
-  out=$(cd "$here/.." && SQDM_PIL_ELF="$elf" timeout -k 5 "${QEMU_TIMEOUT:-120}" \
-        cargo test --profile ci -p sqdm-host --test pil -- --nocapture 2>&1)
+  out=$(cd "$here/.." && CARGO_TARGET_DIR="${root_target_dir:-$here/../target}" SQDM_PIL_ELF="$elf" \
+        timeout -k 5 "${QEMU_TIMEOUT:-120}" cargo test --profile ci -p sqdm-host --test pil -- --nocapture 2>&1)
   rc=$?
   printf '%s\n' "$out" | grep -vE '^\s*(Compiling|Finished|Running)' || true
   local got; got=$(exit_name $rc)
