@@ -15,6 +15,7 @@
 pub mod dither;
 pub mod error;
 pub mod esc;
+pub mod exp;
 pub mod feedforward;
 pub mod filter;
 pub mod fx;

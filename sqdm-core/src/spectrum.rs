@@ -16,6 +16,7 @@
 //! is the reference for every tracking error.
 
 use crate::error::{ParamError, Problem};
+use crate::exp::EXP_NEG_MAX;
 
 /// Which of the two dips.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -186,8 +187,10 @@ pub trait SpectrumFloat:
 {
     /// Conversion from the `f32` parameters.
     fn of(x: f32) -> Self;
-    /// e^x.
-    fn exp(self) -> Self;
+    /// e^(−self) for 0 ≤ self ≤ [`EXP_NEG_MAX`].
+    fn exp_neg(self) -> Self;
+    /// `self / w`, given `w` and its `f32` reciprocal `inv_w`.
+    fn per_width(self, w: f32, inv_w: f32) -> Self;
 }
 
 impl SpectrumFloat for f32 {
@@ -195,9 +198,16 @@ impl SpectrumFloat for f32 {
     fn of(x: f32) -> Self {
         x
     }
+    /// The table method of [`crate::exp`]: the plant's per-sample path.
     #[inline]
-    fn exp(self) -> Self {
-        libm::expf(self)
+    fn exp_neg(self) -> Self {
+        crate::exp::exp_neg(self)
+    }
+    /// A multiplication (a division has three times its latency, and the
+    /// simulated loop waits for this result every sample).
+    #[inline]
+    fn per_width(self, _w: f32, inv_w: f32) -> Self {
+        self * inv_w
     }
 }
 
@@ -207,8 +217,13 @@ impl SpectrumFloat for f64 {
         x as f64
     }
     #[inline]
-    fn exp(self) -> Self {
-        libm::exp(self)
+    fn exp_neg(self) -> Self {
+        libm::exp(-self)
+    }
+    /// An exact division: the offline minima and derivatives.
+    #[inline]
+    fn per_width(self, w: f32, _inv_w: f32) -> Self {
+        self / w as f64
     }
 }
 
@@ -216,19 +231,26 @@ impl SpectrumFloat for f64 {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Spectrum {
     params: SpectrumParams,
+    /// 1/w⁻, 1/w⁺ in `f32` (see [`SpectrumFloat::per_width`]).
+    inv_width: [f32; 2],
 }
 
 impl Spectrum {
     /// A validated spectrum model.
     pub fn new(params: SpectrumParams) -> Result<Self, ParamError> {
         params.validate()?;
-        Ok(Self { params })
+        Ok(Self::unchecked(params))
     }
 
     /// The paper's spectrum (Tab. I).
     pub fn paper() -> Self {
+        Self::unchecked(SpectrumParams::paper())
+    }
+
+    fn unchecked(params: SpectrumParams) -> Self {
         Self {
-            params: SpectrumParams::paper(),
+            params,
+            inv_width: [1.0 / params.w_neg, 1.0 / params.w_pos],
         }
     }
 
@@ -250,20 +272,25 @@ impl Spectrum {
     pub fn dip_terms<F: SpectrumFloat>(&self, dip: Dip, vb: F, center: F) -> (F, F, F) {
         let [a1, a2, a3] = self.params.shape(dip);
         let (a1, a2, a3) = (F::of(a1), F::of(a2), F::of(a3));
-        let w = F::of(self.params.width(dip));
+        let w = self.params.width(dip);
+        let inv_w = match dip {
+            Dip::Negative => self.inv_width[0],
+            Dip::Positive => self.inv_width[1],
+        };
         let d = F::of(self.params.depth(dip));
-        let x = (vb - center) / w;
+        let x = (vb - center).per_width(w, inv_w);
+        let w = F::of(w);
         let x2 = x * x;
         let g = x2 * (a1 + x2 * (a2 + x2 * a3));
         let g1 = x * (F::of(2.0) * a1 + x2 * (F::of(4.0) * a2 + x2 * F::of(6.0) * a3));
         let g2 = F::of(2.0) * a1 + x2 * (F::of(12.0) * a2 + x2 * F::of(30.0) * a3);
-        // Far from the dip, exp(−g) underflows f32 (e^{−88} ≈ 6e−39): the
-        // term is exactly zero in any f32 sum with the background, so skip
-        // the exponential (most samples are far from the other dip).
-        if g > F::of(88.0) {
+        // Far from the dip the term is below e^{−86}·|d| ≈ 10⁻³⁷ Hz, some 30
+        // orders of magnitude under any Δf resolution: skip the exponential
+        // (most samples are far from the other dip).
+        if g > F::of(EXP_NEG_MAX) {
             return (F::of(0.0), F::of(0.0), F::of(0.0));
         }
-        let e = d * (-g).exp();
+        let e = d * g.exp_neg();
         (e, -e * g1 / w, e * (g1 * g1 - g2) / (w * w))
     }
 

@@ -238,7 +238,11 @@ impl<T: Real> Tracker<T> {
                 params.off_dip_fraction,
                 params.off_dip_fraction * depth,
             )?,
-            width: level("spectrum.width", w as f32, w as f32)?,
+            width: level(
+                "spectrum.width",
+                w as f32,
+                w as f32 * dip.inner_sign() as f32,
+            )?,
             inverse_slope: coefficient(
                 "tracker.offset_widths",
                 params.offset_widths,
@@ -271,7 +275,10 @@ impl<T: Real> Tracker<T> {
         self.operating_offset
     }
 
-    /// The search step of the dip-loss recovery: one dip width, V.
+    /// The search step of the dip-loss recovery: one dip width towards the
+    /// dip's inner side (+ for V⁻, − for V⁺), V. A loop that lost its dip
+    /// ran off down the outer slope, so the dip lies on the inner side of
+    /// where the bias ended up.
     pub fn search_step(&self) -> T {
         self.width
     }

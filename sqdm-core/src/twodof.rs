@@ -177,6 +177,12 @@ pub struct Output<T> {
     pub status: Status,
 }
 
+/// Time constant of the recovery's anchor, s: the bias while on the dip,
+/// low-passed, is the search base when no earlier pass predicts the dip.
+/// Long against the ≈ 0.2 s a loop runs away before it flags the loss,
+/// short against the time a scan moves the dip by a width.
+pub const ANCHOR_TIME_S: f32 = 1.0;
+
 /// 2DOF configuration in the loop's numeric type (immutable while running;
 /// a new one can be swapped in between samples, bumplessly).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -188,6 +194,7 @@ pub struct TwoDof<T> {
     max_step: T,
     delta_f_limit: T,
     recover_after: u32,
+    anchor_gain: T,
     params: ControllerParams,
 }
 
@@ -200,6 +207,7 @@ pub struct TwoDofState<T, const N: usize> {
     off_dip_samples: u32,
     recover_target: Option<T>,
     search_base: Option<T>,
+    anchor: T,
     on_dip_samples: u32,
     attempt: u8,
     recoveries: u32,
@@ -230,6 +238,7 @@ impl<T: Real, const N: usize> TwoDofState<T, N> {
             off_dip_samples: 0,
             recover_target: None,
             search_base: None,
+            anchor: vb0,
             on_dip_samples: 0,
             attempt: 0,
             recoveries: 0,
@@ -307,6 +316,7 @@ impl<T: Real> TwoDof<T> {
                 }
                 _ => 0,
             },
+            anchor_gain: coefficient("tracker.recover_after_s", ts, ts / ANCHOR_TIME_S)?,
             params: *params,
         })
     }
@@ -351,6 +361,7 @@ impl<T: Real> TwoDof<T> {
         let vb = vb.clamp_to(self.vb_min, self.vb_max);
         state.integrator.set(vb - state.ff_value);
         state.vb = vb;
+        state.anchor = vb;
     }
 
     fn hold<const N: usize>(&self, state: &mut TwoDofState<T, N>, fault: u8) -> Output<T> {
@@ -501,8 +512,9 @@ impl<T: Real> TwoDof<T> {
     /// tracked dip term is ≈ 0 on either side, so the loop cannot tell which
     /// way to go; after `recover_after` such samples it moves the bias to
     /// where the previous pass had the dip at this x (the feedforward
-    /// prediction, even if the feedforward is switched off), then ±1, ±2,
-    /// … ±6 dip widths around it on later attempts, through the slew limit. The
+    /// prediction, even if the feedforward is switched off; without one,
+    /// the recent on-dip bias), then ±1, ±2, … ±6 dip widths around it on
+    /// later attempts, inner side first, through the slew limit. The
     /// scan goes on; the samples meanwhile are flagged `RECOVERING`.
     /// Returns the integrator increment to use.
     fn recover<const N: usize>(
@@ -526,6 +538,11 @@ impl<T: Real> TwoDof<T> {
         }
         if !off_dip {
             state.off_dip_samples = 0;
+            // The search base when no earlier pass is known: the bias
+            // while on the dip, averaged over ANCHOR_TIME_S, so it still
+            // sits near where the dip was after the few tenths of a second
+            // the loop runs away before it notices the loss.
+            state.anchor = state.anchor + self.anchor_gain * (state.vb - state.anchor);
             // Landing on the dip's outer slope looks "on the dip" briefly
             // before the loop runs off it again: the search only ends after
             // the loop has stayed on the dip for four detection periods.
@@ -544,19 +561,20 @@ impl<T: Real> TwoDof<T> {
             return T::ZERO;
         }
         // Search around one fixed base: where the previous pass had the dip
-        // at this x, else where the loop lost it.
+        // at this x, else where the loop last was on it.
         let base = match state.search_base {
             Some(b) => b,
             None => {
                 let b = self
                     .feedforward
                     .predict(&state.feedforward, x)
-                    .unwrap_or(state.vb);
+                    .unwrap_or(state.anchor);
                 state.search_base = Some(b);
                 b
             }
         };
-        // A widening search: 0, +1, −1, +2, −2, … ±6 dip widths, then again.
+        // A widening search: 0, +1, −1, +2, −2, … ±6 dip widths, then again,
+        // each step first towards the inner side (`search_step`'s sign).
         let attempt = state.attempt % 13;
         let mut offset = T::ZERO;
         for _ in 0..attempt.div_ceil(2) {

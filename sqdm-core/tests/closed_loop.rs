@@ -219,52 +219,80 @@ fn non_finite_input_holds_and_latches_until_cleared() {
     assert!((o.vb - held).abs() < 1e-4);
 }
 
-#[test]
-fn tracker_recovers_a_dip_that_jumped_off_the_loop() {
-    // The dip jumps 4.5 widths up, so the bias is left on the dip's outer
-    // side, where the loop alone runs away down the slope: the tracker
-    // detects that it is off the dip, holds, searches around where it lost
-    // it and re-acquires it at its operating point.
+/// Runs the tracker on the noisy plant; the dip at `start` jumps by `jump`
+/// at sample 400. Returns the mean bias over the last 500 of 4000 samples
+/// minus the new operating point, and the samples flagged `RECOVERING`.
+fn jump_and_recover(dip: Dip, jump: f32, recover: bool, seed: u64) -> (f32, usize) {
     let spectrum = Spectrum::paper();
     let start = SpectrumParams::paper_positions();
-    let jumped = DipPositions {
-        v_neg: -1.2,
-        v_pos: 4.3,
+    let mut jumped = start;
+    match dip {
+        Dip::Negative => jumped.v_neg += jump,
+        Dip::Positive => jumped.v_pos += jump,
+    }
+    let mut tp = TrackerParams::for_dip(dip, 20.0);
+    if !recover {
+        tp.recover_after_s = 0.0;
+    }
+    let p = params(dip, FeedbackParams::Tracker(tp), 5e-3);
+    let ctrl = TwoDof::<f32>::new(&p, &spectrum, start, N).unwrap();
+    let offset = match ctrl.feedback() {
+        Feedback::Tracker(t) => t.operating_offset(),
+        _ => unreachable!(),
     };
-    for recover in [true, false] {
-        let mut tp = TrackerParams::for_dip(Dip::Negative, 20.0);
-        if !recover {
-            tp.recover_after_s = 0.0;
+    let vb0 = start.get(dip) + offset;
+    let mut st = TwoDofState::<f32, N>::new(vb0);
+    let mut plant = Plant::new(&plant_params(0.03), 5e-3, seed, vb0, start).unwrap();
+    let mut recovering = 0;
+    let mut late = 0.0f64;
+    for n in 0..4000 {
+        let dips = if n < 400 { start } else { jumped };
+        let o = ctrl.step(&mut st, plant.measure(), 300.0);
+        plant.apply(o.vb_mod, dips);
+        recovering += o.status.has(Status::RECOVERING) as usize;
+        if n >= 3500 {
+            late += o.vb as f64;
         }
-        let p = params(Dip::Negative, FeedbackParams::Tracker(tp), 5e-3);
-        let ctrl = TwoDof::<f32>::new(&p, &spectrum, start, N).unwrap();
-        let offset = match ctrl.feedback() {
-            Feedback::Tracker(t) => t.operating_offset(),
-            _ => unreachable!(),
-        };
-        let vb0 = start.v_neg + offset;
-        let mut st = TwoDofState::<f32, N>::new(vb0);
-        let mut plant = Plant::new(&plant_params(0.03), 5e-3, 5, vb0, start).unwrap();
-        let mut recovering = 0;
-        let mut vb = vb0;
-        for n in 0..4000 {
-            let dips = if n < 400 { start } else { jumped };
-            let o = ctrl.step(&mut st, plant.measure(), 300.0);
-            plant.apply(o.vb_mod, dips);
-            recovering += o.status.has(Status::RECOVERING) as usize;
-            vb = o.vb;
-        }
-        let err = (vb - (jumped.v_neg + offset)).abs();
-        if recover {
-            assert!(err < 1e-3, "recovered to {vb}, error {err}");
-            assert!(recovering > 0);
-        } else {
+    }
+    (
+        (late / 500.0) as f32 - (jumped.get(dip) + offset),
+        recovering,
+    )
+}
+
+#[test]
+fn tracker_recovers_a_dip_that_jumped_off_the_loop() {
+    // The dip jumps ≈ 4.5 widths either way, so the bias is left off the
+    // dip, on its outer side when the dip jumped inwards, where the loop
+    // alone runs away down the slope. With no earlier pass to predict the
+    // dip, the tracker detects the loss, holds, searches around its recent
+    // on-dip bias (inner side first) and re-acquires its operating point:
+    // on every one of 20 noise seeds.
+    for (dip, jump) in [
+        (Dip::Negative, 0.1),
+        (Dip::Negative, -0.1),
+        (Dip::Positive, 0.4),
+        (Dip::Positive, -0.4),
+    ] {
+        for seed in 1..=20 {
+            let (err, recovering) = jump_and_recover(dip, jump, true, seed);
             assert!(
-                err > 0.05,
-                "without recovery the loop should be lost: error {err}"
+                err.abs() < 1e-3,
+                "{dip:?} jump {jump} seed {seed}: settled {err} V from the operating point"
             );
-            assert_eq!(recovering, 0);
+            if jump * dip.inner_sign() as f32 > 0.0 {
+                assert!(recovering > 0, "{dip:?} jump {jump} seed {seed}");
+            }
         }
+    }
+    // Without recovery, the inward jump loses the dip.
+    for seed in 1..=5 {
+        let (err, recovering) = jump_and_recover(Dip::Negative, 0.1, false, seed);
+        assert!(
+            err.abs() > 0.05,
+            "without recovery the loop should be lost: error {err}"
+        );
+        assert_eq!(recovering, 0);
     }
 }
 

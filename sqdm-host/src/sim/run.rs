@@ -501,13 +501,22 @@ pub fn run_dip(
         // the dip parameter is Vb − offset, averaged over both passes (their
         // lags cancel to first order), and the reported dip position is the
         // model's spectrum minimum next to it.
+        // Newton warm-started from the previous pixel's offset (two
+        // iterations instead of six; the maps are smooth along a line).
+        let offset_guess = std::cell::Cell::new(0.0);
         let to_minimum = |v: f64| {
             let mut d = start;
             match dip {
                 Dip::Negative => d.v_neg = v as f32,
                 Dip::Positive => d.v_pos = v as f32,
             }
-            model.dip_minimum(dip, d).unwrap_or(f64::NAN)
+            match model.dip_minimum_from(dip, d, offset_guess.get()) {
+                Ok(m) => {
+                    offset_guess.set(m - d.get(dip) as f64);
+                    m
+                }
+                Err(_) => f64::NAN,
+            }
         };
         // The estimate is the dip parameter already; the bias sits the
         // operating offset from it.

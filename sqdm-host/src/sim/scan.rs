@@ -252,9 +252,20 @@ pub fn scan_dip<T: Real>(
         .kick
         .map(|(t, dv)| ((t / raster.ts).round() as u64, dv));
     let pitch = raster.pitch();
-    // Positions of a forward pass (a backward pass mirrors them), computed
-    // once: the speed profile costs a sine per sample.
-    let xs_forward: Vec<f64> = (0..spp).map(|k| raster.x(k, Direction::Forward)).collect();
+    // Positions and pixel columns of both passes, computed once: the speed
+    // profile costs a sine and the column a division per sample.
+    let positions = |direction| -> Vec<(f64, usize)> {
+        (0..spp)
+            .map(|k| {
+                let x = raster.x(k, direction);
+                (x, raster.column(x))
+            })
+            .collect()
+    };
+    let passes = [
+        positions(Direction::Forward),
+        positions(Direction::Backward),
+    ];
     for line in 0..lines {
         for (d, direction) in [Direction::Forward, Direction::Backward]
             .into_iter()
@@ -266,12 +277,7 @@ pub fn scan_dip<T: Real>(
             }
             let row = line * n;
             let (sum, count, est) = (&mut sums[d], &mut counts[d], &mut est_sums[d]);
-            for &x_forward in &xs_forward {
-                let x = match direction {
-                    Direction::Forward => x_forward,
-                    Direction::Backward => raster.size_angstrom - x_forward,
-                };
-                let col = raster.column(x);
+            for &(x, col) in &passes[d] {
                 let pixel = row + col;
                 let here = match spec.interpolation {
                     Interpolation::Nearest => dips[pixel],
