@@ -18,9 +18,10 @@
 //! against `f64` over the whole domain). Only `+ − ×` and bit operations:
 //! the same bits on every target (Rust never contracts to FMA).
 
-/// Largest `g` [`exp_neg`] accepts: `e^(−86)` ≈ 4.4·10⁻³⁸ is still a normal
-/// `f32` (subnormal results would be slow on x86 and are never needed:
-/// such a dip term is 30 orders of magnitude below any Δf resolution).
+/// Largest |g| of the table method: `e^(−86)` ≈ 4.4·10⁻³⁸ is still a
+/// normal `f32` (subnormal results would be slow on x86 and are never
+/// needed: such a dip term is 30 orders of magnitude below any Δf
+/// resolution).
 pub const EXP_NEG_MAX: f32 = 86.0;
 
 /// `2^(j/64)` for j = 0..64, rounded to `f32` (bit patterns; the test
@@ -47,15 +48,15 @@ const LN2_N_LO: f32 = 4.313_856_6e-6;
 /// held in the low mantissa bits.
 const ROUND_SHIFT: f32 = 12_582_912.0;
 
-/// `e^(−g)` for `0 ≤ g ≤` [`EXP_NEG_MAX`], within 1.2 ulp.
-///
-/// Outside that range the argument is clamped (`g < 0` and NaN → 1,
-/// larger `g` → `e^(−86)`): callers skip far dips before calling, so the
-/// clamp only keeps the result finite and the bit tricks in range.
+/// `e^(−g)` for `|g| ≤` [`EXP_NEG_MAX`], within 1.2 ulp; other arguments
+/// (and NaN) go to `libm::expf`.
 #[inline]
 pub fn exp_neg(g: f32) -> f32 {
-    // `max` maps NaN to the other operand: NaN → 0.
-    let g = g.max(0.0).min(EXP_NEG_MAX);
+    // A predicted branch rather than a clamp: the clamp's latency would sit
+    // on the simulated loop's critical path.
+    if !(-EXP_NEG_MAX..=EXP_NEG_MAX).contains(&g) {
+        return exp_neg_libm(g);
+    }
     let z = -g * N_OVER_LN2;
     let shifted = z + ROUND_SHIFT;
     // Same exponent as ROUND_SHIFT: the bit difference is round(z).
@@ -66,13 +67,19 @@ pub fn exp_neg(g: f32) -> f32 {
     // to a number below 0.006: the only sizeable roundings left are the
     // table entry's and the final addition's.
     let q = r + (r * r) * (0.5 + r * (1.0 / 6.0));
-    // k = 64·e + j with 0 ≤ j < 64; e ≥ −125 for g ≤ 86, so the scale is a
-    // normal number.
+    // k = 64·e + j with 0 ≤ j < 64; −125 ≤ e ≤ 124 for |g| ≤ 86, so the
+    // scale is a normal number.
     let j = (k & 63) as usize;
     let e = k >> 6;
     let t = TWO_POW_J_64.get(j).copied().unwrap_or(0x3f80_0000);
     let scale = f32::from_bits(t.wrapping_add((e << 23) as u32));
     scale + scale * q
+}
+
+#[cold]
+#[inline(never)]
+fn exp_neg_libm(g: f32) -> f32 {
+    libm::expf(-g)
 }
 
 #[cfg(test)]
@@ -102,7 +109,7 @@ mod tests {
         // boundary region, against libm's f64 exp (an independent method).
         let mut worst = 0.0f64;
         let n = 2_000_000;
-        for i in 0..=n {
+        for i in -n..=n {
             let g = EXP_NEG_MAX * i as f32 / n as f32;
             let e = ulps(exp_neg(g), libm::exp(-(g as f64)));
             worst = worst.max(e);
@@ -119,12 +126,14 @@ mod tests {
     #[test]
     fn edges_and_bad_arguments_stay_finite() {
         assert_eq!(exp_neg(0.0), 1.0);
-        assert_eq!(exp_neg(-3.0), 1.0);
         let floor = exp_neg(EXP_NEG_MAX);
         assert!(floor.is_normal() && floor > 0.0);
-        assert_eq!(exp_neg(1e30), floor);
-        assert_eq!(exp_neg(f32::INFINITY), floor);
-        assert_eq!(exp_neg(f32::NAN), 1.0);
+        assert!(exp_neg(-EXP_NEG_MAX).is_finite());
+        // Beyond the table's range: libm's expf.
+        assert_eq!(exp_neg(87.0), libm::expf(-87.0));
+        assert_eq!(exp_neg(1e30), 0.0);
+        assert_eq!(exp_neg(-100.0), f32::INFINITY);
+        assert!(exp_neg(f32::NAN).is_nan());
         // Monotonic non-increasing on a fine grid.
         let mut prev = 1.0f32;
         for i in 0..=860_000 {

@@ -171,6 +171,7 @@ impl<T: Real, const N: usize> FeedforwardState<T, N> {
         self.generation = generation;
     }
 
+    #[inline]
     fn line(&self, d: Direction) -> &Line<T, N> {
         match d {
             Direction::Forward => &self.forward,
@@ -322,6 +323,7 @@ impl<T: Real> Feedforward<T> {
         }
     }
 
+    #[inline]
     fn predict_line<const N: usize>(&self, line: &Line<T, N>, x: T) -> Option<T> {
         if !line.present {
             return None;

@@ -95,6 +95,18 @@ impl<T: Real> FirstOrder<T> {
         y
     }
 
+    /// [`Self::lowpass`] of an input given in two parts, `x = early + late`,
+    /// written `a·y + b·early + b·late` so that `late` enters with two
+    /// operations (for an input whose last part is the end of a loop's
+    /// critical path, as the plant's dip terms are). Equal to `lowpass`
+    /// up to rounding; not exact at DC, so the controllers use `lowpass`.
+    #[inline]
+    pub fn lowpass_split(&self, state: &mut T, early: T, late: T) -> T {
+        let y = *state;
+        *state = (self.a * y + self.b * early) + self.b * late;
+        y
+    }
+
     /// One high-pass step: `x[n] - lowpass(x)[n]`.
     #[inline]
     pub fn highpass(&self, state: &mut T, x: T) -> T {

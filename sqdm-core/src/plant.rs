@@ -103,8 +103,12 @@ impl Plant {
     /// held input).
     #[inline]
     pub fn apply(&mut self, vb: f32, dips: DipPositions) {
-        let target = self.spectrum.delta_f(vb, dips);
-        self.pll.lowpass(&mut self.pll_state, target);
+        // The dip terms (an exponential) finish last: they enter the
+        // PLL's update with two operations, the background with the rest.
+        let background = self.spectrum.background(vb);
+        let dips = self.spectrum.dips_sum(vb, dips);
+        self.pll
+            .lowpass_split(&mut self.pll_state, background, dips);
     }
 
     /// One sample period of a loop that computed `vb` from the previous

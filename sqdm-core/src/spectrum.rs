@@ -281,7 +281,8 @@ impl Spectrum {
         let x = (vb - center).per_width(w, inv_w);
         let w = F::of(w);
         let x2 = x * x;
-        let g = x2 * (a1 + x2 * (a2 + x2 * a3));
+        // Estrin's order: four multiplications' latency instead of five.
+        let g = x2 * a1 + (x2 * x2) * (a2 + x2 * a3);
         let g1 = x * (F::of(2.0) * a1 + x2 * (F::of(4.0) * a2 + x2 * F::of(6.0) * a3));
         let g2 = F::of(2.0) * a1 + x2 * (F::of(12.0) * a2 + x2 * F::of(30.0) * a3);
         // Far from the dip the term is below e^{−86}·|d| ≈ 10⁻³⁷ Hz, some 30
@@ -297,9 +298,15 @@ impl Spectrum {
     /// Δf(Vb) in Hz for dips at `dips`.
     #[inline]
     pub fn delta_f<F: SpectrumFloat>(&self, vb: F, dips: DipPositions) -> F {
+        self.background(vb) + self.dips_sum(vb, dips)
+    }
+
+    /// The two dip terms of Δf(Vb), Hz (Δf without the background).
+    #[inline]
+    pub fn dips_sum<F: SpectrumFloat>(&self, vb: F, dips: DipPositions) -> F {
         let (n, _, _) = self.dip_terms(Dip::Negative, vb, F::of(dips.v_neg));
         let (p, _, _) = self.dip_terms(Dip::Positive, vb, F::of(dips.v_pos));
-        self.background(vb) + n + p
+        n + p
     }
 
     /// (Δf, dΔf/dVb, d²Δf/dVb²) at `vb` (f64).

@@ -107,7 +107,9 @@ pub struct Tracker<T> {
     c3: T,
     pll: FirstOrder<T>,
     reference: T,
-    integral_gain: T,
+    /// Per-sample integral gain plus proportional gain: the increment is
+    /// `pi_gain·e[n] − proportional_gain·e[n−1]` (= ki·Ts·e + kp·(e[n] − e[n−1])).
+    pi_gain: T,
     proportional_gain: T,
     off_dip_level: T,
     width: T,
@@ -227,10 +229,10 @@ impl<T: Real> Tracker<T> {
             c3: level("spectrum.c3", c3, c3)?,
             pll,
             reference: level("tracker.offset_widths", params.offset_widths, y_ref as f32)?,
-            integral_gain: coefficient(
+            pi_gain: coefficient(
                 "tracker.bandwidth",
                 params.bandwidth,
-                (ki * ts as f64) as f32,
+                (ki * ts as f64 + kp) as f32,
             )?,
             proportional_gain: coefficient("tracker.bandwidth", params.bandwidth, kp as f32)?,
             off_dip_level: level(
@@ -302,14 +304,15 @@ impl<T: Real> Tracker<T> {
         let b_seen = self.pll.lowpass(&mut state.background, b);
         let vb_seen = self.pll.lowpass(&mut state.bias, vb_written);
         let y = delta_f - b_seen;
-        let error = self.reference - y;
+        // e = y_ref − y, with Δf entering last: the simulated loop waits for
+        // this result every sample.
+        let error = (self.reference + b_seen) - delta_f;
         state.primed = true;
         if !state.error_valid {
             state.previous_error = error;
             state.error_valid = true;
         }
-        let dvb =
-            self.integral_gain * error + self.proportional_gain * (error - state.previous_error);
+        let dvb = self.pi_gain * error - self.proportional_gain * state.previous_error;
         state.previous_error = error;
         TrackerStep {
             dvb,

@@ -437,8 +437,10 @@ impl<T: Real> TwoDof<T> {
             Feedback::Tracker(t) => {
                 let s = t.step(&mut state.tracker, delta_f, state.vb_mod);
                 let mut dvb = s.dvb;
-                if self.recover_after > 0 {
-                    dvb = self.recover(state, t, s.off_dip, x, dvb);
+                // A predicted branch, not a data dependency: the loop's
+                // next sample waits for `dvb`.
+                if self.recover_after > 0 && self.recover(state, t, s.off_dip, x) {
+                    dvb = T::ZERO;
                 }
                 (dvb, T::ZERO, s.error, Some(s.estimate))
             }
@@ -470,26 +472,21 @@ impl<T: Real> TwoDof<T> {
 
         state.integrator.add(dvb);
         let wanted = state.integrator.value() + ff;
-        let lo = state.vb - self.max_step;
-        let hi = state.vb + self.max_step;
-        let mut vb = wanted.clamp_to(lo, hi);
-        if vb != wanted {
-            status |= Status::SLEW_LIMITED;
-        }
-        let slewed = vb;
-        vb = vb.clamp_to(self.vb_min, self.vb_max);
-        if vb != slewed {
-            status |= Status::CLAMPED;
-        }
-        if vb != wanted {
-            // Back-calculation: the integral is what the limited output implies.
-            state.integrator.set(vb - ff);
-        }
-        let wanted_mod = vb + dither;
-        let vb_mod = wanted_mod.clamp_to(self.vb_min, self.vb_max);
-        if vb_mod != wanted_mod {
-            status |= Status::CLAMPED;
-        }
+        let wanted_mod = wanted + dither;
+        // Nothing limits the output (the common case): one predicted
+        // branch, so the bias does not wait for the compares; the loop's
+        // next sample depends on it.
+        let within = wanted >= state.vb - self.max_step
+            && wanted <= state.vb + self.max_step
+            && wanted >= self.vb_min
+            && wanted <= self.vb_max
+            && wanted_mod >= self.vb_min
+            && wanted_mod <= self.vb_max;
+        let (vb, vb_mod) = if within {
+            (wanted, wanted_mod)
+        } else {
+            self.limit(state, wanted, ff, dither, &mut status)
+        };
         state.vb = vb;
         state.vb_mod = vb_mod;
         if state.recover_target.is_some() || state.off_dip_samples > 0 {
@@ -508,6 +505,42 @@ impl<T: Real> TwoDof<T> {
         }
     }
 
+    /// Slew limit, then clamp to the safe range, with back-calculation of
+    /// the integrator; returns `(vb, vb_mod)`. Out of line: most samples
+    /// need none of it.
+    #[cold]
+    #[inline(never)]
+    fn limit<const N: usize>(
+        &self,
+        state: &mut TwoDofState<T, N>,
+        wanted: T,
+        ff: T,
+        dither: T,
+        status: &mut u8,
+    ) -> (T, T) {
+        let lo = state.vb - self.max_step;
+        let hi = state.vb + self.max_step;
+        let mut vb = wanted.clamp_to(lo, hi);
+        if vb != wanted {
+            *status |= Status::SLEW_LIMITED;
+        }
+        let slewed = vb;
+        vb = vb.clamp_to(self.vb_min, self.vb_max);
+        if vb != slewed {
+            *status |= Status::CLAMPED;
+        }
+        if vb != wanted {
+            // Back-calculation: the integral is what the limited output implies.
+            state.integrator.set(vb - ff);
+        }
+        let wanted_mod = vb + dither;
+        let vb_mod = wanted_mod.clamp_to(self.vb_min, self.vb_max);
+        if vb_mod != wanted_mod {
+            *status |= Status::CLAMPED;
+        }
+        (vb, vb_mod)
+    }
+
     /// Dip-loss detection and re-acquisition (tracker only). Off the dip the
     /// tracked dip term is ≈ 0 on either side, so the loop cannot tell which
     /// way to go; after `recover_after` such samples it moves the bias to
@@ -516,15 +549,15 @@ impl<T: Real> TwoDof<T> {
     /// the recent on-dip bias), then ±1, ±2, … ±6 dip widths around it on
     /// later attempts, inner side first, through the slew limit. The
     /// scan goes on; the samples meanwhile are flagged `RECOVERING`.
-    /// Returns the integrator increment to use.
+    /// Returns whether the feedback increment is to be dropped (holding or
+    /// moving to a search target).
     fn recover<const N: usize>(
         &self,
         state: &mut TwoDofState<T, N>,
         tracker: &Tracker<T>,
         off_dip: bool,
         x: T,
-        dvb: T,
-    ) -> T {
+    ) -> bool {
         if let Some(target) = state.recover_target {
             if (state.vb - target).abs_val() <= self.max_step {
                 state.recover_target = None;
@@ -533,7 +566,7 @@ impl<T: Real> TwoDof<T> {
             } else {
                 // Head for the target; the slew limit paces the move.
                 state.integrator.set(target - state.ff_value);
-                return T::ZERO;
+                return true;
             }
         }
         if !off_dip {
@@ -551,14 +584,14 @@ impl<T: Real> TwoDof<T> {
                 state.attempt = 0;
                 state.search_base = None;
             }
-            return dvb;
+            return false;
         }
         state.on_dip_samples = 0;
         // Off the dip the error says nothing about the direction: hold the
         // bias instead of letting the integrator run away.
         state.off_dip_samples = state.off_dip_samples.saturating_add(1);
         if state.off_dip_samples <= self.recover_after {
-            return T::ZERO;
+            return true;
         }
         // Search around one fixed base: where the previous pass had the dip
         // at this x, else where the loop last was on it.
@@ -589,6 +622,6 @@ impl<T: Real> TwoDof<T> {
         let target = (base + offset).clamp_to(self.vb_min, self.vb_max);
         state.recover_target = Some(target);
         state.integrator.set(target - state.ff_value);
-        T::ZERO
+        true
     }
 }

@@ -199,6 +199,46 @@ impl DipScan {
     }
 }
 
+/// Where the samples of one pass fall, computed once per scan: the speed
+/// profile costs a sine and a pixel column a division per sample.
+struct PassGeometry {
+    /// Position of each sample, Å.
+    x: Vec<f32>,
+    /// Bilinear weights per sample: the two pixel columns around it and
+    /// the fraction towards the second.
+    lerp: Vec<(usize, usize, f32)>,
+    /// Consecutive samples over the same pixel column: (column, samples).
+    runs: Vec<(usize, std::ops::Range<usize>)>,
+}
+
+impl PassGeometry {
+    fn new(raster: &Raster, direction: Direction) -> Self {
+        let n = raster.pixels;
+        let pitch = raster.pitch();
+        let spp = raster.samples_per_pass();
+        let mut geometry = Self {
+            x: Vec::with_capacity(spp),
+            lerp: Vec::with_capacity(spp),
+            runs: Vec::with_capacity(n),
+        };
+        for k in 0..spp {
+            let x = raster.x(k, direction);
+            let col = raster.column(x);
+            let u = x / pitch - 0.5;
+            let c0 = (u.floor().max(0.0) as usize).min(n - 1);
+            let c1 = (c0 + 1).min(n - 1);
+            let f = (u - c0 as f64).clamp(0.0, 1.0) as f32;
+            geometry.x.push(x as f32);
+            geometry.lerp.push((c0, c1, f));
+            match geometry.runs.last_mut() {
+                Some((c, samples)) if *c == col => samples.end = k + 1,
+                _ => geometry.runs.push((col, k..k + 1)),
+            }
+        }
+        geometry
+    }
+}
+
 /// Scans one dip map with the loop running on numeric type `T`.
 ///
 /// `dips` holds the dip parameters per pixel (row-major, rows = lines in
@@ -251,20 +291,9 @@ pub fn scan_dip<T: Real>(
     let kick_index = spec
         .kick
         .map(|(t, dv)| ((t / raster.ts).round() as u64, dv));
-    let pitch = raster.pitch();
-    // Positions and pixel columns of both passes, computed once: the speed
-    // profile costs a sine and the column a division per sample.
-    let positions = |direction| -> Vec<(f64, usize)> {
-        (0..spp)
-            .map(|k| {
-                let x = raster.x(k, direction);
-                (x, raster.column(x))
-            })
-            .collect()
-    };
     let passes = [
-        positions(Direction::Forward),
-        positions(Direction::Backward),
+        PassGeometry::new(raster, Direction::Forward),
+        PassGeometry::new(raster, Direction::Backward),
     ];
     for line in 0..lines {
         for (d, direction) in [Direction::Forward, Direction::Backward]
@@ -276,58 +305,65 @@ pub fn scan_dip<T: Real>(
                 ctrl.set_feedforward(&mut st, true);
             }
             let row = line * n;
-            let (sum, count, est) = (&mut sums[d], &mut counts[d], &mut est_sums[d]);
-            for &(x, col) in &passes[d] {
+            let geometry = &passes[d];
+            // The pass as runs of samples over one pixel: the pixel's dips,
+            // reference and sums stay in registers for the run.
+            for (col, samples) in &geometry.runs {
                 let pixel = row + col;
-                let here = match spec.interpolation {
-                    Interpolation::Nearest => dips[pixel],
-                    Interpolation::Bilinear => {
-                        let u = x / pitch - 0.5;
-                        let c0 = (u.floor().max(0.0) as usize).min(n - 1);
-                        let c1 = (c0 + 1).min(n - 1);
-                        let f = (u - c0 as f64).clamp(0.0, 1.0) as f32;
-                        let (a, b) = (dips[row + c0], dips[row + c1]);
-                        DipPositions {
-                            v_neg: a.v_neg + f * (b.v_neg - a.v_neg),
-                            v_pos: a.v_pos + f * (b.v_pos - a.v_pos),
+                let (dips_here, reference_here) = (dips[pixel], reference[pixel]);
+                let (mut sum, mut est, mut recovering) = (0.0f64, 0.0f64, 0u64);
+                for k in samples.clone() {
+                    let x = geometry.x[k];
+                    let here = match spec.interpolation {
+                        Interpolation::Nearest => dips_here,
+                        Interpolation::Bilinear => {
+                            let (c0, c1, f) = geometry.lerp[k];
+                            let (a, b) = (dips[row + c0], dips[row + c1]);
+                            DipPositions {
+                                v_neg: a.v_neg + f * (b.v_neg - a.v_neg),
+                                v_pos: a.v_pos + f * (b.v_pos - a.v_pos),
+                            }
+                        }
+                    };
+                    let df = plant_sim.measure();
+                    if let Some((at, dv)) = kick_index {
+                        if t_index == at {
+                            let kicked = T::from_f32((st.vb().to_f32() as f64 + dv) as f32);
+                            ctrl.set_bias(&mut st, kicked);
                         }
                     }
-                };
-                let df = plant_sim.measure();
-                if let Some((at, dv)) = kick_index {
-                    if t_index == at {
-                        let kicked = T::from_f32((st.vb().to_f32() as f64 + dv) as f32);
-                        ctrl.set_bias(&mut st, kicked);
+                    let out = ctrl.step_f32(&mut st, df, x);
+                    plant_sim.apply(out.vb_mod.to_f32(), here);
+                    let vb = out.vb.to_f32() as f64;
+                    sum += vb;
+                    est += out.estimate.to_f32() as f64;
+                    recovering += u64::from(out.status.has(sqdm_core::Status::RECOVERING));
+                    if (vb - reference_here).abs() > off_limit {
+                        off_dip += 1;
+                        run += 1;
+                        longest = longest.max(run);
+                    } else {
+                        run = 0;
                     }
+                    if let Some(tr) = &spec.trace {
+                        let t = t_index as f64 * raster.ts;
+                        if t <= tr.until_s && t_index % tr.every.max(1) as u64 == 0 {
+                            trace.push(TracePoint {
+                                t,
+                                vb: vb as f32,
+                                reference: reference_here as f32,
+                            });
+                        }
+                    }
+                    t_index += 1;
                 }
-                let out = ctrl.step_f32(&mut st, df, x as f32);
-                plant_sim.apply(out.vb_mod.to_f32(), here);
-                let vb = out.vb.to_f32() as f64;
-                sum[pixel] += vb;
-                est[pixel] += out.estimate.to_f32() as f64;
-                count[pixel] += 1;
-                if out.status.has(sqdm_core::Status::RECOVERING) {
+                sums[d][pixel] += sum;
+                est_sums[d][pixel] += est;
+                counts[d][pixel] += samples.len() as u32;
+                if recovering > 0 {
                     recovered[pixel] = true;
-                    recovering_samples += 1;
+                    recovering_samples += recovering;
                 }
-                if (vb - reference[pixel]).abs() > off_limit {
-                    off_dip += 1;
-                    run += 1;
-                    longest = longest.max(run);
-                } else {
-                    run = 0;
-                }
-                if let Some(tr) = &spec.trace {
-                    let t = t_index as f64 * raster.ts;
-                    if t <= tr.until_s && t_index % tr.every.max(1) as u64 == 0 {
-                        trace.push(TracePoint {
-                            t,
-                            vb: vb as f32,
-                            reference: reference[pixel] as f32,
-                        });
-                    }
-                }
-                t_index += 1;
             }
         }
         progress(2 * spp as u64);
