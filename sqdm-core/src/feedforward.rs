@@ -186,6 +186,34 @@ impl<T: Real, const N: usize> Default for FeedforwardState<T, N> {
     }
 }
 
+/// One linear piece of a prediction: `base + (u − lo)·slope` for bin
+/// coordinates `lo ≤ u < hi`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Piece<T> {
+    lo: T,
+    hi: T,
+    base: T,
+    slope: T,
+}
+
+/// The last prediction's linear piece, for [`Feedforward::predict_cached`]
+/// (part of a loop's running state; starts empty).
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+pub struct PredictCache<T> {
+    key: (u32, Option<Direction>),
+    piece: Option<Piece<T>>,
+}
+
+impl<T> PredictCache<T> {
+    /// An empty cache.
+    pub const fn new() -> Self {
+        Self {
+            key: (0, None),
+            piece: None,
+        }
+    }
+}
+
 impl<T: Real> Feedforward<T> {
     /// Builds the feedforward; `capacity` is the buffer size `N` of the
     /// state it will run with.
@@ -323,22 +351,28 @@ impl<T: Real> Feedforward<T> {
         }
     }
 
+    /// The prediction from `line` at bin coordinate `u` (bin centres at
+    /// i + 1/2, already shifted by −1/2) and, where the prediction is one
+    /// linear piece over the whole bin interval around `u`, that piece.
     #[inline]
-    fn predict_line<const N: usize>(&self, line: &Line<T, N>, x: T) -> Option<T> {
+    fn predict_piece<const N: usize>(
+        &self,
+        line: &Line<T, N>,
+        u: T,
+    ) -> (Option<T>, Option<Piece<T>>) {
         if !line.present {
-            return None;
+            return (None, None);
         }
         let bins = self.bins.min(N).max(1);
         // Bin centres sit at i + 1/2; interpolate between the two around u.
-        let u = self.bin_coordinate(x) - self.half;
-        let (i0, frac) = if u <= T::ZERO {
-            (0, T::ZERO)
+        let (i0, frac, interior) = if u <= T::ZERO {
+            (0, T::ZERO, false)
         } else {
             let i = u.to_index() as usize;
             if i >= bins - 1 {
-                (bins - 1, T::ZERO)
+                (bins - 1, T::ZERO, false)
             } else {
-                (i, u - T::from_index(i as i32))
+                (i, u - T::from_index(i as i32), true)
             }
         };
         let i1 = (i0 + 1).min(bins - 1);
@@ -346,11 +380,70 @@ impl<T: Real> Feedforward<T> {
             (Some(true), Some(&v)) => Some(v),
             _ => None,
         };
-        match (at(i0), at(i1)) {
-            (Some(v0), Some(v1)) => Some(v0 + frac * (v1 - v0)),
-            (Some(v), None) | (None, Some(v)) => Some(v),
-            (None, None) => None,
+        let (value, base, slope) = match (at(i0), at(i1)) {
+            (Some(v0), Some(v1)) => {
+                let slope = v1 - v0;
+                (Some(v0 + frac * slope), v0, slope)
+            }
+            (Some(v), None) | (None, Some(v)) => (Some(v), v, T::ZERO),
+            (None, None) => return (None, None),
+        };
+        // Between two bin centres the prediction is base + (u − i)·slope for
+        // every u in [i, i + 1): the same operations, so the same bits.
+        let piece = interior.then(|| Piece {
+            lo: T::from_index(i0 as i32),
+            hi: T::from_index(i0 as i32 + 1),
+            base,
+            slope,
+        });
+        (value, piece)
+    }
+
+    #[inline]
+    fn predict_line<const N: usize>(&self, line: &Line<T, N>, x: T) -> Option<T> {
+        self.predict_piece(line, self.bin_coordinate(x) - self.half)
+            .0
+    }
+
+    /// [`Self::predict`] through `cache`: while `x` stays between the same
+    /// two bin centres of the same data, the prediction is one linear
+    /// piece, evaluated from the cache with the full path's own operations
+    /// (bit-identical); the full lookup runs once per bin and pass. The
+    /// cache is keyed to the data's generation and the pass being
+    /// recorded, so it never serves a stale line. `BothPasses` is not
+    /// cached (its mean of two lines rounds differently).
+    #[inline]
+    pub fn predict_cached<const N: usize>(
+        &self,
+        state: &FeedforwardState<T, N>,
+        cache: &mut PredictCache<T>,
+        x: T,
+    ) -> Option<T> {
+        let u = self.bin_coordinate(x) - self.half;
+        let key = (state.generation, state.recording);
+        if let Some(p) = &cache.piece {
+            if cache.key == key && u >= p.lo && u < p.hi {
+                return Some(p.base + (u - p.lo) * p.slope);
+            }
         }
+        let line = match self.source {
+            FeedforwardSource::PreviousPass => state.last.map(|d| state.line(d)),
+            FeedforwardSource::SameDirection => {
+                Some(state.line(state.recording.unwrap_or(Direction::Forward)))
+            }
+            FeedforwardSource::BothPasses => {
+                cache.piece = None;
+                return self.predict(state, x);
+            }
+        };
+        let Some(line) = line else {
+            cache.piece = None;
+            return None;
+        };
+        let (value, piece) = self.predict_piece(line, u);
+        cache.key = key;
+        cache.piece = piece;
+        value
     }
 
     /// The feedforward bias at measured position `x` for the pass being
@@ -393,6 +486,51 @@ mod tests {
             N,
         )
         .unwrap()
+    }
+
+    #[test]
+    fn cached_prediction_equals_the_full_lookup() {
+        // Every source, passes with gaps (unvisited bins), positions swept
+        // both ways, jumping and outside the range: the cache must give
+        // exactly what `predict` gives, also right after each new pass.
+        for source in [
+            FeedforwardSource::PreviousPass,
+            FeedforwardSource::SameDirection,
+            FeedforwardSource::BothPasses,
+        ] {
+            let f = ff(3, source);
+            let mut s = FeedforwardState::<f32, N>::new();
+            let mut cache = PredictCache::new();
+            let mut checked = 0;
+            for pass in 0..6 {
+                let dir = if pass % 2 == 0 {
+                    Direction::Forward
+                } else {
+                    Direction::Backward
+                };
+                f.begin_pass(&mut s, dir);
+                let xs = (0..4000).map(|k| match k % 1000 {
+                    // A sweep, then jumps across the line and beyond it.
+                    n if n < 700 => -20.0 + n as f32 * 0.92,
+                    n => ((n * 7919) % 700) as f32 - 30.0,
+                });
+                for (k, x) in xs.enumerate() {
+                    let expected = f.predict(&s, x);
+                    let got = f.predict_cached(&s, &mut cache, x);
+                    assert_eq!(
+                        got.map(f32::to_bits),
+                        expected.map(f32::to_bits),
+                        "{source:?} pass {pass} x {x}"
+                    );
+                    checked += usize::from(got.is_some());
+                    // Record with a hole at 250..300 Å on odd passes.
+                    if !(pass % 2 == 1 && (250.0..300.0).contains(&x)) && k < 700 {
+                        f.record(&mut s, x, 0.01 * pass as f32 + (x / 50.0).sin());
+                    }
+                }
+            }
+            assert!(checked > 10_000, "{source:?}: only {checked} predictions");
+        }
     }
 
     /// Scans one pass of `profile` with a non-uniform speed profile.

@@ -33,7 +33,7 @@ pub mod twodof;
 pub use error::{Guideline, Guidelines, ParamError, Problem};
 pub use esc::{Esc, EscParams, EscState, GainCompensation};
 pub use feedforward::{
-    Direction, Feedforward, FeedforwardParams, FeedforwardSource, FeedforwardState,
+    Direction, Feedforward, FeedforwardParams, FeedforwardSource, FeedforwardState, PredictCache,
 };
 pub use filter::FirstOrder;
 pub use fx::Fx;

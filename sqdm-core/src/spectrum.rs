@@ -351,7 +351,9 @@ impl Spectrum {
             if (v - center).abs() > w {
                 break;
             }
-            if step.abs() < 1e-13 {
+            // Newton converges quadratically: after a step of 10 nV the
+            // error is ≈ |Δf‴/2Δf″|·step² < 10⁻¹⁴ V, so no confirming step.
+            if step.abs() < 1e-8 {
                 return Ok(v);
             }
         }

@@ -27,7 +27,9 @@
 
 use crate::error::ParamError;
 use crate::esc::{Esc, EscParams, EscState};
-use crate::feedforward::{Direction, Feedforward, FeedforwardParams, FeedforwardState};
+use crate::feedforward::{
+    Direction, Feedforward, FeedforwardParams, FeedforwardState, PredictCache,
+};
 use crate::num::{coefficient, level, Accumulator, Real};
 use crate::spectrum::{Dip, DipPositions, Spectrum};
 use crate::stc::{Stc, StcParams};
@@ -215,6 +217,7 @@ pub struct TwoDofState<T, const N: usize> {
     integrator: Accumulator<T>,
     vb: T,
     ff_value: T,
+    ff_cache: PredictCache<T>,
     ff_generation: u32,
     ff_enabled: bool,
     ff_was_used: bool,
@@ -230,6 +233,7 @@ impl<T: Real, const N: usize> TwoDofState<T, N> {
             integrator: Accumulator::new(vb0),
             vb: vb0,
             ff_value: T::ZERO,
+            ff_cache: PredictCache::new(),
             ff_generation: 0,
             ff_enabled: false,
             ff_was_used: false,
@@ -449,7 +453,8 @@ impl<T: Real> TwoDof<T> {
         // Feedforward with bumpless transfer on every change of source.
         let mut status = 0u8;
         let prediction = if state.ff_enabled {
-            self.feedforward.predict(&state.feedforward, x)
+            self.feedforward
+                .predict_cached(&state.feedforward, &mut state.ff_cache, x)
         } else {
             None
         };
