@@ -96,15 +96,21 @@ impl<T: Real> FirstOrder<T> {
     }
 
     /// [`Self::lowpass`] of an input given in two parts, `x = early + late`,
-    /// written `a·y + b·early + b·late` so that `late` enters with two
-    /// operations (for an input whose last part is the end of a loop's
-    /// critical path, as the plant's dip terms are). Equal to `lowpass`
-    /// up to rounding; not exact at DC, so the controllers use `lowpass`.
+    /// the caller passing `late` already multiplied by [`Self::input_gain`]:
+    /// `a·y + b·early + (b·late)`, so that `late` enters with one addition
+    /// (for an input whose last part is the end of a loop's critical path,
+    /// as the plant's dip terms are). Equal to `lowpass` up to rounding;
+    /// not exact at DC, so the controllers use `lowpass`.
     #[inline]
-    pub fn lowpass_split(&self, state: &mut T, early: T, late: T) -> T {
+    pub fn lowpass_split(&self, state: &mut T, early: T, late_times_gain: T) -> T {
         let y = *state;
-        *state = (self.a * y + self.b * early) + self.b * late;
+        *state = (self.a * y + self.b * early) + late_times_gain;
         y
+    }
+
+    /// The input gain `b = 1 − a` of the low-pass.
+    pub fn input_gain(&self) -> T {
+        self.b
     }
 
     /// One high-pass step: `x[n] - lowpass(x)[n]`.

@@ -48,6 +48,9 @@ impl Default for PlantParams {
 #[derive(Clone, Debug)]
 pub struct Plant {
     spectrum: Spectrum,
+    /// The spectrum with its dip depths multiplied by the PLL's input gain
+    /// (see [`Self::apply`]).
+    dips_into_pll: Spectrum,
     pll: FirstOrder<f32>,
     pll_state: f32,
     noise_sigma: f32,
@@ -67,9 +70,16 @@ impl Plant {
         let spectrum = Spectrum::new(params.spectrum)?;
         let pll = FirstOrder::new("plant.pll_omega", params.pll_omega, ts)?;
         ParamError::check("plant.noise_sigma", params.noise_sigma, 0.0, 100.0)?;
+        let b = pll.input_gain();
+        let dips_into_pll = Spectrum::new(SpectrumParams {
+            d_neg: params.spectrum.d_neg * b,
+            d_pos: params.spectrum.d_pos * b,
+            ..params.spectrum
+        })?;
         Ok(Self {
             pll_state: spectrum.delta_f(vb0, dips),
             spectrum,
+            dips_into_pll,
             pll,
             noise_sigma: params.noise_sigma,
             noise: Gaussian::new(seed),
@@ -103,10 +113,12 @@ impl Plant {
     /// held input).
     #[inline]
     pub fn apply(&mut self, vb: f32, dips: DipPositions) {
-        // The dip terms (an exponential) finish last: they enter the
-        // PLL's update with two operations, the background with the rest.
+        // The dip terms (an exponential) finish last, and the loop's next
+        // sample waits for them: they come with the PLL's input gain folded
+        // into their depths and enter its update with one addition; the
+        // background takes the rest.
         let background = self.spectrum.background(vb);
-        let dips = self.spectrum.dips_sum(vb, dips);
+        let dips = self.dips_into_pll.dips_sum(vb, dips);
         self.pll
             .lowpass_split(&mut self.pll_state, background, dips);
     }

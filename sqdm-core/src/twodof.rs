@@ -477,7 +477,10 @@ impl<T: Real> TwoDof<T> {
 
         state.integrator.add(dvb);
         let wanted = state.integrator.value() + ff;
-        let wanted_mod = wanted + dither;
+        // `ff + dither` first, so the written bias is one addition after the
+        // integrator (the loop's next sample waits for it); equal to
+        // `wanted + dither` up to one rounding, and exactly without dither.
+        let wanted_mod = state.integrator.value() + (ff + dither);
         // Nothing limits the output (the common case): one predicted
         // branch, so the bias does not wait for the compares; the loop's
         // next sample depends on it.
