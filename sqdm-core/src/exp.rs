@@ -69,7 +69,7 @@ const N_OVER_LN2: f32 = 369.329_93;
 /// for |k| < 2¹⁵ (Cody–Waite reduction).
 const LN2_N_HI: f32 = 0.002_700_805_7;
 /// ln2/256 − `LN2_N_HI`.
-const LN2_N_LO: f32 = 6.800_510_2e-6;
+const LN2_N_LO: f32 = 6.800_51e-6;
 /// 1.5·2²³: adding it rounds a value of magnitude < 2²² to an integer
 /// held in the low mantissa bits.
 const ROUND_SHIFT: f32 = 12_582_912.0;
