@@ -83,6 +83,26 @@ pub fn exp_neg(g: f32) -> f32 {
     if !(-EXP_NEG_MAX..=EXP_NEG_MAX).contains(&g) {
         return exp_neg_libm(g);
     }
+    let (scale, q) = parts(g);
+    scale + scale * q
+}
+
+/// `d·e^(−g)`, as [`exp_neg`] times `d` but with `d` applied to the table
+/// entry, which is ready long before the polynomial: one multiplication
+/// less after it on the critical path. Within 2 ulp.
+#[inline]
+pub fn exp_neg_times(g: f32, d: f32) -> f32 {
+    if !(-EXP_NEG_MAX..=EXP_NEG_MAX).contains(&g) {
+        return d * exp_neg_libm(g);
+    }
+    let (scale, q) = parts(g);
+    let ds = d * scale;
+    ds + ds * q
+}
+
+/// `e^(−g) = scale·(1 + q)` for |g| ≤ [`EXP_NEG_MAX`].
+#[inline]
+fn parts(g: f32) -> (f32, f32) {
     let z = -g * N_OVER_LN2;
     let shifted = z + ROUND_SHIFT;
     // Same exponent as ROUND_SHIFT: the bit difference is round(z).
@@ -99,8 +119,7 @@ pub fn exp_neg(g: f32) -> f32 {
     let j = (k & 255) as usize;
     let e = k >> 8;
     let t = TWO_POW_J_N.get(j).copied().unwrap_or(0x3f80_0000);
-    let scale = f32::from_bits(t.wrapping_add((e << 23) as u32));
-    scale + scale * q
+    (f32::from_bits(t.wrapping_add((e << 23) as u32)), q)
 }
 
 #[cold]
@@ -148,6 +167,21 @@ mod tests {
             }
         }
         assert!(worst <= 1.5, "worst {worst} ulp");
+    }
+
+    #[test]
+    fn times_depth_within_two_ulp() {
+        let mut worst = 0.0f64;
+        for d in [-4.6f32, -1.1, 0.37, 3.0e-3, 7.7] {
+            for i in -200_000..=200_000 {
+                let g = EXP_NEG_MAX * i as f32 / 200_000.0;
+                let exact = d as f64 * libm::exp(-(g as f64));
+                let ulp = ulps(exp_neg_times(g, d).abs(), exact.abs());
+                worst = worst.max(ulp);
+            }
+        }
+        assert!(worst <= 2.0, "worst {worst} ulp");
+        assert_eq!(exp_neg_times(100.0, 2.0), 2.0 * libm::expf(-100.0));
     }
 
     #[test]

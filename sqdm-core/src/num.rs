@@ -272,6 +272,31 @@ mod tests {
     }
 
     #[test]
+    fn accumulator_follows_an_f64_sum_of_mixed_increments() {
+        // 10⁶ increments of both signs from 10⁻¹⁰ to 10⁻³ V (a random walk
+        // with the integrator's range of step sizes), against f64: the
+        // compensated sum stays within one f32 rounding of the exact running
+        // sum, while a plain f32 sum drifts far off.
+        let mut acc = Accumulator::new(-1.3f32);
+        let mut exact = -1.3f32 as f64;
+        let mut plain = -1.3f32;
+        let mut rng = crate::noise::Pcg32::new(3, 7);
+        let mut worst = 0.0f64;
+        for _ in 0..1_000_000 {
+            let u = rng.next_u32();
+            let magnitude = 10f32.powi(-((u % 8) as i32 + 3)) * ((u >> 8) as f32 / 16_777_216.0);
+            let inc = if u & 0x80 != 0 { magnitude } else { -magnitude };
+            acc.add(inc);
+            exact += inc as f64;
+            plain += inc;
+            let ulp = f32::EPSILON as f64 * exact.abs();
+            worst = worst.max((acc.value() as f64 - exact).abs() / ulp);
+        }
+        assert!(worst <= 1.0, "compensated sum off by {worst} ulp");
+        assert!((plain as f64 - exact).abs() > 10.0 * f32::EPSILON as f64);
+    }
+
+    #[test]
     fn f32_index_conversion_saturates() {
         assert_eq!(f32::NAN.to_index(), 0);
         assert_eq!((-3.5f32).to_index(), 0);

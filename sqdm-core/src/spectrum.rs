@@ -187,8 +187,8 @@ pub trait SpectrumFloat:
 {
     /// Conversion from the `f32` parameters.
     fn of(x: f32) -> Self;
-    /// e^(−self) for 0 ≤ self ≤ [`EXP_NEG_MAX`].
-    fn exp_neg(self) -> Self;
+    /// `d·e^(−self)` for |self| ≤ [`EXP_NEG_MAX`].
+    fn exp_neg_times(self, d: Self) -> Self;
     /// `self / w`, given `w` and its `f32` reciprocal `inv_w`.
     fn per_width(self, w: f32, inv_w: f32) -> Self;
 }
@@ -200,8 +200,8 @@ impl SpectrumFloat for f32 {
     }
     /// The table method of [`crate::exp`]: the plant's per-sample path.
     #[inline]
-    fn exp_neg(self) -> Self {
-        crate::exp::exp_neg(self)
+    fn exp_neg_times(self, d: Self) -> Self {
+        crate::exp::exp_neg_times(self, d)
     }
     /// A multiplication (a division has three times its latency, and the
     /// simulated loop waits for this result every sample).
@@ -217,8 +217,8 @@ impl SpectrumFloat for f64 {
         x as f64
     }
     #[inline]
-    fn exp_neg(self) -> Self {
-        libm::exp(-self)
+    fn exp_neg_times(self, d: Self) -> Self {
+        d * libm::exp(-self)
     }
     /// An exact division: the offline minima and derivatives.
     #[inline]
@@ -281,8 +281,13 @@ impl Spectrum {
         let x = (vb - center).per_width(w, inv_w);
         let w = F::of(w);
         let x2 = x * x;
-        // Estrin's order: four multiplications' latency instead of five.
-        let g = x2 * a1 + (x2 * x2) * (a2 + x2 * a3);
+        let g = match dip {
+            // The Gaussian of eq. negPeak: the same value the polynomial
+            // gives for [1, 0, 0], three operations sooner.
+            Dip::Negative => x2,
+            // Estrin's order: four multiplications' latency instead of five.
+            Dip::Positive => x2 * a1 + (x2 * x2) * (a2 + x2 * a3),
+        };
         let g1 = x * (F::of(2.0) * a1 + x2 * (F::of(4.0) * a2 + x2 * F::of(6.0) * a3));
         let g2 = F::of(2.0) * a1 + x2 * (F::of(12.0) * a2 + x2 * F::of(30.0) * a3);
         // Far from the dip the term is below e^{−86}·|d| ≈ 10⁻³⁷ Hz, some 30
@@ -291,7 +296,7 @@ impl Spectrum {
         if g > F::of(EXP_NEG_MAX) {
             return (F::of(0.0), F::of(0.0), F::of(0.0));
         }
-        let e = d * g.exp_neg();
+        let e = g.exp_neg_times(d);
         (e, -e * g1 / w, e * (g1 * g1 - g2) / (w * w))
     }
 
