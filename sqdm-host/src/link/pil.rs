@@ -37,7 +37,7 @@ use sqdm_hal::sample_loop::{LoopConfig, NoDeadline, SampleLoop};
 use super::client::Client;
 use super::emulator::DipGrid;
 use super::error::LinkError;
-use super::transport::TcpTransport;
+use super::transport::{TcpTransport, Transport};
 use crate::sim::sample::BuiltIn;
 use crate::sim::SimError;
 
@@ -144,6 +144,17 @@ pub enum PilError {
     /// The board at the other end cannot run the loop on host samples.
     #[error("{0} is not a processor-in-the-loop firmware (no PIL capability; firmware {1:?}): run the qemu-mps2-an386-pil ELF")]
     NotPil(String, String),
+    /// The board never answered Identify: the firmware does not serve the
+    /// protocol on UART0.
+    #[error("{detail}: the firmware does not serve the protocol on {port}; is {elf} the processor-in-the-loop firmware (qemu-mps2-an386-pil)?")]
+    Unanswered {
+        /// Where the board was expected.
+        port: String,
+        /// The link's own error.
+        detail: String,
+        /// The ELF QEMU runs (or "unknown" with --connect).
+        elf: String,
+    },
     /// An option is out of range.
     #[error("{0}")]
     Invalid(String),
@@ -630,12 +641,33 @@ pub fn run_pil(o: &PilOptions) -> Result<PilReport, PilError> {
             None => e,
         }
     };
+    // A firmware that does not serve the protocol on UART0 (e.g. the
+    // self-checking an386 image) runs its own scan and may exit: say so.
+    let elf = match &o.connect {
+        None => o.elf.display().to_string(),
+        Some(_) => "unknown: --connect".to_string(),
+    };
+    let port = transport.name();
+    let unanswered = |qemu: &mut Option<Qemu>, e: PilError| -> PilError {
+        let when = "before the board answered Identify: is the ELF the PIL firmware (qemu-mps2-an386-pil)?";
+        match (qemu.as_mut().and_then(|q| q.exited(when)), e) {
+            (Some(exited), _) => exited,
+            (None, PilError::Link(e)) => PilError::Unanswered {
+                port: port.clone(),
+                detail: e.to_string(),
+                elf: elf.clone(),
+            },
+            (None, other) => other,
+        }
+    };
     let mut client = match Client::connect(Box::new(transport)) {
         Ok(c) => c,
-        Err(e) => return Err(fail(&mut qemu, e.into())),
+        Err(e) => return Err(unanswered(&mut qemu, e.into())),
     };
     client.set_timeout(Duration::from_secs(2));
-    let id = client.identify().map_err(|e| fail(&mut qemu, e.into()))?;
+    let id = client
+        .identify()
+        .map_err(|e| unanswered(&mut qemu, e.into()))?;
     if id.capabilities & Capabilities::PIL == 0 {
         return Err(PilError::NotPil(client.port().to_string(), describe(&id)));
     }
