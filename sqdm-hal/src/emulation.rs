@@ -30,15 +30,6 @@
 //!
 //! [`SampleLoop`]: crate::sample_loop::SampleLoop
 //! [`AnalogFrontEnd`]: crate::frontend::AnalogFrontEnd
-#![cfg_attr(
-    not(test),
-    deny(
-        clippy::unwrap_used,
-        clippy::expect_used,
-        clippy::panic,
-        clippy::indexing_slicing
-    )
-)]
 
 use sqdm_core::{DipPositions, ParamError, Plant, PlantParams};
 

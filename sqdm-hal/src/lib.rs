@@ -1,10 +1,15 @@
 //! sqdm-hal: analog front end, converter drivers, sample loop and wire protocol.
 #![no_std]
 #![forbid(unsafe_code)]
-// Board code must not panic: no unwrap/expect/panic outside tests.
+// Board code must not panic: no unwrap/expect/panic/indexing outside tests.
 #![cfg_attr(
     not(test),
-    deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)
+    deny(
+        clippy::unwrap_used,
+        clippy::expect_used,
+        clippy::panic,
+        clippy::indexing_slicing
+    )
 )]
 
 pub mod drivers;

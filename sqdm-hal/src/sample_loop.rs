@@ -131,15 +131,6 @@
 //! is a pending slot, `Mutex<Cell<Option<TwoDof<T>>>>`: main `set`s it,
 //! the handler `take`s it at the start of its tick and calls
 //! [`SampleLoop::swap`] there (reporting the result back the same way).
-#![cfg_attr(
-    not(test),
-    deny(
-        clippy::unwrap_used,
-        clippy::expect_used,
-        clippy::panic,
-        clippy::indexing_slicing
-    )
-)]
 
 use core::fmt;
 

@@ -217,11 +217,13 @@ impl Ads8688Config {
     }
 
     /// Range of `channel`.
+    #[allow(clippy::indexing_slicing)] // index() ≤ 7, one entry per channel
     pub fn range(&self, channel: Channel) -> InputRange {
         self.ranges[channel.index()]
     }
 
     /// Transfer function of `channel`.
+    #[allow(clippy::indexing_slicing)] // index() ≤ 7, one entry per channel
     pub fn scale(&self, channel: Channel) -> &CodeScale<16> {
         &self.scales[channel.index()]
     }
@@ -397,14 +399,16 @@ impl<SPI: SpiDevice> Ads8688<SPI> {
             }
             self.selected = Some(next);
         }
-        Ok(core::array::from_fn(|i| {
+        #[allow(clippy::indexing_slicing)] // i < N: both arrays have N entries
+        let samples = core::array::from_fn(|i| {
             let channel = channels[i];
             ChannelSample {
                 channel,
                 code: codes[i],
                 scale: *self.config.scale(channel),
             }
-        }))
+        });
+        Ok(samples)
     }
 
     /// Converts one channel (`read_channels(&[channel])`).

@@ -63,16 +63,6 @@
 //! version `Error(VersionMismatch)`; a corrupt frame is not answered but
 //! counted ([`LinkCounters`]).
 
-#![cfg_attr(
-    not(test),
-    deny(
-        clippy::unwrap_used,
-        clippy::expect_used,
-        clippy::panic,
-        clippy::indexing_slicing
-    )
-)]
-
 pub mod board;
 pub mod frame;
 pub mod messages;

@@ -9,21 +9,50 @@
 //! sample instant on, so the one-sample loop delay of a real board (a
 //! bias written at tick n is first seen by the read at tick n + 1) is kept
 //! exactly, and the loop runs in lockstep with the host instead of a timer.
-#![cfg_attr(
-    not(test),
-    deny(
-        clippy::unwrap_used,
-        clippy::expect_used,
-        clippy::panic,
-        clippy::indexing_slicing
-    )
-)]
 
 use super::messages::PilSample;
 use crate::frontend::{
     BiasError, BiasOutput, BiasRange, DeltaFInput, Position, PositionInput, RangeEnd, ReadError,
     Signal,
 };
+
+impl PilSample {
+    /// What the converters of `front_end` read at this sample instant, as
+    /// the host sends it for sample `tick`: the values, or the failure of
+    /// each read in `flags` (the inverse of [`PilFrontEnd`]).
+    pub fn read<F: DeltaFInput + PositionInput>(front_end: &mut F, tick: u32) -> Self {
+        let mut flags = 0;
+        let delta_f = match front_end.read_delta_f() {
+            Ok(v) => v,
+            Err(ReadError::Saturated { clipped, .. }) => {
+                flags |= Self::DELTA_F_SATURATED;
+                clipped
+            }
+            Err(ReadError::Converter(_)) => {
+                flags |= Self::DELTA_F_FAILED;
+                f32::NAN
+            }
+        };
+        let (x, y) = match front_end.read_position() {
+            Ok(p) => (p.x_angstrom, p.y_angstrom),
+            Err(ReadError::Saturated { clipped, .. }) => {
+                flags |= Self::POSITION_SATURATED;
+                (clipped, f32::NAN)
+            }
+            Err(ReadError::Converter(_)) => {
+                flags |= Self::POSITION_FAILED;
+                (f32::NAN, f32::NAN)
+            }
+        };
+        Self {
+            tick,
+            delta_f,
+            x,
+            y,
+            flags,
+        }
+    }
+}
 
 /// The error of a read the host reported as failed
 /// ([`PilSample::DELTA_F_FAILED`], [`PilSample::POSITION_FAILED`]).

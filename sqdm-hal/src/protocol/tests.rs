@@ -637,31 +637,6 @@ fn pil_board() -> TestBoard {
     TestBoard::with_identity(id)
 }
 
-/// The sample a board's converters would read from `fe` now (one sample
-/// instant), as the host sends it.
-fn pil_sample(fe: &mut PlantFrontEnd<ConstantMap>, tick: u32) -> PilSample {
-    use crate::frontend::{DeltaFInput, PositionInput};
-    let mut flags = 0;
-    let delta_f = fe.read_delta_f().unwrap_or_else(|_| {
-        flags |= PilSample::DELTA_F_FAILED;
-        f32::NAN
-    });
-    let (x, y) = match fe.read_position() {
-        Ok(p) => (p.x_angstrom, p.y_angstrom),
-        Err(_) => {
-            flags |= PilSample::POSITION_FAILED;
-            (f32::NAN, f32::NAN)
-        }
-    };
-    PilSample {
-        tick,
-        delta_f,
-        x,
-        y,
-        flags,
-    }
-}
-
 #[test]
 fn pil_samples_run_the_loop_the_front_end_runs() {
     use crate::emulation::Injection;
@@ -696,7 +671,7 @@ fn pil_samples_run_the_loop_the_front_end_runs() {
             assert_eq!(b.request(Request::Start), Response::Mode(Mode::Running));
         }
         let r = sl.tick(&mut fe_ref, &mut NoDeadline);
-        let sample = pil_sample(&mut fe, k);
+        let sample = PilSample::read(&mut fe, k);
         let Response::PilBias(bias) = b.request(Request::PilSample(sample)) else {
             panic!("no PilBias at tick {k}")
         };
@@ -724,7 +699,7 @@ fn pil_samples_run_the_loop_the_front_end_runs() {
 
     // A retry of the last sample is answered again without a tick.
     let ticks = b.core.ticks();
-    let again = pil_sample(&mut fe.clone(), 239);
+    let again = PilSample::read(&mut fe.clone(), 239);
     let Response::PilBias(bias) = b.request(Request::PilSample(again)) else {
         panic!()
     };

@@ -36,6 +36,20 @@ pub struct CsvPos {
     pub column: Option<usize>,
 }
 
+impl CsvError {
+    /// An I/O error on the file `path` as a whole.
+    pub fn io(path: &Path, source: std::io::Error) -> Self {
+        Self::Io {
+            pos: CsvPos {
+                file: path.to_path_buf(),
+                line: None,
+                column: None,
+            },
+            source,
+        }
+    }
+}
+
 impl fmt::Display for CsvPos {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(f, "{}", self.file.display())?;
@@ -277,14 +291,7 @@ pub fn parse_csv(
 /// in CSV, so the caller supplies it.
 pub fn read_csv(path: impl AsRef<Path>, x_real_m: f64, y_real_m: f64) -> Result<Map2, CsvError> {
     let path = path.as_ref();
-    let bytes = std::fs::read(path).map_err(|source| CsvError::Io {
-        pos: CsvPos {
-            file: path.to_path_buf(),
-            line: None,
-            column: None,
-        },
-        source,
-    })?;
+    let bytes = std::fs::read(path).map_err(|source| CsvError::io(path, source))?;
     parse_csv(path, &bytes, x_real_m, y_real_m)
 }
 
@@ -341,14 +348,7 @@ pub fn write_csv(path: impl AsRef<Path>, map: &Map2) -> Result<(), CsvError> {
     let path = path.as_ref();
     let mut buf = Vec::new();
     write_csv_to(path, map, &mut buf)?;
-    std::fs::write(path, buf).map_err(|source| CsvError::Io {
-        pos: CsvPos {
-            file: path.to_path_buf(),
-            line: None,
-            column: None,
-        },
-        source,
-    })
+    std::fs::write(path, buf).map_err(|source| CsvError::io(path, source))
 }
 
 #[cfg(test)]

@@ -26,8 +26,8 @@ use std::time::{Duration, Instant};
 use sqdm_core::{Dip, Feedback, PlantParams, Spectrum, SpectrumParams, TwoDof};
 use sqdm_hal::emulation::{Converters, DipMap, PlantFrontEnd, ScanGenerator, ScanParams};
 use sqdm_hal::frontend::{
-    AxisCalibration, BiasOutput, BiasRange, CodeScale, DeltaFCalibration, DeltaFInput, Direction,
-    LineDetector, PositionCalibration, PositionInput, ReadError,
+    AxisCalibration, BiasOutput, BiasRange, CodeScale, DeltaFCalibration, Direction, LineDetector,
+    PositionCalibration,
 };
 use sqdm_hal::protocol::{
     BoardParams, Capabilities, ControllerKind, Identity, PilBias, PilSample, Request, Response,
@@ -388,40 +388,6 @@ fn host_run(setup: &Setup, seed: u64) -> Result<Run, PilError> {
     })
 }
 
-/// What the host's converters read at this sample instant, as sent.
-fn read_sample(fe: &mut PlantFrontEnd<DipGrid>, tick: u32) -> PilSample {
-    let mut flags = 0;
-    let delta_f = match fe.read_delta_f() {
-        Ok(v) => v,
-        Err(ReadError::Saturated { clipped, .. }) => {
-            flags |= PilSample::DELTA_F_SATURATED;
-            clipped
-        }
-        Err(ReadError::Converter(_)) => {
-            flags |= PilSample::DELTA_F_FAILED;
-            f32::NAN
-        }
-    };
-    let (x, y) = match fe.read_position() {
-        Ok(p) => (p.x_angstrom, p.y_angstrom),
-        Err(ReadError::Saturated { clipped, .. }) => {
-            flags |= PilSample::POSITION_SATURATED;
-            (clipped, f32::NAN)
-        }
-        Err(ReadError::Converter(_)) => {
-            flags |= PilSample::POSITION_FAILED;
-            (f32::NAN, f32::NAN)
-        }
-    };
-    PilSample {
-        tick,
-        delta_f,
-        x,
-        y,
-        flags,
-    }
-}
-
 /// QEMU started by this run; killed (by its pid, as our child) on drop.
 struct Qemu {
     child: Child,
@@ -709,7 +675,7 @@ pub fn run_pil(o: &PilOptions) -> Result<PilReport, PilError> {
     let t0 = Instant::now();
     for k in 0..n {
         let tick = u32::try_from(k).map_err(|_| PilError::Invalid("scan too long".into()))?;
-        let sample = read_sample(&mut fe, tick);
+        let sample = PilSample::read(&mut fe, tick);
         let p = fe.point();
         let bias = exchange(&mut client, sample).map_err(|e| fail(&mut qemu, e))?;
         if bias.wrote {
@@ -735,7 +701,7 @@ pub fn run_pil(o: &PilOptions) -> Result<PilReport, PilError> {
             channel: sqdm_hal::protocol::Channel::Request,
             seq: 1000,
         };
-        let sample = read_sample(&mut setup.microscope(o.seed)?, 1000);
+        let sample = PilSample::read(&mut setup.microscope(o.seed)?, 1000);
         sqdm_hal::protocol::encode_message(header, &Request::PilSample(sample), &mut w)
             .map(|n| n + 1)
             .unwrap_or(0)

@@ -109,14 +109,7 @@ pub fn parse_sweep(source: &Path, bytes: &[u8]) -> Result<Vec<(f64, f64)>, TuneE
 
 /// Reads a sweep CSV file (see [`parse_sweep`]).
 pub fn read_sweep(path: &Path) -> Result<Vec<(f64, f64)>, TuneError> {
-    let bytes = std::fs::read(path).map_err(|source| CsvError::Io {
-        pos: CsvPos {
-            file: path.to_path_buf(),
-            line: None,
-            column: None,
-        },
-        source,
-    })?;
+    let bytes = std::fs::read(path).map_err(|source| CsvError::io(path, source))?;
     parse_sweep(path, &bytes)
 }
 
