@@ -111,17 +111,7 @@ impl DipGrid {
     /// The dips of a built-in sample on an `n×n` grid of side `size` Å.
     pub fn built_in(sample: BuiltIn, n: u16, size: f64) -> Result<Self, SimError> {
         let s = sample.build(usize::from(n), size, &PotentialReference::paper())?;
-        let dips = s
-            .v_neg
-            .data()
-            .iter()
-            .zip(s.v_pos.data())
-            .map(|(&n, &p)| DipPositions {
-                v_neg: n as f32,
-                v_pos: p as f32,
-            })
-            .collect();
-        Self::new(n, n, dips)
+        Self::new(n, n, s.dip_positions())
     }
 
     /// Width, pixels.

@@ -394,19 +394,6 @@ impl SimOutcome {
     }
 }
 
-fn dip_positions(sample: &Sample) -> Vec<DipPositions> {
-    sample
-        .v_neg
-        .data()
-        .iter()
-        .zip(sample.v_pos.data())
-        .map(|(&n, &p)| DipPositions {
-            v_neg: n as f32,
-            v_pos: p as f32,
-        })
-        .collect()
-}
-
 /// The controller parameters of one run.
 pub fn controller_params(cfg: &SimConfig, dip: Dip, kind: ControllerKind) -> ControllerParams {
     let p = cfg.params.dip(dip);
@@ -445,7 +432,7 @@ pub fn run_dip(
     // only know the model they were given: the fitted one with
     // `--params auto`, else the plant's own.
     let spectrum = Spectrum::new(cfg.plant.spectrum)?;
-    let dips = dip_positions(&cfg.sample);
+    let dips = cfg.sample.dip_positions();
     let reference = minima(&spectrum, dip, &dips)?;
     let (model, start) = match &cfg.controller_model {
         Some(m) => (Spectrum::new(m.spectrum)?, m.first_pixel),
@@ -623,7 +610,7 @@ pub fn potential_error(p: &PotentialResult) -> Map2 {
 /// dip positions and the parameters derived from them. No hand-set number.
 pub fn auto_params(cfg: &SimConfig) -> Result<(ParamSet, ControllerModel), SimError> {
     use crate::tune::{fit::FitOptions, synthetic_sweep, tune, TuneOptions};
-    let first = dip_positions(&cfg.sample)[0];
+    let first = cfg.sample.dip_positions()[0];
     let range = (first.v_neg as f64 - 0.5, first.v_pos as f64 + 0.5);
     let points = ((range.1 - range.0) / 2e-3).round() as usize + 1;
     let dwell = 0.5;

@@ -39,6 +39,22 @@ pub struct Sample {
     pub phi: Option<Map2>,
 }
 
+impl Sample {
+    /// The dip positions of every pixel (row-major, rows in scan order), as
+    /// the plant takes them.
+    pub fn dip_positions(&self) -> Vec<sqdm_core::DipPositions> {
+        self.v_neg
+            .data()
+            .iter()
+            .zip(self.v_pos.data())
+            .map(|(&n, &p)| sqdm_core::DipPositions {
+                v_neg: n as f32,
+                v_pos: p as f32,
+            })
+            .collect()
+    }
+}
+
 /// The built-in samples.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
