@@ -45,6 +45,16 @@ pub enum Direction {
     Backward,
 }
 
+impl Direction {
+    /// The other direction.
+    pub const fn reversed(self) -> Self {
+        match self {
+            Self::Forward => Self::Backward,
+            Self::Backward => Self::Forward,
+        }
+    }
+}
+
 /// Which earlier pass the feedforward predicts from (see module docs).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
@@ -75,11 +85,20 @@ pub struct FeedforwardParams {
     pub window: u16,
     /// Which earlier pass to predict from.
     pub source: FeedforwardSource,
+    /// Passes recorded before a switched-on feedforward contributes (the
+    /// procedure's "switch the feedforward on after the first line(s)",
+    /// done by the loop itself so every run engages it at the same pass;
+    /// 0: as soon as an earlier pass exists).
+    pub engage_after_passes: u16,
 }
+
+/// Passes the feedforward waits for by default: one line (a forward and a
+/// backward pass), the paper's procedure step 5.
+pub const ENGAGE_AFTER_PASSES: u16 = 2;
 
 impl FeedforwardParams {
     /// One bin per pixel of an `pixels`-wide line of `length` Å, with the
-    /// given window.
+    /// given window, from the previous pass, engaging after the first line.
     pub const fn per_pixel(length: f32, pixels: u16, window: u16) -> Self {
         Self {
             x_start: 0.0,
@@ -87,6 +106,7 @@ impl FeedforwardParams {
             bins: pixels,
             window,
             source: FeedforwardSource::PreviousPass,
+            engage_after_passes: ENGAGE_AFTER_PASSES,
         }
     }
 }
@@ -100,6 +120,7 @@ pub struct Feedforward<T> {
     bins: usize,
     half_window: usize,
     source: FeedforwardSource,
+    engage_after: u32,
     params: FeedforwardParams,
 }
 
@@ -131,6 +152,7 @@ pub struct FeedforwardState<T, const N: usize> {
     backward: Line<T, N>,
     last: Option<Direction>,
     generation: u32,
+    completed: u32,
 }
 
 impl<T: Real, const N: usize> FeedforwardState<T, N> {
@@ -144,6 +166,7 @@ impl<T: Real, const N: usize> FeedforwardState<T, N> {
             backward: Line::new(),
             last: None,
             generation: 0,
+            completed: 0,
         }
     }
 
@@ -152,6 +175,12 @@ impl<T: Real, const N: usize> FeedforwardState<T, N> {
     /// for bumpless transfer.
     pub fn generation(&self) -> u32 {
         self.generation
+    }
+
+    /// Passes completed (recorded and kept) since the state was made or
+    /// cleared (saturating).
+    pub fn completed(&self) -> u32 {
+        self.completed
     }
 
     /// The direction of the pass being recorded, if any.
@@ -249,6 +278,7 @@ impl<T: Real> Feedforward<T> {
             bins,
             half_window: (params.window / 2) as usize,
             source: params.source,
+            engage_after: u32::from(params.engage_after_passes),
             params: *params,
         })
     }
@@ -256,6 +286,13 @@ impl<T: Real> Feedforward<T> {
     /// The parameters this configuration was built from.
     pub fn params(&self) -> &FeedforwardParams {
         &self.params
+    }
+
+    /// Whether enough passes are recorded for the feedforward to contribute
+    /// ([`FeedforwardParams::engage_after_passes`]).
+    #[inline]
+    pub fn engaged<const N: usize>(&self, state: &FeedforwardState<T, N>) -> bool {
+        state.completed >= self.engage_after
     }
 
     /// Position in bin units, `(x − x_start)·bins/length`.
@@ -326,6 +363,7 @@ impl<T: Real> Feedforward<T> {
         line.present = true;
         state.last = Some(done);
         state.generation = state.generation.wrapping_add(1);
+        state.completed = state.completed.saturating_add(1);
     }
 
     /// Records the bias `vb` (without dither) at measured position `x`.
@@ -412,7 +450,7 @@ impl<T: Real> Feedforward<T> {
     /// cache is keyed to the data's generation and the pass being
     /// recorded, so it never serves a stale line. `BothPasses` is not
     /// cached (its mean of two lines rounds differently).
-    #[inline]
+    #[inline(always)]
     pub fn predict_cached<const N: usize>(
         &self,
         state: &FeedforwardState<T, N>,
@@ -482,6 +520,7 @@ mod tests {
                 bins: 60,
                 window,
                 source,
+                engage_after_passes: 0,
             },
             N,
         )

@@ -19,6 +19,7 @@ pub mod exp;
 pub mod feedforward;
 pub mod filter;
 pub mod fx;
+pub mod law;
 pub mod noise;
 pub mod num;
 pub mod plant;
@@ -37,13 +38,14 @@ pub use feedforward::{
 };
 pub use filter::FirstOrder;
 pub use fx::Fx;
+pub use law::{
+    Command, Feedback, FeedbackParams, FeedbackState, ImageReference, LawStep, LoopView,
+    OperatingPoint,
+};
 pub use num::Real;
 pub use plant::{Plant, PlantParams};
 pub use potential::PotentialReference;
-pub use spectrum::{Dip, DipPositions, Spectrum, SpectrumParams};
+pub use spectrum::{Dip, DipPositions, Spectrum, SpectrumModel, SpectrumParams};
 pub use stc::{Stc, StcParams, StcReference};
 pub use tracker::{Tracker, TrackerParams, TrackerState};
-pub use twodof::{
-    ControllerParams, Faults, Feedback, FeedbackParams, LimitParams, Output, Status, TwoDof,
-    TwoDofState,
-};
+pub use twodof::{ControllerParams, Faults, LimitParams, Output, Status, TwoDof, TwoDofState};

@@ -98,7 +98,7 @@ impl Plant {
 
     /// The ADC reading at the start of a sample period: the PLL output plus
     /// measurement noise.
-    #[inline]
+    #[inline(always)]
     pub fn measure(&mut self) -> f32 {
         let noise = if self.noise_sigma > 0.0 {
             self.noise_sigma * self.noise.sample()
@@ -111,7 +111,7 @@ impl Plant {
     /// The DAC holds `vb` for one sample period with the dips at `dips`;
     /// the PLL follows the spectrum value over that period (exactly, for a
     /// held input).
-    #[inline]
+    #[inline(always)]
     pub fn apply(&mut self, vb: f32, dips: DipPositions) {
         // The dip terms (an exponential) finish last, and the loop's next
         // sample waits for them: they come with the PLL's input gain folded

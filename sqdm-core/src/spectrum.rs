@@ -72,6 +72,36 @@ impl DipPositions {
     }
 }
 
+/// The spectrum model a controller is built on: the (fitted) spectrum
+/// parameters and the dip positions at the first pixel, which resolve a
+/// law's operating point (procedure step 1: a local sweep and its fit).
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(deny_unknown_fields))]
+pub struct SpectrumModel {
+    /// The spectrum parameters.
+    pub spectrum: SpectrumParams,
+    /// The dip positions at the first pixel, V.
+    pub dips: DipPositions,
+}
+
+impl SpectrumModel {
+    /// Tab. I with its dip positions (an assumption, not a fit: right for
+    /// the emulated microscope, no background for a real instrument).
+    pub const fn paper() -> Self {
+        Self {
+            spectrum: SpectrumParams::paper(),
+            dips: SpectrumParams::paper_positions(),
+        }
+    }
+
+    /// The validated spectrum.
+    pub fn build(&self) -> Result<Spectrum, ParamError> {
+        Spectrum::new(self.spectrum)
+    }
+}
+
 /// Parameters of the spectrum ansatz (Tab. I is [`SpectrumParams::paper`]).
 #[derive(Clone, Copy, Debug, PartialEq)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
@@ -307,7 +337,7 @@ impl Spectrum {
     }
 
     /// The two dip terms of Δf(Vb), Hz (Δf without the background).
-    #[inline]
+    #[inline(always)]
     pub fn dips_sum<F: SpectrumFloat>(&self, vb: F, dips: DipPositions) -> F {
         let (n, _, _) = self.dip_terms(Dip::Negative, vb, F::of(dips.v_neg));
         let (p, _, _) = self.dip_terms(Dip::Positive, vb, F::of(dips.v_pos));

@@ -29,13 +29,21 @@
 //!
 //! The signal `y` also says whether the loop is on the dip at all: off the
 //! dip it is ≈ 0 on either side. [`TrackerStep::off_dip`] flags that, and
-//! the 2DOF controller re-acquires the dip from the feedforward prediction
-//! (see [`crate::twodof`]).
+//! [`Tracker::law_step`] re-acquires the dip (hold, then a widening search
+//! around where the previous pass had it; see its docs). The 2DOF loop
+//! ([`crate::twodof`]) only carries out the [`Command`] it returns.
 
 use crate::error::{ParamError, Problem};
 use crate::filter::FirstOrder;
+use crate::law::{Command, LoopView};
 use crate::num::{coefficient, level, Real};
 use crate::spectrum::{Dip, DipPositions, Spectrum};
+
+/// Time constant of the recovery's anchor, s: the bias while on the dip,
+/// low-passed, is the search base when no earlier pass predicts the dip.
+/// Long against the ≈ 0.2 s a loop runs away before it flags the loss,
+/// short against the time a scan moves the dip by a width.
+pub const ANCHOR_TIME_S: f32 = 1.0;
 
 /// Tracker parameters (units in the field docs).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -117,10 +125,18 @@ pub struct Tracker<T> {
     offset_t: T,
     slope: f32,
     operating_offset: f32,
+    /// Samples off the dip before a search step (0: no recovery).
+    recover_after: u32,
+    /// Samples on the dip after which a search is over (four detection
+    /// periods).
+    settled_after: u32,
+    /// Per-sample gain of the anchor's low-pass, Ts / [`ANCHOR_TIME_S`].
+    anchor_gain: T,
     params: TrackerParams,
 }
 
-/// Tracker running state.
+/// Tracker running state: the PI and background model, and the dip-loss
+/// recovery.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct TrackerState<T> {
     background: T,
@@ -128,18 +144,57 @@ pub struct TrackerState<T> {
     previous_error: T,
     error_valid: bool,
     primed: bool,
+    recovery: Recovery<T>,
+}
+
+/// The dip-loss recovery's state (see [`Tracker::supervise`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Recovery<T> {
+    /// Consecutive samples off the dip (0 while on it).
+    off_dip_samples: u32,
+    /// The bias the loop is moving to, if a search step is under way.
+    target: Option<T>,
+    /// The fixed centre of the current search.
+    search_base: Option<T>,
+    /// The on-dip bias, low-passed over [`ANCHOR_TIME_S`].
+    anchor: T,
+    /// Consecutive samples on the dip.
+    on_dip_samples: u32,
+    /// Search steps taken in the current search.
+    attempt: u8,
 }
 
 impl<T: Real> TrackerState<T> {
-    /// A fresh state (primed by the first sample).
-    pub fn new() -> Self {
+    /// A fresh state at bias `vb` (V; the recovery's first anchor), primed
+    /// by the first sample.
+    pub fn new(vb: T) -> Self {
         Self {
             background: T::ZERO,
             bias: T::ZERO,
             previous_error: T::ZERO,
             error_valid: false,
             primed: false,
+            recovery: Recovery {
+                off_dip_samples: 0,
+                target: None,
+                search_base: None,
+                anchor: vb,
+                on_dip_samples: 0,
+                attempt: 0,
+            },
         }
+    }
+
+    /// The bias was set from outside (procedure step 2, a kick): it is the
+    /// recovery's anchor from now on.
+    pub fn bias_set(&mut self, vb: T) {
+        self.recovery.anchor = vb;
+    }
+
+    /// Whether the loop is off the dip or re-acquiring it (its bias is then
+    /// no measurement).
+    pub fn recovering(&self) -> bool {
+        self.recovery.target.is_some() || self.recovery.off_dip_samples > 0
     }
 
     /// Forget the last error (after a hold or a jump of the bias), so the
@@ -147,12 +202,6 @@ impl<T: Real> TrackerState<T> {
     /// follow the written bias, which is what the plant's PLL sees.
     pub fn reprime(&mut self) {
         self.error_valid = false;
-    }
-}
-
-impl<T: Real> Default for TrackerState<T> {
-    fn default() -> Self {
-        Self::new()
     }
 }
 
@@ -197,7 +246,18 @@ impl<T: Real> Tracker<T> {
             0.0,
             0.9,
         )?;
+        ParamError::check(
+            "tracker.recover_after_s",
+            params.recover_after_s,
+            0.0,
+            100.0,
+        )?;
         let pll = FirstOrder::new("tracker.pll_omega", params.pll_omega, ts)?;
+        let recover_after = if params.recover_after_s > 0.0 {
+            ((params.recover_after_s / ts) as u32).max(1)
+        } else {
+            0
+        };
         let vmin = spectrum.dip_minimum(dip, dips)?;
         let w = spectrum.params().width(dip) as f64;
         let v_ref = vmin + params.offset_widths as f64 * w;
@@ -257,6 +317,9 @@ impl<T: Real> Tracker<T> {
             )?,
             slope: slope as f32,
             operating_offset: (v_ref - center) as f32,
+            recover_after,
+            settled_after: 4 * recover_after,
+            anchor_gain: coefficient("tracker.recover_after_s", ts, ts / ANCHOR_TIME_S)?,
             params: *params,
         })
     }
@@ -322,6 +385,117 @@ impl<T: Real> Tracker<T> {
             estimate: vb_seen - self.offset_t + error * self.inverse_slope,
         }
     }
+
+    /// Whether the dip-loss recovery is on (`recover_after_s > 0`).
+    pub fn recovers(&self) -> bool {
+        self.recover_after > 0
+    }
+
+    /// One sample of the tracker as a feedback law: the PI step
+    /// ([`Self::step`]) under the dip-loss recovery (below).
+    /// `predict` gives where the previous pass had the dip at this x, asked
+    /// only when a search starts. Returns what the loop is to do, the PI
+    /// step and whether the sample is a re-acquisition (no measurement).
+    #[inline]
+    pub fn law_step(
+        &self,
+        state: &mut TrackerState<T>,
+        delta_f: T,
+        view: &LoopView<T>,
+        predict: impl FnOnce() -> Option<T>,
+    ) -> (Command<T>, TrackerStep<T>, bool) {
+        let s = self.step(state, delta_f, view.vb_written);
+        // A predicted branch, not a data dependency: the loop's next
+        // sample waits for `dvb`.
+        let command = if self.recover_after > 0 {
+            self.supervise(state, s.off_dip, view, predict)
+                .unwrap_or(Command::Add(s.dvb))
+        } else {
+            Command::Add(s.dvb)
+        };
+        (command, s, state.recovering())
+    }
+
+    /// Dip-loss detection and re-acquisition. Off the dip the tracked dip
+    /// term is ≈ 0 on either side, so the loop cannot tell which way to go;
+    /// after `recover_after_s` of such samples it moves the bias to where
+    /// the previous pass had the dip at this x (`predict`, the feedforward's
+    /// prediction even if the feedforward is switched off; without one, the
+    /// recent on-dip bias, low-passed over [`ANCHOR_TIME_S`]), then ±1, ±2,
+    /// … ±6 dip widths around it on later attempts, inner side first,
+    /// through the loop's slew limit. The scan goes on; the samples
+    /// meanwhile are flagged recovering. Returns the command that replaces
+    /// the PI increment (hold, or move to a search target), or `None` to let
+    /// the PI step through.
+    fn supervise(
+        &self,
+        state: &mut TrackerState<T>,
+        off_dip: bool,
+        view: &LoopView<T>,
+        predict: impl FnOnce() -> Option<T>,
+    ) -> Option<Command<T>> {
+        let r = &mut state.recovery;
+        if let Some(target) = r.target {
+            if (view.vb - target).abs_val() <= view.max_step {
+                r.target = None;
+                r.off_dip_samples = 0;
+                state.error_valid = false;
+            } else {
+                // Head for the target; the slew limit paces the move.
+                return Some(Command::MoveTo(target));
+            }
+        }
+        let r = &mut state.recovery;
+        if !off_dip {
+            r.off_dip_samples = 0;
+            // The search base when no earlier pass is known: the bias
+            // while on the dip, averaged over ANCHOR_TIME_S, so it still
+            // sits near where the dip was after the few tenths of a second
+            // the loop runs away before it notices the loss.
+            r.anchor = r.anchor + self.anchor_gain * (view.vb - r.anchor);
+            // Landing on the dip's outer slope looks "on the dip" briefly
+            // before the loop runs off it again: the search only ends after
+            // the loop has stayed on the dip for four detection periods.
+            r.on_dip_samples = r.on_dip_samples.saturating_add(1);
+            if r.on_dip_samples > self.settled_after {
+                r.attempt = 0;
+                r.search_base = None;
+            }
+            return None;
+        }
+        r.on_dip_samples = 0;
+        // Off the dip the error says nothing about the direction: hold the
+        // bias instead of letting the integrator run away.
+        r.off_dip_samples = r.off_dip_samples.saturating_add(1);
+        if r.off_dip_samples <= self.recover_after {
+            return Some(Command::Hold);
+        }
+        // Search around one fixed base: where the previous pass had the dip
+        // at this x, else where the loop last was on it.
+        let base = match r.search_base {
+            Some(b) => b,
+            None => {
+                let b = predict().unwrap_or(r.anchor);
+                r.search_base = Some(b);
+                b
+            }
+        };
+        // A widening search: 0, +1, −1, +2, −2, … ±6 dip widths, then again,
+        // each step first towards the inner side (`search_step`'s sign).
+        let attempt = r.attempt % 13;
+        let mut offset = T::ZERO;
+        for _ in 0..attempt.div_ceil(2) {
+            offset = offset + self.search_step();
+        }
+        if attempt % 2 == 0 {
+            offset = -offset;
+        }
+        r.attempt = r.attempt.wrapping_add(1);
+        r.off_dip_samples = 0;
+        let target = (base + offset).clamp_to(view.vb_min, view.vb_max);
+        r.target = Some(target);
+        Some(Command::MoveTo(target))
+    }
 }
 
 #[cfg(test)]
@@ -343,7 +517,7 @@ mod tests {
         };
         let v0 = dips.get(dip) + t.operating_offset();
         let mut plant = Plant::new(&plant_p, 5e-3, 1, v0, dips).unwrap();
-        let mut st = TrackerState::new();
+        let mut st = TrackerState::new(v0);
         let mut vb = v0;
         for _ in 0..4000 {
             let df = plant.measure();
@@ -391,7 +565,7 @@ mod tests {
         let target = dips.v_neg + t.operating_offset();
         let v0 = target + 1e-3;
         let mut plant = Plant::new(&plant_p, 5e-3, 1, v0, dips).unwrap();
-        let mut st = TrackerState::new();
+        let mut st = TrackerState::new(v0);
         let mut vb = v0;
         let mut errs = [0.0f64; 200];
         for e in errs.iter_mut() {

@@ -26,29 +26,12 @@
 //!   [`TwoDof::clear_faults`], after which it resumes from the held bias.
 
 use crate::error::ParamError;
-use crate::esc::{Esc, EscParams, EscState};
 use crate::feedforward::{
     Direction, Feedforward, FeedforwardParams, FeedforwardState, PredictCache,
 };
+use crate::law::{Command, Feedback, FeedbackParams, FeedbackState, LoopView, OperatingPoint};
 use crate::num::{coefficient, level, Accumulator, Real};
 use crate::spectrum::{Dip, DipPositions, Spectrum};
-use crate::stc::{Stc, StcParams};
-use crate::tracker::{Tracker, TrackerParams, TrackerState};
-
-/// Which feedback law, with its parameters.
-#[derive(Clone, Copy, Debug, PartialEq)]
-#[cfg_attr(feature = "defmt", derive(defmt::Format))]
-#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
-#[cfg_attr(feature = "serde", serde(rename_all = "snake_case"))]
-pub enum FeedbackParams {
-    /// Extremum seeking.
-    Esc(EscParams),
-    /// Slope tracking.
-    Stc(StcParams),
-    /// Background-compensated slope tracking with a PLL-cancelling PI and
-    /// dip-loss recovery (beyond the paper; see [`crate::tracker`]).
-    Tracker(TrackerParams),
-}
 
 /// Output limits and input plausibility limits.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -98,17 +81,6 @@ pub struct ControllerParams {
     pub feedforward: FeedforwardParams,
     /// Output and input limits.
     pub limits: LimitParams,
-}
-
-/// The feedback law in the loop's numeric type.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub enum Feedback<T> {
-    /// Extremum seeking.
-    Esc(Esc<T>),
-    /// Slope tracking.
-    Stc(Stc<T>),
-    /// Background-compensated dip tracker.
-    Tracker(Tracker<T>),
 }
 
 /// Latched fault flags (bits).
@@ -179,12 +151,6 @@ pub struct Output<T> {
     pub status: Status,
 }
 
-/// Time constant of the recovery's anchor, s: the bias while on the dip,
-/// low-passed, is the search base when no earlier pass predicts the dip.
-/// Long against the ≈ 0.2 s a loop runs away before it flags the loss,
-/// short against the time a scan moves the dip by a width.
-pub const ANCHOR_TIME_S: f32 = 1.0;
-
 /// 2DOF configuration in the loop's numeric type (immutable while running;
 /// a new one can be swapped in between samples, bumplessly).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -195,24 +161,15 @@ pub struct TwoDof<T> {
     vb_max: T,
     max_step: T,
     delta_f_limit: T,
-    recover_after: u32,
-    anchor_gain: T,
+    operating_point: OperatingPoint,
     params: ControllerParams,
 }
 
 /// 2DOF running state with an `N`-bin feedforward buffer.
 #[derive(Clone, Debug)]
 pub struct TwoDofState<T, const N: usize> {
-    esc: EscState<T>,
-    tracker: TrackerState<T>,
+    feedback: FeedbackState<T>,
     vb_mod: T,
-    off_dip_samples: u32,
-    recover_target: Option<T>,
-    search_base: Option<T>,
-    anchor: T,
-    on_dip_samples: u32,
-    attempt: u8,
-    recoveries: u32,
     feedforward: FeedforwardState<T, N>,
     integrator: Accumulator<T>,
     vb: T,
@@ -228,7 +185,7 @@ impl<T: Real, const N: usize> TwoDofState<T, N> {
     /// A state holding bias `vb0` (V), feedforward off and empty.
     pub fn new(vb0: T) -> Self {
         Self {
-            esc: EscState::new(),
+            feedback: FeedbackState::Fresh,
             feedforward: FeedforwardState::new(),
             integrator: Accumulator::new(vb0),
             vb: vb0,
@@ -237,15 +194,7 @@ impl<T: Real, const N: usize> TwoDofState<T, N> {
             ff_generation: 0,
             ff_enabled: false,
             ff_was_used: false,
-            tracker: TrackerState::new(),
             vb_mod: vb0,
-            off_dip_samples: 0,
-            recover_target: None,
-            search_base: None,
-            anchor: vb0,
-            on_dip_samples: 0,
-            attempt: 0,
-            recoveries: 0,
             faults: Faults::default(),
         }
     }
@@ -274,12 +223,24 @@ impl<T: Real, const N: usize> TwoDofState<T, N> {
     pub fn integrator(&self) -> T {
         self.integrator.value()
     }
+
+    /// The running law's state.
+    pub fn feedback(&self) -> &FeedbackState<T> {
+        &self.feedback
+    }
+
+    /// Forgets the law's state: the next step starts it afresh from the
+    /// current bias (a swap to another law).
+    pub fn restart_feedback(&mut self) {
+        self.feedback = FeedbackState::Fresh;
+    }
 }
 
 impl<T: Real> TwoDof<T> {
     /// Builds and validates the loop. `spectrum` and `dips` (the dip
-    /// positions at the first pixel) resolve the STC reference point; the
-    /// feedforward buffer capacity `capacity` is the `N` of the state.
+    /// positions at the first pixel) resolve the law's operating point (the
+    /// STC reference, the tracker's background); the feedforward buffer
+    /// capacity `capacity` is the `N` of the state.
     pub fn new(
         params: &ControllerParams,
         spectrum: &Spectrum,
@@ -293,14 +254,7 @@ impl<T: Real> TwoDof<T> {
             crate::filter::TS_RANGE.0,
             crate::filter::TS_RANGE.1,
         )?;
-        let feedback = match &params.feedback {
-            FeedbackParams::Esc(p) => Feedback::Esc(Esc::new(p, ts)?),
-            FeedbackParams::Stc(p) => Feedback::Stc(Stc::new(p, spectrum, params.dip, dips, ts)?),
-            FeedbackParams::Tracker(p) => {
-                ParamError::check("tracker.recover_after_s", p.recover_after_s, 0.0, 100.0)?;
-                Feedback::Tracker(Tracker::new(p, spectrum, params.dip, dips, ts)?)
-            }
-        };
+        let feedback = Feedback::new(&params.feedback, spectrum, params.dip, dips, ts)?;
         let feedforward = Feedforward::new(&params.feedforward, capacity)?;
         let l = &params.limits;
         ParamError::check("limits.vb_min", l.vb_min, -100.0, 100.0)?;
@@ -314,13 +268,7 @@ impl<T: Real> TwoDof<T> {
             vb_max: level("limits.vb_max", l.vb_max, l.vb_max)?,
             max_step: coefficient("limits.slew_rate", l.slew_rate, l.slew_rate * ts)?,
             delta_f_limit: level("limits.delta_f_limit", l.delta_f_limit, l.delta_f_limit)?,
-            recover_after: match &params.feedback {
-                FeedbackParams::Tracker(p) if p.recover_after_s > 0.0 => {
-                    ((p.recover_after_s / ts) as u32).max(1)
-                }
-                _ => 0,
-            },
-            anchor_gain: coefficient("tracker.recover_after_s", ts, ts / ANCHOR_TIME_S)?,
+            operating_point: feedback.operating_point(spectrum, params.dip, dips)?,
             params: *params,
         })
     }
@@ -333,6 +281,12 @@ impl<T: Real> TwoDof<T> {
     /// The feedback law.
     pub fn feedback(&self) -> &Feedback<T> {
         &self.feedback
+    }
+
+    /// Where the law settles at the first pixel the loop was built for:
+    /// the start bias (procedure step 2) and what Vb stands for.
+    pub fn operating_point(&self) -> OperatingPoint {
+        self.operating_point
     }
 
     /// The feedforward configuration.
@@ -355,8 +309,7 @@ impl<T: Real> TwoDof<T> {
     /// Clears latched faults; the loop resumes from the held bias.
     pub fn clear_faults<const N: usize>(&self, state: &mut TwoDofState<T, N>) {
         state.faults = Faults::default();
-        state.esc.reprime();
-        state.tracker.reprime();
+        state.feedback.reprime();
     }
 
     /// Sets the bias (e.g. procedure step 2: move to the reference point),
@@ -365,7 +318,7 @@ impl<T: Real> TwoDof<T> {
         let vb = vb.clamp_to(self.vb_min, self.vb_max);
         state.integrator.set(vb - state.ff_value);
         state.vb = vb;
-        state.anchor = vb;
+        state.feedback.bias_set(vb);
     }
 
     fn hold<const N: usize>(&self, state: &mut TwoDofState<T, N>, fault: u8) -> Output<T> {
@@ -429,30 +382,30 @@ impl<T: Real> TwoDof<T> {
             return self.hold(state, 0);
         }
 
-        let (dvb, dither, error, estimate) = match &self.feedback {
-            Feedback::Esc(esc) => {
-                let s = esc.step(&mut state.esc, delta_f);
-                (s.dvb, s.dither, s.gradient, None)
-            }
-            Feedback::Stc(stc) => {
-                let s = stc.step(delta_f);
-                (s.dvb, T::ZERO, s.error, None)
-            }
-            Feedback::Tracker(t) => {
-                let s = t.step(&mut state.tracker, delta_f, state.vb_mod);
-                let mut dvb = s.dvb;
-                // A predicted branch, not a data dependency: the loop's
-                // next sample waits for `dvb`.
-                if self.recover_after > 0 && self.recover(state, t, s.off_dip, x) {
-                    dvb = T::ZERO;
-                }
-                (dvb, T::ZERO, s.error, Some(s.estimate))
+        let view = LoopView {
+            vb: state.vb,
+            vb_written: state.vb_mod,
+            max_step: self.max_step,
+            vb_min: self.vb_min,
+            vb_max: self.vb_max,
+        };
+        let (feedforward, ff_state) = (&self.feedforward, &state.feedforward);
+        let law = self.feedback.step(&mut state.feedback, delta_f, &view, || {
+            feedforward.predict(ff_state, x)
+        });
+        let dvb = match law.command {
+            Command::Add(dvb) => dvb,
+            Command::Hold => T::ZERO,
+            Command::MoveTo(target) => {
+                state.integrator.set(target - state.ff_value);
+                T::ZERO
             }
         };
+        let (dither, error, estimate) = (law.dither, law.error, law.estimate);
 
         // Feedforward with bumpless transfer on every change of source.
         let mut status = 0u8;
-        let prediction = if state.ff_enabled {
+        let prediction = if state.ff_enabled && self.feedforward.engaged(&state.feedforward) {
             self.feedforward
                 .predict_cached(&state.feedforward, &mut state.ff_cache, x)
         } else {
@@ -497,7 +450,7 @@ impl<T: Real> TwoDof<T> {
         };
         state.vb = vb;
         state.vb_mod = vb_mod;
-        if state.recover_target.is_some() || state.off_dip_samples > 0 {
+        if law.recovering {
             status |= Status::RECOVERING;
         } else {
             // Only measured biases teach the feedforward.
@@ -547,89 +500,5 @@ impl<T: Real> TwoDof<T> {
             *status |= Status::CLAMPED;
         }
         (vb, vb_mod)
-    }
-
-    /// Dip-loss detection and re-acquisition (tracker only). Off the dip the
-    /// tracked dip term is ≈ 0 on either side, so the loop cannot tell which
-    /// way to go; after `recover_after` such samples it moves the bias to
-    /// where the previous pass had the dip at this x (the feedforward
-    /// prediction, even if the feedforward is switched off; without one,
-    /// the recent on-dip bias), then ±1, ±2, … ±6 dip widths around it on
-    /// later attempts, inner side first, through the slew limit. The
-    /// scan goes on; the samples meanwhile are flagged `RECOVERING`.
-    /// Returns whether the feedback increment is to be dropped (holding or
-    /// moving to a search target).
-    fn recover<const N: usize>(
-        &self,
-        state: &mut TwoDofState<T, N>,
-        tracker: &Tracker<T>,
-        off_dip: bool,
-        x: T,
-    ) -> bool {
-        if let Some(target) = state.recover_target {
-            if (state.vb - target).abs_val() <= self.max_step {
-                state.recover_target = None;
-                state.tracker.reprime();
-                state.off_dip_samples = 0;
-            } else {
-                // Head for the target; the slew limit paces the move.
-                state.integrator.set(target - state.ff_value);
-                return true;
-            }
-        }
-        if !off_dip {
-            state.off_dip_samples = 0;
-            // The search base when no earlier pass is known: the bias
-            // while on the dip, averaged over ANCHOR_TIME_S, so it still
-            // sits near where the dip was after the few tenths of a second
-            // the loop runs away before it notices the loss.
-            state.anchor = state.anchor + self.anchor_gain * (state.vb - state.anchor);
-            // Landing on the dip's outer slope looks "on the dip" briefly
-            // before the loop runs off it again: the search only ends after
-            // the loop has stayed on the dip for four detection periods.
-            state.on_dip_samples = state.on_dip_samples.saturating_add(1);
-            if state.on_dip_samples > 4 * self.recover_after {
-                state.attempt = 0;
-                state.search_base = None;
-            }
-            return false;
-        }
-        state.on_dip_samples = 0;
-        // Off the dip the error says nothing about the direction: hold the
-        // bias instead of letting the integrator run away.
-        state.off_dip_samples = state.off_dip_samples.saturating_add(1);
-        if state.off_dip_samples <= self.recover_after {
-            return true;
-        }
-        // Search around one fixed base: where the previous pass had the dip
-        // at this x, else where the loop last was on it.
-        let base = match state.search_base {
-            Some(b) => b,
-            None => {
-                let b = self
-                    .feedforward
-                    .predict(&state.feedforward, x)
-                    .unwrap_or(state.anchor);
-                state.search_base = Some(b);
-                b
-            }
-        };
-        // A widening search: 0, +1, −1, +2, −2, … ±6 dip widths, then again,
-        // each step first towards the inner side (`search_step`'s sign).
-        let attempt = state.attempt % 13;
-        let mut offset = T::ZERO;
-        for _ in 0..attempt.div_ceil(2) {
-            offset = offset + tracker.search_step();
-        }
-        if attempt % 2 == 0 {
-            offset = -offset;
-        }
-        state.attempt = state.attempt.wrapping_add(1);
-        state.recoveries = state.recoveries.saturating_add(1);
-        state.off_dip_samples = 0;
-        let target = (base + offset).clamp_to(self.vb_min, self.vb_max);
-        state.recover_target = Some(target);
-        state.integrator.set(target - state.ff_value);
-        true
     }
 }

@@ -160,7 +160,9 @@ fn enabling_feedforward_is_bumpless() {
     let spectrum = Spectrum::paper();
     let dips = SpectrumParams::paper_positions();
     let sp = StcParams::paper(Dip::Negative);
-    let p = params(Dip::Negative, FeedbackParams::Stc(sp), 5e-3);
+    let mut p = params(Dip::Negative, FeedbackParams::Stc(sp), 5e-3);
+    // Engage as soon as one pass exists (the default waits for a line).
+    p.feedforward.engage_after_passes = 0;
     let ctrl = TwoDof::<f32>::new(&p, &spectrum, dips, N).unwrap();
     let mut st = TwoDofState::<f32, N>::new(-1.28);
     // Record a pass at a bias far from the current one, then enable.
@@ -187,6 +189,38 @@ fn enabling_feedforward_is_bumpless() {
     ctrl.set_feedforward(&mut st, false);
     let off = ctrl.step(&mut st, -1.6, 300.0);
     assert!((off.vb - after.vb).abs() < one_step);
+}
+
+#[test]
+fn a_switched_on_feedforward_engages_after_the_configured_passes() {
+    // Switched on from the start, the default waits for one line (two
+    // passes) before it contributes, then takes over bumplessly.
+    let spectrum = Spectrum::paper();
+    let dips = SpectrumParams::paper_positions();
+    let p = params(
+        Dip::Negative,
+        FeedbackParams::Stc(StcParams::paper(Dip::Negative)),
+        5e-3,
+    );
+    assert_eq!(p.feedforward.engage_after_passes, 2);
+    let ctrl = TwoDof::<f32>::new(&p, &spectrum, dips, N).unwrap();
+    let mut st = TwoDofState::<f32, N>::new(-1.28);
+    ctrl.set_feedforward(&mut st, true);
+    let mut contributed = [false; 3];
+    for (pass, used) in contributed.iter_mut().enumerate() {
+        let d = if pass % 2 == 0 {
+            Direction::Forward
+        } else {
+            Direction::Backward
+        };
+        ctrl.begin_pass(&mut st, d);
+        for i in 0..600 {
+            let x = if pass % 2 == 0 { i } else { 599 - i } as f32;
+            let out = ctrl.step(&mut st, -1.6, x);
+            *used |= out.status.has(Status::FEEDFORWARD);
+        }
+    }
+    assert_eq!(contributed, [false, false, true]);
 }
 
 #[test]

@@ -1,7 +1,16 @@
 //! The microscope as a front end: [`PlantFrontEnd`] implements
-//! [`AnalogFrontEnd`] over sqdm-core's [`Plant`], a raster
+//! [`AnalogFrontEnd`] over sqdm-core's [`Plant`], the raster
 //! [`ScanGenerator`] and a [`DipMap`], so the firmware can emulate the
-//! microscope and the host can run the very same [`SampleLoop`] on it.
+//! microscope and the host's simulator and emulated board run the very
+//! same [`SampleLoop`] on it.
+//!
+//! # Noise streams
+//!
+//! [`scan_seed`] is the one definition of a scan's noise stream: a scan of
+//! dip `d` with seed `s` draws the plant noise from `scan_seed(s, d)`,
+//! starting at the scan's first sample (the front end is made when the
+//! scan starts). Whatever runs before it (a sweep, a parked tip) draws from
+//! its own front end, so it never shifts the scan's stream.
 //!
 //! # Timing (the one-sample loop delay)
 //!
@@ -31,218 +40,37 @@
 //! [`SampleLoop`]: crate::sample_loop::SampleLoop
 //! [`AnalogFrontEnd`]: crate::frontend::AnalogFrontEnd
 
-use sqdm_core::{DipPositions, ParamError, Plant, PlantParams};
+use sqdm_core::{Dip, DipPositions, ParamError, Plant, PlantParams};
 
 use crate::frontend::{
     AxisCalibration, BiasError, BiasOutput, BiasRange, CalibrationError, CodeScale,
-    DeltaFCalibration, DeltaFInput, Direction, Position, PositionCalibration, PositionInput,
-    ReadError, Saturated, Signal, ToCodeError,
+    DeltaFCalibration, DeltaFInput, Position, PositionCalibration, PositionInput, ReadError,
+    Saturated, Signal, ToCodeError,
 };
+pub use crate::scan::{ScanGenerator, ScanParams, ScanPoint};
 
-// ---- scan -----------------------------------------------------------------
-
-/// A square raster: `lines` lines of `pixels` pixels over `length` Å, each
-/// line scanned forward (x increasing) then backward, one pass per
-/// `pass_time`.
-#[derive(Clone, Copy, Debug, PartialEq)]
-#[cfg_attr(feature = "defmt", derive(defmt::Format))]
-#[derive(serde::Serialize, serde::Deserialize)]
-pub struct ScanParams {
-    /// Side L of the square, Å.
-    pub length: f32,
-    /// Pixels per line (fast axis).
-    pub pixels: u16,
-    /// Lines (slow axis).
-    pub lines: u16,
-    /// Time per pass (one direction of one line), s.
-    pub pass_time: f32,
-    /// Speed variation v within a pass, `0 ≤ v ≤ 0.9`: the fast-axis speed
-    /// is proportional to `1 − v·(1 − 6p(1−p))` at pass phase p ∈ [0, 1),
-    /// from `1 − v` at the turns to `1 + v/2` mid-line (a scanner slowing
-    /// down near the turns). `0` is a constant speed.
-    pub speed_variation: f32,
-}
-
-impl ScanParams {
-    /// A constant-speed raster.
-    pub const fn new(length: f32, pixels: u16, lines: u16, pass_time: f32) -> Self {
-        Self {
-            length,
-            pixels,
-            lines,
-            pass_time,
-            speed_variation: 0.0,
-        }
+/// The noise seed of a scan of `dip` with seed `seed`: `seed` for V⁻,
+/// `seed + 1` for V⁺ (see the module docs).
+pub const fn scan_seed(seed: u64, dip: Dip) -> u64 {
+    match dip {
+        Dip::Negative => seed,
+        Dip::Positive => seed.wrapping_add(1),
     }
-}
-
-/// Where the tip is at one sample.
-#[derive(Clone, Copy, Debug, PartialEq)]
-#[cfg_attr(feature = "defmt", derive(defmt::Format))]
-pub struct ScanPoint {
-    /// Fast-axis position, Å (0 … L).
-    pub x: f32,
-    /// Slow-axis position, Å: the centre of the current line.
-    pub y: f32,
-    /// Pixel column under the tip, `0..pixels`.
-    pub px: u16,
-    /// Pixel row (the line), `0..lines`.
-    pub py: u16,
-    /// Pass index in the frame (`2·line` forward, `2·line + 1` backward).
-    pub pass: u32,
-    /// Direction of the pass.
-    pub direction: Direction,
-    /// Sample index within the pass.
-    pub sample_in_pass: u32,
-    /// The frame is complete; the tip stays at the last sample's position.
-    pub finished: bool,
-}
-
-/// The raster scan, advanced one sample at a time.
-#[derive(Clone, Copy, Debug, PartialEq)]
-#[cfg_attr(feature = "defmt", derive(defmt::Format))]
-pub struct ScanGenerator {
-    params: ScanParams,
-    ts: f32,
-    samples_per_pass: u32,
-    pass: u32,
-    k: u32,
-}
-
-impl ScanGenerator {
-    /// A raster sampled every `ts` s, at its first sample. Errors name the
-    /// field: `scan.length` (1e-3 … 1e7 Å), `scan.pixels`, `scan.lines`
-    /// (≥ 1), `scan.pass_time` (at least 2 samples, at most 2³¹),
-    /// `scan.speed_variation` (0 … 0.9), `ts` (10 µs … 1 s).
-    pub fn new(params: ScanParams, ts: f32) -> Result<Self, ParamError> {
-        ParamError::check("ts", ts, 1e-5, 1.0)?;
-        ParamError::check("scan.length", params.length, 1e-3, 1e7)?;
-        ParamError::check("scan.pixels", f32::from(params.pixels), 1.0, 65535.0)?;
-        ParamError::check("scan.lines", f32::from(params.lines), 1.0, 65535.0)?;
-        ParamError::check("scan.speed_variation", params.speed_variation, 0.0, 0.9)?;
-        let samples = f64::from(params.pass_time) / f64::from(ts);
-        if !(samples.is_finite() && (2.0..=2_147_483_648.0).contains(&samples)) {
-            return Err(ParamError::range(
-                "scan.pass_time",
-                params.pass_time,
-                2.0 * ts,
-                2_147_483_648.0 * ts,
-            ));
-        }
-        Ok(Self {
-            params,
-            ts,
-            samples_per_pass: round_half_up(samples) as u32,
-            pass: 0,
-            k: 0,
-        })
-    }
-
-    /// The raster parameters.
-    pub fn params(&self) -> &ScanParams {
-        &self.params
-    }
-
-    /// The sample period, s.
-    pub fn ts(&self) -> f32 {
-        self.ts
-    }
-
-    /// Samples per pass, `round(pass_time / ts)`.
-    pub fn samples_per_pass(&self) -> u32 {
-        self.samples_per_pass
-    }
-
-    /// Passes per frame, `2·lines`.
-    pub fn passes(&self) -> u32 {
-        2 * u32::from(self.params.lines)
-    }
-
-    /// Samples per frame.
-    pub fn samples_per_frame(&self) -> u64 {
-        u64::from(self.passes()) * u64::from(self.samples_per_pass)
-    }
-
-    /// Whether the frame is complete.
-    pub fn is_finished(&self) -> bool {
-        self.pass >= self.passes()
-    }
-
-    /// Back to the first sample of the frame.
-    pub fn restart(&mut self) {
-        self.pass = 0;
-        self.k = 0;
-    }
-
-    /// Moves to the next sample (stays put once the frame is complete).
-    pub fn advance(&mut self) {
-        if self.is_finished() {
-            return;
-        }
-        self.k += 1;
-        if self.k >= self.samples_per_pass {
-            self.k = 0;
-            self.pass += 1;
-        }
-    }
-
-    /// The tip position at the current sample.
-    pub fn point(&self) -> ScanPoint {
-        let finished = self.is_finished();
-        let (pass, k) = if finished {
-            (self.passes() - 1, self.samples_per_pass - 1)
-        } else {
-            (self.pass, self.k)
-        };
-        let p = k as f32 / self.samples_per_pass as f32;
-        let v = self.params.speed_variation;
-        // ∫ 1 − v(1 − 6p + 6p²) dp = p − v·p(1 − p)(1 − 2p); monotonic for v < 1.
-        let s = p - v * p * (1.0 - p) * (1.0 - 2.0 * p);
-        let l = self.params.length;
-        let direction = if pass % 2 == 0 {
-            Direction::Forward
-        } else {
-            Direction::Backward
-        };
-        let x = match direction {
-            Direction::Forward => l * s,
-            Direction::Backward => l * (1.0 - s),
-        };
-        let pixels = self.params.pixels;
-        let column = (x / l * f32::from(pixels)) as u32; // `as` saturates, x ≥ 0
-        let px = column.min(u32::from(pixels) - 1) as u16;
-        let py = (pass / 2).min(u32::from(self.params.lines) - 1) as u16;
-        let y = (f32::from(py) + 0.5) * l / f32::from(self.params.lines);
-        ScanPoint {
-            x,
-            y,
-            px,
-            py,
-            pass,
-            direction,
-            sample_in_pass: k,
-            finished,
-        }
-    }
-}
-
-/// Rounds a non-negative `f64` (≤ 2³¹) to the nearest integer, ties up.
-fn round_half_up(x: f64) -> f64 {
-    ((x + 0.5) as u64) as f64
 }
 
 // ---- dip maps -------------------------------------------------------------
 
-/// The sample: the dip positions V∓ under each pixel.
+/// The sample: the dip positions V∓ under the tip.
 pub trait DipMap {
-    /// The dip positions at pixel column `px`, row `py`.
-    fn dips_at(&self, px: u16, py: u16) -> DipPositions;
+    /// The dip positions where the tip is (a map of pixels looks up
+    /// `point.px`, `point.py`; one that interpolates uses `point.x`).
+    fn dips_at(&self, point: &ScanPoint) -> DipPositions;
 }
 
-/// Any `Fn(px, py) -> DipPositions` is a map.
+/// Any `Fn(px, py) -> DipPositions` is a map of pixels.
 impl<F: Fn(u16, u16) -> DipPositions> DipMap for F {
-    fn dips_at(&self, px: u16, py: u16) -> DipPositions {
-        self(px, py)
+    fn dips_at(&self, point: &ScanPoint) -> DipPositions {
+        self(point.px, point.py)
     }
 }
 
@@ -252,7 +80,7 @@ impl<F: Fn(u16, u16) -> DipPositions> DipMap for F {
 pub struct ConstantMap(pub DipPositions);
 
 impl DipMap for ConstantMap {
-    fn dips_at(&self, _px: u16, _py: u16) -> DipPositions {
+    fn dips_at(&self, _point: &ScanPoint) -> DipPositions {
         self.0
     }
 }
@@ -266,7 +94,8 @@ pub struct PeriodicMap<const W: usize, const H: usize> {
 }
 
 impl<const W: usize, const H: usize> DipMap for PeriodicMap<W, H> {
-    fn dips_at(&self, px: u16, py: u16) -> DipPositions {
+    fn dips_at(&self, point: &ScanPoint) -> DipPositions {
+        let (px, py) = (point.px, point.py);
         let row = usize::from(py)
             .checked_rem(H)
             .and_then(|r| self.cells.get(r));
@@ -300,7 +129,9 @@ pub struct Converters {
 
 impl Converters {
     /// The intended board: ADS8688 inputs at ±2.5·4.096 V = ±10.24 V
-    /// (LSB 312.5 µV) and an AD5791 with ±10 V references (LSB ≈ 19.07 µV).
+    /// (LSB 312.5 µV) and an AD5791 on the board's references
+    /// ([`BOARD_REFERENCES_V`](crate::drivers::ad5791::BOARD_REFERENCES_V),
+    /// ±10 V: LSB ≈ 19.07 µV).
     pub fn ads8688_ad5791(
         delta_f: DeltaFCalibration,
         position: PositionCalibration,
@@ -312,7 +143,7 @@ impl Converters {
             x_scale: adc,
             y_scale: adc,
             position,
-            bias_scale: CodeScale::from_end_codes(-10.0, 10.0)?,
+            bias_scale: *crate::drivers::ad5791::Ad5791Config::board()?.scale(),
         })
     }
 }
@@ -422,7 +253,7 @@ impl<M: DipMap> PlantFrontEnd<M> {
             ));
         }
         let point = scan.point();
-        let dips = map.dips_at(point.px, point.py);
+        let dips = map.dips_at(&point);
         Ok(Self {
             plant: Plant::new(plant, scan.ts(), seed, vb0, dips)?,
             scan,
@@ -487,6 +318,12 @@ impl<M: DipMap> PlantFrontEnd<M> {
         self.point
     }
 
+    /// The pixel (column, row) under the tip at the current sample.
+    #[inline]
+    pub fn pixel(&self) -> (u16, u16) {
+        (self.point.px, self.point.py)
+    }
+
     /// The dip positions under the tip at the current sample.
     pub fn dips(&self) -> DipPositions {
         self.dips
@@ -513,22 +350,25 @@ impl<M: DipMap> DeltaFInput for PlantFrontEnd<M> {
 
     /// A sample instant: finishes the previous period, moves the scan on,
     /// reads the PLL (see the module docs).
+    #[inline(always)]
     fn read_delta_f(&mut self) -> Result<f32, ReadError<EmulatedBusError>> {
         if self.started {
             self.plant.apply(self.applied, self.dips);
             self.scan.advance();
             self.point = self.scan.point();
-            self.dips = self.map.dips_at(self.point.px, self.point.py);
+            self.dips = self.map.dips_at(&self.point);
         }
         self.started = true;
         self.samples += 1;
         // Always drawn, so injections do not shift the noise sequence.
         let hz = self.plant.measure();
-        if self.take(Injection::DeltaFBusError) {
-            return Err(ReadError::Converter(EmulatedBusError));
-        }
-        if self.take(Injection::DeltaFNotANumber) {
-            return Ok(f32::NAN);
+        if self.injected != 0 {
+            if self.take(Injection::DeltaFBusError) {
+                return Err(ReadError::Converter(EmulatedBusError));
+            }
+            if self.take(Injection::DeltaFNotANumber) {
+                return Ok(f32::NAN);
+            }
         }
         match &self.converters {
             None => Ok(hz),
@@ -544,8 +384,9 @@ impl<M: DipMap> DeltaFInput for PlantFrontEnd<M> {
 impl<M: DipMap> PositionInput for PlantFrontEnd<M> {
     type Error = EmulatedBusError;
 
+    #[inline(always)]
     fn read_position(&mut self) -> Result<Position, ReadError<EmulatedBusError>> {
-        if self.take(Injection::PositionBusError) {
+        if self.injected != 0 && self.take(Injection::PositionBusError) {
             return Err(ReadError::Converter(EmulatedBusError));
         }
         let (x, y) = (self.point.x, self.point.y);
@@ -575,8 +416,9 @@ impl<M: DipMap> BiasOutput for PlantFrontEnd<M> {
     /// Checks the window (refusing, never clamping), rounds to a DAC code
     /// if quantised, and holds the result from this sample instant to the
     /// next.
+    #[inline]
     fn write_bias(&mut self, volts: f32) -> Result<f32, BiasError<EmulatedBusError>> {
-        if self.take(Injection::BiasBusError) {
+        if self.injected != 0 && self.take(Injection::BiasBusError) {
             return Err(BiasError::Converter(EmulatedBusError));
         }
         let volts = self.window.check(volts)?;
@@ -605,7 +447,6 @@ mod tests {
     use super::*;
     use crate::frontend::RangeEnd;
     use sqdm_core::SpectrumParams;
-    use std::vec::Vec;
 
     const TS: f32 = 5e-3;
 
@@ -613,7 +454,9 @@ mod tests {
         BiasRange::new(
             -5.0,
             5.0,
-            &CodeScale::<20>::from_end_codes(-10.0, 10.0).unwrap(),
+            crate::drivers::ad5791::Ad5791Config::board()
+                .unwrap()
+                .scale(),
         )
         .unwrap()
     }
@@ -686,109 +529,6 @@ mod tests {
     }
 
     #[test]
-    fn raster_geometry_directions_and_pixels() {
-        let mut s = scan(10, 3, 0.2); // 40 samples per pass
-        assert_eq!(s.samples_per_pass(), 40);
-        assert_eq!(s.passes(), 6);
-        assert_eq!(s.samples_per_frame(), 240);
-        let mut points = Vec::new();
-        while !s.is_finished() {
-            points.push(s.point());
-            s.advance();
-        }
-        assert_eq!(points.len(), 240);
-        for (pass, chunk) in points.chunks(40).enumerate() {
-            let forward = pass % 2 == 0;
-            for w in chunk.windows(2) {
-                assert!(if forward {
-                    w[1].x > w[0].x
-                } else {
-                    w[1].x < w[0].x
-                });
-            }
-            for p in chunk {
-                assert_eq!(p.pass, pass as u32);
-                assert_eq!(p.py, (pass / 2) as u16);
-                assert_eq!(p.y, (p.py as f32 + 0.5) * 100.0 / 3.0);
-                assert_eq!(p.px, ((p.x / 10.0) as u16).min(9));
-                assert!(!p.finished);
-            }
-            let cols: Vec<u16> = chunk.iter().map(|p| p.px).collect();
-            assert!(
-                (0..10).all(|c| cols.contains(&c)),
-                "pass {pass} misses a pixel"
-            );
-        }
-        assert_eq!(points[0].x, 0.0);
-        assert_eq!(points[40].x, 100.0);
-        let last = s.point();
-        assert!(last.finished);
-        assert_eq!(last.x, points[239].x);
-        s.advance();
-        assert_eq!(s.point(), last);
-        s.restart();
-        assert_eq!(s.point(), points[0]);
-    }
-
-    #[test]
-    fn speed_varies_within_a_pass() {
-        let v = 0.6;
-        let params = ScanParams {
-            speed_variation: v,
-            ..ScanParams::new(100.0, 10, 1, 1.0)
-        };
-        let mut s = ScanGenerator::new(params, TS).unwrap(); // 200 samples
-        let xs: Vec<f32> = (0..200)
-            .map(|_| {
-                let x = s.point().x;
-                s.advance();
-                x
-            })
-            .collect();
-        let speed_at_turn = xs[1] - xs[0];
-        let speed_mid = xs[101] - xs[100];
-        let mean = 100.0 / 200.0;
-        assert!((speed_at_turn / mean - (1.0 - v)).abs() < 0.01);
-        assert!((speed_mid / mean - (1.0 + v / 2.0)).abs() < 0.01);
-        assert!(xs.windows(2).all(|w| w[1] > w[0]));
-    }
-
-    #[test]
-    fn scan_parameters_are_validated_by_name() {
-        let bad = |p: ScanParams, ts: f32| ScanGenerator::new(p, ts).unwrap_err().field;
-        let ok = ScanParams::new(100.0, 10, 2, 1.0);
-        assert_eq!(bad(ScanParams { length: 0.0, ..ok }, TS), "scan.length");
-        assert_eq!(bad(ScanParams { pixels: 0, ..ok }, TS), "scan.pixels");
-        assert_eq!(bad(ScanParams { lines: 0, ..ok }, TS), "scan.lines");
-        assert_eq!(
-            bad(
-                ScanParams {
-                    pass_time: 0.005,
-                    ..ok
-                },
-                TS
-            ),
-            "scan.pass_time"
-        );
-        assert_eq!(
-            bad(
-                ScanParams {
-                    pass_time: f32::NAN,
-                    ..ok
-                },
-                TS
-            ),
-            "scan.pass_time"
-        );
-        let fast = ScanParams {
-            speed_variation: 1.0,
-            ..ok
-        };
-        assert_eq!(bad(fast, TS), "scan.speed_variation");
-        assert_eq!(bad(ok, 0.0), "ts");
-    }
-
-    #[test]
     fn periodic_map_repeats_its_cell() {
         let a = DipPositions {
             v_neg: -1.3,
@@ -799,9 +539,19 @@ mod tests {
             v_pos: 4.2,
         };
         let map = PeriodicMap::<2, 1> { cells: [[a, b]] };
-        assert_eq!(map.dips_at(0, 0), a);
-        assert_eq!(map.dips_at(1, 5), b);
-        assert_eq!(map.dips_at(6, 3), a);
+        let at = |px, py| ScanPoint {
+            x: 0.0,
+            y: 0.0,
+            px,
+            py,
+            pass: 0,
+            direction: sqdm_core::Direction::Forward,
+            sample_in_pass: 0,
+            finished: false,
+        };
+        assert_eq!(map.dips_at(&at(0, 0)), a);
+        assert_eq!(map.dips_at(&at(1, 5)), b);
+        assert_eq!(map.dips_at(&at(6, 3)), a);
     }
 
     fn quantised(noise: f32) -> PlantFrontEnd<ConstantMap> {

@@ -16,4 +16,6 @@ pub mod drivers;
 pub mod emulation;
 pub mod frontend;
 pub mod protocol;
+pub mod recorder;
 pub mod sample_loop;
+pub mod scan;

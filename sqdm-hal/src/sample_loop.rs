@@ -134,11 +134,9 @@
 
 use core::fmt;
 
-use sqdm_core::{Faults, Feedback, FeedforwardParams, Real, Status, TwoDof, TwoDofState};
+use sqdm_core::{Faults, FeedforwardParams, Real, Status, TwoDof, TwoDofState};
 
-use crate::frontend::{
-    AnalogFrontEnd, BiasError, BiasRange, Direction, LineDetector, Position, ReadError,
-};
+use crate::frontend::{AnalogFrontEnd, BiasError, BiasRange, LineDetector, Position, ReadError};
 
 /// Which converter operation failed.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
@@ -431,9 +429,12 @@ pub struct TickReport {
     pub x: f32,
     /// Slow-axis position read this tick, Å; NaN if the read failed.
     pub y: f32,
-    /// Controller error signal (ESC: gradient estimate, Hz/V; STC: e_f,
-    /// Hz); 0 when not stepped.
+    /// Controller error signal (ESC: gradient estimate, Hz/V; STC and
+    /// tracker: control error, Hz); 0 when not stepped.
     pub error: f32,
+    /// The law's estimate of the dip parameter (the tracker's model-based
+    /// estimate; the image bias Vb for the others), V; NaN when not stepped.
+    pub estimate: f32,
     /// Feedforward part of `vb`, V; 0 when not stepped.
     pub feedforward: f32,
     /// Controller status of this tick's step (empty if not stepped), with
@@ -454,9 +455,9 @@ pub struct SwapReport {
     /// The feedforward bin layout or source changed, so its buffers were
     /// emptied (recording restarts with the current pass).
     pub feedforward_cleared: bool,
-    /// The ESC state was restarted (re-primed): the law changed to ESC, or
-    /// the state was rebuilt with the feedforward. In Idle or SafeHold this
-    /// happens at [`SampleLoop::resume`] anyway.
+    /// The law's state was restarted: the law changed (its state starts
+    /// afresh from the current bias at the next step), or the state was
+    /// rebuilt with the feedforward.
     pub feedback_restarted: bool,
 }
 
@@ -477,14 +478,6 @@ pub struct SampleLoop<T, const N: usize> {
     vb_max: T,
 }
 
-/// The feedforward's sqdm-core direction for a detected pass.
-fn core_direction(d: Direction) -> sqdm_core::Direction {
-    match d {
-        Direction::Forward => sqdm_core::Direction::Forward,
-        Direction::Backward => sqdm_core::Direction::Backward,
-    }
-}
-
 /// The parts of the feedforward configuration that give kept data its
 /// meaning (a window change only affects future smoothing).
 fn same_feedforward_layout(a: &FeedforwardParams, b: &FeedforwardParams) -> bool {
@@ -492,10 +485,6 @@ fn same_feedforward_layout(a: &FeedforwardParams, b: &FeedforwardParams) -> bool
         && a.x_end.to_bits() == b.x_end.to_bits()
         && a.bins == b.bins
         && a.source == b.source
-}
-
-fn is_esc<T>(f: &Feedback<T>) -> bool {
-    matches!(f, Feedback::Esc(_))
 }
 
 impl<T: Real, const N: usize> SampleLoop<T, N> {
@@ -599,8 +588,7 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
         // the turn is recorded into the new pass.
         if let Ok(p) = position {
             if let Some(start) = self.config.detector.update(p.x_angstrom) {
-                self.controller
-                    .begin_pass(&mut self.state, core_direction(start.direction));
+                self.controller.begin_pass(&mut self.state, start.direction);
                 bump(&mut self.counters.passes);
                 events |= Events::PASS_START;
             }
@@ -678,9 +666,14 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
         if !was_holding && matches!(self.mode, Mode::SafeHold(_)) {
             events |= Events::ENTERED_HOLD;
         }
-        let (mut status, error, feedforward) = match output {
-            Some(o) => (o.status, o.error.to_f32(), o.feedforward.to_f32()),
-            None => (Status::default(), 0.0, 0.0),
+        let (mut status, error, estimate, feedforward) = match output {
+            Some(o) => (
+                o.status,
+                o.error.to_f32(),
+                o.estimate.to_f32(),
+                o.feedforward.to_f32(),
+            ),
+            None => (Status::default(), 0.0, f32::NAN, 0.0),
         };
         if matches!(self.mode, Mode::SafeHold(_)) {
             status.0 |= Status::HOLDING;
@@ -698,6 +691,7 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
             x,
             y,
             error,
+            estimate,
             feedforward,
             status,
             faults: self.state.faults(),
@@ -776,9 +770,10 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
     ///   pass direction) — this restarts the ESC too (its dither restarts at
     ///   phase zero: `Vb_mod` moves within the dither amplitude, Vb does
     ///   not). A `window`-only change keeps the data.
-    /// * feedback law changed to ESC: the ESC is re-primed (its filters
-    ///   start from the current Δf).
-    /// * otherwise everything is kept (integrator, ESC phase and filters).
+    /// * feedback law changed: the new law's state starts afresh from the
+    ///   current bias (the ESC's filters from the current Δf, the tracker's
+    ///   PLL models from the written bias).
+    /// * otherwise everything is kept (integrator, the law's state).
     ///
     /// Works in every mode; a SafeHold stays until [`Self::resume`].
     pub fn swap(&mut self, new: TwoDof<T>) -> Result<SwapReport, ConfigError> {
@@ -794,7 +789,7 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
         Self::check_bias(&new, self.state.vb().to_f32())?;
 
         let layout_kept = same_feedforward_layout(&active.feedforward, &proposed.feedforward);
-        let to_esc = is_esc(new.feedback()) && !is_esc(self.controller.feedback());
+        let law_changed = !proposed.feedback.same_law(&active.feedback);
         let limits = proposed.limits;
         self.controller = new;
         self.vb_min = T::from_f32(limits.vb_min);
@@ -809,20 +804,24 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
             self.state = TwoDofState::new(self.state.vb());
             self.controller.set_feedforward(&mut self.state, enabled);
             if let Some(d) = self.config.detector.direction() {
-                self.controller
-                    .begin_pass(&mut self.state, core_direction(d));
+                self.controller.begin_pass(&mut self.state, d);
             }
             report.feedforward_cleared = true;
-            report.feedback_restarted = is_esc(self.controller.feedback());
-        } else if to_esc {
-            if self.mode == Mode::Running {
-                // Running implies no latched fault: this only re-primes.
-                self.controller.clear_faults(&mut self.state);
-            }
+            report.feedback_restarted = true;
+        } else if law_changed {
+            // The old law's state means nothing to the new one.
+            self.state.restart_feedback();
             report.feedback_restarted = true;
         }
         bump(&mut self.counters.swaps);
         Ok(report)
+    }
+
+    /// Moves the bias to `vb` (clamped), keeping the feedforward part: the
+    /// loop continues from there at the next step (procedure step 2 while
+    /// running; the experiments' kicks).
+    pub fn set_bias(&mut self, vb: f32) {
+        self.controller.set_bias(&mut self.state, T::from_f32(vb));
     }
 
     /// Switches the feedforward on or off (bumpless), from the next step.

@@ -11,6 +11,7 @@ use std::rc::Rc;
 
 use embedded_hal::spi::{ErrorKind, ErrorType, Operation, SpiDevice};
 use proptest::prelude::*;
+use sqdm_core::Direction;
 use sqdm_core::{
     ControllerParams, Dip, EscParams, Faults, FeedbackParams, FeedforwardParams, Fx, LimitParams,
     PlantParams, Real, Spectrum, SpectrumParams, Status, Stc, StcParams, StcReference, TwoDof,
@@ -24,8 +25,8 @@ use sqdm_hal::emulation::{
 };
 use sqdm_hal::frontend::{
     AxisCalibration, BiasError, BiasOutput, BiasRange, CodeScale, DeltaFCalibration, DeltaFInput,
-    Direction, FrontEnd, LineDetector, Position, PositionCalibration, PositionInput, RangeEnd,
-    ReadError, Signal,
+    FrontEnd, LineDetector, Position, PositionCalibration, PositionInput, RangeEnd, ReadError,
+    Signal,
 };
 use sqdm_hal::sample_loop::{
     ConfigError, ConverterFault, Events, HoldReason, LoopConfig, Mode, NoDeadline, OverrunPolicy,
@@ -576,10 +577,7 @@ fn changing_the_bin_layout_clears_the_feedforward_bumplessly() {
     assert!(report.feedforward_cleared);
     assert!(!l.state().feedforward().has_data());
     assert!(l.state().feedforward_enabled());
-    let current = match l.detector().direction().unwrap() {
-        Direction::Forward => sqdm_core::Direction::Forward,
-        Direction::Backward => sqdm_core::Direction::Backward,
-    };
+    let current = l.detector().direction().unwrap();
     assert_eq!(
         l.state().feedforward().recording(),
         Some(current),
@@ -705,13 +703,7 @@ fn turns_start_passes_in_the_right_direction() {
         if r.events.has(Events::PASS_START) {
             let d = l.detector().direction().unwrap();
             let core = l.state().feedforward().recording().unwrap();
-            assert_eq!(
-                core,
-                match d {
-                    Direction::Forward => sqdm_core::Direction::Forward,
-                    Direction::Backward => sqdm_core::Direction::Backward,
-                }
-            );
+            assert_eq!(core, d);
             starts.push((r.t, d));
         }
     }

@@ -37,7 +37,7 @@ fn rate(c: &mut Client, r: &Request, n: u32) -> (f64, f64) {
 fn main() {
     // Requests per second (emulated board in real time, Ts = 5 ms).
     let (b, mut c) = board(Pace::RealTime);
-    c.arm(b.config().vb0).expect("arm");
+    c.arm(Some(b.config().vb0)).expect("arm");
     c.start().expect("start");
     let (ping, ping_worst) = rate(&mut c, &Request::Ping { nonce: 1 }, 5000);
     let (status, status_worst) = rate(&mut c, &Request::Status, 2000);
@@ -71,7 +71,7 @@ fn main() {
     // Telemetry samples per second: the loop as fast as possible, every
     // sample subscribed; what arrives at the host, and what the board drops.
     let (b, mut c) = board(Pace::Fast);
-    c.arm(b.config().vb0).expect("arm");
+    c.arm(Some(b.config().vb0)).expect("arm");
     c.start().expect("start");
     c.subscribe(1).expect("subscribe");
     let _ = c.poll(Duration::from_millis(200));

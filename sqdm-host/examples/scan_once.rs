@@ -3,7 +3,7 @@
 //! gives the instructions per sample without the image writers around
 //! `sqdm simulate`. Prints the samples simulated and the map's PSNR.
 use sqdm_core::{Dip, PotentialReference};
-use sqdm_host::sim::run::{run_dip, ControllerKind, Method, SimConfig};
+use sqdm_host::sim::run::{run_dip, SimConfig};
 use sqdm_host::sim::sample::BuiltIn;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -14,15 +14,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut cfg = SimConfig::paper(sample);
     // Keep 18 samples per pixel (2 h at 200 px) whatever the size.
     cfg.scan_time_s = 7200.0 * (pixels as f64 / 200.0).powi(2);
-    let kind = match which.as_str() {
-        "esc" => ControllerKind::Esc,
-        "stc" => ControllerKind::Stc,
-        "tracker" => {
-            cfg.method = Method::Sqdm;
-            ControllerKind::Stc
-        }
-        other => return Err(format!("unknown controller {other}: esc, stc or tracker").into()),
-    };
+    let kind = sqdm_host::laws::parse_list(&which)?
+        .first()
+        .copied()
+        .ok_or("no law")?;
     let repeat: usize = args.next().map_or(Ok(1), |s| s.parse())?;
     let mut times = Vec::new();
     let mut last = None;

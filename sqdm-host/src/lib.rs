@@ -3,6 +3,8 @@
 pub mod cli;
 pub mod console;
 pub mod io;
+pub mod laws;
 pub mod link;
+pub mod params;
 pub mod sim;
 pub mod tune;

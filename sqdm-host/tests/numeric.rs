@@ -4,7 +4,7 @@
 //! loop is the second, independent implementation of the same algorithms).
 
 use sqdm_core::PotentialReference;
-use sqdm_host::sim::run::{simulate, ControllerKind, Numeric, SimConfig};
+use sqdm_host::sim::run::{simulate, Numeric, SimConfig};
 use sqdm_host::sim::sample::BuiltIn;
 
 #[test]
@@ -20,15 +20,16 @@ fn fixed_point_phi_images_match_f32_on_the_island() {
         cfg.scan_time_s = 7200.0 * pixels as f64 / 200.0;
         cfg.numeric = numeric;
         cfg.seed = 5;
+        cfg.laws = sqdm_core::FeedbackParams::NAMES.to_vec();
         simulate(&cfg, &|_| {}).unwrap()
     };
     let (f, x) = (run(Numeric::F32), run(Numeric::Fixed));
     assert!(x.records().iter().all(|r| r.numeric == Numeric::Fixed));
-    for kind in [ControllerKind::Esc, ControllerKind::Stc] {
+    for kind in sqdm_core::FeedbackParams::NAMES {
         let pick = |o: &sqdm_host::sim::run::SimOutcome| {
             o.potentials
                 .iter()
-                .find(|p| p.controller == kind)
+                .find(|p| p.law == kind)
                 .map(|p| (p.image.data().to_vec(), p.record.psnr_db))
                 .unwrap()
         };
@@ -41,7 +42,7 @@ fn fixed_point_phi_images_match_f32_on_the_island() {
             .collect();
         let rms = (d.iter().map(|e| e * e).sum::<f64>() / d.len() as f64).sqrt();
         eprintln!(
-            "{kind:?}+FF: Φ* RMS difference {:.3} µV, PSNR {pa:.3} vs {pb:.3} dB",
+            "{kind}+FF: Φ* RMS difference {:.3} µV, PSNR {pa:.3} vs {pb:.3} dB",
             rms * 1e6
         );
         assert_eq!(d.len(), a.len(), "{kind:?}: non-finite pixels");

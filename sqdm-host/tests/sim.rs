@@ -1,9 +1,13 @@
 //! Simulator tests against independent expectations.
 
-use sqdm_core::{Dip, PlantParams, PotentialReference, Spectrum, SpectrumParams, Stc};
+use sqdm_core::{
+    Dip, FeedbackParams, ImageReference, PlantParams, PotentialReference, Spectrum, SpectrumParams,
+    Stc, StcParams,
+};
 use sqdm_host::io::Map2;
+use sqdm_host::params::{paper_esc, ParamSet};
 use sqdm_host::sim::experiments::shape_run;
-use sqdm_host::sim::run::{simulate, ControllerKind, ParamSet, SimConfig};
+use sqdm_host::sim::run::{simulate, SimConfig};
 use sqdm_host::sim::sample::{BuiltIn, Sample};
 
 fn constant_sample(n: usize) -> Sample {
@@ -29,8 +33,9 @@ fn noise_free_constant_map_is_reproduced_by_every_controller() {
         };
         cfg.scan_time_s = 12.0 * 2.0 * 6.0; // 6 s per pass
         cfg.feedforward = ff;
+        cfg.laws = FeedbackParams::NAMES.to_vec();
         let out = simulate(&cfg, &|_| {}).unwrap();
-        assert_eq!(out.dips.len(), 4);
+        assert_eq!(out.dips.len(), 6);
         for d in &out.dips {
             // Independent expectation: the spectrum minimum by Newton's
             // method on the model (the STC map has its offset removed).
@@ -38,15 +43,22 @@ fn noise_free_constant_map_is_reproduced_by_every_controller() {
             for &v in d.map.data() {
                 assert!(
                     (v - vmin).abs() < 0.1e-3,
-                    "{:?} {:?} ff {ff}: {v} vs {vmin}",
+                    "{:?} {} ff {ff}: {v} vs {vmin}",
                     d.dip,
-                    d.controller
+                    d.law
                 );
             }
-            if d.controller == ControllerKind::Stc {
-                let stc = Stc::<f32>::new(&cfg.params.dip(d.dip).stc, &spectrum, d.dip, dips, 5e-3)
+            if d.law == "stc" {
+                let stc = Stc::<f32>::new(&StcParams::paper(d.dip), &spectrum, d.dip, dips, 5e-3)
                     .unwrap();
-                assert!((d.record.stc_offset_v.unwrap() - stc.offset() as f64).abs() < 1e-9);
+                let op = d.record.operating_point.unwrap();
+                assert_eq!(
+                    op.image,
+                    ImageReference::Minimum {
+                        offset: stc.offset()
+                    }
+                );
+                assert_eq!(op.bias, stc.operating_point());
             }
         }
         // Φ* of a constant map at the reference point is 0 up to the
@@ -75,10 +87,10 @@ fn feedforward_lowers_the_potential_error_on_the_island() {
         cfg.seed = 3;
         let out = simulate(&cfg, &|_| {}).unwrap();
         for p in &out.potentials {
-            mse.insert((p.controller, ff), p.record.mse_v2);
+            mse.insert((p.law, ff), p.record.mse_v2);
         }
     }
-    for c in [ControllerKind::Esc, ControllerKind::Stc] {
+    for c in ["esc", "stc"] {
         let (off, on) = (mse[&(c, false)], mse[&(c, true)]);
         assert!(on < off, "{c:?}: with FF {on} V², without {off} V²");
     }
@@ -86,8 +98,7 @@ fn feedforward_lowers_the_potential_error_on_the_island() {
 
 #[test]
 fn deeper_and_narrower_dips_make_the_esc_converge_faster() {
-    let base = ParamSet::paper();
-    let mut esc = base.neg.esc;
+    let mut esc = paper_esc(Dip::Negative);
     esc.gain = 1e-5;
     let settle = |depth: f32, width: f32| {
         let mut plant = PlantParams::paper();
@@ -114,19 +125,22 @@ fn bad_inputs_give_errors_not_panics() {
     cfg.scan_time_s = 1.0; // fewer samples than pixels per pass
     assert!(simulate(&cfg, &|_| {}).is_err());
     let mut cfg = SimConfig::paper(constant_sample(12));
-    cfg.params.neg.stc.gain = -0.04; // wrong sign for the negative dip
+    // Wrong sign for the negative dip.
+    cfg.params.neg.set(FeedbackParams::Stc(StcParams {
+        gain: -0.04,
+        ..StcParams::paper(Dip::Negative)
+    }));
     let e = simulate(&cfg, &|_| {}).unwrap_err().to_string();
     assert!(e.contains("stc.gain"), "{e}");
+    let _ = ParamSet::paper();
 }
 
 fn sqdm_potential_mse(sample: BuiltIn, pixels: usize, scan_time_s: f64, seed: u64) -> (f64, bool) {
-    use sqdm_host::sim::run::Method;
     let s = sample
         .build(pixels, 600.0, &PotentialReference::paper())
         .unwrap();
     let mut cfg = SimConfig::paper(s);
-    cfg.method = Method::Sqdm;
-    cfg.controllers = vec![ControllerKind::Stc];
+    cfg.laws = vec!["tracker"];
     cfg.scan_time_s = scan_time_s;
     cfg.seed = seed;
     let out = simulate(&cfg, &|_| {}).unwrap();
@@ -159,14 +173,14 @@ fn sqdm_meets_the_headline_on_the_island_at_2h() {
 fn auto_params_fit_the_first_pixel_and_meet_the_headline() {
     // `--params auto`: the controllers only know a fit of a simulated sweep
     // at the first pixel; the images are still judged against the truth.
-    use sqdm_host::sim::run::{auto_params, Method};
     let s = BuiltIn::Island
         .build(200, 600.0, &PotentialReference::paper())
         .unwrap();
     let mut cfg = SimConfig::paper(s);
-    cfg.method = Method::Sqdm;
-    cfg.controllers = vec![ControllerKind::Stc];
-    let (params, model) = auto_params(&cfg).unwrap();
+    cfg.laws = vec!["tracker"];
+    let first = cfg.sample.dip_positions()[0];
+    let (params, model) =
+        sqdm_host::tune::auto_params(first, &cfg.plant, cfg.seed + 100, &cfg.params).unwrap();
     // The fit is close to, but not, the plant's spectrum.
     let truth = cfg.plant.spectrum;
     assert!((model.spectrum.w_neg - truth.w_neg).abs() / truth.w_neg < 0.05);

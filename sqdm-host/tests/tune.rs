@@ -4,9 +4,24 @@
 use proptest::prelude::*;
 use rayon::prelude::*;
 use sqdm_core::{
-    Dip, DipPositions, Esc, EscState, Plant, PlantParams, Spectrum, SpectrumParams, Stc,
+    Dip, DipPositions, Esc, EscParams, EscState, FeedbackParams, Plant, PlantParams, Spectrum,
+    SpectrumParams, Stc, StcParams,
 };
-use sqdm_host::sim::run::ParamSet;
+
+fn esc_of(laws: &LawSet) -> EscParams {
+    match laws.get("esc") {
+        Some(FeedbackParams::Esc(e)) => *e,
+        other => panic!("no ESC: {other:?}"),
+    }
+}
+
+fn stc_of(laws: &LawSet) -> StcParams {
+    match laws.get("stc") {
+        Some(FeedbackParams::Stc(s)) => *s,
+        other => panic!("no STC: {other:?}"),
+    }
+}
+use sqdm_host::params::{LawSet, ParamSet};
 use sqdm_host::tune::fit::{SpectrumModel, V_NEG, V_POS, W_NEG, W_POS};
 use sqdm_host::tune::*;
 use std::path::Path;
@@ -318,27 +333,27 @@ fn derived_parameters_build_follow_the_guidelines_and_hit_their_rates() {
     for dip in [Dip::Negative, Dip::Positive] {
         let t = r.derived.dip(dip).unwrap();
         let p = r.derived.params.dip(dip);
-        assert_eq!((p.esc, p.stc), (t.esc, t.stc));
+        assert_eq!((esc_of(p), stc_of(p)), (t.esc, t.stc));
         // The paper's guidelines.
         let w = t.width as f32;
-        assert!(p.esc.dither_amplitude <= 0.25 * w * 1.0001);
-        let wd = p.esc.dither_omega;
+        assert!(esc_of(p).dither_amplitude <= 0.25 * w * 1.0001);
+        let wd = esc_of(p).dither_omega;
         assert!((2.0 * 10.0..=10.0 * 10.0).contains(&wd));
-        assert!(p.esc.highpass_omega >= 0.5 * wd);
-        assert!((0.1 * wd..=0.5 * wd).contains(&p.esc.lowpass_omega));
-        assert!(p.esc.guidelines(w, ts).is_empty());
+        assert!(esc_of(p).highpass_omega >= 0.5 * wd);
+        assert!((0.1 * wd..=0.5 * wd).contains(&esc_of(p).lowpass_omega));
+        assert!(esc_of(p).guidelines(w, ts).is_empty());
         assert!(t.guidelines_broken.is_empty());
         // Builds against the fitted and against the true spectrum.
-        let esc = Esc::<f32>::new(&p.esc, ts).unwrap();
+        let esc = Esc::<f32>::new(&esc_of(p), ts).unwrap();
         assert!(esc.check_rate(t.curvature as f32).is_none());
         let rate = esc.loop_rate(t.curvature as f32);
         assert!(
-            (rate - 0.1 * p.esc.lowpass_omega).abs() < 1e-3,
+            (rate - 0.1 * esc_of(p).lowpass_omega).abs() < 1e-3,
             "ESC rate {rate}"
         );
         let fitted = Spectrum::new(r.fit.spectrum_params()).unwrap();
         for (s, d) in [(&fitted, r.fit.dip_positions()), (&truth, dips)] {
-            let stc = Stc::<f32>::new(&p.stc, s, dip, d, ts).unwrap();
+            let stc = Stc::<f32>::new(&stc_of(p), s, dip, d, ts).unwrap();
             // Inner slope, away from the minimum, critically damped.
             assert!(stc.offset() * dip.inner_sign() as f32 > 0.5 * w);
             assert!(
@@ -371,8 +386,8 @@ fn closed_loop(dip: Dip, params: &ParamSet, esc: bool, sigma: f32, seconds: f64)
     };
     let mut plant = Plant::new(&plant_params, ts, 11, start as f32, dips).unwrap();
     let p = params.dip(dip);
-    let e = Esc::<f32>::new(&p.esc, ts).unwrap();
-    let s = Stc::<f32>::new(&p.stc, &spectrum, dip, dips, ts).unwrap();
+    let e = Esc::<f32>::new(&esc_of(p), ts).unwrap();
+    let s = Stc::<f32>::new(&stc_of(p), &spectrum, dip, dips, ts).unwrap();
     let mut st = EscState::new();
     let mut vb = start as f32;
     let mut vb_mod = vb;
@@ -432,7 +447,7 @@ fn derived_parameters_track_the_paper_plant_as_predicted() {
         );
         // STC: settles at its operating point on the true spectrum.
         let stc = Stc::<f32>::new(
-            &r.derived.params.dip(dip).stc,
+            &stc_of(r.derived.params.dip(dip)),
             &Spectrum::paper(),
             dip,
             dips,

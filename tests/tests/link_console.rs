@@ -70,11 +70,8 @@ fn console_drives_the_board_and_shows_its_answers() {
 
     // Edit a parameter out of range: the board's typed error is shown and
     // nothing changes.
-    let names = sqdm_host::link::parameter_names(&board.config().params);
-    let i = names
-        .iter()
-        .position(|n| n == "esc.dither_amplitude")
-        .unwrap();
+    let names = sqdm_host::link::names::names(&board.config().params);
+    let i = names.iter().position(|n| n == "tracker.bandwidth").unwrap();
     for _ in 0..i {
         console.key(KeyCode::Down);
     }
@@ -82,11 +79,13 @@ fn console_drives_the_board_and_shows_its_answers() {
     for _ in 0..10 {
         console.key(KeyCode::Backspace);
     }
-    console.key(KeyCode::Char('2'));
+    for c in "1000".chars() {
+        console.key(KeyCode::Char(c));
+    }
     console.key(KeyCode::Enter);
     let s = screen(&console, &mut term);
     assert!(
-        s.contains("esc.dither_amplitude = 2: must lie in [0.000001, 1]"),
+        s.contains("tracker.bandwidth = 1000: must lie in [0.001, 40]"),
         "{s}"
     );
     // A valid one is applied on the board.
@@ -94,11 +93,11 @@ fn console_drives_the_board_and_shows_its_answers() {
     for _ in 0..10 {
         console.key(KeyCode::Backspace);
     }
-    for c in "0.002".chars() {
+    for c in "12".chars() {
         console.key(KeyCode::Char(c));
     }
     console.key(KeyCode::Enter);
-    assert!(screen(&console, &mut term).contains("esc.dither_amplitude = 0.002 applied"));
+    assert!(screen(&console, &mut term).contains("tracker.bandwidth = 12 applied"));
 
     // Stop: SafeHold (commanded).
     console.key(KeyCode::Char('x'));

@@ -91,7 +91,7 @@ fn inject(c: &mut Client, b: &EmulatedBoard, bytes: &[u8]) -> (LinkCounters, Boa
 fn every_kind_of_garbage_is_counted_and_the_loop_runs_on() {
     let (b, path) = board(1.0, Pace::Speedup(10.0));
     let mut c = client(&path);
-    c.arm(b.config().vb0).unwrap();
+    c.arm(Some(b.config().vb0)).unwrap();
     c.start().unwrap();
     let (base, _) = inject(&mut c, &b, &[]);
 
@@ -157,17 +157,25 @@ fn every_kind_of_garbage_is_counted_and_the_loop_runs_on() {
 fn out_of_range_parameters_are_refused_by_name_and_change_nothing() {
     let (b, path) = board(1.0, Pace::Speedup(10.0));
     let mut c = client(&path);
-    c.arm(b.config().vb0).unwrap();
+    c.arm(Some(b.config().vb0)).unwrap();
     c.start().unwrap();
     let before = c.get_params().unwrap();
     let active = b.with_core(|k| *k.sample_loop().controller().params());
+    // The board runs the tracker: its parameters by name, and the model it
+    // compensates.
     let cases: &[(&str, &str, &str)] = &[
-        ("esc.dither_amplitude", "2", "esc.dither_amplitude"),
-        ("esc.gain", "-1e-5", "esc.gain"),
-        ("esc.pll_omega", "0", "esc.pll_omega"),
-        ("stc.gain", "0", "stc.gain"),
-        ("stc.gain", "-0.04", "stc.gain"),
-        ("stc.reference.dip_widths", "-1", "stc.reference"),
+        ("tracker.bandwidth", "1e6", "tracker.bandwidth"),
+        ("tracker.bandwidth", "0", "tracker.bandwidth"),
+        ("tracker.offset_widths", "-0.7", "tracker.offset_widths"),
+        ("tracker.offset_widths", "5", "tracker.offset_widths"),
+        ("tracker.pll_omega", "0", "tracker.pll_omega"),
+        (
+            "tracker.off_dip_fraction",
+            "0.95",
+            "tracker.off_dip_fraction",
+        ),
+        ("tracker.recover_after_s", "-1", "tracker.recover_after_s"),
+        ("spectrum.w_neg", "-0.01", "spectrum.w_neg"),
         ("feedforward.window", "4", "feedforward.window"),
         ("limits.slew_rate", "0", "limits.slew_rate"),
         ("limits.vb_max", "200", "limits.vb_max"),
@@ -201,15 +209,20 @@ fn out_of_range_parameters_are_refused_by_name_and_change_nothing() {
         c.set_field("ts", "0.001"),
         Err(LinkError::Board(WireError::SamplePeriodChanged { .. }))
     ));
-    // Host-side type errors never reach the board.
+    // Host-side errors never reach the board: a type error, an unknown
+    // name, a parameter of a law that is not running (named).
     assert!(matches!(
-        c.set_field("esc.gain", "fast"),
+        c.set_field("tracker.bandwidth", "fast"),
         Err(LinkError::Invalid(_))
     ));
     assert!(matches!(
-        c.set_field("esc.nope", "1"),
+        c.set_field("tracker.nope", "1"),
         Err(LinkError::Invalid(_))
     ));
+    match c.set_field("esc.gain", "1e-5") {
+        Err(LinkError::Invalid(m)) => assert!(m.contains("runs the tracker law"), "{m}"),
+        other => panic!("esc.gain while the tracker runs: {other:?}"),
+    }
 
     assert_eq!(c.get_params().unwrap(), before);
     assert_eq!(
@@ -257,7 +270,7 @@ fn a_link_that_drops_mid_scan_comes_back_with_its_lines() {
     // 40 passes of 1 s at 10× real time: a 4 s frame.
     let (b, path) = board(1.0, Pace::Speedup(10.0));
     let mut c = client(&path);
-    c.arm(b.config().vb0).unwrap();
+    c.arm(Some(b.config().vb0)).unwrap();
     c.start().unwrap();
     c.subscribe(1).unwrap();
     let t = Instant::now();

@@ -5,15 +5,15 @@
 
 use std::time::{Duration, Instant};
 
-use sqdm_core::{Dip, Direction, FeedbackParams, Spectrum, Stc, StcParams};
-use sqdm_hal::emulation::DipMap;
+use sqdm_core::{Dip, Direction, FeedbackParams, Spectrum, StcParams};
 use sqdm_hal::protocol::{
-    ControllerKind, Event, Request, Response, SweepRequest, SweepState, WireError, MAGIC,
+    Event, Request, Response, SweepRequest, SweepState, WireError, MAGIC, PROTOCOL_VERSION,
 };
 use sqdm_hal::sample_loop::{HoldReason, Mode};
-use sqdm_host::console::commands::{ctl, CtlCommand};
-use sqdm_host::console::{potential, PotentialArgs};
-use sqdm_host::link::{Client, DipGrid, EmulatedBoard, EmulatorConfig, Pace, SerialTransport};
+use sqdm_host::cli::board::{ctl, CtlCommand};
+use sqdm_host::console::{potential, PotentialOptions};
+use sqdm_host::link::{Client, EmulatedBoard, EmulatorConfig, Pace, SerialTransport};
+use sqdm_host::sim::map::DipGrid;
 use sqdm_host::sim::sample::BuiltIn;
 
 fn board(pass_time: f32, pace: Pace) -> (EmulatedBoard, String) {
@@ -48,41 +48,35 @@ fn every_request_round_trips_over_a_pty() {
         Response::Pong { nonce: 77 }
     );
     let id = c.identify().unwrap();
-    assert_eq!((id.magic, id.protocol), (MAGIC, 1));
+    assert_eq!((id.magic, id.protocol), (MAGIC, PROTOCOL_VERSION));
     assert_eq!(c.get_params().unwrap(), cfg.params);
+    // The emulated board runs the tracker by default.
+    assert_eq!(cfg.params.controller.law(), "tracker");
 
     // SetParams reaches the running controller.
     let mut p = cfg.params;
-    p.stc.gain = 0.05;
-    p.limits.slew_rate = 4.0;
+    p.controller.feedback = FeedbackParams::Stc(StcParams {
+        gain: 0.05,
+        ..StcParams::paper(Dip::Negative)
+    });
+    p.controller.limits.slew_rate = 4.0;
     let applied = c.set_params(p).unwrap();
     assert!(!applied.ts_changed);
     assert_eq!(c.get_params().unwrap(), p);
     let active = b.with_core(|k| *k.sample_loop().controller().params());
-    assert_eq!(active.feedback, FeedbackParams::Stc(p.stc));
-    assert_eq!(active.limits.slew_rate, 4.0);
+    assert_eq!(active, p.controller);
 
-    // Select: ESC on the same dip.
-    let r = c
-        .request(&Request::Select {
-            dip: Dip::Negative,
-            controller: ControllerKind::Esc,
-        })
-        .unwrap();
-    assert!(matches!(r, Response::Applied(_)), "{r:?}");
+    // Another law by name, as `sqdm ctl set law esc` does.
+    c.set_field("law", "esc").unwrap();
     assert!(matches!(
         b.with_core(|k| k.sample_loop().controller().params().feedback),
         FeedbackParams::Esc(_)
     ));
-    c.request(&Request::Select {
-        dip: Dip::Negative,
-        controller: ControllerKind::Stc,
-    })
-    .unwrap();
+    c.set_field("law", "tracker").unwrap();
 
     // Sweep at the parked tip: the spectrum model at the first pixel.
-    let dips = cfg.map.dips_at(0, 0);
-    let spectrum = Spectrum::new(cfg.plant.spectrum).unwrap();
+    let dips = cfg.microscope.map.pixel(0, 0);
+    let spectrum = Spectrum::new(cfg.microscope.plant.spectrum).unwrap();
     let req = SweepRequest {
         from: -2.0,
         to: -0.5,
@@ -109,7 +103,7 @@ fn every_request_round_trips_over_a_pty() {
 
     // Arm at the operating point, start, subscribe.
     let vb0 = cfg.vb0;
-    assert_eq!(c.arm(vb0).unwrap(), Mode::Idle);
+    assert_eq!(c.arm(None).unwrap(), Mode::Idle);
     wait_for(Duration::from_secs(2), || {
         b.with_core(|k| k.dac_volts()) == vb0
     });
@@ -162,32 +156,20 @@ fn every_request_round_trips_over_a_pty() {
     assert_eq!(c.stats().corrupt, 0);
 }
 
-/// The STC operating point of every pixel of the map (independent of the
-/// board: the spectrum model and sqdm-core's STC construction).
-fn operating_points(cfg: &EmulatorConfig, dip: Dip, stc: &StcParams) -> Vec<f64> {
-    let spectrum = Spectrum::new(cfg.plant.spectrum).unwrap();
-    let n = cfg.map.width();
-    let mut out = Vec::new();
-    for py in 0..n {
-        for px in 0..n {
-            let d = cfg.map.dips_at(px, py);
-            let s = Stc::<f32>::new(stc, &spectrum, dip, d, cfg.params.ts).unwrap();
-            out.push(f64::from(s.operating_point()));
-        }
-    }
-    out
-}
-
 /// A gentle Φ*: ±20 mV, one period over the image.
 fn smooth_phi(px: u16, py: u16) -> f64 {
     let (x, y) = (f64::from(px) / 20.0, f64::from(py) / 20.0);
     0.02 * (std::f64::consts::TAU * x).sin() * (std::f64::consts::TAU * y).cos()
 }
 
+/// The walkthrough of `sqdm-host/docs/link.md`, by its commands: the
+/// emulated board (the tracker by default) on a smooth sample, per dip:
+/// select the dip, sweep around it, arm at the operating point, record
+/// with feedforward; then Φ* from the two recorded images, scored against
+/// the truth the board scans.
 #[test]
 fn scripted_run_sets_sweeps_scans_and_records_both_dips() {
-    // 20 s per pass (4 000 samples): slow against the STC time constant
-    // (≈ 0.5 s), so the tracking lag is a few mV; run as fast as possible.
+    // 20 s per pass (4 000 samples); run as fast as possible.
     let mut cfg = EmulatorConfig::small(BuiltIn::Island, 20, 20.0, Pace::Fast).unwrap();
     let r = sqdm_core::PotentialReference::paper();
     let dips = (0..20u16)
@@ -200,53 +182,45 @@ fn scripted_run_sets_sweeps_scans_and_records_both_dips() {
             }
         })
         .collect();
-    cfg.map = DipGrid::new(20, 20, dips).unwrap();
+    cfg.microscope.map = DipGrid::new(20, 20, 30.0, dips).unwrap();
+    cfg.params.model.dips = cfg.microscope.map.pixel(0, 0);
     cfg.vb0 = cfg.operating_point().unwrap();
+    let (truth_neg, truth_pos) = cfg.truth().unwrap();
     let mut b = EmulatedBoard::start(cfg.clone()).unwrap();
     let path = b.serve_pty().unwrap();
     let mut c = client(&path);
     let dir = std::env::temp_dir().join(format!("sqdm-link-pty-{}", std::process::id()));
+    let truth_dir = dir.join("truth");
+    std::fs::create_dir_all(&truth_dir).unwrap();
+    sqdm_host::io::write_npy(truth_dir.join("vneg.npy"), &truth_neg).unwrap();
+    sqdm_host::io::write_npy(truth_dir.join("vpos.npy"), &truth_pos).unwrap();
     let run = |c: &mut Client, cmd: CtlCommand| ctl(c, &cmd).unwrap();
 
-    for (dip, name) in [(Dip::Negative, "neg"), (Dip::Positive, "pos")] {
-        // Tab. III, with the positive dip's gain ten times larger: its
-        // loop (rate ≈ 0.15 s⁻¹ at −0.003) would lag this 20 s-per-pass
-        // scan by tens of mV.
-        let mut stc = StcParams::paper(dip);
-        if dip == Dip::Positive {
-            stc.gain *= 10.0;
-        }
+    for (dip, name, truth) in [
+        (Dip::Negative, "neg", &truth_neg),
+        (Dip::Positive, "pos", &truth_pos),
+    ] {
         run(&mut c, CtlCommand::Stop);
-        // Parameters by name, as `sqdm ctl set` does; dip and STC together
-        // (an STC reference is only valid on its own dip).
-        let reference = match stc.reference {
-            sqdm_core::StcReference::DipWidths(m) => m,
-            sqdm_core::StcReference::DeltaF(_) => unreachable!(),
-        };
-        let pairs = [
-            "dip",
-            name,
-            "stc.reference.dip_widths",
-            &reference.to_string(),
-            "stc.gain",
-            &stc.gain.to_string(),
-        ];
+        // By name, as `sqdm ctl set dip pos` does: the tracker's defaults
+        // for that dip.
         let v = run(
             &mut c,
             CtlCommand::Set {
-                pairs: pairs.iter().map(|s| s.to_string()).collect(),
+                pairs: vec!["dip".into(), name.into()],
             },
         );
         assert_eq!(v["ok"], true);
         let got = run(&mut c, CtlCommand::Get);
         assert_eq!(got["dip"], name);
-        assert_eq!(got["stc"]["gain"].as_f64().unwrap() as f32, stc.gain);
+        assert_eq!(got["law"], "tracker");
+        let offset = got["tracker.offset_widths"].as_f64().unwrap();
+        assert_eq!(offset.signum(), dip.inner_sign(), "inner slope of {name}");
 
         // Sweep around the dip at the first pixel: its minimum is where
         // the model puts it.
-        let d0 = cfg.map.dips_at(0, 0);
+        let d0 = cfg.microscope.map.pixel(0, 0);
         let centre = d0.get(dip);
-        let w = cfg.plant.spectrum.width(dip);
+        let w = cfg.microscope.plant.spectrum.width(dip);
         let sweep = run(
             &mut c,
             CtlCommand::Sweep {
@@ -269,7 +243,7 @@ fn scripted_run_sets_sweeps_scans_and_records_both_dips() {
                     .total_cmp(&b["delta_f"].as_f64().unwrap())
             })
             .unwrap();
-        let spectrum = Spectrum::new(cfg.plant.spectrum).unwrap();
+        let spectrum = Spectrum::new(cfg.microscope.plant.spectrum).unwrap();
         let true_min = spectrum.dip_minimum(dip, d0).unwrap();
         // Points 0.2 w apart; the noise of a 30-sample mean is far below
         // the dip's curvature over one step.
@@ -279,12 +253,12 @@ fn scripted_run_sets_sweeps_scans_and_records_both_dips() {
             "{min} vs {true_min}"
         );
 
-        // Scan: arm at the STC operating point, start, record.
-        let ops = operating_points(&cfg, dip, &stc);
+        // Scan: arm at the operating point, feedforward on, record.
+        run(&mut c, CtlCommand::Arm { vb: None });
         run(
             &mut c,
-            CtlCommand::Arm {
-                vb: Some(ops[0] as f32),
+            CtlCommand::Ff {
+                state: sqdm_host::cli::simulate::OnOff::On,
             },
         );
         let rec = run(
@@ -298,73 +272,52 @@ fn scripted_run_sets_sweeps_scans_and_records_both_dips() {
             },
         );
         assert_eq!(rec["passes"], 40, "{rec}");
+        assert_eq!(rec["law"], "tracker", "{rec}");
         // 40 passes of 4 000 samples, every 10th (some dropped: the ring is
         // smaller than what the fast pace produces between polls).
         assert!(rec["telemetry_samples"].as_u64().unwrap() > 1000, "{rec}");
-        let forward =
-            sqdm_host::io::read_npy(dir.join(format!("{name}_forward.npy")), 6e-8, 6e-8).unwrap();
-        assert_eq!(forward.shape(), (20, 20));
-        // Each recorded pixel is the loop's Vb over the pixel: close to the
-        // STC operating point of that pixel once the loop has settled
-        // (skip the first line and the edge pixels of the detector delay).
-        // The tracking lag (a few mV, opposite in the two directions)
-        // cancels to first order in the mean of both passes.
-        let backward =
-            sqdm_host::io::read_npy(dir.join(format!("{name}_backward.npy")), 6e-8, 6e-8).unwrap();
-        let (mut worst, mut worst_mean) = (0.0f64, 0.0f64);
+        let image = sqdm_host::io::read_npy(dir.join(format!("{name}.npy")), 6e-8, 6e-8).unwrap();
+        assert_eq!(image.shape(), (20, 20));
+        // The recorded image is the spectrum minimum under each pixel (the
+        // first line, before the feedforward engaged, and the edge pixels of
+        // the detector delay left out).
+        let mut worst = 0.0f64;
         for y in 1..20 {
             for x in 1..19 {
-                let (f, bw) = (forward.get(x, y).unwrap(), backward.get(x, y).unwrap());
-                worst = worst.max((f - ops[y * 20 + x]).abs());
-                worst_mean = worst_mean.max((0.5 * (f + bw) - ops[y * 20 + x]).abs());
+                worst = worst.max((image.get(x, y).unwrap() - truth.get(x, y).unwrap()).abs());
             }
         }
-        eprintln!("{name}: forward {worst} V, mean of passes {worst_mean} V");
-        assert!(worst < 0.008, "{name}: worst pixel error {worst} V");
-        assert!(
-            worst_mean < 0.004,
-            "{name}: worst mean-of-passes error {worst_mean} V"
-        );
-        let gsf = sqdm_host::io::read_gsf(dir.join(format!("{name}_forward.gsf"))).unwrap();
-        assert_eq!(gsf.map.data(), forward.data());
+        eprintln!("{name}: worst pixel {worst} V");
+        assert!(worst < 0.002, "{name}: worst pixel error {worst} V");
+        // The .gsf stores f32: the same image to its precision.
+        let gsf = sqdm_host::io::read_gsf(dir.join(format!("{name}.gsf"))).unwrap();
+        for (a, b) in gsf.map.data().iter().zip(image.data()) {
+            assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+        }
+        assert!(dir.join(format!("{name}_basis.json")).exists());
         let _ = b.frame_done();
     }
 
-    // Φ* from the two recorded maps.
-    let (phi, files) = potential(&PotentialArgs {
-        vneg: dir.join("neg_forward.npy"),
-        vpos: dir.join("pos_forward.gsf"),
+    // Φ* from the two recorded images, scored against the truth.
+    let (phi, outcome) = potential(&PotentialOptions {
+        vneg: dir.join("neg.npy"),
+        vpos: dir.join("pos.gsf"),
         out: dir.join("phi"),
-        v0_neg: -1.3,
-        dv0: 5.6,
+        reference: r,
         size_angstrom: 600.0,
+        truth: Some(truth_dir),
     })
     .unwrap();
     assert_eq!(phi.shape(), (20, 20));
-    assert!(files.iter().all(|f| f.exists()));
-    let vneg = sqdm_host::io::read_npy(dir.join("neg_forward.npy"), 6e-8, 6e-8).unwrap();
-    let vpos = sqdm_host::io::read_npy(dir.join("pos_forward.npy"), 6e-8, 6e-8).unwrap();
+    assert!(outcome.files.iter().all(|f| f.exists()));
+    let vneg = sqdm_host::io::read_npy(dir.join("neg.npy"), 6e-8, 6e-8).unwrap();
+    // V⁺ was given as the .gsf (f32).
+    let vpos = sqdm_host::io::read_gsf(dir.join("pos.gsf")).unwrap().map;
     let (x, y) = (7, 9);
     let expected = r.phi_star(vneg.get(x, y).unwrap(), vpos.get(x, y).unwrap());
     assert!((phi.get(x, y).unwrap() - expected).abs() < 1e-12);
-    // The recorded Φ* is the sample's, up to the constant of the two STC
-    // offsets: compare after removing the mean (first line and edge
-    // pixels excluded, as above).
-    let mut pairs = Vec::new();
-    for y in 1..20 {
-        for x in 1..19 {
-            pairs.push((phi.get(x, y).unwrap(), smooth_phi(x as u16, y as u16)));
-        }
-    }
-    let n = pairs.len() as f64;
-    let (mr, mt) = pairs
-        .iter()
-        .fold((0.0, 0.0), |a, p| (a.0 + p.0 / n, a.1 + p.1 / n));
-    let worst = pairs
-        .iter()
-        .map(|(a, t)| ((a - mr) - (t - mt)).abs())
-        .fold(0.0, f64::max);
-    eprintln!("phi {worst}");
-    assert!(worst < 0.008, "Φ* off by {worst} V");
+    let score = outcome.phi_vs_truth.unwrap();
+    eprintln!("phi: {score:?}");
+    assert!(score.psnr_db > 45.0, "Φ* PSNR {} dB", score.psnr_db);
     let _ = std::fs::remove_dir_all(&dir);
 }

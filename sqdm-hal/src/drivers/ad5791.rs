@@ -181,6 +181,12 @@ impl ControlRegister {
     }
 }
 
+/// The references of the intended board's bias DAC, `(VREFP, VREFN)` in V:
+/// ±10 V. Stated here once; the emulated boards, the simulator's
+/// converter model, the firmware and the host's windows all take the DAC
+/// scale from [`Ad5791Config::board`].
+pub const BOARD_REFERENCES_V: (f32, f32) = (10.0, -10.0);
+
 /// Board configuration of one AD5791: its references.
 #[derive(Clone, Copy, Debug, PartialEq)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
@@ -220,6 +226,11 @@ impl Ad5791Config {
             scale: CodeScale::from_end_codes(vref_neg_v, vref_pos_v)?,
             linearity_compensation: LinearityCompensation::for_span(span_v),
         })
+    }
+
+    /// The intended board: [`BOARD_REFERENCES_V`].
+    pub fn board() -> Result<Self, CalibrationError> {
+        Self::new(BOARD_REFERENCES_V.0, BOARD_REFERENCES_V.1)
     }
 
     /// Transfer function: code 0 = `VREFN`, code MAX = `VREFP`.

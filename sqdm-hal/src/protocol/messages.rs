@@ -11,8 +11,8 @@
 use heapless::{String, Vec};
 use serde::{Deserialize, Serialize};
 use sqdm_core::{
-    ControllerParams, Dip, Direction, EscParams, Faults, FeedbackParams, FeedforwardParams,
-    LimitParams, ParamError, Problem, StcParams,
+    ControllerParams, Dip, Direction, Faults, FeedbackParams, FeedforwardParams, LimitParams,
+    OperatingPoint, ParamError, Problem, SpectrumModel,
 };
 
 use crate::sample_loop::{ConfigError, Counters, Mode};
@@ -28,69 +28,57 @@ pub const SWEEP_CHUNK: usize = 32;
 /// Capacity of a dotted parameter name on the wire.
 pub const FIELD_LEN: usize = 32;
 
-/// Which feedback law the board runs.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[cfg_attr(feature = "defmt", derive(defmt::Format))]
-#[serde(rename_all = "snake_case")]
-pub enum ControllerKind {
-    /// Extremum seeking.
-    Esc,
-    /// Slope tracking.
-    Stc,
-}
-
-/// Every parameter of the board's controller, grouped as the host shows
-/// them. Both feedback laws' parameters are kept, `controller` selects
-/// the one that runs.
+/// Every parameter of the board's controller: sqdm-core's own types on the
+/// wire, not a copy. The wire carries the law that runs (and only it); a
+/// host that edits a parameter of another law switches the law first.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
+#[serde(deny_unknown_fields)]
 pub struct BoardParams {
-    /// Sample period Ts, s (changed only while the loop is not running:
-    /// the board's timer sets it).
-    pub ts: f32,
-    /// The dip tracked.
-    pub dip: Dip,
-    /// The feedback law that runs.
-    pub controller: ControllerKind,
-    /// ESC parameters.
-    pub esc: EscParams,
-    /// STC parameters.
-    pub stc: StcParams,
-    /// Feedforward line buffer (also the board's line recorder layout:
-    /// one image pixel per bin).
-    pub feedforward: FeedforwardParams,
-    /// Output clamp, slew limit, Δf plausibility limit.
-    pub limits: LimitParams,
+    /// Sample period, dip, the feedback law with its parameters,
+    /// feedforward (also the board's line recorder layout: one image pixel
+    /// per bin) and limits. Ts changes only while the loop is not running
+    /// (the board's timer sets it).
+    pub controller: ControllerParams,
+    /// The spectrum model the law is built on: the (fitted) spectrum and
+    /// the dip positions at the first pixel. The tracker removes its
+    /// background; the STC resolves its reference point on it; every law's
+    /// start bias comes from it.
+    pub model: SpectrumModel,
 }
 
 impl BoardParams {
-    /// Tab. III for `dip` with `controller`, Ts = 5 ms, one feedforward bin
-    /// per pixel of a `pixels`-wide line of `length` Å (window 5), default
-    /// limits.
-    pub fn paper(dip: Dip, controller: ControllerKind, length: f32, pixels: u16) -> Self {
+    /// `feedback` on `dip`, Ts = 5 ms, one feedforward bin per pixel of a
+    /// `pixels`-wide line of `length` Å (window 5), default limits, the
+    /// paper's Tab. I as the model.
+    pub fn new(dip: Dip, feedback: FeedbackParams, length: f32, pixels: u16) -> Self {
         Self {
-            ts: 5e-3,
-            dip,
-            controller,
-            esc: EscParams::paper(dip),
-            stc: StcParams::paper(dip),
-            feedforward: FeedforwardParams::per_pixel(length, pixels, 5),
-            limits: LimitParams::default(),
+            controller: ControllerParams {
+                ts: 5e-3,
+                dip,
+                feedback,
+                feedforward: FeedforwardParams::per_pixel(length, pixels, 5),
+                limits: LimitParams::default(),
+            },
+            model: SpectrumModel::paper(),
         }
     }
 
-    /// The sqdm-core parameter set of the selected law.
-    pub fn controller_params(&self) -> ControllerParams {
-        ControllerParams {
-            ts: self.ts,
-            dip: self.dip,
-            feedback: match self.controller {
-                ControllerKind::Esc => FeedbackParams::Esc(self.esc),
-                ControllerKind::Stc => FeedbackParams::Stc(self.stc),
-            },
-            feedforward: self.feedforward,
-            limits: self.limits,
-        }
+    /// The default board set-up: the `sqdm` tracker on `dip` (see
+    /// [`BoardParams::new`]).
+    pub fn tracker(dip: Dip, length: f32, pixels: u16) -> Self {
+        let feedback =
+            FeedbackParams::default_for("tracker", dip).unwrap_or(FeedbackParams::Tracker(
+                sqdm_core::TrackerParams::for_dip(dip, sqdm_core::law::DEFAULT_TRACKER_BANDWIDTH),
+            ));
+        Self::new(dip, feedback, length, pixels)
+    }
+
+    /// Where the law settles at the model's first pixel (the bias `Arm`
+    /// without a bias starts at).
+    pub fn operating_point(&self) -> Result<OperatingPoint, ParamError> {
+        self.controller
+            .operating_point(&self.model.build()?, self.model.dips)
     }
 }
 
@@ -156,18 +144,12 @@ pub enum Request {
     GetParams,
     /// Validate and apply a whole parameter set ([`Response::Applied`]).
     SetParams(BoardParams),
-    /// Select dip and feedback law, keeping the other parameters.
-    Select {
-        /// The dip.
-        dip: Dip,
-        /// The law.
-        controller: ControllerKind,
-    },
     /// Not while running: restart at bias `vb` (procedure step 2), clear
     /// the recorded lines and the sweep ([`Response::Mode`]).
     Arm {
-        /// Starting bias, V (inside the clamp).
-        vb: f32,
+        /// Starting bias, V (inside the clamp); `None`: the law's operating
+        /// point at the model's first pixel ([`BoardParams::operating_point`]).
+        vb: Option<f32>,
     },
     /// Start or resume the loop (clears latched faults) ([`Response::Mode`]).
     Start,
@@ -209,6 +191,9 @@ pub enum Request {
     /// it at once and answers [`Response::PilBias`]. Others answer
     /// [`WireError::UnknownRequest`].
     PilSample(PilSample),
+    /// Close the pass being recorded into the line store (the frame ended:
+    /// no turn follows the last pass) ([`Response::Ack`]).
+    EndPass,
 }
 
 impl Request {
@@ -454,6 +439,12 @@ pub struct BoardStatus {
     pub faults: Faults,
     /// Feedforward switched on.
     pub feedforward: bool,
+    /// The board refuses to arm until a spectrum model is pushed
+    /// ([`WireError::ModelRequired`]).
+    pub model_required: bool,
+    /// The law is re-acquiring a lost dip (the tracker's recovery; its
+    /// bias is then no measurement).
+    pub recovering: bool,
     /// Scan passes detected since arm.
     pub passes: u32,
     /// Loop counters.
@@ -571,6 +562,9 @@ pub enum WireError {
     },
     /// The response did not fit a frame (a board bug; reported, not sent).
     ResponseTooLarge,
+    /// This board arms only on a spectrum model the host pushed (a fitted
+    /// one: the paper's Tab. I is no background for a real instrument).
+    ModelRequired,
 }
 
 impl From<ParamError> for WireError {
@@ -672,6 +666,10 @@ impl core::fmt::Display for WireError {
                 "protocol version mismatch: board speaks {board}, host sent {host}"
             ),
             WireError::ResponseTooLarge => write!(f, "response too large for a frame"),
+            WireError::ModelRequired => write!(
+                f,
+                "this board needs a fitted spectrum model before it arms: push one (sqdm ctl set-model FILE, or sqdm ctl lock)"
+            ),
         }
     }
 }
@@ -722,7 +720,7 @@ pub enum Response {
     Identity(Identity),
     /// To `GetParams`.
     Params(BoardParams),
-    /// To `SetParams` and `Select`.
+    /// To `SetParams`.
     Applied(Applied),
     /// To `Arm`, `Start`, `Stop`: the mode after.
     Mode(Mode),
@@ -874,6 +872,8 @@ mod tests {
             dac_v: 1.0,
             faults: Faults(255),
             feedforward: true,
+            model_required: true,
+            recovering: true,
             passes: u32::MAX,
             counters,
             link,

@@ -20,7 +20,7 @@
 //!
 //! ```text
 //! offset  size  field
-//! 0       1     version   = 1
+//! 0       1     version   = 2
 //! 1       1     channel   1 request (host→board), 2 response, 3 event (board→host)
 //! 2       2     seq       u16 little-endian; a response echoes its request's seq,
 //!                         events are numbered on their own (gaps = frames lost)
@@ -42,10 +42,9 @@
 //! |---|---|---|
 //! | `Ping{nonce}` | `Pong{nonce}` | |
 //! | `Identify` | `Identity` | magic `SQDM`, protocol and firmware version, capabilities, capacities |
-//! | `GetParams` | `Params(BoardParams)` | ESC, STC, feedforward, limits, Ts, dip, law |
-//! | `SetParams(BoardParams)` | `Applied` or `Error(Param/…)` | validated by sqdm-core; swapped bumplessly; Ts only while stopped |
-//! | `Select{dip, controller}` | as `SetParams` | |
-//! | `Arm{vb}` | `Mode` | stopped only: new run at `vb`, lines and sweep cleared |
+//! | `GetParams` | `Params(BoardParams)` | sqdm-core's `ControllerParams` (Ts, dip, the law that runs with its parameters, feedforward, limits) and the `SpectrumModel` it is built on |
+//! | `SetParams(BoardParams)` | `Applied` or `Error(Param/…)` | validated by sqdm-core; swapped bumplessly; Ts only while stopped; a new law starts its state afresh |
+//! | `Arm{vb}` | `Mode` | stopped only: new run at `vb` (none: the law's operating point on the model), lines and sweep cleared; `Error(ModelRequired)` on a board that waits for a pushed model |
 //! | `Start` / `Stop` | `Mode` | resume (clears faults) / commanded SafeHold (aborts a sweep) |
 //! | `SetFeedforward{enabled}` | `Ack` | bumpless |
 //! | `Sweep(SweepRequest)` | `Ack`, then `Event::Sweep` ×n, `Event::SweepEnd` | stopped only |
@@ -55,7 +54,21 @@
 //! | `Status` | `Status(BoardStatus)` | mode, loop counters, link counters, drops |
 //! | `GetLine{pass, offset}` | `Line(LineChunk)` | ≤ 64 pixels; the last `L` passes are kept |
 //! | `ResetCounters` | `Ack` | |
+//! | `EndPass` | `Ack` | closes the pass being recorded (a frame's last pass has no turn after it) |
 //! | `PilSample(PilSample)` | `PilBias(PilBias)` | boards with capability `PIL` only: one loop tick on the host's sample ([`pil`]) |
+//!
+//! # Versions
+//!
+//! postcard is not self-describing: a peer of another version would
+//! misread every message, so the version byte is checked before the
+//! payload and a frame of another version is answered
+//! `Error(VersionMismatch)` (and counted). Version 2 carries sqdm-core's
+//! `ControllerParams` and `SpectrumModel` in `BoardParams` (every law,
+//! the tracker included, and the model the law compensates), drops
+//! `Select` (a `SetParams` does it), makes `Arm`'s bias optional and adds
+//! `Error(ModelRequired)` and the status fields `model_required` and
+//! `recovering`. Version 1 had `ControllerKind {Esc, Stc}` and both laws'
+//! parameters side by side.
 //!
 //! Any request can be answered with `Error(WireError)` instead; the board
 //! then changed nothing. A CRC-valid frame whose payload is no known

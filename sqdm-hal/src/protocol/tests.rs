@@ -8,11 +8,11 @@ extern crate std;
 use std::vec::Vec;
 
 use proptest::prelude::*;
-use sqdm_core::{Dip, Problem, Spectrum, SpectrumParams};
+use sqdm_core::{Dip, EscParams, FeedbackParams, Problem, SpectrumParams, StcParams};
 
 use super::*;
 use crate::emulation::{ConstantMap, PlantFrontEnd, ScanGenerator, ScanParams};
-use crate::frontend::{BiasRange, CodeScale, LineDetector};
+use crate::frontend::{BiasRange, LineDetector};
 use crate::sample_loop::{ConverterFault, Events, HoldReason, LoopConfig, Mode, NoDeadline};
 
 fn cases() -> u32 {
@@ -184,10 +184,29 @@ pub(crate) fn identity() -> Identity {
     }
 }
 
+fn stc(p: &BoardParams) -> StcParams {
+    match p.controller.feedback {
+        FeedbackParams::Stc(s) => s,
+        other => panic!("not STC: {other:?}"),
+    }
+}
+
+fn with_stc(mut p: BoardParams, f: impl FnOnce(&mut StcParams)) -> BoardParams {
+    let mut s = stc(&p);
+    f(&mut s);
+    p.controller.feedback = FeedbackParams::Stc(s);
+    p
+}
+
 fn params() -> BoardParams {
-    let mut p = BoardParams::paper(Dip::Negative, ControllerKind::Stc, 100.0, 10);
-    p.limits.vb_min = -3.0;
-    p.limits.vb_max = 1.0;
+    let mut p = BoardParams::new(
+        Dip::Negative,
+        FeedbackParams::Stc(StcParams::paper(Dip::Negative)),
+        100.0,
+        10,
+    );
+    p.controller.limits.vb_min = -3.0;
+    p.controller.limits.vb_max = 1.0;
     p
 }
 
@@ -197,13 +216,14 @@ impl TestBoard {
     }
 
     fn with_identity(id: Identity) -> Self {
-        let dac = CodeScale::<20>::from_end_codes(-10.0, 10.0).unwrap();
+        let dac = *crate::drivers::ad5791::Ad5791Config::board()
+            .unwrap()
+            .scale();
         let window = BiasRange::new(-5.0, 5.0, &dac).unwrap();
         let config = LoopConfig::new(window, LineDetector::new(0.5).unwrap());
         let dips = SpectrumParams::paper_positions();
         let vb0 = -1.1;
-        let (core, handler) =
-            board::<f32, N, L>(params(), Spectrum::paper(), dips, config, vb0, id).unwrap();
+        let (core, handler) = board::<f32, N, L>(params(), config, vb0, id).unwrap();
         let scan = ScanGenerator::new(ScanParams::new(100.0, 10, 3, 0.1), 5e-3).unwrap();
         let fe = PlantFrontEnd::new(
             &sqdm_core::PlantParams::paper(),
@@ -294,26 +314,21 @@ fn every_request_is_answered() {
     };
     assert_eq!(id.magic, MAGIC);
     assert_eq!(b.request(Request::GetParams), Response::Params(params()));
-    let mut p = params();
-    p.stc.gain = 0.05;
+    let p = with_stc(params(), |s| s.gain = 0.05);
     assert!(matches!(
         b.request(Request::SetParams(p)),
         Response::Applied(_)
     ));
     assert_eq!(b.request(Request::GetParams), Response::Params(p));
-    assert_eq!(
-        b.core.sample_loop().controller().params().feedback,
-        sqdm_core::FeedbackParams::Stc(p.stc)
-    );
+    assert_eq!(b.core.sample_loop().controller().params(), &p.controller);
+    let mut esc = p;
+    esc.controller.feedback = FeedbackParams::Esc(EscParams::paper(Dip::Negative));
     assert!(matches!(
-        b.request(Request::Select {
-            dip: Dip::Negative,
-            controller: ControllerKind::Esc
-        }),
+        b.request(Request::SetParams(esc)),
         Response::Applied(_)
     ));
     assert_eq!(
-        b.request(Request::Arm { vb: -1.2 }),
+        b.request(Request::Arm { vb: Some(-1.2) }),
         Response::Mode(Mode::Idle)
     );
     b.run(2);
@@ -386,8 +401,10 @@ fn a_rejected_set_names_the_field_and_leaves_the_loop_alone() {
     b.run(100);
     let active = *b.core.sample_loop().controller().params();
     let mut p = params();
-    p.esc.dither_amplitude = 2.0;
-    p.controller = ControllerKind::Esc;
+    p.controller.feedback = FeedbackParams::Esc(EscParams {
+        dither_amplitude: 2.0,
+        ..EscParams::paper(Dip::Negative)
+    });
     let r = b.request(Request::SetParams(p));
     let Response::Error(WireError::Param {
         field,
@@ -407,8 +424,7 @@ fn a_rejected_set_names_the_field_and_leaves_the_loop_alone() {
         }
     );
     // Gain of the wrong sign for the negative dip's inner slope.
-    let mut p = params();
-    p.stc.gain = -0.04;
+    let p = with_stc(params(), |s| s.gain = -0.04);
     let Response::Error(WireError::Param { field, problem, .. }) = b.request(Request::SetParams(p))
     else {
         panic!()
@@ -419,14 +435,14 @@ fn a_rejected_set_names_the_field_and_leaves_the_loop_alone() {
     );
     // A clamp that excludes the running bias: the loop's own check.
     let mut p = params();
-    p.limits.vb_min = 0.0;
+    p.controller.limits.vb_min = 0.0;
     assert!(matches!(
         b.request(Request::SetParams(p)),
         Response::Error(WireError::BiasOutsideClamp { .. })
     ));
     // Ts while running.
     let mut p = params();
-    p.ts = 1e-3;
+    p.controller.ts = 1e-3;
     assert!(matches!(
         b.request(Request::SetParams(p)),
         Response::Error(WireError::SamplePeriodChanged { .. })
@@ -436,7 +452,7 @@ fn a_rejected_set_names_the_field_and_leaves_the_loop_alone() {
     assert_eq!(b.request(Request::GetParams), Response::Params(params()));
     // Out-of-range requests of other kinds.
     assert_eq!(
-        b.request(Request::Arm { vb: 0.0 }),
+        b.request(Request::Arm { vb: Some(0.0) }),
         Response::Error(WireError::NotWhileRunning)
     );
     let r = b.request(Request::Sweep(SweepRequest {
@@ -458,19 +474,160 @@ fn a_rejected_set_names_the_field_and_leaves_the_loop_alone() {
     assert!(
         matches!(r, Response::Error(WireError::Param { ref field, .. }) if field.as_str() == "sweep.from")
     );
-    let r = b.request(Request::Arm { vb: 7.0 });
+    let r = b.request(Request::Arm { vb: Some(7.0) });
     assert!(
         matches!(r, Response::Error(WireError::Param { ref field, .. }) if field.as_str() == "vb")
     );
     // Ts while stopped is accepted and rebuilds the loop in Idle.
     let mut p = params();
-    p.ts = 1e-3;
+    p.controller.ts = 1e-3;
     let Response::Applied(a) = b.request(Request::SetParams(p)) else {
         panic!()
     };
     assert!(a.ts_changed);
     assert_eq!(b.core.ts(), 1e-3);
     assert_eq!(b.core.sample_loop().mode(), Mode::Idle);
+}
+
+#[test]
+fn the_tracker_and_its_model_travel_whole_and_are_validated_by_name() {
+    let mut b = TestBoard::new();
+    let mut p = BoardParams::tracker(Dip::Negative, 100.0, 10);
+    p.controller.limits = params().controller.limits;
+    // A fitted model that differs from Tab. I: the board builds on it.
+    p.model.spectrum.c1 = -1.25;
+    p.model.dips.v_neg = -1.31;
+    assert!(matches!(
+        b.request(Request::SetParams(p)),
+        Response::Applied(_)
+    ));
+    assert_eq!(b.request(Request::GetParams), Response::Params(p));
+    let active = b.core.sample_loop().controller();
+    assert_eq!(active.params(), &p.controller);
+    assert_eq!(active.feedback().name(), "tracker");
+    // Arm without a bias: the tracker's operating point on the pushed
+    // model, the one core function every tool uses.
+    let expected = p.operating_point().unwrap().bias;
+    assert_eq!(
+        b.request(Request::Arm { vb: None }),
+        Response::Mode(Mode::Idle)
+    );
+    assert_eq!(b.core.sample_loop().vb(), expected);
+    let sqdm_core::ImageReference::DipParameter { offset } = p.operating_point().unwrap().image
+    else {
+        panic!("the tracker images the dip parameter")
+    };
+    assert_eq!(expected, -1.31 + offset);
+    // A tracker parameter out of range: refused by name, nothing changed.
+    let mut bad = p;
+    let FeedbackParams::Tracker(mut t) = bad.controller.feedback else {
+        panic!()
+    };
+    t.bandwidth = 1e6;
+    bad.controller.feedback = FeedbackParams::Tracker(t);
+    let r = b.request(Request::SetParams(bad));
+    assert!(
+        matches!(&r, Response::Error(WireError::Param { field, .. }) if field.as_str() == "tracker.bandwidth"),
+        "{r:?}"
+    );
+    // A model the law cannot stand on: refused naming the model's field.
+    let mut bad = p;
+    bad.model.spectrum.w_neg = -0.01;
+    let r = b.request(Request::SetParams(bad));
+    assert!(
+        matches!(&r, Response::Error(WireError::Param { field, .. }) if field.starts_with("spectrum.")),
+        "{r:?}"
+    );
+    assert_eq!(b.request(Request::GetParams), Response::Params(p));
+}
+
+#[test]
+fn a_law_switch_starts_the_new_law_afresh_without_a_jump() {
+    let mut b = TestBoard::new();
+    b.request(Request::Start);
+    b.run(200);
+    let before = b.core.sample_loop().vb();
+    let mut p = BoardParams::tracker(Dip::Negative, 100.0, 10);
+    p.controller.limits = params().controller.limits;
+    let Response::Applied(a) = b.request(Request::SetParams(p)) else {
+        panic!()
+    };
+    assert!(a.feedback_restarted);
+    assert!(matches!(
+        b.core.sample_loop().state().feedback(),
+        sqdm_core::FeedbackState::Fresh
+    ));
+    b.run(1);
+    assert!(matches!(
+        b.core.sample_loop().state().feedback(),
+        sqdm_core::FeedbackState::Tracker(_)
+    ));
+    // Bumpless: one sample later the bias has moved by at most a slew step.
+    let after = b.core.sample_loop().vb();
+    assert!(
+        (after - before).abs() <= 5.0 * 5e-3 + 1e-6,
+        "{before} -> {after}"
+    );
+}
+
+#[test]
+fn a_board_that_needs_a_model_refuses_to_arm_until_one_is_pushed() {
+    let mut b = TestBoard::new();
+    b.handler = b.handler.clone().require_model();
+    let Response::Status(st) = b.request(Request::Status) else {
+        panic!()
+    };
+    assert!(st.model_required);
+    assert_eq!(
+        b.request(Request::Arm { vb: None }),
+        Response::Error(WireError::ModelRequired)
+    );
+    assert_eq!(
+        b.request(Request::Start),
+        Response::Error(WireError::ModelRequired)
+    );
+    assert!(matches!(
+        b.request(Request::SetParams(params())),
+        Response::Applied(_)
+    ));
+    assert_eq!(
+        b.request(Request::Arm { vb: None }),
+        Response::Mode(Mode::Idle)
+    );
+    let Response::Status(st) = b.request(Request::Status) else {
+        panic!()
+    };
+    assert!(!st.model_required);
+}
+
+#[test]
+fn a_version_1_host_gets_the_typed_version_mismatch() {
+    // A version-1 frame (the protocol before the tracker went on the
+    // wire): its payload would be misread, so the board answers with the
+    // typed error and changes nothing.
+    let mut b = TestBoard::new();
+    let mut w = [0u8; MAX_WIRE];
+    let n = encode_message(
+        Header {
+            version: 1,
+            channel: Channel::Request,
+            seq: 9,
+        },
+        &Request::GetParams,
+        &mut w,
+    )
+    .unwrap();
+    b.out.clear();
+    b.feed(&w[..n]);
+    let frames = frames_of(&b.out);
+    let (h, payload) = &frames[0];
+    assert_eq!(h.unwrap().seq, 9);
+    let r: Response = postcard::from_bytes(payload).unwrap();
+    assert_eq!(
+        r,
+        Response::Error(WireError::VersionMismatch { board: 2, host: 1 })
+    );
+    assert_eq!(b.handler.link_counters().version_mismatch, 1);
 }
 
 #[test]
@@ -500,7 +657,7 @@ fn sweep_measures_the_spectrum_and_returns_the_bias() {
         .collect();
     assert_eq!(points.len(), 21);
     assert!(matches!(ev.last(), Some(Event::SweepEnd(s)) if s.state == SweepState::Done));
-    let spectrum = Spectrum::paper();
+    let spectrum = sqdm_core::Spectrum::paper();
     let dips = SpectrumParams::paper_positions();
     for (i, p) in points.iter().enumerate() {
         assert_eq!(p.index as usize, i);
@@ -769,7 +926,9 @@ fn pil_flags_are_the_converter_errors_and_boards_without_pil_refuse() {
     let window = BiasRange::new(
         -1.0,
         1.0,
-        &CodeScale::<20>::from_end_codes(-10.0, 10.0).unwrap(),
+        crate::drivers::ad5791::Ad5791Config::board()
+            .unwrap()
+            .scale(),
     )
     .unwrap();
     let mut fe = PilFrontEnd::new(sample, window);

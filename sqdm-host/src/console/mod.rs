@@ -1,15 +1,14 @@
-//! The tuning console and the scriptable commands.
+//! The tuning console and what `sqdm potential` computes.
 //!
-//! * [`commands`]: `sqdm emulate`, `sqdm ctl …` (one-shot, JSON on
-//!   stdout) and `sqdm potential`.
 //! * [`tui`]: `sqdm console`, the terminal UI (a captured screen is in
 //!   `sqdm-host/docs/console.txt`).
+//! * [`mod@potential`]: Φ* from recorded dip images, scored against the truth.
+//!
+//! The command-line side (`sqdm ctl`, `sqdm emulate`, the options) is in
+//! [`crate::cli`].
 
-pub mod commands;
+pub mod potential;
 pub mod tui;
 
-pub use commands::potential;
-pub use commands::{
-    run_ctl, run_emulate, run_potential, CtlArgs, CtlCommand, EmulateArgs, PotentialArgs,
-};
-pub use tui::{run_console, Console, ConsoleArgs};
+pub use potential::{potential, PotentialOptions, PotentialOutcome};
+pub use tui::Console;

@@ -9,10 +9,8 @@
 //! value, `Enter` applies, `Esc` cancels), `q` quit.
 
 use std::collections::VecDeque;
-use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
-use clap::Args;
 use ratatui::crossterm::event::{self, Event as TermEvent, KeyCode, KeyEventKind};
 use ratatui::layout::{Constraint, Layout, Rect};
 use ratatui::style::{Color, Modifier, Style};
@@ -25,31 +23,8 @@ use ratatui::Frame;
 use sqdm_hal::protocol::{BoardParams, BoardStatus, Event, Identity, StateCode, SweepRequest};
 use sqdm_hal::sample_loop::Mode;
 
-use super::commands::{to_json, PortArgs};
-use crate::link::{
-    parameter_names, with_field, Client, EmulatedBoard, EmulatorConfig, LinkError, Pace,
-};
-use crate::sim::sample::BuiltIn;
-
-/// Options of `sqdm console`.
-#[derive(Args, Debug, Clone)]
-pub struct ConsoleArgs {
-    /// Serial device or tcp://HOST:PORT of the board.
-    #[arg(long, required_unless_present = "emulated")]
-    pub port: Option<String>,
-    /// Run an emulated board in-process instead.
-    #[arg(long, conflicts_with = "port")]
-    pub emulated: bool,
-    /// Pace of the in-process emulated board.
-    #[arg(long, default_value = "real")]
-    pub pace: Pace,
-    /// Pixels per line of the in-process emulated board.
-    #[arg(long, default_value_t = 20)]
-    pub pixels: u16,
-    /// Seconds of telemetry shown.
-    #[arg(long, default_value_t = 10.0)]
-    pub window: f64,
-}
+use crate::link::names;
+use crate::link::{Client, LinkError};
 
 /// A telemetry point of the plots: (t, Vb, Δf, error).
 type Point = (f64, f64, f64, f64);
@@ -85,11 +60,11 @@ impl Console {
     pub fn new(mut client: Client, window: f64) -> Result<Self, LinkError> {
         let identity = client.identify()?;
         let params = client.get_params()?;
-        let decimation = ((0.01 / f64::from(params.ts)).round() as u16).max(1);
+        let decimation = ((0.01 / f64::from(params.controller.ts)).round() as u16).max(1);
         client.subscribe(decimation)?;
         let now = Instant::now();
         Ok(Self {
-            names: parameter_names(&params),
+            names: names::names(&params),
             client,
             identity,
             params,
@@ -127,7 +102,7 @@ impl Console {
     /// Reads the link for up to `wait` and updates plots and status.
     pub fn update(&mut self, wait: Duration) -> Result<(), LinkError> {
         self.client.poll(wait)?;
-        let ts = f64::from(self.params.ts);
+        let ts = f64::from(self.params.controller.ts);
         for e in self.client.take_events() {
             match e {
                 Event::Telemetry { samples, .. } => {
@@ -171,17 +146,13 @@ impl Console {
     }
 
     fn value_of(&self, name: &str) -> String {
-        let tree = to_json(&self.params);
-        let mut node = &tree;
-        for k in name.split('.') {
-            match node.get(k) {
-                Some(n) => node = n,
-                None => return String::new(),
-            }
-        }
-        match node {
-            serde_json::Value::String(s) => s.clone(),
-            other => other.to_string(),
+        let value = names::named_values(&self.params)
+            .ok()
+            .and_then(|v| v.into_iter().find(|(k, _)| k == name).map(|(_, v)| v));
+        match value {
+            Some(serde_json::Value::String(s)) => s,
+            Some(other) => other.to_string(),
+            None => String::new(),
         }
     }
 
@@ -229,9 +200,9 @@ impl Console {
                 );
             }
             KeyCode::Char('a') => {
-                let vb = self.status.as_ref().map(|s| s.vb).unwrap_or(0.0);
-                let r = self.client.arm(vb);
-                self.report(&format!("arm at {vb:.4} V"), r);
+                // At the law's operating point on the board's model.
+                let r = self.client.arm(None);
+                self.report("arm at the operating point", r);
             }
             KeyCode::Char('w') => {
                 let vb = self.status.as_ref().map(|s| s.vb).unwrap_or(0.0);
@@ -267,13 +238,16 @@ impl Console {
         let Some(name) = self.names.get(self.selected).cloned() else {
             return;
         };
-        let result = with_field(&self.params, &name, value).and_then(|p| {
+        let result = names::set(&self.params, &name, value).and_then(|p| {
             let applied = self.client.set_params(p)?;
             Ok((p, applied))
         });
         match result {
             Ok((p, a)) => {
                 self.params = p;
+                // A law or dip switch changes which parameters exist.
+                self.names = names::names(&p);
+                self.selected = self.selected.min(self.names.len().saturating_sub(1));
                 self.say(
                     format!(
                         "{name} = {value} applied{}{}",
@@ -360,12 +334,13 @@ impl Console {
                     .bg(if sweeping { Color::Cyan } else { color }),
             ));
             spans.push(Span::raw(format!(
-                "  Vb {:+.5} V  DAC {:+.5} V  FF {}  {:?}/{:?}  passes {}  lines {}",
+                "  Vb {:+.5} V  DAC {:+.5} V  FF {}  {} dip, {}{}  passes {}  lines {}",
                 s.vb,
                 s.dac_v,
                 if s.feedforward { "on" } else { "off" },
-                self.params.dip,
-                self.params.controller,
+                self.params.controller.dip.name(),
+                self.params.controller.law(),
+                if s.recovering { " RECOVERING" } else { "" },
                 s.passes,
                 s.lines.completed,
             )));
@@ -508,28 +483,10 @@ fn bounds(values: impl Iterator<Item = f64>) -> (f64, f64) {
     (lo - pad, hi + pad)
 }
 
-/// Runs `sqdm console` until `q`.
-pub fn run_console(a: ConsoleArgs) -> ExitCode {
-    let mut board = None;
-    let client = match (&a.port, a.emulated) {
-        (Some(port), _) => a.port_args(port).connect(),
-        (None, _) => (|| {
-            let cfg = EmulatorConfig::small(BuiltIn::Island, a.pixels, 1.0, a.pace)
-                .map_err(|e| LinkError::Invalid(e.to_string()))?;
-            let mut b = EmulatedBoard::start(cfg).map_err(|e| LinkError::Invalid(e.to_string()))?;
-            let pipe = b.connect_in_process();
-            board = Some(b);
-            Client::connect(Box::new(pipe))
-        })(),
-    };
-    let console = client.and_then(|c| Console::new(c, a.window));
-    let mut console = match console {
-        Ok(c) => c,
-        Err(e) => {
-            eprintln!("error: {e}");
-            return ExitCode::from(3);
-        }
-    };
+/// Runs the console on `client` in the terminal until `q` (or Ctrl-C);
+/// the terminal is restored whatever happens.
+pub fn run(client: Client, window: f64) -> Result<(), LinkError> {
+    let mut console = Console::new(client, window)?;
     let mut terminal = ratatui::init();
     let result = (|| -> Result<(), LinkError> {
         loop {
@@ -547,26 +504,7 @@ pub fn run_console(a: ConsoleArgs) -> ExitCode {
         }
     })();
     ratatui::restore();
-    drop(board);
-    match result {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {e}");
-            ExitCode::from(3)
-        }
-    }
-}
-
-impl ConsoleArgs {
-    /// The port options for a real board.
-    pub fn port_args(&self, port: &str) -> PortArgs {
-        PortArgs {
-            port: port.to_string(),
-            baud: 115_200,
-            timeout_ms: 300,
-            retries: 3,
-        }
-    }
+    result
 }
 
 /// Which state code a telemetry sample has, as text.

@@ -410,12 +410,12 @@ impl Client {
         }
     }
 
-    /// Sets one parameter by its dotted JSON path (`esc.gain`,
-    /// `limits.vb_max`, `controller`, `stc.reference.delta_f`, …) to
-    /// `value` (JSON, or a bare word for a string): get, change, set.
-    pub fn set_field(&mut self, path: &str, value: &str) -> Result<Applied, LinkError> {
+    /// Sets one parameter by name ([`super::names`]: `tracker.bandwidth`,
+    /// `limits.vb_max`, `law`, `stc.reference.delta_f`, …) to `value`
+    /// (JSON, or a bare word for a string): get, change, set.
+    pub fn set_field(&mut self, name: &str, value: &str) -> Result<Applied, LinkError> {
         let params = self.get_params()?;
-        let changed = with_field(&params, path, value)?;
+        let changed = super::names::set(&params, name, value)?;
         self.set_params(changed)
     }
 
@@ -433,9 +433,15 @@ impl Client {
         }
     }
 
-    /// Arm at bias `vb`.
-    pub fn arm(&mut self, vb: f32) -> Result<Mode, LinkError> {
+    /// Arm at bias `vb` (`None`: the law's operating point on the board's
+    /// spectrum model).
+    pub fn arm(&mut self, vb: Option<f32>) -> Result<Mode, LinkError> {
         self.mode_call(Request::Arm { vb })
+    }
+
+    /// Closes the pass being recorded (the frame ended).
+    pub fn end_pass(&mut self) -> Result<(), LinkError> {
+        self.ack_call(Request::EndPass)
     }
 
     /// Start or resume the loop.
@@ -547,54 +553,4 @@ impl Client {
             values,
         })
     }
-}
-
-/// `params` with the field at dotted `path` set to `value` (JSON text, or
-/// a bare word taken as a string).
-pub fn with_field(params: &BoardParams, path: &str, value: &str) -> Result<BoardParams, LinkError> {
-    // Through text, so each f32 is its shortest decimal and comes back
-    // bit-exact.
-    let text = serde_json::to_string(params).map_err(|e| LinkError::Invalid(e.to_string()))?;
-    let mut tree: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| LinkError::Invalid(e.to_string()))?;
-    let new: serde_json::Value = serde_json::from_str(value)
-        .unwrap_or_else(|_| serde_json::Value::String(value.to_string()));
-    let mut node = &mut tree;
-    for key in path.split('.') {
-        node = match node.get_mut(key) {
-            Some(n) => n,
-            None => {
-                return Err(LinkError::Invalid(format!(
-                    "unknown parameter {path:?} (known: {})",
-                    parameter_names(params).join(", ")
-                )))
-            }
-        };
-    }
-    *node = new;
-    serde_json::from_value(tree).map_err(|e| LinkError::Invalid(format!("{path} = {value}: {e}")))
-}
-
-/// Every settable dotted parameter name of `params` (its leaves).
-pub fn parameter_names(params: &BoardParams) -> Vec<String> {
-    fn walk(prefix: &str, v: &serde_json::Value, out: &mut Vec<String>) {
-        match v {
-            serde_json::Value::Object(map) => {
-                for (k, child) in map {
-                    let p = if prefix.is_empty() {
-                        k.clone()
-                    } else {
-                        format!("{prefix}.{k}")
-                    };
-                    walk(&p, child, out);
-                }
-            }
-            _ => out.push(prefix.to_string()),
-        }
-    }
-    let mut out = Vec::new();
-    if let Ok(v) = serde_json::to_value(params) {
-        walk("", &v, &mut out);
-    }
-    out
 }

@@ -25,25 +25,29 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use sqdm_core::{Dip, DipPositions, ParamError, PlantParams, PotentialReference, Spectrum, Stc};
+use sqdm_core::{Dip, PotentialReference};
 use sqdm_hal::emulation::{
-    ConstantMap, DipMap, EmulatedBusError, Injection, PlantFrontEnd, ScanGenerator, ScanParams,
+    ConstantMap, EmulatedBusError, Injection, PlantFrontEnd, ScanGenerator, ScanParams,
 };
 use sqdm_hal::frontend::{
-    BiasError, BiasOutput, BiasRange, CodeScale, DeltaFInput, LineDetector, Position,
-    PositionInput, ReadError,
+    BiasError, BiasOutput, BiasRange, DeltaFInput, LineDetector, Position, PositionInput, ReadError,
 };
 use sqdm_hal::protocol::{
-    board, BoardParams, Capabilities, ControllerKind, Core, Handler, Identity, Lock, WireError,
-    MAGIC, PROTOCOL_VERSION, SWEEP_CAPACITY, TELEMETRY_RING,
+    board, BoardParams, Capabilities, Core, Handler, Identity, Lock, WireError, MAGIC,
+    PROTOCOL_VERSION, SWEEP_CAPACITY, TELEMETRY_RING,
 };
 use sqdm_hal::sample_loop::{LoopConfig, NoDeadline, OverrunPolicy};
 
 use serialport::SerialPort;
 
+use super::error::LinkError;
 use super::transport::{pipe, PipeTransport, SerialTransport, TcpTransport, Transport};
+use crate::io::Map2;
+use crate::params::ParamSet;
+use crate::sim::map::DipGrid;
+use crate::sim::run::SimConfig;
 use crate::sim::sample::BuiltIn;
-use crate::sim::SimError;
+use crate::sim::scan::{minima, Microscope};
 
 /// Feedforward and line capacity of the emulated board, bins.
 pub const BINS: usize = 256;
@@ -83,75 +87,16 @@ impl std::str::FromStr for Pace {
     }
 }
 
-/// A dip map on a pixel grid (row-major, rows = lines).
-#[derive(Clone, Debug)]
-pub struct DipGrid {
-    width: u16,
-    height: u16,
-    dips: Arc<Vec<DipPositions>>,
-}
-
-impl DipGrid {
-    /// A grid of `width × height` dip positions (row-major).
-    pub fn new(width: u16, height: u16, dips: Vec<DipPositions>) -> Result<Self, SimError> {
-        if width == 0 || height == 0 || dips.len() != usize::from(width) * usize::from(height) {
-            return Err(SimError::Invalid(format!(
-                "dip grid {width}×{height} needs {} values, has {}",
-                usize::from(width) * usize::from(height),
-                dips.len()
-            )));
-        }
-        Ok(Self {
-            width,
-            height,
-            dips: Arc::new(dips),
-        })
-    }
-
-    /// The dips of a built-in sample on an `n×n` grid of side `size` Å.
-    pub fn built_in(sample: BuiltIn, n: u16, size: f64) -> Result<Self, SimError> {
-        let s = sample.build(usize::from(n), size, &PotentialReference::paper())?;
-        Self::new(n, n, s.dip_positions())
-    }
-
-    /// Width, pixels.
-    pub fn width(&self) -> u16 {
-        self.width
-    }
-
-    /// Height, lines.
-    pub fn height(&self) -> u16 {
-        self.height
-    }
-}
-
-impl DipMap for DipGrid {
-    fn dips_at(&self, px: u16, py: u16) -> DipPositions {
-        let (x, y) = (px.min(self.width - 1), py.min(self.height - 1));
-        self.dips
-            .get(usize::from(y) * usize::from(self.width) + usize::from(x))
-            .copied()
-            .unwrap_or(sqdm_core::SpectrumParams::paper_positions())
-    }
-}
-
 /// Everything the emulated board is made of.
 #[derive(Clone, Debug)]
 pub struct EmulatorConfig {
-    /// Initial controller parameters.
+    /// Initial controller parameters (the law and its spectrum model).
     pub params: BoardParams,
-    /// The microscope.
-    pub plant: PlantParams,
-    /// Noise seed of the scan (the parked tip uses another stream).
-    pub seed: u64,
-    /// The raster.
-    pub scan: ScanParams,
-    /// The sample.
-    pub map: DipGrid,
+    /// The emulated microscope: raster, sample, plant, noise seed (a scan
+    /// of dip `d` draws `scan_seed(seed, d)`), window.
+    pub microscope: Microscope,
     /// Bias at power-up, V.
     pub vb0: f32,
-    /// The front end's safe bias window, V.
-    pub window: (f32, f32),
     /// Line detector hysteresis, Å.
     pub hysteresis: f32,
     /// Pace of emulated time.
@@ -159,46 +104,74 @@ pub struct EmulatorConfig {
 }
 
 impl EmulatorConfig {
+    /// The board `sqdm simulate` would be on `cfg`: the same microscope
+    /// (sample, raster, plant, seed, window) and the controller of `law`
+    /// on `dip` with the simulation's parameters and model, starting at the
+    /// law's operating point. A recording of it equals the simulation's
+    /// dip maps.
+    pub fn from_sim(cfg: &SimConfig, dip: Dip, law: &str, pace: Pace) -> Result<Self, LinkError> {
+        let setup = cfg.setup(dip, law)?;
+        let params = BoardParams {
+            controller: setup.controller,
+            model: setup.model,
+        };
+        let vb0 = setup.operating_point()?.bias;
+        Ok(Self {
+            params,
+            microscope: setup.microscope,
+            vb0,
+            hysteresis: setup.hysteresis,
+            pace,
+        })
+    }
+
     /// A `pixels × pixels` scan of a built-in sample of side 600 Å, one
-    /// pass per `pass_time` s, Ts = 5 ms, Tab. III STC on the negative dip
-    /// with the feedforward binned per pixel, starting at the STC
-    /// operating point of the first pixel.
+    /// pass per `pass_time` s, Ts = 5 ms, the `sqdm` tracker on the
+    /// negative dip with the paper's feedforward and limits, on the
+    /// paper's plant, starting at the tracker's operating point.
     pub fn small(
         sample: BuiltIn,
         pixels: u16,
         pass_time: f32,
         pace: Pace,
-    ) -> Result<Self, SimError> {
+    ) -> Result<Self, LinkError> {
         let length = 600.0f32;
-        let map = DipGrid::built_in(sample, pixels, f64::from(length))?;
-        let params = BoardParams::paper(Dip::Negative, ControllerKind::Stc, length, pixels);
-        let mut cfg = Self {
-            params,
-            plant: PlantParams::paper(),
-            seed: 1,
-            scan: ScanParams::new(length, pixels, pixels, pass_time),
-            map,
-            vb0: 0.0,
-            window: (-10.0, 10.0),
-            hysteresis: 0.5,
-            pace,
-        };
-        cfg.vb0 = cfg.operating_point()?;
-        Ok(cfg)
+        let built = sample.build(
+            usize::from(pixels),
+            f64::from(length),
+            &PotentialReference::paper(),
+        )?;
+        let mut cfg = SimConfig::paper(built);
+        cfg.scan_time_s = 2.0 * f64::from(pixels) * f64::from(pass_time);
+        cfg.params = ParamSet::paper();
+        // The board is told no scan speed: the tracker's default bandwidth.
+        let mut s = Self::from_sim(&cfg, Dip::Negative, "tracker", pace)?;
+        s.params.controller.feedback =
+            sqdm_core::FeedbackParams::default_for("tracker", Dip::Negative)
+                .ok_or_else(|| LinkError::Invalid("no tracker".into()))?;
+        s.vb0 = s.params.operating_point()?.bias;
+        Ok(s)
     }
 
-    /// The bias the selected law settles at on the first pixel (STC: its
-    /// operating point; ESC: the dip minimum).
-    pub fn operating_point(&self) -> Result<f32, ParamError> {
-        let spectrum = Spectrum::new(self.plant.spectrum)?;
-        let dips = self.map.dips_at(0, 0);
-        let p = &self.params;
-        Ok(match p.controller {
-            ControllerKind::Stc => {
-                Stc::<f32>::new(&p.stc, &spectrum, p.dip, dips, p.ts)?.operating_point()
-            }
-            ControllerKind::Esc => spectrum.dip_minimum(p.dip, dips)? as f32,
-        })
+    /// The bias the configured law settles at on the first pixel.
+    pub fn operating_point(&self) -> Result<f32, LinkError> {
+        Ok(self.params.operating_point()?.bias)
+    }
+
+    /// The spectrum minima next to each dip at every pixel, on the plant's
+    /// (true) spectrum: what the board's images are judged against
+    /// (`vneg.npy`, `vpos.npy` of `sqdm emulate --truth`).
+    pub fn truth(&self) -> Result<(Map2, Map2), LinkError> {
+        let m = &self.microscope;
+        let spectrum = sqdm_core::Spectrum::new(m.plant.spectrum)?;
+        let (w, h) = (usize::from(m.map.width()), usize::from(m.map.height()));
+        let x = f64::from(m.scan.length) * 1e-10;
+        let y = x * h as f64 / w as f64;
+        let map = |dip| -> Result<Map2, LinkError> {
+            let v = minima(&spectrum, dip, m.map.dips())?;
+            Map2::new(w, h, v, x, y).map_err(|e| LinkError::Invalid(e.to_string()))
+        };
+        Ok((map(Dip::Negative)?, map(Dip::Positive)?))
     }
 }
 
@@ -237,30 +210,40 @@ pub fn identity() -> Identity {
 
 // ---- front end ------------------------------------------------------------
 
+/// The tip parked over the scan's first sample (before a scan starts:
+/// after an arm, during a sweep): the plant's Δf with its own noise
+/// stream, the position of the scan's first sample (so the line detector
+/// starts where a scan starts).
+struct Parked {
+    fe: PlantFrontEnd<ConstantMap>,
+    position: Position,
+}
+
 enum Front {
-    Parked(PlantFrontEnd<ConstantMap>),
-    Scanning(PlantFrontEnd<DipGrid>),
+    Parked(Box<Parked>),
+    Scanning(Box<PlantFrontEnd<DipGrid>>),
 }
 
 impl Front {
     fn applied(&self) -> f32 {
         match self {
-            Front::Parked(f) => f.applied_bias(),
+            Front::Parked(p) => p.fe.applied_bias(),
             Front::Scanning(f) => f.applied_bias(),
         }
     }
 
     fn inject(&mut self, i: Injection) {
         match self {
-            Front::Parked(f) => f.inject(i),
+            Front::Parked(p) => p.fe.inject(i),
             Front::Scanning(f) => f.inject(i),
         }
     }
 
+    /// The frame's last sample has been read (the last pass is over).
     fn finished(&self) -> bool {
         match self {
             Front::Parked(_) => false,
-            Front::Scanning(f) => f.scan().is_finished(),
+            Front::Scanning(f) => f.scan().at_frame_end(),
         }
     }
 }
@@ -269,7 +252,7 @@ impl DeltaFInput for Front {
     type Error = EmulatedBusError;
     fn read_delta_f(&mut self) -> Result<f32, ReadError<EmulatedBusError>> {
         match self {
-            Front::Parked(f) => f.read_delta_f(),
+            Front::Parked(p) => p.fe.read_delta_f(),
             Front::Scanning(f) => f.read_delta_f(),
         }
     }
@@ -279,7 +262,10 @@ impl PositionInput for Front {
     type Error = EmulatedBusError;
     fn read_position(&mut self) -> Result<Position, ReadError<EmulatedBusError>> {
         match self {
-            Front::Parked(f) => f.read_position(),
+            Front::Parked(p) => {
+                // Injections still apply; the position is the parked one.
+                p.fe.read_position().map(|_| p.position)
+            }
             Front::Scanning(f) => f.read_position(),
         }
     }
@@ -289,52 +275,49 @@ impl BiasOutput for Front {
     type Error = EmulatedBusError;
     fn write_bias(&mut self, volts: f32) -> Result<f32, BiasError<EmulatedBusError>> {
         match self {
-            Front::Parked(f) => f.write_bias(volts),
+            Front::Parked(p) => p.fe.write_bias(volts),
             Front::Scanning(f) => f.write_bias(volts),
         }
     }
     fn bias_range(&self) -> BiasRange {
         match self {
-            Front::Parked(f) => f.bias_range(),
+            Front::Parked(p) => p.fe.bias_range(),
             Front::Scanning(f) => f.bias_range(),
         }
     }
 }
 
-fn window(cfg: &EmulatorConfig) -> Result<BiasRange, SimError> {
-    let dac = CodeScale::<20>::from_end_codes(-10.0, 10.0)
-        .map_err(|e| SimError::Invalid(format!("{e:?}")))?;
-    BiasRange::new(cfg.window.0, cfg.window.1, &dac)
-        .map_err(|e| SimError::Invalid(format!("bias window: {e:?}")))
-}
-
-fn parked(cfg: &EmulatorConfig, ts: f32, vb: f32) -> Result<Front, SimError> {
+fn parked(cfg: &EmulatorConfig, ts: f32, vb: f32) -> Result<Front, LinkError> {
+    let m = &cfg.microscope;
     // A one-pixel "scan" that would take 2³⁰ samples: the tip stays put.
     let scan = ScanGenerator::new(
-        ScanParams::new(cfg.scan.length, 1, 1, ts * (1u32 << 30) as f32),
+        ScanParams::new(m.scan.length, 1, 1, ts * (1u32 << 30) as f32),
         ts,
     )?;
-    let here = ConstantMap(cfg.map.dips_at(0, 0));
-    Ok(Front::Parked(PlantFrontEnd::new(
-        &cfg.plant,
-        cfg.seed ^ 0x9E37_79B9_7F4A_7C15,
-        vb,
-        scan,
-        here,
-        window(cfg)?,
-    )?))
+    let first = ScanGenerator::new(m.scan, ts)?.point();
+    let here = ConstantMap(m.map.pixel(0, 0));
+    Ok(Front::Parked(Box::new(Parked {
+        fe: PlantFrontEnd::new(
+            &m.plant,
+            m.seed ^ 0x9E37_79B9_7F4A_7C15,
+            vb,
+            scan,
+            here,
+            m.bias_window()?,
+        )?,
+        position: Position {
+            x_angstrom: first.x,
+            y_angstrom: first.y,
+        },
+    })))
 }
 
-fn scanning(cfg: &EmulatorConfig, ts: f32, vb: f32) -> Result<Front, SimError> {
-    let scan = ScanGenerator::new(cfg.scan, ts)?;
-    Ok(Front::Scanning(PlantFrontEnd::new(
-        &cfg.plant,
-        cfg.seed,
-        vb,
-        scan,
-        cfg.map.clone(),
-        window(cfg)?,
-    )?))
+/// The scanning front end of `dip`: the microscope at the scan's first
+/// sample, with the dip's noise stream.
+fn scanning(cfg: &EmulatorConfig, ts: f32, dip: Dip, vb: f32) -> Result<Front, LinkError> {
+    let mut m = cfg.microscope.clone();
+    m.ts = ts;
+    Ok(Front::Scanning(Box::new(m.front_end(dip, vb)?)))
 }
 
 // ---- statistics -------------------------------------------------------------
@@ -438,24 +421,16 @@ pub struct EmulatedBoard {
 
 impl EmulatedBoard {
     /// Builds the board from `config` and starts its tick thread.
-    pub fn start(config: EmulatorConfig) -> Result<Self, SimError> {
-        let spectrum = Spectrum::new(config.plant.spectrum)?;
-        let dips = config.map.dips_at(0, 0);
+    pub fn start(config: EmulatorConfig) -> Result<Self, LinkError> {
         let detector = LineDetector::new(config.hysteresis)
-            .map_err(|e| SimError::Invalid(format!("hysteresis: {e:?}")))?;
-        let mut loop_config = LoopConfig::new(window(&config)?, detector);
+            .map_err(|e| LinkError::Invalid(format!("hysteresis: {e:?}")))?;
+        let mut loop_config = LoopConfig::new(config.microscope.bias_window()?, detector);
         // The host's scheduler, not the loop, is late: never hold for it.
         loop_config.overruns = OverrunPolicy::CountOnly;
-        let (core, handler) = board::<f32, BINS, LINES>(
-            config.params,
-            spectrum,
-            dips,
-            loop_config,
-            config.vb0,
-            identity(),
-        )
-        .map_err(|e: WireError| SimError::Invalid(e.to_string()))?;
-        let front = parked(&config, config.params.ts, config.vb0)?;
+        let (core, handler) =
+            board::<f32, BINS, LINES>(config.params, loop_config, config.vb0, identity())
+                .map_err(|e: WireError| LinkError::Invalid(e.to_string()))?;
+        let front = parked(&config, config.params.controller.ts, config.vb0)?;
         let shared = Arc::new(Shared {
             core: Mutex::new(core),
             handler: Mutex::new(handler),
@@ -470,7 +445,7 @@ impl EmulatedBoard {
         let tick = std::thread::Builder::new()
             .name("sqdm-emu-tick".into())
             .spawn(move || tick_thread(&s, &cfg, front))
-            .map_err(|e| SimError::Io(e.to_string()))?;
+            .map_err(|e| LinkError::Invalid(e.to_string()))?;
         Ok(Self {
             shared,
             config,
@@ -506,12 +481,12 @@ impl EmulatedBoard {
 
     /// Serves on a new pseudo-terminal; returns the path a client opens
     /// (like a USB serial device).
-    pub fn serve_pty(&mut self) -> Result<String, SimError> {
+    pub fn serve_pty(&mut self) -> Result<String, LinkError> {
         let (master, slave) =
-            serialport::TTYPort::pair().map_err(|e| SimError::Io(format!("pty: {e}")))?;
+            serialport::TTYPort::pair().map_err(|e| LinkError::Invalid(format!("pty: {e}")))?;
         let path = slave
             .name()
-            .ok_or_else(|| SimError::Io("pty without a name".into()))?;
+            .ok_or_else(|| LinkError::Invalid("pty without a name".into()))?;
         let s = self.shared.clone();
         let name = path.clone();
         let h = std::thread::Builder::new()
@@ -523,21 +498,18 @@ impl EmulatedBoard {
                 let t = SerialTransport::new(Box::new(master), name);
                 let _ = serve_loop(&s, Box::new(t));
             })
-            .map_err(|e| SimError::Io(e.to_string()))?;
+            .map_err(|e| LinkError::Invalid(e.to_string()))?;
         self.threads.push(h);
         Ok(path)
     }
 
     /// Serves on a TCP port (one client at a time; the next one is
     /// accepted when it leaves); returns the bound address.
-    pub fn serve_tcp(&mut self, addr: &str) -> Result<SocketAddr, SimError> {
-        let listener = TcpListener::bind(addr).map_err(|e| SimError::Io(format!("{addr}: {e}")))?;
-        let local = listener
-            .local_addr()
-            .map_err(|e| SimError::Io(e.to_string()))?;
-        listener
-            .set_nonblocking(true)
-            .map_err(|e| SimError::Io(e.to_string()))?;
+    pub fn serve_tcp(&mut self, addr: &str) -> Result<SocketAddr, LinkError> {
+        let io = |e: std::io::Error| LinkError::Invalid(format!("{addr}: {e}"));
+        let listener = TcpListener::bind(addr).map_err(io)?;
+        let local = listener.local_addr().map_err(io)?;
+        listener.set_nonblocking(true).map_err(io)?;
         let s = self.shared.clone();
         let h = std::thread::Builder::new()
             .name("sqdm-emu-tcp".into())
@@ -554,7 +526,7 @@ impl EmulatedBoard {
                     }
                 }
             })
-            .map_err(|e| SimError::Io(e.to_string()))?;
+            .map_err(|e| LinkError::Invalid(e.to_string()))?;
         self.threads.push(h);
         Ok(local)
     }
@@ -610,7 +582,7 @@ fn max_into(a: &AtomicU64, v: u64) {
 
 fn tick_thread(s: &Shared, cfg: &EmulatorConfig, mut front: Front) {
     let mut arms_seen = lock(&s.core).arms();
-    let mut ts = cfg.params.ts;
+    let mut ts = cfg.params.controller.ts;
     let mut scanning_started = false;
     let mut next = Instant::now();
     let mut n: u64 = 0;
@@ -629,7 +601,10 @@ fn tick_thread(s: &Shared, cfg: &EmulatorConfig, mut front: Front) {
             s.frame_done.store(false, Ordering::Relaxed);
         }
         if !scanning_started && core.sample_loop().mode().is_running() {
-            if let Ok(f) = scanning(cfg, ts, front.applied()) {
+            // The first start after an arm starts the frame, with the noise
+            // stream of the dip the loop tracks.
+            let dip = core.sample_loop().controller().params().dip;
+            if let Ok(f) = scanning(cfg, ts, dip, front.applied()) {
                 front = f;
                 scanning_started = true;
             }

@@ -81,3 +81,17 @@ impl LinkError {
         )
     }
 }
+
+impl From<sqdm_core::ParamError> for LinkError {
+    /// A parameter rejected on the host side, by sqdm-core's own check.
+    fn from(e: sqdm_core::ParamError) -> Self {
+        LinkError::Invalid(e.to_string())
+    }
+}
+
+impl From<crate::sim::SimError> for LinkError {
+    /// A scan set-up (map, raster, model) that cannot be built.
+    fn from(e: crate::sim::SimError) -> Self {
+        LinkError::Invalid(e.to_string())
+    }
+}

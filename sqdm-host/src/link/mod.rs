@@ -9,12 +9,13 @@
 pub mod client;
 pub mod emulator;
 pub mod error;
+pub mod names;
 pub mod pil;
 pub mod record;
 pub mod transport;
 
-pub use client::{parameter_names, with_field, Client, ClientStats, Line};
-pub use emulator::{DipGrid, EmulatedBoard, EmulatorConfig, Pace, TimingSnapshot};
+pub use client::{Client, ClientStats, Line};
+pub use emulator::{EmulatedBoard, EmulatorConfig, Pace, TimingSnapshot};
 pub use error::LinkError;
 pub use record::{record, RecordOptions, Recording};
 pub use transport::{open_port, pipe, PipeTransport, SerialTransport, TcpTransport, Transport};

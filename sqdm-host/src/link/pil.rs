@@ -1,103 +1,123 @@
-//! Processor in the loop: the controller runs on the emulated Cortex-M of
-//! QEMU's `mps2-an386` (firmware `qemu-mps2-an386-pil`), the host runs the
-//! microscope — sqdm-core's plant under sqdm-hal's raster [`ScanGenerator`]
-//! over a built-in sample, behind the converter model — and every sample
-//! crosses QEMU's emulated UART0 as a [`PilSample`] (Δf, x, y) in and a
-//! [`PilBias`] (the bias the loop wrote) out, over the board protocol.
+//! Processor in the loop: the controller runs on an emulated Cortex-M
+//! under QEMU (the f32 firmware `qemu-mps2-an386-pil` on the M4F, or the
+//! fixed-point `qemu-mps2-an385-pil`), the host runs the microscope — the
+//! simulator's own front end of the scan ([`ScanSetup::front_end`]) — and
+//! every sample crosses QEMU's emulated UART0 as a [`PilSample`] (Δf, x,
+//! y) in and a [`PilBias`] (the bias the loop wrote) out, over the board
+//! protocol.
 //!
 //! ```text
-//! host                                           QEMU mps2-an386 (UART0 ↔ TCP)
+//! host                                           QEMU (UART0 ↔ TCP)
 //!   PlantFrontEnd: read Δf, x, y ── PilSample ──► Core::pil_tick: SampleLoop::tick
-//!   write_bias(vb_mod)          ◄── PilBias  ───  (TwoDof<f32> on the FPU)
+//!   write_bias(vb_mod)          ◄── PilBias  ───  (TwoDof<f32> or TwoDof<Fx>)
 //! ```
 //!
-//! The same scan with the same seed is then run on the host alone, the
-//! emulator's code path: sqdm-hal's [`SampleLoop`] with the same
-//! [`TwoDof`] on the same [`PlantFrontEnd`]. [`run_pil`] compares the two
-//! bias sequences and maps sample by sample, judges both maps against the
-//! sample's truth, and measures the round trips per second over the UART.
+//! The board is configured over the link with the simulator's controller
+//! and spectrum model, arms at its own operating point, and its line
+//! recorder's passes are fetched as they complete. [`run_pil`] then runs
+//! the same scan through the simulator ([`run_scan`]) and compares the two
+//! bias sequences sample by sample and the per-pass maps pixel by pixel
+//! (they are equal to the bit), judges both images against the truth by
+//! the one image rule, and measures the round trips per second over the
+//! UART.
 
 use std::fs::File;
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitCode, ExitStatus, Stdio};
+use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
-use sqdm_core::{Dip, Feedback, PlantParams, Spectrum, SpectrumParams, TwoDof};
-use sqdm_hal::emulation::{Converters, DipMap, PlantFrontEnd, ScanGenerator, ScanParams};
-use sqdm_hal::frontend::{
-    AxisCalibration, BiasOutput, BiasRange, CodeScale, DeltaFCalibration, Direction, LineDetector,
-    PositionCalibration,
-};
+use sqdm_core::Dip;
+use sqdm_hal::frontend::BiasOutput;
 use sqdm_hal::protocol::{
-    BoardParams, Capabilities, ControllerKind, Identity, PilBias, PilSample, Request, Response,
+    BoardParams, Capabilities, Identity, PilBias, PilSample, Request, Response,
 };
-use sqdm_hal::sample_loop::{LoopConfig, NoDeadline, SampleLoop};
 
 use super::client::Client;
-use super::emulator::DipGrid;
 use super::error::LinkError;
 use super::transport::{TcpTransport, Transport};
+use crate::io::Map2;
+use crate::params::ParamSet;
+use crate::sim::image::{dip_image, ImageBasis, ImageSource};
+use crate::sim::metrics::error_stats;
+use crate::sim::run::{truth, Numeric, SimConfig};
 use crate::sim::sample::BuiltIn;
+use crate::sim::scan::{run_scan, PassMaps, RunOptions, ScanSetup};
 use crate::sim::SimError;
 
-/// Feedforward capacity of the loop, bins: the PIL firmware's
-/// (`fw_qemu::pil::PIL_BINS`), used by the host reference too.
+/// Feedforward capacity of the PIL firmware, bins (`fw_qemu::pil::PIL_BINS`).
 pub const BINS: usize = 64;
 /// The PIL firmware's safe bias window and clamp, V
 /// (`fw_common::config::BIAS_LIMITS_V`).
 pub const WINDOW_V: (f32, f32) = (-5.0, 5.0);
-/// The PIL firmware's line detector hysteresis, Å.
-pub const HYSTERESIS_ANGSTROM: f32 = 0.5;
 /// Sample period, s (the paper's).
 pub const TS: f32 = 5e-3;
-/// Calibration of the emulated Δf channel, Hz/V (as the QEMU firmware's).
-pub const DELTA_F_HZ_PER_VOLT: f32 = 2.0;
-/// Calibration of the emulated scan monitors, Å/V (±1024 Å on the ADC).
-pub const POSITION_ANGSTROM_PER_VOLT: f32 = 100.0;
+
+/// The PIL firmware for `numeric`: the M4F image (`f32`) or the ARMv6-M
+/// image on the an385 machine (`fixed`).
+pub fn firmware(numeric: Numeric) -> (&'static str, &'static str, &'static str, &'static str) {
+    match numeric {
+        // (crate, target, QEMU machine, QEMU cpu)
+        Numeric::F32 => (
+            "qemu-mps2-an386-pil",
+            "thumbv7em-none-eabihf",
+            "mps2-an386",
+            "cortex-m4",
+        ),
+        Numeric::Fixed => (
+            "qemu-mps2-an385-pil",
+            "thumbv6m-none-eabi",
+            "mps2-an385",
+            "cortex-m3",
+        ),
+    }
+}
 
 /// The firmware ELF `cargo build --release` leaves in the firmware
-/// workspace of this source tree.
-pub fn default_elf() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../firmware-examples/target/thumbv7em-none-eabihf/release/qemu-mps2-an386-pil")
+/// workspace of this source tree, for `numeric`.
+pub fn default_elf(numeric: Numeric) -> PathBuf {
+    let (name, target, ..) = firmware(numeric);
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(format!(
+        "../firmware-examples/target/{target}/release/{name}"
+    ))
 }
 
 /// What a PIL run does.
+/// What `sqdm pil` runs.
 #[derive(Clone, Debug)]
 pub struct PilOptions {
-    /// The PIL firmware ELF.
+    /// The firmware ELF.
     pub elf: PathBuf,
     /// The QEMU executable.
     pub qemu: PathBuf,
-    /// Connect to a QEMU already running with `-serial tcp::PORT,server=on`
-    /// at this address instead of launching one.
+    /// Connect to a running QEMU (HOST:PORT) instead of launching one.
     pub connect: Option<String>,
-    /// The sample.
+    /// Built-in sample.
     pub sample: BuiltIn,
-    /// Pixels per line = lines.
+    /// Pixels per line (= lines).
     pub pixels: u16,
     /// Side of the scan, Å.
     pub length: f32,
     /// Samples per pixel and pass.
     pub dwell: u32,
-    /// Noise seed of the plant.
+    /// Noise seed.
     pub seed: u64,
-    /// Pings timed before the scan (0: none).
+    /// Pings timed before the scan.
     pub pings: u32,
-    /// The feedback law (Tab. III parameters for the negative dip).
-    pub controller: ControllerKind,
-    /// Show a progress bar (on a terminal).
+    /// The feedback law (sqdm-core's name).
+    pub law: &'static str,
+    /// The dip scanned.
+    pub dip: Dip,
+    /// The number type of the firmware's loop (and of the host reference).
+    pub numeric: Numeric,
+    /// Draw a progress bar.
     pub progress: bool,
 }
 
 impl Default for PilOptions {
-    /// 20×20 px of the island over 600 Å, 10 samples per pixel and pass
-    /// (8 000 samples, 40 s of scan), STC, seed 1, 2 000 pings, QEMU from
-    /// `PATH`, the ELF of this source tree.
     fn default() -> Self {
         Self {
-            elf: default_elf(),
+            elf: default_elf(Numeric::F32),
             qemu: PathBuf::from("qemu-system-arm"),
             connect: None,
             sample: BuiltIn::Island,
@@ -106,7 +126,9 @@ impl Default for PilOptions {
             dwell: 10,
             seed: 1,
             pings: 2_000,
-            controller: ControllerKind::Stc,
+            law: "tracker",
+            dip: Dip::Negative,
+            numeric: Numeric::F32,
             progress: true,
         }
     }
@@ -185,73 +207,13 @@ impl From<sqdm_core::ParamError> for PilError {
 
 /// A dip map built from one bias per sample: the mean per pixel and pass
 /// direction.
-#[derive(Clone, Debug, PartialEq, serde::Serialize)]
-pub struct PassMaps {
-    /// Pixels per line.
-    pub width: usize,
-    /// Lines.
-    pub height: usize,
-    /// Forward passes, row-major, V (NaN: no sample).
-    pub forward: Vec<f64>,
-    /// Backward passes, row-major, V.
-    pub backward: Vec<f64>,
-}
-
-#[derive(Clone, Debug)]
-struct MapBuilder {
-    width: usize,
-    sum: [Vec<f64>; 2],
-    count: [Vec<u32>; 2],
-}
-
-impl MapBuilder {
-    fn new(width: usize, height: usize) -> Self {
-        let n = width * height;
-        Self {
-            width,
-            sum: [vec![0.0; n], vec![0.0; n]],
-            count: [vec![0; n], vec![0; n]],
-        }
-    }
-
-    fn add(&mut self, px: u16, py: u16, direction: Direction, vb: f32) {
-        let d = usize::from(direction == Direction::Backward);
-        let i = usize::from(py) * self.width + usize::from(px);
-        if let (Some(s), Some(c)) = (self.sum[d].get_mut(i), self.count[d].get_mut(i)) {
-            *s += f64::from(vb);
-            *c += 1;
-        }
-    }
-
-    fn finish(&self) -> PassMaps {
-        let mean = |d: usize| -> Vec<f64> {
-            self.sum[d]
-                .iter()
-                .zip(&self.count[d])
-                .map(|(&s, &c)| if c > 0 { s / f64::from(c) } else { f64::NAN })
-                .collect()
-        };
-        PassMaps {
-            width: self.width,
-            height: self.sum[0].len() / self.width.max(1),
-            forward: mean(0),
-            backward: mean(1),
-        }
-    }
-}
-
-/// The scan both loops run: microscope, controller and its settings.
+/// The scan both sides run: the simulator's set-up of it.
 struct Setup {
+    cfg: SimConfig,
+    scan: ScanSetup,
     params: BoardParams,
-    controller: TwoDof<f32>,
     vb0: f32,
-    /// V_ref − V_min of the law at the reference point (STC: e_STC), V.
-    offset: f32,
-    window: BiasRange,
-    scan: ScanGenerator,
-    map: DipGrid,
-    converters: Converters,
-    truth: Vec<f64>,
+    truth: Map2,
 }
 
 impl Setup {
@@ -270,122 +232,63 @@ impl Setup {
         }
         if !(o.length.is_finite() && (10.0..=2000.0).contains(&o.length)) {
             return Err(PilError::Invalid(format!(
-                "--length {}: must lie in 10..=2000 Å (the position ADC spans ±1024 Å)",
+                "--length {}: must lie in 10..=2000 Å",
                 o.length
             )));
         }
-        let map = DipGrid::built_in(o.sample, o.pixels, f64::from(o.length))?;
-        let mut params = BoardParams::paper(Dip::Negative, o.controller, o.length, o.pixels);
-        params.ts = TS;
-        params.limits.vb_min = WINDOW_V.0;
-        params.limits.vb_max = WINDOW_V.1;
-        // The board resolves the law against its own spectrum model and
-        // reference dips (Tab. I); so does the host reference.
-        let spectrum = Spectrum::paper();
-        let reference = SpectrumParams::paper_positions();
-        let controller =
-            TwoDof::<f32>::new(&params.controller_params(), &spectrum, reference, BINS)?;
-        let (vb0, offset) = match controller.feedback() {
-            Feedback::Stc(stc) => (stc.operating_point(), stc.offset()),
-            _ => (spectrum.dip_minimum(Dip::Negative, reference)? as f32, 0.0),
-        };
-        let dac = CodeScale::<20>::from_end_codes(-10.0, 10.0)
-            .map_err(|e| PilError::Invalid(format!("DAC scale: {e:?}")))?;
-        let window = BiasRange::new(WINDOW_V.0, WINDOW_V.1, &dac)
-            .map_err(|e| PilError::Invalid(format!("bias window: {e:?}")))?;
-        let scan = ScanGenerator::new(
-            ScanParams::new(
-                o.length,
-                o.pixels,
-                o.pixels,
-                o.dwell as f32 * f32::from(o.pixels) * TS,
-            ),
-            TS,
+        let sample = o.sample.build(
+            usize::from(o.pixels),
+            f64::from(o.length),
+            &sqdm_core::PotentialReference::paper(),
         )?;
-        let axis = AxisCalibration::new(POSITION_ANGSTROM_PER_VOLT, 0.0)
-            .map_err(|e| PilError::Invalid(format!("position calibration: {e:?}")))?;
-        let converters = Converters::ads8688_ad5791(
-            DeltaFCalibration::new(DELTA_F_HZ_PER_VOLT, 0.0)
-                .map_err(|e| PilError::Invalid(format!("Δf calibration: {e:?}")))?,
-            PositionCalibration::new(axis, axis),
-        )
-        .map_err(|e| PilError::Invalid(format!("converters: {e:?}")))?;
-        let plant = PlantParams::paper();
-        let truth_spectrum = Spectrum::new(plant.spectrum)?;
-        let mut truth = Vec::with_capacity(usize::from(o.pixels) * usize::from(o.pixels));
-        for py in 0..o.pixels {
-            for px in 0..o.pixels {
-                truth.push(truth_spectrum.dip_minimum(Dip::Negative, map.dips_at(px, py))?);
-            }
-        }
+        let mut cfg = SimConfig::paper(sample);
+        let pass_time = f64::from(o.dwell) * f64::from(o.pixels) * f64::from(TS);
+        cfg.scan_time_s = 2.0 * f64::from(o.pixels) * pass_time;
+        cfg.ts = f64::from(TS);
+        cfg.seed = o.seed;
+        cfg.numeric = o.numeric;
+        cfg.dips = vec![o.dip];
+        cfg.laws = vec![o.law];
+        cfg.params = ParamSet::paper();
+        cfg.params.limits.vb_min = WINDOW_V.0;
+        cfg.params.limits.vb_max = WINDOW_V.1;
+        let scan = cfg.setup(o.dip, o.law)?;
+        let params = BoardParams {
+            controller: scan.controller,
+            model: scan.model,
+        };
+        let vb0 = scan.operating_point()?.bias;
+        let truth = truth(&cfg, o.dip)?;
         Ok(Self {
-            params,
-            controller,
-            vb0,
-            offset,
-            window,
+            cfg,
             scan,
-            map,
-            converters,
+            params,
+            vb0,
             truth,
         })
     }
 
-    fn samples(&self) -> u64 {
-        self.scan.samples_per_frame()
+    /// The simulator's run of the scan (every sample's Vb kept).
+    fn simulate(&self) -> Result<crate::sim::scan::DipScan, PilError> {
+        let opts = RunOptions::default();
+        let t = self.truth.data();
+        Ok(match self.cfg.numeric {
+            Numeric::F32 => run_scan::<f32>(&self.scan, t, &opts, true, &|_| {})?,
+            Numeric::Fixed => run_scan::<sqdm_core::Fx>(&self.scan, t, &opts, true, &|_| {})?,
+        })
     }
 
-    /// A fresh microscope at the first sample, the DAC at `vb0`.
-    fn microscope(&self, seed: u64) -> Result<PlantFrontEnd<DipGrid>, PilError> {
-        PlantFrontEnd::new(
-            &PlantParams::paper(),
-            seed,
-            self.vb0,
-            self.scan,
-            self.map.clone(),
-            self.window,
-        )?
-        .with_converters(self.converters)
-        .map_err(|e| PilError::Invalid(format!("converters: {e:?}")))
+    /// The image of a dip map by the one rule, and its PSNR.
+    fn psnr(&self, maps: &PassMaps, op: sqdm_core::OperatingPoint) -> Result<f64, PilError> {
+        let basis = ImageBasis {
+            dip: self.scan.dip(),
+            feedback: self.params.controller.feedback,
+            operating_point: op,
+            model: self.params.model,
+        };
+        let (image, _) = dip_image(maps, None, &basis, ImageSource::Bias)?;
+        Ok(error_stats(&image, &self.truth).psnr_db)
     }
-
-    fn loop_config(&self) -> Result<LoopConfig, PilError> {
-        let detector = LineDetector::new(HYSTERESIS_ANGSTROM)
-            .map_err(|e| PilError::Invalid(format!("line detector: {e:?}")))?;
-        Ok(LoopConfig::new(self.window, detector))
-    }
-}
-
-/// One run's bias sequence and maps.
-struct Run {
-    vb: Vec<f32>,
-    maps: PassMaps,
-}
-
-/// The host reference: sqdm-hal's `SampleLoop` on the emulated microscope,
-/// exactly as the emulated board ticks it.
-fn host_run(setup: &Setup, seed: u64) -> Result<Run, PilError> {
-    let mut fe = setup.microscope(seed)?;
-    let mut sl = SampleLoop::<f32, BINS>::new(setup.controller, setup.vb0, setup.loop_config()?)
-        .map_err(|e| PilError::Invalid(e.to_string()))?;
-    sl.set_feedforward(true);
-    sl.resume();
-    let n = setup.samples();
-    let mut vb = Vec::with_capacity(n as usize);
-    let mut maps = MapBuilder::new(
-        usize::from(setup.map.width()),
-        usize::from(setup.map.height()),
-    );
-    for _ in 0..n {
-        let r = sl.tick(&mut fe, &mut NoDeadline);
-        let p = fe.point();
-        maps.add(p.px, p.py, p.direction, r.vb);
-        vb.push(r.vb);
-    }
-    Ok(Run {
-        vb,
-        maps: maps.finish(),
-    })
 }
 
 /// QEMU started by this run; killed (by its pid, as our child) on drop.
@@ -430,14 +333,16 @@ impl Drop for Qemu {
     }
 }
 
-/// The QEMU command line of a PIL run: the an386 machine, UART0 on a TCP
-/// connection to `port`, semihosting (the firmware's defmt log) on stdout.
-pub fn qemu_args(elf: &Path, port: u16) -> Vec<String> {
+/// The QEMU command line of a PIL run: the firmware's machine, UART0 on a
+/// TCP connection to `port`, semihosting (the firmware's defmt log) on
+/// stdout.
+pub fn qemu_args(elf: &Path, numeric: Numeric, port: u16) -> Vec<String> {
+    let (_, _, machine, cpu) = firmware(numeric);
     [
         "-machine",
-        "mps2-an386",
+        machine,
         "-cpu",
-        "cortex-m4",
+        cpu,
         "-display",
         "none",
         "-monitor",
@@ -466,7 +371,7 @@ fn launch(o: &PilOptions) -> Result<(Qemu, TcpTransport), PilError> {
     let log = dir.join("firmware.defmt");
     let stderr = dir.join("qemu.stderr");
     let child = Command::new(&o.qemu)
-        .args(qemu_args(&o.elf, port))
+        .args(qemu_args(&o.elf, o.numeric, port))
         .stdin(Stdio::null())
         .stdout(File::create(&log).map_err(io)?)
         .stderr(File::create(&stderr).map_err(io)?)
@@ -510,7 +415,17 @@ pub struct PilReport {
     pub firmware: String,
     /// Numeric type of the board's loop.
     pub numeric: String,
-    /// Samples exchanged.
+    /// The feedback law that ran (sqdm-core's name).
+    pub law: String,
+    /// The law's parameters, as the board ran them.
+    pub params: BoardParams,
+    /// The dip scanned.
+    pub dip: Dip,
+    /// The bias the board armed at (its own operating point), V.
+    pub board_start_v: f32,
+    /// The simulator's start bias, V.
+    pub simulator_start_v: f32,
+    /// Samples exchanged and compared.
     pub samples: u64,
     /// Pixels per line = lines.
     pub pixels: u16,
@@ -518,22 +433,27 @@ pub struct PilReport {
     pub dwell: u32,
     /// Noise seed.
     pub seed: u64,
-    /// Largest |Vb_PIL − Vb_host| over all samples, V.
+    /// Largest |Vb_PIL − Vb_simulator| over all samples, V.
     pub max_abs_dvb: f64,
-    /// RMS of Vb_PIL − Vb_host over all samples, V.
+    /// RMS of Vb_PIL − Vb_simulator over all samples, V.
     pub rms_dvb: f64,
     /// Samples whose Vb differs in any bit.
     pub differing_samples: u64,
-    /// Largest difference of the two dip maps (both passes), V.
+    /// Passes the board's line recorder gave, and the simulator's.
+    pub passes: (usize, usize),
+    /// Largest difference of the per-pass dip maps (both directions), V;
+    /// the board's maps come from its own line recorder.
     pub map_max_abs_diff: f64,
-    /// PSNR of the PIL forward map (Vb − e_STC) against the dip minima, dB.
+    /// Map pixels that differ in any bit.
+    pub differing_pixels: usize,
+    /// PSNR of the PIL dip image against the spectrum minima, dB.
     pub psnr_pil_db: f64,
-    /// PSNR of the host forward map against the dip minima, dB.
-    pub psnr_host_db: f64,
+    /// PSNR of the simulator's dip image, dB.
+    pub psnr_simulator_db: f64,
     /// Wall time of the PIL scan, s.
     pub pil_seconds: f64,
-    /// Wall time of the host scan, s.
-    pub host_seconds: f64,
+    /// Wall time of the simulator's run, s.
+    pub simulator_seconds: f64,
     /// PIL round trips per second (sample out, bias back) over the UART.
     pub samples_per_s: f64,
     /// Pings timed.
@@ -544,27 +464,29 @@ pub struct PilReport {
     pub request_bytes: usize,
     /// Where QEMU's semihosting output (the firmware's defmt log) went.
     pub firmware_log: Option<PathBuf>,
-    /// The PIL maps.
-    #[serde(skip)]
-    pub pil_maps: PassMaps,
-    /// The host maps.
-    #[serde(skip)]
-    pub host_maps: PassMaps,
 }
 
-fn psnr(maps: &PassMaps, offset: f32, truth: &[f64]) -> f64 {
-    let (mut s2, mut n) = (0.0, 0usize);
-    for (v, t) in maps.forward.iter().zip(truth) {
-        if v.is_finite() {
-            let e = v - f64::from(offset) - t;
-            s2 += e * e;
+/// The largest difference of two maps (NaN in one only: infinitely far)
+/// and the pixels that differ in any bit.
+fn map_difference(a: &Map2, b: &Map2) -> (f64, usize) {
+    let (mut max, mut n) = (0.0f64, 0usize);
+    for (x, y) in a.data().iter().zip(b.data()) {
+        if x.to_bits() != y.to_bits() {
             n += 1;
         }
+        let d = if x.is_nan() && y.is_nan() {
+            0.0
+        } else {
+            let d = (x - y).abs();
+            if d.is_nan() {
+                f64::INFINITY
+            } else {
+                d
+            }
+        };
+        max = max.max(d);
     }
-    if n == 0 {
-        return f64::NAN;
-    }
-    10.0 * (1.0 / (s2 / n as f64)).log10()
+    (max, n)
 }
 
 fn describe(id: &Identity) -> String {
@@ -651,32 +573,50 @@ pub fn run_pil(o: &PilOptions) -> Result<PilReport, PilError> {
     }
     let ping_s = t0.elapsed().as_secs_f64();
 
-    // The board's loop, configured over the link as the host reference is.
-    let configure = |c: &mut Client| -> Result<(), LinkError> {
-        c.set_params(setup.params)?;
-        c.arm(setup.vb0)?;
-        c.set_feedforward(true)?;
-        c.start()?;
-        Ok(())
-    };
-    configure(&mut client).map_err(|e| fail(&mut qemu, e.into()))?;
+    if id.numeric.as_str()
+        != (match o.numeric {
+            Numeric::F32 => "f32",
+            Numeric::Fixed => "fx",
+        })
+    {
+        return Err(PilError::Invalid(format!(
+            "the firmware runs its loop in {}, not {:?}: pass the matching --numeric (or --elf)",
+            id.numeric, o.numeric
+        )));
+    }
 
-    let n = setup.samples();
+    // The board's loop, configured over the link as the simulator's is; it
+    // arms at its own operating point on the pushed model.
+    let configure = |c: &mut Client| -> Result<f32, LinkError> {
+        c.set_params(setup.params)?;
+        c.arm(None)?;
+        c.set_feedforward(setup.scan.feedforward)?;
+        c.start()?;
+        Ok(c.status()?.vb)
+    };
+    let board_start = configure(&mut client).map_err(|e| fail(&mut qemu, e.into()))?;
+
+    let n = setup.scan.microscope.samples()?;
     let bar = crate::cli::progress_bar(n, "PIL (QEMU)");
     if !o.progress {
         bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
-    let mut fe = setup.microscope(o.seed)?;
-    let mut maps = MapBuilder::new(
-        usize::from(setup.map.width()),
-        usize::from(setup.map.height()),
-    );
+    let mut fe = setup.scan.front_end(setup.vb0)?;
+    let (w, h) = (usize::from(o.pixels), usize::from(o.pixels));
+    let x_m = f64::from(o.length) * 1e-10;
+    let mut maps = PassMaps::new(w, h, x_m, x_m)?;
+    let mut fetched = 0usize;
     let mut vb = Vec::with_capacity(n as usize);
+    let fetch = |c: &mut Client, pass: u32, maps: &mut PassMaps| -> Result<(), LinkError> {
+        let line = c.get_line(pass)?;
+        maps.put(line.pass, line.direction, &line.values);
+        Ok(())
+    };
+    let mut completed = 0u32;
     let t0 = Instant::now();
     for k in 0..n {
         let tick = u32::try_from(k).map_err(|_| PilError::Invalid("scan too long".into()))?;
         let sample = PilSample::read(&mut fe, tick);
-        let p = fe.point();
         let bias = exchange(&mut client, sample).map_err(|e| fail(&mut qemu, e))?;
         if bias.wrote {
             fe.write_bias(bias.vb_mod).map_err(|e| {
@@ -686,12 +626,24 @@ pub fn run_pil(o: &PilOptions) -> Result<PilReport, PilError> {
                 ))
             })?;
         }
-        maps.add(p.px, p.py, p.direction, bias.vb);
+        // A pass ends when the next one starts: fetch it from the board's
+        // line recorder while it is kept.
+        while completed + 1 < bias.passes {
+            fetch(&mut client, completed, &mut maps).map_err(|e| fail(&mut qemu, e.into()))?;
+            completed += 1;
+            fetched += 1;
+        }
         vb.push(bias.vb);
         if k % 256 == 0 {
             bar.set_position(k);
         }
     }
+    // The frame's last pass has no turn after it.
+    client
+        .end_pass()
+        .and_then(|()| fetch(&mut client, completed, &mut maps))
+        .map_err(|e| fail(&mut qemu, e.into()))?;
+    fetched += 1;
     let pil_s = t0.elapsed().as_secs_f64();
     bar.finish_and_clear();
     let request_bytes = {
@@ -701,7 +653,7 @@ pub fn run_pil(o: &PilOptions) -> Result<PilReport, PilError> {
             channel: sqdm_hal::protocol::Channel::Request,
             seq: 1000,
         };
-        let sample = PilSample::read(&mut setup.microscope(o.seed)?, 1000);
+        let sample = PilSample::read(&mut setup.scan.front_end(setup.vb0)?, 1000);
         sqdm_hal::protocol::encode_message(header, &Request::PilSample(sample), &mut w)
             .map(|n| n + 1)
             .unwrap_or(0)
@@ -710,12 +662,11 @@ pub fn run_pil(o: &PilOptions) -> Result<PilReport, PilError> {
     drop(qemu.take());
 
     let t0 = Instant::now();
-    let host = host_run(&setup, o.seed)?;
-    let host_s = t0.elapsed().as_secs_f64();
+    let sim = setup.simulate()?;
+    let sim_s = t0.elapsed().as_secs_f64();
 
-    let pil_maps = maps.finish();
     let (mut max, mut s2, mut differing) = (0.0f64, 0.0f64, 0u64);
-    for (a, b) in vb.iter().zip(&host.vb) {
+    for (a, b) in vb.iter().zip(&sim.vb) {
         let d = f64::from(*a) - f64::from(*b);
         if a.to_bits() != b.to_bits() {
             differing += 1;
@@ -725,27 +676,20 @@ pub fn run_pil(o: &PilOptions) -> Result<PilReport, PilError> {
         max = max.max(d);
         s2 += if d.is_finite() { d * d } else { 0.0 };
     }
-    let map_max = pil_maps
-        .forward
-        .iter()
-        .chain(&pil_maps.backward)
-        .zip(host.maps.forward.iter().chain(&host.maps.backward))
-        .map(|(a, b)| {
-            if a.is_nan() && b.is_nan() {
-                0.0
-            } else {
-                let d = (a - b).abs();
-                if d.is_nan() {
-                    f64::INFINITY
-                } else {
-                    d
-                }
-            }
-        })
-        .fold(0.0, f64::max);
+    if vb.len() != sim.vb.len() {
+        max = f64::INFINITY;
+    }
+    let (fd, fpx) = map_difference(&maps.forward, &sim.maps.forward);
+    let (bd, bpx) = map_difference(&maps.backward, &sim.maps.backward);
+    let sim_passes = (sim.samples / sim.samples_per_pass.max(1) as u64) as usize;
     Ok(PilReport {
         firmware: describe(&id),
         numeric: id.numeric.to_string(),
+        law: o.law.to_string(),
+        params: setup.params,
+        dip: o.dip,
+        board_start_v: board_start,
+        simulator_start_v: setup.vb0,
         samples: n,
         pixels: o.pixels,
         dwell: o.dwell,
@@ -753,11 +697,13 @@ pub fn run_pil(o: &PilOptions) -> Result<PilReport, PilError> {
         max_abs_dvb: max,
         rms_dvb: (s2 / n.max(1) as f64).sqrt(),
         differing_samples: differing,
-        map_max_abs_diff: map_max,
-        psnr_pil_db: psnr(&pil_maps, setup.offset, &setup.truth),
-        psnr_host_db: psnr(&host.maps, setup.offset, &setup.truth),
+        passes: (fetched, sim_passes),
+        map_max_abs_diff: fd.max(bd),
+        differing_pixels: fpx + bpx,
+        psnr_pil_db: setup.psnr(&maps, sim.operating_point)?,
+        psnr_simulator_db: setup.psnr(&sim.maps, sim.operating_point)?,
         pil_seconds: pil_s,
-        host_seconds: host_s,
+        simulator_seconds: sim_s,
         samples_per_s: n as f64 / pil_s.max(1e-9),
         pings: o.pings,
         pings_per_s: if o.pings > 0 {
@@ -771,72 +717,21 @@ pub fn run_pil(o: &PilOptions) -> Result<PilReport, PilError> {
                 .join(format!("sqdm-pil-{}", std::process::id()))
                 .join("firmware.defmt")
         }),
-        pil_maps,
-        host_maps: host.maps,
     })
-}
-
-/// Options of `sqdm pil`.
-#[derive(clap::Args, Debug)]
-pub struct PilArgs {
-    /// The PIL firmware ELF (default: the one `cargo build --release` in
-    /// firmware-examples/qemu-mps2-an386-pil leaves in this tree).
-    #[arg(long)]
-    pub elf: Option<PathBuf>,
-    /// The QEMU executable.
-    #[arg(long, default_value = "qemu-system-arm")]
-    pub qemu: PathBuf,
-    /// Connect to a QEMU already running the firmware with
-    /// `-serial tcp::PORT,server=on` (HOST:PORT) instead of launching one.
-    #[arg(long)]
-    pub connect: Option<String>,
-    /// Built-in sample.
-    #[arg(long, value_enum, default_value_t = BuiltIn::Island)]
-    pub sample: BuiltIn,
-    /// Pixels per line (= lines).
-    #[arg(long, default_value_t = 20)]
-    pub pixels: u16,
-    /// Side of the scan, Å.
-    #[arg(long, default_value_t = 600.0)]
-    pub length: f32,
-    /// Samples per pixel and pass (Ts = 5 ms).
-    #[arg(long, default_value_t = 10)]
-    pub dwell: u32,
-    /// Noise seed.
-    #[arg(long, default_value_t = 1)]
-    pub seed: u64,
-    /// Pings to time before the scan.
-    #[arg(long, default_value_t = 2000)]
-    pub pings: u32,
-    /// Feedback law (Tab. III, negative dip).
-    #[arg(long, value_enum, default_value_t = PilLaw::Stc)]
-    pub controller: PilLaw,
-    /// Exit 1 if max |ΔVb| between PIL and host exceeds this, V.
-    #[arg(long)]
-    pub max_dvb: Option<f64>,
-    /// Print the report as JSON.
-    #[arg(long)]
-    pub json: bool,
-}
-
-/// The feedback laws `sqdm pil` offers.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum PilLaw {
-    /// Slope tracking.
-    Stc,
-    /// Extremum seeking.
-    Esc,
 }
 
 /// The report as `sqdm pil` prints it.
 pub fn format_report(r: &PilReport) -> String {
     format!(
-        "board {} ({}), {}×{} px, {} samples/px/pass, {} samples, seed {}\n\
-         PIL vs host: max |ΔVb| = {:.3e} V, RMS {:.3e} V, {} of {} samples differ in any bit; maps differ by at most {:.3e} V\n\
-         map PSNR against the dip minima (forward passes, Vb − e_STC): PIL {:.2} dB, host {:.2} dB\n\
-         throughput over QEMU's UART: {:.0} samples/s round trip ({} B request frames; {:.2} s for the scan, host alone {:.3} s), {:.0} pings/s ({} pings)",
+        "board {} ({}), law {} on the {} dip, {}×{} px, {} samples/px/pass, {} samples, seed {}\n\
+         PIL vs simulator: max |ΔVb| = {:.3e} V, RMS {:.3e} V, {} of {} samples differ in any bit; start bias board {} V, simulator {} V\n\
+         per-pass maps ({} passes from the board's line recorder, {} simulated): differ by at most {:.3e} V, {} pixels in any bit\n\
+         dip image PSNR against the spectrum minima: PIL {:.2} dB, simulator {:.2} dB\n\
+         throughput over QEMU's UART: {:.0} samples/s round trip ({} B request frames; {:.2} s for the scan, the simulator {:.3} s), {:.0} pings/s ({} pings)",
         r.firmware,
         r.numeric,
+        r.law,
+        r.dip.name(),
         r.pixels,
         r.pixels,
         r.dwell,
@@ -846,63 +741,19 @@ pub fn format_report(r: &PilReport) -> String {
         r.rms_dvb,
         r.differing_samples,
         r.samples,
+        r.board_start_v,
+        r.simulator_start_v,
+        r.passes.0,
+        r.passes.1,
         r.map_max_abs_diff,
+        r.differing_pixels,
         r.psnr_pil_db,
-        r.psnr_host_db,
+        r.psnr_simulator_db,
         r.samples_per_s,
         r.request_bytes,
         r.pil_seconds,
-        r.host_seconds,
+        r.simulator_seconds,
         r.pings_per_s,
         r.pings
     )
-}
-
-/// `sqdm pil`: exit 0 on success, 1 on an error or a difference above
-/// `--max-dvb`.
-pub fn run_pil_cmd(a: PilArgs) -> ExitCode {
-    let o = PilOptions {
-        elf: a.elf.unwrap_or_else(default_elf),
-        qemu: a.qemu,
-        connect: a.connect,
-        sample: a.sample,
-        pixels: a.pixels,
-        length: a.length,
-        dwell: a.dwell,
-        seed: a.seed,
-        pings: a.pings,
-        controller: match a.controller {
-            PilLaw::Stc => ControllerKind::Stc,
-            PilLaw::Esc => ControllerKind::Esc,
-        },
-        progress: true,
-    };
-    let report = match run_pil(&o) {
-        Ok(r) => r,
-        Err(e) => {
-            eprintln!("error: {e}");
-            return ExitCode::FAILURE;
-        }
-    };
-    if a.json {
-        match serde_json::to_string_pretty(&report) {
-            Ok(s) => println!("{s}"),
-            Err(e) => {
-                eprintln!("error: {e}");
-                return ExitCode::FAILURE;
-            }
-        }
-    } else {
-        println!("{}", format_report(&report));
-    }
-    match a.max_dvb {
-        Some(limit) if report.max_abs_dvb.is_nan() || report.max_abs_dvb > limit => {
-            eprintln!(
-                "error: max |ΔVb| = {:.3e} V exceeds --max-dvb {limit:.3e} V",
-                report.max_abs_dvb
-            );
-            ExitCode::FAILURE
-        }
-        _ => ExitCode::SUCCESS,
-    }
 }

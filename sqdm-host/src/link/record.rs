@@ -8,12 +8,13 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use sqdm_core::Direction;
-use sqdm_hal::protocol::{TelemetrySample, WireError};
+use sqdm_hal::protocol::{BoardParams, TelemetrySample, WireError};
 
 use super::client::{Client, Line};
 use super::error::LinkError;
 use crate::io::{write_gsf, write_npy, GsfMeta, Map2};
+use crate::sim::image::{dip_image, ImageBasis, ImageSource};
+use crate::sim::scan::PassMaps;
 
 /// What to record.
 #[derive(Clone, Debug)]
@@ -47,6 +48,13 @@ pub struct Recording {
     pub reconnects: u32,
     /// The dip recorded (`neg`/`pos`), from the board's parameters.
     pub dip: String,
+    /// The board's parameters during the recording.
+    pub params: BoardParams,
+    /// The dip image by the one image rule ([`crate::sim::image`]): what
+    /// `sqdm potential` combines, V.
+    pub image: Map2,
+    /// What the image was made from (written as `{dip}_basis.json`).
+    pub basis: ImageBasis,
     /// Files written.
     pub files: Vec<PathBuf>,
 }
@@ -84,8 +92,9 @@ pub fn record(
             Err(e) => return Err(e),
         }
     };
-    let pixels = usize::from(params.feedforward.bins);
-    let length_a = f64::from(params.feedforward.x_end - params.feedforward.x_start);
+    let layout = params.controller.feedforward;
+    let pixels = usize::from(layout.bins);
+    let length_a = f64::from(layout.x_end - layout.x_start);
     if opts.decimation > 0 {
         client.subscribe(opts.decimation)?;
     }
@@ -150,15 +159,25 @@ pub fn record(
             Err(e) => return Err(e),
         }
     }
-    let (forward, backward) = maps(&lines, pixels, opts.lines as usize, length_a)?;
+    let maps = maps(&lines, pixels, opts.lines as usize, length_a)?;
+    let basis = ImageBasis {
+        dip: params.controller.dip,
+        feedback: params.controller.feedback,
+        operating_point: params.operating_point()?,
+        model: params.model,
+    };
+    let (image, _) = dip_image(&maps, None, &basis, ImageSource::Bias)?;
     let mut rec = Recording {
-        forward,
-        backward,
+        forward: maps.forward,
+        backward: maps.backward,
+        image,
+        basis,
         telemetry,
         telemetry_dropped: dropped,
         passes: lines.len(),
         reconnects,
-        dip: params.dip.name().to_string(),
+        dip: params.controller.dip.name().to_string(),
+        params,
         files: Vec::new(),
     };
     rec.files = write_recording(&opts.out, &rec)?;
@@ -172,36 +191,33 @@ pub fn maps(
     pixels: usize,
     rows: usize,
     length_angstrom: f64,
-) -> Result<(Map2, Map2), LinkError> {
-    let mut fwd = vec![f64::NAN; pixels * rows];
-    let mut bwd = vec![f64::NAN; pixels * rows];
-    for (pass, line) in lines {
-        let row = (*pass / 2) as usize;
-        if row >= rows {
-            continue;
-        }
-        let target = match line.direction {
-            Direction::Forward => &mut fwd,
-            Direction::Backward => &mut bwd,
-        };
-        for (i, v) in line.values.iter().take(pixels).enumerate() {
-            target[row * pixels + i] = f64::from(*v);
-        }
-    }
+) -> Result<PassMaps, LinkError> {
     let x_m = length_angstrom * 1e-10;
     let y_m = x_m * rows as f64 / pixels.max(1) as f64;
-    Ok((
-        Map2::new(pixels, rows, fwd, x_m, y_m).map_err(invalid)?,
-        Map2::new(pixels, rows, bwd, x_m, y_m).map_err(invalid)?,
-    ))
+    let mut maps = PassMaps::new(pixels, rows, x_m, y_m)?;
+    for (pass, line) in lines {
+        let values: Vec<f32> = line.values.iter().take(pixels).copied().collect();
+        maps.put(*pass, line.direction, &values);
+    }
+    Ok(maps)
 }
 
-/// Writes `{dip}_forward/backward.{npy,gsf}` and `telemetry.csv`.
+/// Writes `{dip}_forward/backward.{npy,gsf}` (the per-pass maps),
+/// `{dip}.{npy,gsf}` (the dip image), `{dip}_basis.json` (the law, its
+/// operating point and model) and `telemetry.csv`.
 pub fn write_recording(dir: &Path, rec: &Recording) -> Result<Vec<PathBuf>, LinkError> {
     std::fs::create_dir_all(dir).map_err(|e| invalid(format!("{}: {e}", dir.display())))?;
     let mut files = Vec::new();
-    for (name, map) in [("forward", &rec.forward), ("backward", &rec.backward)] {
-        let stem = format!("{}_{name}", rec.dip);
+    for (name, map) in [
+        ("forward", &rec.forward),
+        ("backward", &rec.backward),
+        ("image", &rec.image),
+    ] {
+        let stem = if name == "image" {
+            rec.dip.clone()
+        } else {
+            format!("{}_{name}", rec.dip)
+        };
         let npy = dir.join(format!("{stem}.npy"));
         let gsf = dir.join(format!("{stem}.gsf"));
         write_npy(&npy, map).map_err(invalid)?;
@@ -213,6 +229,10 @@ pub fn write_recording(dir: &Path, rec: &Recording) -> Result<Vec<PathBuf>, Link
         files.push(npy);
         files.push(gsf);
     }
+    let basis = dir.join(format!("{}_basis.json", rec.dip));
+    let text = serde_json::to_string_pretty(&rec.basis).map_err(invalid)?;
+    std::fs::write(&basis, text).map_err(|e| invalid(format!("{}: {e}", basis.display())))?;
+    files.push(basis);
     let csv = dir.join("telemetry.csv");
     let mut f = std::io::BufWriter::new(
         std::fs::File::create(&csv).map_err(|e| invalid(format!("{}: {e}", csv.display())))?,

@@ -11,20 +11,21 @@
 //!   (Figs. influenceDipDepth/Width).
 
 use super::output::{table, write_outcome, write_report};
-use super::run::{simulate, ControllerKind, RunRecord, SimConfig, SimOutcome};
-use super::scan::TraceSpec;
+use super::run::{simulate, RunRecord, SimConfig, SimOutcome};
+use super::scan::{ScanSetup, TraceSpec};
 use super::SimError;
 use crate::io::{plot_lines, plot_sweep, Panel, Series, SeriesStyle};
+use crate::laws::label;
 use rayon::prelude::*;
 use serde::Serialize;
 use sqdm_core::{
     ControllerParams, Dip, DipPositions, EscParams, FeedbackParams, FeedforwardParams, LimitParams,
-    Plant, PlantParams, Spectrum, TwoDof, TwoDofState,
+    PlantParams, Spectrum,
 };
 use std::path::Path;
 
 /// Which experiment.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Experiment {
     /// Time evolution of Vb (Figs. Sim1_negDip/posDip).
@@ -37,11 +38,41 @@ pub enum Experiment {
     ScanTime,
     /// Dip depth and width influence (Figs. influenceDipDepth/Width).
     DipShape,
-    /// `--method sqdm` against `--method paper`: every sample at 2 h, the
-    /// island at 30 and 15 min, and the noise floor on a flat sample.
+    /// The `sqdm` tracker against the paper's ESC and STC: every sample at
+    /// 2 h, the island at 30 and 15 min, and the noise floor on a flat
+    /// sample.
     Headline,
     /// All of the above.
     All,
+}
+
+impl Experiment {
+    /// The names, as the command line takes them.
+    pub const NAMES: [&'static str; 7] = [
+        "evolution",
+        "images",
+        "table",
+        "scan-time",
+        "dip-shape",
+        "headline",
+        "all",
+    ];
+}
+
+impl std::str::FromStr for Experiment {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Ok(match s {
+            "evolution" => Self::Evolution,
+            "images" => Self::Images,
+            "table" => Self::Table,
+            "scan-time" => Self::ScanTime,
+            "dip-shape" => Self::DipShape,
+            "headline" => Self::Headline,
+            "all" => Self::All,
+            _ => return Err(format!("{s:?}: use {}", Self::NAMES.join(", "))),
+        })
+    }
 }
 
 fn io_err(e: impl std::fmt::Display) -> SimError {
@@ -56,7 +87,7 @@ fn mkdir(dir: &Path) -> Result<(), SimError> {
 /// where the island begins (35 % of the map height).
 pub fn evolution_window(cfg: &SimConfig) -> (f64, f64) {
     let lines = cfg.sample.v_neg.height() as f64;
-    let line_time = 2.0 * cfg.raster().pass_time_s;
+    let line_time = 2.0 * cfg.pass_time_s();
     let start = (0.35 * lines).floor() * line_time;
     (start, start + 600.0)
 }
@@ -93,7 +124,7 @@ pub fn evolution(
             for d in &outcome.dips {
                 // STC sits e_STC off the minimum by design: plot it corrected,
                 // as the image is.
-                let shift = d.record.stc_offset_v.unwrap_or(0.0);
+                let shift = f64::from(d.scan.operating_point.image.offset());
                 let pts: Vec<(f64, f64)> = d
                     .scan
                     .trace
@@ -115,15 +146,7 @@ pub fn evolution(
                     );
                     reference_done = true;
                 }
-                let name = format!(
-                    "{}{}",
-                    if d.controller == ControllerKind::Esc {
-                        "ESC"
-                    } else {
-                        "STC"
-                    },
-                    if *ff { "+FF" } else { "" }
-                );
+                let name = format!("{}{}", label(d.law), if *ff { "+FF" } else { "" });
                 let (r, g, b) = colours[c % colours.len()];
                 c += 1;
                 let err: Vec<(f64, f64)> = d
@@ -201,17 +224,15 @@ pub fn table_experiment(
     let runs = images(base, dir, progress)?;
     let mut text = String::from("Tab. IV (Φ* images)   MSE [mV²]  PSNR [dB]   paper: MSE  PSNR\n");
     for r in runs.iter().filter(|r| r.dip == "potential") {
-        let (pm, pp) = match r.controller {
-            ControllerKind::Esc => (0.427, 63.7),
-            ControllerKind::Stc => (0.346, 64.6),
+        // The paper's Tab. IV has its two laws only.
+        let (pm, pp) = match r.controller.as_str() {
+            "esc" => (0.427, 63.7),
+            "stc" => (0.346, 64.6),
+            _ => continue,
         };
         text.push_str(&format!(
             "{:<21} {:>10.4} {:>10.2}   {:>10.3} {:>5.1}{}\n",
-            if r.controller == ControllerKind::Esc {
-                "ESC+FF"
-            } else {
-                "STC+FF"
-            },
+            format!("{}+FF", label(&r.controller)),
             r.mse_mv2,
             r.psnr_db,
             pm,
@@ -244,13 +265,17 @@ pub fn scan_time(
     let mut mse = Vec::new();
     let mut psnr = Vec::new();
     for (kind, name, (r, g, b)) in [
-        (ControllerKind::Esc, "ESC+FF", (31, 119, 180)),
-        (ControllerKind::Stc, "STC+FF", (214, 39, 40)),
+        ("esc", "ESC+FF", (31, 119, 180)),
+        ("stc", "STC+FF", (214, 39, 40)),
+        ("tracker", "tracker+FF", (44, 160, 44)),
     ] {
         let pts: Vec<&RunRecord> = runs
             .iter()
             .filter(|x| x.dip == "potential" && x.controller == kind)
             .collect();
+        if pts.is_empty() {
+            continue;
+        }
         let style = SeriesStyle::line_markers().with_color(r, g, b);
         mse.push(
             Series::new(
@@ -330,16 +355,18 @@ pub fn shape_run(
     };
     let spectrum = Spectrum::new(plant.spectrum)?;
     let v_min = spectrum.dip_minimum(Dip::Negative, dips)?;
-    let params = ControllerParams {
+    // A one-pixel "scan" over the run: the tip stays over the same dips,
+    // and the loop is the one every scan and board runs.
+    let controller = ControllerParams {
         ts: ts as f32,
         dip: Dip::Negative,
         feedback: FeedbackParams::Esc(*esc),
-        feedforward: FeedforwardParams::per_pixel(600.0, 200, 5),
+        feedforward: FeedforwardParams::per_pixel(600.0, 1, 1),
         limits: LimitParams::default(),
     };
-    let ctrl = TwoDof::<f32>::new(&params, &spectrum, dips, 256)?;
-    let mut st = TwoDofState::<f32, 256>::new(v_min as f32);
-    let mut p = Plant::new(plant, ts as f32, seed, v_min as f32, dips)?;
+    let setup = ScanSetup::parked(*plant, dips, controller, seed, SHAPE_RUN_S as f32)?;
+    let mut fe = setup.front_end(v_min as f32)?;
+    let mut sl = setup.sample_loop::<f32, 1>(v_min as f32)?;
     let steps = (SHAPE_RUN_S / ts).round() as usize;
     let kick_at = (SHAPE_KICK_S / ts).round() as usize;
     let mut trace = Vec::new();
@@ -352,10 +379,9 @@ pub fn shape_run(
     let mut settle = None;
     for n in 0..steps {
         if n == kick_at {
-            ctrl.set_bias(&mut st, (v_min + kick) as f32);
+            sl.set_bias((v_min + kick) as f32);
         }
-        let out = ctrl.step(&mut st, p.measure(), 300.0);
-        p.apply(out.vb_mod, dips);
+        let out = sl.tick(&mut fe, &mut sqdm_hal::sample_loop::NoDeadline);
         let t = n as f64 * ts;
         if n % 10 == 0 {
             trace.push((t, out.vb as f64));
@@ -384,7 +410,10 @@ pub fn shape_run(
 /// slope at t = 10 s.
 pub fn dip_shape(base: &SimConfig, dir: &Path, factors: &[f64]) -> Result<Vec<ShapeRun>, SimError> {
     mkdir(dir)?;
-    let mut esc = base.params.neg.esc;
+    let mut esc = match base.params.neg.resolve("esc", Dip::Negative, 33.3) {
+        Ok(FeedbackParams::Esc(e)) => e,
+        _ => crate::params::paper_esc(Dip::Negative),
+    };
     esc.gain = 1e-5;
     let jobs: Vec<(&str, f64)> = ["depth", "width"]
         .iter()
@@ -483,7 +512,7 @@ pub fn run_experiment(
         summary.push_str("scan time (Φ*):\n");
         for r in &pot {
             summary.push_str(&format!(
-                "  {:>4} h {:?}: MSE {:.4} mV², PSNR {:.2} dB{}\n",
+                "  {:>4} h {}: MSE {:.4} mV², PSNR {:.2} dB{}\n",
                 r.scan_time_s / 3600.0,
                 r.controller,
                 r.mse_mv2,
@@ -527,13 +556,13 @@ pub struct HeadlineRow {
     pub sqdm_recovered_pixels: usize,
 }
 
-/// `--method sqdm` against `--method paper` on the built-in samples.
+/// The `sqdm` tracker against the paper's ESC and STC on the built-in
+/// samples.
 pub fn headline(
     base: &SimConfig,
     dir: &Path,
     progress: &(dyn Fn(u64) + Sync),
 ) -> Result<(Vec<HeadlineRow>, String), SimError> {
-    use super::run::Method;
     use super::sample::BuiltIn;
     mkdir(dir)?;
     let n = base.pixels();
@@ -553,13 +582,11 @@ pub fn headline(
             let mut paper = base.clone();
             paper.sample = built.clone();
             paper.scan_time_s = t;
-            paper.method = Method::Paper;
             paper.feedforward = true;
-            paper.controllers = vec![ControllerKind::Esc, ControllerKind::Stc];
+            paper.laws = vec!["esc", "stc"];
             paper.trace = None;
             let mut sq = paper.clone();
-            sq.method = Method::Sqdm;
-            sq.controllers = vec![ControllerKind::Stc];
+            sq.laws = vec!["tracker"];
             let p = simulate(&paper, progress)?;
             let s = simulate(&sq, progress)?;
             let pot = |o: &SimOutcome| -> Vec<RunRecord> {
@@ -593,7 +620,7 @@ pub fn headline(
         )
     };
     for r in &rows {
-        let find = |c: ControllerKind| {
+        let find = |c: &str| {
             r.paper
                 .iter()
                 .find(|x| x.controller == c)
@@ -604,8 +631,8 @@ pub fn headline(
             "                      {:<9} {:>6} min {:<15} {:<15} {:<11} {}\n",
             r.sample,
             r.scan_time_s / 60.0,
-            find(ControllerKind::Esc),
-            find(ControllerKind::Stc),
+            find("esc"),
+            find("stc"),
             cell(&r.sqdm),
             r.sqdm_recovered_pixels
         ));

@@ -2,12 +2,17 @@
 //!
 //! * [`sample`]: built-in samples (Φ* from dipoles above a metal) and the
 //!   dip maps that produce them;
-//! * [`scan`]: the raster scan of one dip map through plant and loop;
-//! * [`run`]: whole simulations (both dips, ESC/STC, Φ* images);
+//! * [`map`]: the dip map under the tip (nearest or interpolated);
+//! * [`scan`]: the scan of one dip map through sqdm-hal's sample loop on the
+//!   emulated microscope, as a board runs it;
+//! * [`image`]: per-pass maps to the image of a dip (one rule for every tool);
+//! * [`run`]: whole simulations (both dips, any law, Φ* images);
 //! * [`metrics`]: MSE, PSNR, error extremes;
 //! * [`output`]: PNG figures, `.npy`/`.gsf` maps and `report.json`.
 
 pub mod experiments;
+pub mod image;
+pub mod map;
 pub mod metrics;
 pub mod output;
 pub mod run;

@@ -1,22 +1,14 @@
 //! Files a simulation writes: figures, maps and the report.
 
 use super::metrics::error_map;
-use super::run::{
-    potential_error, ControllerKind, DipResult, PotentialResult, RunRecord, SimOutcome,
-};
+use super::run::{potential_error, DipResult, PotentialResult, RunRecord, SimOutcome};
 use super::SimError;
 use crate::io::{render_map_with, write_gsf, write_npy, Colormap, GsfMeta, Map2, MapPlot};
+use crate::laws::label;
 use std::path::{Path, PathBuf};
 
 fn io_err(e: impl std::fmt::Display) -> SimError {
     SimError::Io(e.to_string())
-}
-
-fn controller_name(c: ControllerKind) -> &'static str {
-    match c {
-        ControllerKind::Esc => "esc",
-        ControllerKind::Stc => "stc",
-    }
 }
 
 /// Writes a map as `.npy`, `.gsf` and a PNG with colour bar.
@@ -38,22 +30,18 @@ pub fn write_map_files(
 }
 
 /// The file stem of a run.
-pub fn stem(dip: &str, c: ControllerKind, feedforward: bool) -> String {
-    format!(
-        "{dip}_{}{}",
-        controller_name(c),
-        if feedforward { "_ff" } else { "" }
-    )
+pub fn stem(dip: &str, law: &str, feedforward: bool) -> String {
+    format!("{dip}_{law}{}", if feedforward { "_ff" } else { "" })
 }
 
 fn write_dip(dir: &Path, d: &DipResult, ff: bool) -> Result<(), SimError> {
-    let s = stem(d.dip.name(), d.controller, ff);
+    let s = stem(d.dip.name(), d.law, ff);
     let name = if d.dip.name() == "neg" {
         "V⁻"
     } else {
         "V⁺"
     };
-    let label = controller_name(d.controller).to_uppercase();
+    let label = label(d.law);
     write_map_files(
         dir,
         &s,
@@ -73,12 +61,8 @@ fn write_dip(dir: &Path, d: &DipResult, ff: bool) -> Result<(), SimError> {
 }
 
 fn write_potential(dir: &Path, p: &PotentialResult, ff: bool) -> Result<(), SimError> {
-    let s = stem("phi", p.controller, ff);
-    let label = format!(
-        "{}{}",
-        controller_name(p.controller).to_uppercase(),
-        if ff { "+FF" } else { "" }
-    );
+    let s = stem("phi", p.law, ff);
+    let label = format!("{}{}", label(p.law), if ff { "+FF" } else { "" });
     write_map_files(
         dir,
         &s,
@@ -133,7 +117,7 @@ pub fn table(runs: &[RunRecord]) -> String {
         s.push_str(&format!(
             "{:<10} {:<11} {:<4} {:>9.4}  {:>9.2}  {:>12.3}  {:>12.3}  {:>7}  {}\n",
             r.dip,
-            controller_name(r.controller),
+            r.controller,
             if r.feedforward { "on" } else { "off" },
             r.mse_mv2,
             r.psnr_db,

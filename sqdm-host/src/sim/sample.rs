@@ -56,7 +56,7 @@ impl Sample {
 }
 
 /// The built-in samples.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum BuiltIn {
     /// A molecular island of ~300 molecules, isolated molecules and
@@ -68,6 +68,24 @@ pub enum BuiltIn {
     Step,
     /// A flat sample (Φ* = 0 everywhere): the noise floor of a method.
     Flat,
+}
+
+impl BuiltIn {
+    /// The names, as the command line takes them.
+    pub const NAMES: [&'static str; 4] = ["island", "contrast", "step", "flat"];
+}
+
+impl std::str::FromStr for BuiltIn {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Ok(match s {
+            "island" => Self::Island,
+            "contrast" => Self::Contrast,
+            "step" => Self::Step,
+            "flat" => Self::Flat,
+            _ => return Err(format!("{s:?}: use {}", Self::NAMES.join(", "))),
+        })
+    }
 }
 
 /// Height of the quantum dot above the surface, Å (paper: 20 Å).

@@ -1,118 +1,263 @@
-//! The scan engine: a raster scan of one dip map through plant and loop.
+//! The scan of one dip map, run exactly as a board runs it: sqdm-hal's
+//! [`SampleLoop`] on the emulated microscope ([`PlantFrontEnd`]: sqdm-core's
+//! plant under sqdm-hal's [`ScanGenerator`] over a [`DipGrid`]), the dip
+//! maps recorded per pass by the board's own line recorder
+//! ([`PassRecorder`]: pixel means of Vb binned by the measured x, passes
+//! from the loop's line detector).
 //!
-//! Every line is scanned forward then backward (Sec. IV-C). Per sample:
-//! the ADC reads the PLL ([`Plant::measure`]), the 2DOF controller steps on
-//! Δf and the measured x, and the DAC holds the new bias for the period
-//! with the dips of the current position ([`Plant::apply`]). The dip map is
-//! the pixel mean of Vb (without dither) over each pass.
+//! [`ScanSetup`] is the one description of such a scan. The simulator runs
+//! it here; the emulated board builds its scanning front end and loop from
+//! it; `sqdm pil` drives the firmware with its front end and compares with
+//! [`run_scan`]. So the three give the same per-pass maps to the bit for
+//! the same map, seed and settings.
+//!
+//! # What is fixed, and stated
+//!
+//! * The front end is ideal by default (no converter quantisation:
+//!   [`Microscope::converters`] `None`); with the intended board's
+//!   converters every reading and write goes through their codes.
+//! * The noise stream of a scan of dip `d` is
+//!   [`scan_seed`]`(seed, d)`, starting at the scan's first sample.
+//! * The loop starts at the law's operating point on the model at the first
+//!   pixel ([`ControllerParams::operating_point`], procedure step 2), Running,
+//!   with the feedforward switched on or off before the first sample; a
+//!   switched-on feedforward engages after
+//!   `feedforward.engage_after_passes` passes.
 
+use serde::Serialize;
+use sqdm_core::{ControllerParams, Dip, OperatingPoint, PlantParams, Real, SpectrumModel, Status};
+use sqdm_hal::drivers::ad5791::Ad5791Config;
+use sqdm_hal::emulation::{scan_seed, Converters, PlantFrontEnd, ScanGenerator, ScanParams};
+use sqdm_hal::frontend::{BiasRange, LineDetector};
+use sqdm_hal::recorder::{PassImage, PassRecorder};
+use sqdm_hal::sample_loop::{Events, LoopConfig, NoDeadline, SampleLoop};
+
+use super::map::DipGrid;
 use super::SimError;
 use crate::io::Map2;
-use serde::Serialize;
-use sqdm_core::feedforward::Direction;
-use sqdm_core::{
-    ControllerParams, Dip, DipPositions, Plant, PlantParams, Real, Spectrum, TwoDof, TwoDofState,
-};
 
 /// Feedforward buffer capacity of the simulator (bins ≤ this).
 pub const FF_CAPACITY: usize = 1024;
 
-/// How the dip positions vary between pixel centres.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, clap::ValueEnum, Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Interpolation {
-    /// Piecewise constant per pixel (the paper's simulation).
-    #[default]
-    Nearest,
-    /// Linear in x between pixel centres along the line.
-    Bilinear,
-}
-
-/// The raster: geometry and timing of one dip map.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
-pub struct Raster {
-    /// Pixels per line (the number of lines comes from the map).
-    pub pixels: usize,
-    /// Side of the square, Å.
-    pub size_angstrom: f64,
-    /// Time for one pass (half a line), s: T_scan / (2·pixels).
-    pub pass_time_s: f64,
+/// The emulated microscope of a scan: the raster, the sample, the plant,
+/// the noise seed and the front end (window, converters). The simulator,
+/// the emulated board and `sqdm pil` build their front ends from it.
+#[derive(Clone, Debug)]
+pub struct Microscope {
+    /// The raster (line length, pixels, lines, pass time, speed variation).
+    pub scan: ScanParams,
     /// Sample period, s.
-    pub ts: f64,
-    /// Relative speed variation within a pass: speed ∝ 1 − a·cos(2πt/T)
-    /// (0 = constant speed; must be < 1).
-    pub speed_variation: f64,
+    pub ts: f32,
+    /// The sample: dip positions per pixel.
+    pub map: DipGrid,
+    /// The microscope model.
+    pub plant: PlantParams,
+    /// Noise seed of the run (a scan of dip `d` draws `scan_seed(seed, d)`).
+    pub seed: u64,
+    /// The front end's safe bias window, V (a loop's clamp must lie inside).
+    pub window: (f32, f32),
+    /// Converter model (`None`: an ideal front end).
+    pub converters: Option<Converters>,
 }
 
-impl Raster {
-    /// A raster for a whole dip map scanned in `scan_time_s`.
-    pub fn new(pixels: usize, size_angstrom: f64, scan_time_s: f64, ts: f64) -> Self {
-        Self {
-            pixels,
-            size_angstrom,
-            pass_time_s: scan_time_s / (2.0 * pixels as f64),
-            ts,
-            speed_variation: 0.0,
-        }
-    }
-
-    /// Samples per pass (at least one per pixel is required).
-    pub fn samples_per_pass(&self) -> usize {
-        (self.pass_time_s / self.ts).round().max(1.0) as usize
-    }
-
-    /// Pixel pitch, Å.
-    pub fn pitch(&self) -> f64 {
-        self.size_angstrom / self.pixels as f64
-    }
-
-    /// The fast-axis position at sample `k` of a pass, Å. Sample k is taken
-    /// at the middle of its period, so a pass covers the pixels symmetrically.
-    pub fn x(&self, k: usize, direction: Direction) -> f64 {
-        let u = (k as f64 + 0.5) / self.samples_per_pass() as f64;
-        let a = self.speed_variation;
-        let p = u - a * (std::f64::consts::TAU * u).sin() / std::f64::consts::TAU;
-        match direction {
-            Direction::Forward => self.size_angstrom * p,
-            Direction::Backward => self.size_angstrom * (1.0 - p),
-        }
-    }
-
-    /// Pixel column of position `x` (clamped to the map).
-    pub fn column(&self, x: f64) -> usize {
-        ((x / self.pitch()).max(0.0) as usize).min(self.pixels - 1)
-    }
-
-    /// Checks the raster can be scanned.
+impl Microscope {
+    /// Checks that the raster can be scanned (before any work): at least
+    /// one sample per pixel and pass.
     pub fn validate(&self) -> Result<(), SimError> {
-        if self.pixels < 2 || self.pixels > FF_CAPACITY {
+        let spp = f64::from(self.scan.pass_time) / f64::from(self.ts);
+        // NaN (a non-finite pass time) fails too.
+        let enough = spp.round() >= f64::from(self.scan.pixels);
+        if !enough {
             return Err(SimError::Invalid(format!(
-                "pixels = {}: must lie in 2..={FF_CAPACITY}",
-                self.pixels
-            )));
-        }
-        if !(self.size_angstrom.is_finite() && self.size_angstrom > 0.0) {
-            return Err(SimError::Invalid(format!(
-                "size = {} Å: must be positive",
-                self.size_angstrom
-            )));
-        }
-        if !(0.0..0.95).contains(&self.speed_variation) {
-            return Err(SimError::Invalid(format!(
-                "speed variation = {}: must lie in [0, 0.95)",
-                self.speed_variation
-            )));
-        }
-        if self.samples_per_pass() < self.pixels {
-            return Err(SimError::Invalid(format!(
-                "a pass of {:.3} s at Ts = {} s has {} samples for {} pixels: scan slower or sample faster",
-                self.pass_time_s,
+                "a pass of {:.3} s at Ts = {} s has {:.0} samples for {} pixels: scan slower or sample faster",
+                self.scan.pass_time,
                 self.ts,
-                self.samples_per_pass(),
-                self.pixels
+                spp.round(),
+                self.scan.pixels
             )));
         }
         Ok(())
+    }
+
+    /// The safe bias window on the intended board's DAC.
+    pub fn bias_window(&self) -> Result<BiasRange, SimError> {
+        let dac = Ad5791Config::board().map_err(|e| SimError::Invalid(format!("DAC: {e:?}")))?;
+        BiasRange::new(self.window.0, self.window.1, dac.scale()).map_err(|e| {
+            SimError::Invalid(format!(
+                "bias window [{}, {}] V: {e:?}",
+                self.window.0, self.window.1
+            ))
+        })
+    }
+
+    /// The raster as the front end runs it.
+    pub fn generator(&self) -> Result<ScanGenerator, SimError> {
+        self.validate()?;
+        Ok(ScanGenerator::new(self.scan, self.ts)?)
+    }
+
+    /// The microscope at the scan's first sample, the DAC at `vb0` and the
+    /// PLL settled there, drawing the noise stream of `dip`.
+    pub fn front_end(&self, dip: Dip, vb0: f32) -> Result<PlantFrontEnd<DipGrid>, SimError> {
+        let fe = PlantFrontEnd::new(
+            &self.plant,
+            scan_seed(self.seed, dip),
+            vb0,
+            self.generator()?,
+            self.map.clone(),
+            self.bias_window()?,
+        )?;
+        match self.converters {
+            None => Ok(fe),
+            Some(c) => fe
+                .with_converters(c)
+                .map_err(|e| SimError::Invalid(format!("converters: {e:?}"))),
+        }
+    }
+
+    /// Samples of the whole frame.
+    pub fn samples(&self) -> Result<u64, SimError> {
+        Ok(self.generator()?.samples_per_frame())
+    }
+}
+
+/// Everything one dip-map scan is made of: the microscope and the loop.
+#[derive(Clone, Debug)]
+pub struct ScanSetup {
+    /// The emulated microscope.
+    pub microscope: Microscope,
+    /// The controller (its dip is the dip scanned).
+    pub controller: ControllerParams,
+    /// The spectrum model the controller is built on.
+    pub model: SpectrumModel,
+    /// Feedforward switched on before the first sample.
+    pub feedforward: bool,
+    /// Line detector hysteresis, Å.
+    pub hysteresis: f32,
+}
+
+impl ScanSetup {
+    /// The tip held over one spot with the dips at `dips` for `seconds`
+    /// (a one-pixel "scan" of one line): for runs at a fixed position
+    /// through the very same loop, e.g. the dip-shape experiments and the
+    /// demo. Ideal front end, ±10 V window, no feedforward.
+    pub fn parked(
+        plant: PlantParams,
+        dips: sqdm_core::DipPositions,
+        controller: ControllerParams,
+        seed: u64,
+        seconds: f32,
+    ) -> Result<Self, SimError> {
+        Ok(Self {
+            microscope: Microscope {
+                scan: ScanParams::new(controller.feedforward.x_end, 1, 1, seconds),
+                ts: controller.ts,
+                map: DipGrid::new(1, 1, controller.feedforward.x_end, vec![dips])?,
+                plant,
+                seed,
+                window: (-10.0, 10.0),
+                converters: None,
+            },
+            controller,
+            model: SpectrumModel {
+                spectrum: plant.spectrum,
+                dips,
+            },
+            feedforward: false,
+            hysteresis: sqdm_hal::frontend::DEFAULT_HYSTERESIS_ANGSTROM,
+        })
+    }
+
+    /// The dip scanned.
+    pub fn dip(&self) -> Dip {
+        self.controller.dip
+    }
+
+    /// Checks the raster (see [`Microscope::validate`]).
+    pub fn validate(&self) -> Result<(), SimError> {
+        self.microscope.validate()
+    }
+
+    /// Where the loop starts: the law's operating point on the model at its
+    /// first pixel.
+    pub fn operating_point(&self) -> Result<OperatingPoint, SimError> {
+        Ok(self
+            .controller
+            .operating_point(&self.model.build()?, self.model.dips)?)
+    }
+
+    /// The microscope of the scanned dip at its first sample, the DAC at
+    /// `vb0`.
+    pub fn front_end(&self, vb0: f32) -> Result<PlantFrontEnd<DipGrid>, SimError> {
+        self.microscope.front_end(self.dip(), vb0)
+    }
+
+    /// The loop settings: the window and a fresh line detector.
+    pub fn loop_config(&self) -> Result<LoopConfig, SimError> {
+        let detector = LineDetector::new(self.hysteresis)
+            .map_err(|e| SimError::Invalid(format!("line detector hysteresis: {e:?}")))?;
+        Ok(LoopConfig::new(self.microscope.bias_window()?, detector))
+    }
+
+    /// The loop at bias `vb0`, running, the feedforward as configured.
+    pub fn sample_loop<T: Real, const N: usize>(
+        &self,
+        vb0: f32,
+    ) -> Result<SampleLoop<T, N>, SimError> {
+        let controller =
+            sqdm_core::TwoDof::new(&self.controller, &self.model.build()?, self.model.dips, N)?;
+        let mut l = SampleLoop::new(controller, vb0, self.loop_config()?)
+            .map_err(|e| SimError::Invalid(e.to_string()))?;
+        l.set_feedforward(self.feedforward);
+        l.resume();
+        Ok(l)
+    }
+}
+
+/// Forward and backward dip maps, one row per line, from the passes a
+/// loop recorded (the value of a pixel no sample reached is NaN).
+#[derive(Clone, Debug, PartialEq)]
+pub struct PassMaps {
+    /// Forward passes, V.
+    pub forward: Map2,
+    /// Backward passes, V.
+    pub backward: Map2,
+}
+
+impl PassMaps {
+    /// Empty (all NaN) maps of `width × height` pixels over the given size.
+    pub fn new(
+        width: usize,
+        height: usize,
+        x_real_m: f64,
+        y_real_m: f64,
+    ) -> Result<Self, SimError> {
+        let empty = || {
+            Map2::filled(width, height, f64::NAN, x_real_m, y_real_m)
+                .map_err(|e| SimError::Invalid(e.to_string()))
+        };
+        Ok(Self {
+            forward: empty()?,
+            backward: empty()?,
+        })
+    }
+
+    /// Puts one pass (`values` left to right) into line `pass / 2` of the
+    /// map of its direction; passes beyond the maps are ignored.
+    pub fn put(&mut self, pass: u32, direction: sqdm_core::Direction, values: &[f32]) {
+        let map = match direction {
+            sqdm_core::Direction::Forward => &mut self.forward,
+            sqdm_core::Direction::Backward => &mut self.backward,
+        };
+        let (w, h) = map.shape();
+        let line = (pass / 2) as usize;
+        if line >= h {
+            return;
+        }
+        let row = &mut map.data_mut()[line * w..(line + 1) * w];
+        for (d, v) in row.iter_mut().zip(values) {
+            *d = f64::from(*v);
+        }
     }
 }
 
@@ -136,39 +281,27 @@ pub struct TraceSpec {
     pub until_s: f64,
 }
 
-/// Everything about one dip-map scan.
-#[derive(Clone, Debug)]
-pub struct ScanSpec {
-    /// Geometry and timing.
-    pub raster: Raster,
-    /// Dip positions between pixel centres.
-    pub interpolation: Interpolation,
-    /// Switch the feedforward on after this many lines (None: never).
-    pub feedforward_after_lines: Option<usize>,
-    /// Plant noise seed.
-    pub seed: u64,
-    /// Optional time-evolution recording.
+/// What a run records besides the dip maps.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct RunOptions {
+    /// The time evolution, if wanted.
     pub trace: Option<TraceSpec>,
-    /// An optional bias step at a given time: (t in s, ΔV in V), for the
-    /// dip-shape experiments (bias moved onto the other slope).
+    /// A bias step at a given time: (t in s, ΔV in V), for the dip-shape
+    /// experiments (bias moved onto the other slope).
     pub kick: Option<(f64, f64)>,
-    /// The spectrum model and first-pixel dip positions the controller is
-    /// built on (`None`: the plant's spectrum and the map's first pixel).
-    pub model: Option<(sqdm_core::SpectrumParams, DipPositions)>,
+    /// Also record the maps of the law's dip estimate.
+    pub estimate: bool,
 }
 
 /// The result of one dip-map scan.
 #[derive(Clone, Debug)]
 pub struct DipScan {
-    /// Pixel mean of Vb over the forward passes, V.
-    pub forward: Map2,
-    /// Pixel mean of Vb over the backward passes, V.
-    pub backward: Map2,
-    /// Pixel mean of the loop's dip estimate over the forward passes, V
-    /// (equal to `forward` for ESC and STC).
-    pub forward_estimate: Map2,
-    /// The same over the backward passes, V.
-    pub backward_estimate: Map2,
+    /// Pixel means of Vb per pass, as the board's line recorder keeps them.
+    pub maps: PassMaps,
+    /// The same of the law's dip estimate (if recorded).
+    pub estimate: Option<PassMaps>,
+    /// Where the loop started and what its bias stands for.
+    pub operating_point: OperatingPoint,
     /// Pixels where the loop was re-acquiring the dip (recovery) for at
     /// least one sample, either pass.
     pub recovered_pixels: usize,
@@ -185,6 +318,8 @@ pub struct DipScan {
     pub off_dip_samples: u64,
     /// Samples simulated.
     pub samples: u64,
+    /// Every sample's image bias Vb (only when asked, for comparisons).
+    pub vb: Vec<f32>,
 }
 
 /// A dip counts as lost when Vb is more than this many dip widths from
@@ -199,204 +334,178 @@ impl DipScan {
     }
 }
 
-/// Where the samples of one pass fall, computed once per scan: the speed
-/// profile costs a sine and a pixel column a division per sample.
-struct PassGeometry {
-    /// Position of each sample, Å.
-    x: Vec<f32>,
-    /// Bilinear weights per sample: the two pixel columns around it and
-    /// the fraction towards the second.
-    lerp: Vec<(usize, usize, f32)>,
-    /// Consecutive samples over the same pixel column: (column, samples).
-    runs: Vec<(usize, std::ops::Range<usize>)>,
+/// Records passes into maps: the recorder of each value and the maps.
+struct Recording {
+    recorder: Box<PassRecorder<FF_CAPACITY>>,
+    image: Box<PassImage<FF_CAPACITY>>,
+    maps: PassMaps,
 }
 
-impl PassGeometry {
-    fn new(raster: &Raster, direction: Direction) -> Self {
-        let n = raster.pixels;
-        let pitch = raster.pitch();
-        let spp = raster.samples_per_pass();
-        let mut geometry = Self {
-            x: Vec::with_capacity(spp),
-            lerp: Vec::with_capacity(spp),
-            runs: Vec::with_capacity(n),
-        };
-        for k in 0..spp {
-            let x = raster.x(k, direction);
-            let col = raster.column(x);
-            let u = x / pitch - 0.5;
-            let c0 = (u.floor().max(0.0) as usize).min(n - 1);
-            let c1 = (c0 + 1).min(n - 1);
-            let f = (u - c0 as f64).clamp(0.0, 1.0) as f32;
-            geometry.x.push(x as f32);
-            geometry.lerp.push((c0, c1, f));
-            match geometry.runs.last_mut() {
-                Some((c, samples)) if *c == col => samples.end = k + 1,
-                _ => geometry.runs.push((col, k..k + 1)),
-            }
+impl Recording {
+    fn new(maps: PassMaps) -> Self {
+        Self {
+            recorder: Box::new(PassRecorder::IDLE),
+            image: Box::new(PassImage::EMPTY),
+            maps,
         }
-        geometry
+    }
+
+    fn finish(&mut self) {
+        if self.recorder.finish(&mut self.image) {
+            let img = &self.image;
+            self.maps.put(img.pass, img.direction, img.line());
+        }
+    }
+
+    fn begin(
+        &mut self,
+        pass: u32,
+        direction: sqdm_core::Direction,
+        layout: &sqdm_core::FeedforwardParams,
+    ) {
+        self.finish();
+        self.recorder
+            .begin(pass, direction, layout.x_start, layout.x_end, layout.bins);
     }
 }
 
-/// Scans one dip map with the loop running on numeric type `T`.
+/// Scans one dip map of `setup` with the loop running on numeric type `T`.
 ///
-/// `dips` holds the dip parameters per pixel (row-major, rows = lines in
-/// scan order); `reference` the per-pixel reference bias (the spectrum
-/// minimum) used for the dip-lost verdict and the trace; `vb0` the bias the
-/// loop starts at (procedure step 2).
-#[allow(clippy::too_many_arguments)]
-pub fn scan_dip<T: Real>(
-    params: &ControllerParams,
-    plant: &PlantParams,
-    dips: &[DipPositions],
+/// `reference` holds the per-pixel reference bias (the spectrum minimum,
+/// row-major) for the dip-lost verdict and the trace; `keep_vb` keeps every
+/// sample's Vb (for bit comparisons).
+pub fn run_scan<T: Real>(
+    setup: &ScanSetup,
     reference: &[f64],
-    vb0: f64,
-    spec: &ScanSpec,
+    opts: &RunOptions,
+    keep_vb: bool,
     progress: &(dyn Fn(u64) + Sync),
 ) -> Result<DipScan, SimError> {
-    let raster = &spec.raster;
-    raster.validate()?;
-    let n = raster.pixels;
-    let lines = dips.len() / n;
-    if lines == 0 || dips.len() != n * lines || reference.len() != dips.len() {
+    let m = &setup.microscope;
+    let (w, h) = (usize::from(m.map.width()), usize::from(m.map.height()));
+    if reference.len() != w * h || usize::from(m.scan.pixels) != w || usize::from(m.scan.lines) != h
+    {
         return Err(SimError::Invalid(format!(
-            "map has {} pixels and {} references, not whole lines of {n}",
-            dips.len(),
+            "scan of {}×{} px over a {w}×{h} map with {} references",
+            m.scan.pixels,
+            m.scan.lines,
             reference.len()
         )));
     }
-    let spectrum = Spectrum::new(plant.spectrum)?;
-    let (model, start) = match &spec.model {
-        Some((m, s)) => (Spectrum::new(*m)?, *s),
-        None => (spectrum, dips[0]),
+    let op = setup.operating_point()?;
+    let vb0 = op.bias;
+    let mut fe = setup.front_end(vb0)?;
+    let mut sl = setup.sample_loop::<T, FF_CAPACITY>(vb0)?;
+    let layout = setup.controller.feedforward;
+    let spp = fe.scan().samples_per_pass() as usize;
+    let samples = fe.scan().samples_per_frame();
+    let x_m = f64::from(m.scan.length) * 1e-10;
+    let y_m = x_m * h as f64 / w as f64;
+    let mut vb_rec = Recording::new(PassMaps::new(w, h, x_m, y_m)?);
+    let mut est_rec = if opts.estimate {
+        Some(Recording::new(PassMaps::new(w, h, x_m, y_m)?))
+    } else {
+        None
     };
-    let ctrl = TwoDof::<T>::new(params, &model, start, FF_CAPACITY)?;
-    let mut st = TwoDofState::<T, FF_CAPACITY>::new(T::from_f32(vb0 as f32));
-    let mut plant_sim = Plant::new(plant, params.ts, spec.seed, vb0 as f32, dips[0])?;
-    let width = spectrum.params().width(params.dip) as f64;
-    let off_limit = LOST_WIDTHS * width;
 
-    let spp = raster.samples_per_pass();
-    let mut sums = [vec![0.0f64; n * lines], vec![0.0f64; n * lines]];
-    let mut est_sums = [vec![0.0f64; n * lines], vec![0.0f64; n * lines]];
-    let mut counts = [vec![0u32; n * lines], vec![0u32; n * lines]];
-    let mut recovered = vec![false; n * lines];
-    let mut recovering_samples = 0u64;
+    let width = m.plant.spectrum.width(setup.dip()) as f64;
+    let off_limit = LOST_WIDTHS * width;
+    let mut recovered = vec![false; w * h];
+    let (mut recovering_samples, mut off_dip, mut run, mut longest) = (0u64, 0u64, 0usize, 0usize);
     let mut trace = Vec::new();
-    let mut run = 0usize;
-    let mut off_dip = 0u64;
-    let mut longest = 0usize;
-    let mut t_index = 0u64;
-    let kick_index = spec
+    let mut all_vb = Vec::with_capacity(if keep_vb { samples as usize } else { 0 });
+    let kick_at = opts
         .kick
-        .map(|(t, dv)| ((t / raster.ts).round() as u64, dv));
-    let passes = [
-        PassGeometry::new(raster, Direction::Forward),
-        PassGeometry::new(raster, Direction::Backward),
-    ];
-    for line in 0..lines {
-        for (d, direction) in [Direction::Forward, Direction::Backward]
-            .into_iter()
-            .enumerate()
-        {
-            ctrl.begin_pass(&mut st, direction);
-            if spec.feedforward_after_lines == Some(line) && d == 0 {
-                ctrl.set_feedforward(&mut st, true);
-            }
-            let row = line * n;
-            let geometry = &passes[d];
-            // The pass as runs of samples over one pixel: the pixel's dips,
-            // reference and sums stay in registers for the run.
-            for (col, samples) in &geometry.runs {
-                let pixel = row + col;
-                let (dips_here, reference_here) = (dips[pixel], reference[pixel]);
-                let (mut sum, mut est, mut recovering) = (0.0f64, 0.0f64, 0u64);
-                for k in samples.clone() {
-                    let x = geometry.x[k];
-                    let here = match spec.interpolation {
-                        Interpolation::Nearest => dips_here,
-                        Interpolation::Bilinear => {
-                            let (c0, c1, f) = geometry.lerp[k];
-                            let (a, b) = (dips[row + c0], dips[row + c1]);
-                            DipPositions {
-                                v_neg: a.v_neg + f * (b.v_neg - a.v_neg),
-                                v_pos: a.v_pos + f * (b.v_pos - a.v_pos),
-                            }
-                        }
-                    };
-                    let df = plant_sim.measure();
-                    if let Some((at, dv)) = kick_index {
-                        if t_index == at {
-                            let kicked = T::from_f32((st.vb().to_f32() as f64 + dv) as f32);
-                            ctrl.set_bias(&mut st, kicked);
-                        }
-                    }
-                    let out = ctrl.step_f32(&mut st, df, x);
-                    plant_sim.apply(out.vb_mod.to_f32(), here);
-                    let vb = out.vb.to_f32() as f64;
-                    sum += vb;
-                    est += out.estimate.to_f32() as f64;
-                    recovering += u64::from(out.status.has(sqdm_core::Status::RECOVERING));
-                    if (vb - reference_here).abs() > off_limit {
-                        off_dip += 1;
-                        run += 1;
-                        longest = longest.max(run);
-                    } else {
-                        run = 0;
-                    }
-                    if let Some(tr) = &spec.trace {
-                        let t = t_index as f64 * raster.ts;
-                        if t <= tr.until_s && t_index % tr.every.max(1) as u64 == 0 {
-                            trace.push(TracePoint {
-                                t,
-                                vb: vb as f32,
-                                reference: reference_here as f32,
-                            });
-                        }
-                    }
-                    t_index += 1;
-                }
-                sums[d][pixel] += sum;
-                est_sums[d][pixel] += est;
-                counts[d][pixel] += samples.len() as u32;
-                if recovering > 0 {
-                    recovered[pixel] = true;
-                    recovering_samples += recovering;
-                }
+        .map(|(t, dv)| ((t / f64::from(m.ts)).round() as u64, dv));
+    let line = 2 * spp as u64;
+    let mut until_progress = line;
+    for n in 0..samples {
+        if let Some((at, dv)) = kick_at {
+            if n == at {
+                sl.set_bias((f64::from(sl.vb()) + dv) as f32);
             }
         }
-        progress(2 * spp as u64);
+        let r = sl.tick(&mut fe, &mut NoDeadline);
+        if r.events.has(Events::PASS_START) {
+            let pass = r.passes.saturating_sub(1);
+            let direction = sl
+                .detector()
+                .direction()
+                .unwrap_or(sqdm_core::Direction::Forward);
+            vb_rec.begin(pass, direction, &layout);
+            if let Some(e) = &mut est_rec {
+                e.begin(pass, direction, &layout);
+            }
+        }
+        if r.events.has(Events::STEPPED) && !r.status.has(Status::HOLDING) {
+            vb_rec.recorder.record(r.x, r.y, r.vb);
+            if let Some(e) = &mut est_rec {
+                e.recorder.record(r.x, r.y, r.estimate);
+            }
+        }
+        let (px, py) = fe.pixel();
+        let pixel = usize::from(py) * w + usize::from(px);
+        let reference_here = reference.get(pixel).copied().unwrap_or(f64::NAN);
+        let vb = f64::from(r.vb);
+        if r.status.has(Status::RECOVERING) {
+            recovering_samples += 1;
+            if let Some(slot) = recovered.get_mut(pixel) {
+                *slot = true;
+            }
+        }
+        if (vb - reference_here).abs() > off_limit {
+            off_dip += 1;
+            run += 1;
+            longest = longest.max(run);
+        } else {
+            run = 0;
+        }
+        if let Some(tr) = &opts.trace {
+            let t = n as f64 * f64::from(m.ts);
+            if t <= tr.until_s && n % tr.every.max(1) as u64 == 0 {
+                trace.push(TracePoint {
+                    t,
+                    vb: r.vb,
+                    reference: reference_here as f32,
+                });
+            }
+        }
+        if keep_vb {
+            all_vb.push(r.vb);
+        }
+        until_progress -= 1;
+        if until_progress == 0 {
+            until_progress = line;
+            progress(line);
+        }
     }
-    let (xm, ym) = (
-        raster.size_angstrom * 1e-10,
-        raster.pitch() * lines as f64 * 1e-10,
-    );
-    let to_map = |sums: &[f64], d: usize| {
-        let data = sums
-            .iter()
-            .zip(&counts[d])
-            .map(|(&s, &c)| if c > 0 { s / c as f64 } else { f64::NAN })
-            .collect();
-        Map2::new(n, lines, data, xm, ym).map_err(|e| SimError::Invalid(e.to_string()))
-    };
+    // No turn follows the last pass: close it, as the board does at the
+    // end of a frame.
+    vb_rec.finish();
+    if let Some(e) = &mut est_rec {
+        e.finish();
+    }
     Ok(DipScan {
-        forward: to_map(&sums[0], 0)?,
-        backward: to_map(&sums[1], 1)?,
-        forward_estimate: to_map(&est_sums[0], 0)?,
-        backward_estimate: to_map(&est_sums[1], 1)?,
+        maps: vb_rec.maps,
+        estimate: est_rec.map(|e| e.maps),
+        operating_point: op,
         recovered_pixels: recovered.iter().filter(|&&r| r).count(),
         recovering_samples,
         trace,
         longest_off_dip: longest,
         samples_per_pass: spp,
         off_dip_samples: off_dip,
-        samples: t_index,
+        samples,
+        vb: all_vb,
     })
 }
 
 /// The per-pixel reference: the spectrum minimum next to `dip`.
-pub fn minima(spectrum: &Spectrum, dip: Dip, dips: &[DipPositions]) -> Result<Vec<f64>, SimError> {
+pub fn minima(
+    spectrum: &sqdm_core::Spectrum,
+    dip: Dip,
+    dips: &[sqdm_core::DipPositions],
+) -> Result<Vec<f64>, SimError> {
     // Warm start from the previous pixel's offset from its dip parameter.
     let mut offset = 0.0;
     dips.iter()
@@ -406,59 +515,4 @@ pub fn minima(spectrum: &Spectrum, dip: Dip, dips: &[DipPositions]) -> Result<Ve
             Ok(v)
         })
         .collect()
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn raster_visits_every_pixel_in_order_with_the_right_timing() {
-        let r = Raster::new(200, 600.0, 7200.0, 5e-3);
-        assert!((r.pass_time_s - 18.0).abs() < 1e-12);
-        assert_eq!(r.samples_per_pass(), 3600);
-        for direction in [Direction::Forward, Direction::Backward] {
-            let cols: Vec<usize> = (0..r.samples_per_pass())
-                .map(|k| r.column(r.x(k, direction)))
-                .collect();
-            // Monotonic, every column visited, 18 samples (90 ms) each.
-            let mut seen = vec![0usize; 200];
-            for w in cols.windows(2) {
-                match direction {
-                    Direction::Forward => assert!(w[1] >= w[0]),
-                    Direction::Backward => assert!(w[1] <= w[0]),
-                }
-            }
-            for c in cols {
-                seen[c] += 1;
-            }
-            assert!(seen.iter().all(|&s| s == 18), "{seen:?}");
-        }
-    }
-
-    #[test]
-    fn varying_speed_keeps_positions_inside_and_monotonic() {
-        let mut r = Raster::new(50, 600.0, 1000.0, 5e-3);
-        r.speed_variation = 0.6;
-        let xs: Vec<f64> = (0..r.samples_per_pass())
-            .map(|k| r.x(k, Direction::Forward))
-            .collect();
-        assert!(xs.windows(2).all(|w| w[1] > w[0]));
-        assert!(xs[0] > 0.0 && *xs.last().unwrap() < 600.0);
-        // Slow at the ends, fast in the middle: 1 − 0.6 vs 1 + 0.6.
-        let mid = xs.len() / 2;
-        let v_end = xs[1] - xs[0];
-        let v_mid = xs[mid + 1] - xs[mid];
-        assert!(
-            (v_mid / v_end - 1.6 / 0.4).abs() < 0.05,
-            "{}",
-            v_mid / v_end
-        );
-    }
-
-    #[test]
-    fn too_few_samples_per_pixel_is_an_error() {
-        let r = Raster::new(200, 600.0, 60.0, 5e-3);
-        assert!(r.validate().is_err());
-    }
 }

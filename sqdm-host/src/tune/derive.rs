@@ -45,11 +45,11 @@
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 use super::fit::{SpectrumFit, SpectrumModel};
-use crate::sim::run::{DipParams, ParamSet};
+use crate::params::ParamSet;
 use serde::Serialize;
 use sqdm_core::{
-    Dip, Esc, EscParams, FirstOrder, GainCompensation, Guideline, ParamError, Spectrum, Stc,
-    StcParams, StcReference,
+    Dip, Esc, EscParams, FeedbackParams, FirstOrder, GainCompensation, Guideline, ParamError,
+    Spectrum, Stc, StcParams, StcReference,
 };
 
 /// Targets and limits of the derivation (defaults: the module docs).
@@ -411,17 +411,10 @@ pub fn derive_params(fit: &SpectrumFit, opts: &DeriveOptions) -> Result<Derived,
             continue;
         }
         let t = derive_dip(fit, dip, noise_sigma, opts)?;
-        // Struct update: any further per-dip fields keep their paper()
-        // values.
-        let p = DipParams {
-            esc: t.esc,
-            stc: t.stc,
-            ..*params.dip(dip)
-        };
-        match dip {
-            Dip::Negative => params.neg = p,
-            Dip::Positive => params.pos = p,
-        }
+        // The laws derived replace the paper's; others keep their defaults.
+        let laws = params.dip_mut(dip);
+        laws.set(FeedbackParams::Esc(t.esc));
+        laws.set(FeedbackParams::Stc(t.stc));
         *slot = Some(t);
     }
     let [neg, pos] = out;

@@ -10,7 +10,7 @@
 //!    dip); the other dip's parameters are reported as absent.
 //! 3. [`derive`](mod@derive) turns the fit into controller parameters: the paper's
 //!    guidelines plus gains from target loop rates, as a
-//!    [`ParamSet`](crate::sim::run::ParamSet) for `sqdm simulate --params`.
+//!    [`ParamSet`](crate::params::ParamSet) for `sqdm simulate --params`.
 //!
 //! # The PLL lag
 //!
@@ -697,4 +697,41 @@ pub fn run_tune(a: &TuneArgs) -> Result<String, TuneError> {
     } else {
         Ok(format!("{notes}{}", report.to_text()))
     }
+}
+
+/// `--params auto`: procedure step 1 done by the program. A sweep of the
+/// plant at the sample's first pixel `first` (Vb from 0.5 V below V⁻ to
+/// 0.5 V above V⁺, 2 mV steps, 0.5 s per point, the plant's noise with
+/// seed `seed`) is fitted, and the controllers get the fitted spectrum,
+/// the fitted dip positions and the parameters derived from them; the
+/// feedforward settings stay those of `base`. No hand-set number.
+pub fn auto_params(
+    first: DipPositions,
+    plant: &PlantParams,
+    seed: u64,
+    base: &crate::params::ParamSet,
+) -> Result<(crate::params::ParamSet, sqdm_core::SpectrumModel), TuneError> {
+    let range = (first.v_neg as f64 - 0.5, first.v_pos as f64 + 0.5);
+    let points = ((range.1 - range.0) / 2e-3).round() as usize + 1;
+    let dwell = 0.5;
+    let sweep = synthetic_sweep(&plant.spectrum, first, range, points, dwell, plant, seed)?;
+    let opts = TuneOptions {
+        fit: FitOptions {
+            lag: FitOptions::lag_of(plant.pll_omega as f64, dwell),
+            ..FitOptions::default()
+        },
+        ..TuneOptions::default()
+    };
+    let report = tune(&sweep, &opts, "first-pixel sweep")?;
+    let mut params = report.derived.params;
+    params.feedforward_window = base.feedforward_window;
+    params.feedforward_source = base.feedforward_source;
+    params.feedforward_after_lines = base.feedforward_after_lines;
+    Ok((
+        params,
+        sqdm_core::SpectrumModel {
+            spectrum: report.fit.spectrum_params(),
+            dips: report.fit.dip_positions(),
+        },
+    ))
 }

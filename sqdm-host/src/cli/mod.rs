@@ -1,11 +1,93 @@
-//! Command-line helpers shared by the `sqdm` subcommands: durations, map
-//! loading, progress bars.
+//! The `sqdm` command line. Every clap type of the project lives in this
+//! module; the library modules take plain options. The binary
+//! (`src/bin/sqdm.rs`) only calls [`main`].
+//!
+//! * [`simulate`]: `sqdm demo`, `simulate`, `experiment`;
+//! * [`board`]: `sqdm emulate`, `ctl`, `console`, `potential`;
+//! * [`pil`]: `sqdm pil`;
+//! * here: the command tree and the helpers the subcommands share
+//!   (durations, named choices, map loading, progress bars).
+
+pub mod board;
+pub mod pil;
+pub mod simulate;
 
 use crate::io::{read_csv, read_npy, Map2};
 use crate::sim::sample::Sample;
 use crate::sim::SimError;
+use clap::builder::{PossibleValuesParser, TypedValueParser};
+use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::Path;
+use std::process::ExitCode;
+
+/// Scanning quantum dot microscopy: simulate, tune and drive the control loop.
+#[derive(Parser)]
+#[command(name = "sqdm", version, about)]
+pub struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Short demonstration of the core loop: every feedback law acquires
+    /// both dips of the paper's spectrum (Tab. I) from 0.5 dip widths away.
+    Demo,
+    /// Simulate whole scans (Sec. IV): dip maps, Φ* images, MSE/PSNR.
+    Simulate(simulate::SimulateArgs),
+    /// Run one of the paper's experiments (or all), writing PNG and JSON.
+    Experiment(simulate::ExperimentArgs),
+    /// Run an emulated board (controller, plant and scan) on a pseudo-terminal or TCP port.
+    Emulate(board::EmulateArgs),
+    /// One-shot board commands that print JSON (status, get, set, sweep, start, stop, record, …).
+    Ctl(board::CtlArgs),
+    /// The tuning console: live plots, sweep view, parameter editing.
+    Console(board::ConsoleArgs),
+    /// Φ* image from recorded V⁻ and V⁺ images (eq. SQDM), scored against a truth.
+    Potential(board::PotentialArgs),
+    /// Processor in the loop: the controller on QEMU's emulated Cortex-M,
+    /// the microscope here, every sample over the emulated UART; compared
+    /// with the simulator's run of the same scan, with the UART's throughput.
+    Pil(pil::PilArgs),
+    /// Fit the spectrum model to a Δf(Vb) sweep and derive every controller
+    /// parameter (ESC, STC) from it.
+    Tune(crate::tune::TuneArgs),
+}
+
+/// Parses the command line and runs the command; the process's exit code.
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Demo => simulate::demo(),
+        Command::Simulate(a) => simulate::simulate_cmd(a),
+        Command::Experiment(a) => simulate::experiment_cmd(a),
+        Command::Emulate(a) => return board::run_emulate(a),
+        Command::Ctl(a) => return board::run_ctl(a),
+        Command::Console(a) => return board::run_console(a),
+        Command::Potential(a) => return board::run_potential(a),
+        Command::Pil(a) => return pil::run_pil_cmd(a),
+        Command::Tune(a) => crate::tune::run_tune(&a)
+            .map(|text| print!("{text}"))
+            .map_err(|e| SimError::Invalid(e.to_string())),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// A clap value parser for a named choice: the listed `names` (shown in
+/// `--help` and in the error), parsed with the type's `FromStr`.
+pub fn choice<T>(names: &'static [&'static str]) -> impl TypedValueParser<Value = T>
+where
+    T: std::str::FromStr<Err = String> + Clone + Send + Sync + 'static,
+{
+    PossibleValuesParser::new(names).try_map(|s: String| s.parse::<T>())
+}
 
 /// Parses a duration such as `2h`, `30min`, `1.5h`, `90s`, `5ms`, `50us`
 /// into seconds.

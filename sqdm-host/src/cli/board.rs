@@ -1,23 +1,26 @@
-//! The `sqdm emulate`, `sqdm ctl` and `sqdm potential` subcommands:
-//! arguments (clap) and runners. `ctl` prints one JSON document on stdout
-//! and exits 0 on success, 2 when the board refused (its typed error is
-//! in the JSON), 3 when the link failed, 1 for anything else.
+//! `sqdm emulate`, `sqdm ctl …`, `sqdm console` and `sqdm potential`.
+//!
+//! `ctl` prints one JSON document on stdout and exits 0 on success, 2 when
+//! the board refused (its typed error is in the JSON), 3 when the link
+//! failed, 1 for anything else (a usage error: an unknown parameter name, a
+//! parameter of a law that is not running).
 
 use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
-use clap::{Args, Subcommand, ValueEnum};
+use clap::{Args, Subcommand};
 use serde_json::json;
-use sqdm_core::{Dip, PotentialReference};
-use sqdm_hal::protocol::{ControllerKind, SweepRequest};
+use sqdm_core::{Dip, FeedbackParams, PotentialReference};
+use sqdm_hal::protocol::SweepRequest;
 
-use crate::cli::parse_duration;
-use crate::io::{read_gsf, read_npy, write_gsf, write_npy, GsfMeta, Map2};
+use super::simulate::OnOff;
+use super::{choice, parse_duration};
+use crate::console::{potential, PotentialOptions};
+use crate::io::write_npy;
 use crate::link::{
-    open_port, record, with_field, Client, EmulatedBoard, EmulatorConfig, LinkError, Pace,
-    RecordOptions,
+    names, open_port, record, Client, EmulatedBoard, EmulatorConfig, LinkError, Pace, RecordOptions,
 };
 use crate::sim::sample::BuiltIn;
 
@@ -34,7 +37,7 @@ pub struct EmulateArgs {
     #[arg(long, default_value = "real")]
     pub pace: Pace,
     /// Built-in sample.
-    #[arg(long, value_enum, default_value_t = BuiltIn::Island)]
+    #[arg(long, default_value = "island", value_parser = choice::<BuiltIn>(&BuiltIn::NAMES))]
     pub sample: BuiltIn,
     /// Pixels per line (and lines).
     #[arg(long, default_value_t = 20)]
@@ -42,9 +45,14 @@ pub struct EmulateArgs {
     /// Time per pass (one direction of one line).
     #[arg(long, default_value = "1s", value_parser = parse_duration)]
     pub pass_time: f64,
-    /// Noise seed of the scan.
+    /// Noise seed of the scan (a scan of V⁻ draws this seed's stream, of V⁺
+    /// the next one's).
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Write the spectrum minima the board scans (`vneg.npy`, `vpos.npy`:
+    /// what `sqdm potential --truth` scores a recording against) into DIR.
+    #[arg(long, value_name = "DIR")]
+    pub truth: Option<PathBuf>,
     /// Stop after this long (default: run until killed).
     #[arg(long, value_parser = parse_duration)]
     pub duration: Option<f64>,
@@ -59,7 +67,7 @@ impl EmulateArgs {
         let mut cfg =
             EmulatorConfig::small(self.sample, self.pixels, self.pass_time as f32, self.pace)
                 .map_err(|e| e.to_string())?;
-        cfg.seed = self.seed;
+        cfg.microscope.seed = self.seed;
         Ok(cfg)
     }
 }
@@ -69,6 +77,12 @@ impl EmulateArgs {
 pub fn run_emulate(a: EmulateArgs) -> ExitCode {
     let result = (|| -> Result<(), String> {
         let cfg = a.config()?;
+        if let Some(dir) = &a.truth {
+            let (neg, pos) = cfg.truth().map_err(|e| e.to_string())?;
+            std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+            write_npy(dir.join("vneg.npy"), &neg).map_err(|e| e.to_string())?;
+            write_npy(dir.join("vpos.npy"), &pos).map_err(|e| e.to_string())?;
+        }
         let mut board = EmulatedBoard::start(cfg).map_err(|e| e.to_string())?;
         let where_ = match &a.tcp {
             Some(addr) => format!(
@@ -103,33 +117,6 @@ pub fn run_emulate(a: EmulateArgs) -> ExitCode {
             ExitCode::FAILURE
         }
     }
-}
-
-/// On or off.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
-pub enum Switch {
-    /// On.
-    On,
-    /// Off.
-    Off,
-}
-
-/// Dip names on the command line.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
-pub enum DipArg {
-    /// Negative dip.
-    Neg,
-    /// Positive dip.
-    Pos,
-}
-
-/// Law names on the command line.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
-pub enum LawArg {
-    /// Extremum seeking.
-    Esc,
-    /// Slope tracking.
-    Stc,
 }
 
 /// How to reach the board.
@@ -173,6 +160,27 @@ pub struct CtlArgs {
     pub command: CtlCommand,
 }
 
+fn parse_dip(s: &str) -> Result<Dip, String> {
+    match s {
+        "neg" => Ok(Dip::Negative),
+        "pos" => Ok(Dip::Positive),
+        _ => Err(format!("{s:?}: use neg or pos")),
+    }
+}
+
+fn parse_law(s: &str) -> Result<&'static str, String> {
+    FeedbackParams::NAMES
+        .iter()
+        .find(|n| **n == s)
+        .copied()
+        .ok_or_else(|| {
+            format!(
+                "{s:?} is no feedback law (use {})",
+                FeedbackParams::NAMES.join(", ")
+            )
+        })
+}
+
 /// One-shot commands of `sqdm ctl` (each prints JSON).
 #[derive(Subcommand, Debug, Clone)]
 pub enum CtlCommand {
@@ -186,30 +194,35 @@ pub enum CtlCommand {
     },
     /// Mode, counters, faults, link statistics.
     Status,
-    /// Every parameter, nested by group.
+    /// Every parameter by name (`law` first; the running law's parameters
+    /// only).
     Get,
-    /// Set parameters (GROUP.NAME VALUE, several pairs applied at once),
+    /// Set parameters (NAME VALUE, several pairs applied at once),
     /// validated by the board as one set.
     Set {
-        /// Dotted name, e.g. esc.gain, limits.vb_max, stc.reference.dip_widths,
-        /// controller; then its value: a number, true/false, a word (esc,
-        /// neg, previous_pass) or JSON. Repeat NAME VALUE to change
-        /// several at once (e.g. dip pos stc.gain -0.003).
+        /// Name, e.g. tracker.bandwidth, limits.vb_max, law, dip,
+        /// stc.reference.dip_widths, spectrum.c1; then its value: a number,
+        /// true/false, a word (tracker, neg, previous_pass) or JSON. `law
+        /// NAME` switches the law with its defaults; `dip neg|pos` resets
+        /// the law's parameters to their defaults for that dip; a parameter
+        /// of a law that is not running is refused. Repeat NAME VALUE to
+        /// change several at once (e.g. dip pos tracker.bandwidth 10).
         #[arg(num_args = 2.., value_names = ["NAME", "VALUE"], allow_hyphen_values = true, required = true)]
         pairs: Vec<String>,
     },
-    /// Select dip and feedback law.
+    /// Select dip and feedback law (with sqdm-core's defaults for them).
     Select {
-        /// Dip.
-        #[arg(long, value_enum)]
-        dip: DipArg,
-        /// Law.
-        #[arg(long, value_enum)]
-        controller: LawArg,
+        /// Dip: neg or pos.
+        #[arg(long, value_parser = parse_dip)]
+        dip: Dip,
+        /// Law: esc, stc or tracker (default: the one running).
+        #[arg(long, value_parser = parse_law)]
+        law: Option<&'static str>,
     },
-    /// New run at bias VB (loop stopped), lines cleared; the emulated scan restarts.
+    /// New run (loop stopped), lines cleared; the emulated scan restarts.
     Arm {
-        /// Starting bias, V (default: the current Vb).
+        /// Starting bias, V (default: the law's operating point on the
+        /// board's spectrum model).
         #[arg(long, allow_negative_numbers = true)]
         vb: Option<f32>,
     },
@@ -220,8 +233,8 @@ pub enum CtlCommand {
     /// Feedforward on or off.
     Ff {
         /// on or off.
-        #[arg(value_enum)]
-        state: Switch,
+        #[arg(value_parser = choice::<OnOff>(&["on", "off"]))]
+        state: OnOff,
     },
     /// Local spectrum sweep Δf(Vb) (loop stopped).
     Sweep {
@@ -244,7 +257,8 @@ pub enum CtlCommand {
         #[arg(long)]
         csv: Option<PathBuf>,
     },
-    /// Record completed lines (and telemetry) into .npy/.gsf/.csv files.
+    /// Record completed lines (and telemetry) into .npy/.gsf/.csv files,
+    /// with the dip image and what it was made from.
     Record {
         /// Output directory.
         #[arg(long, default_value = "sqdm-record")]
@@ -339,7 +353,7 @@ pub fn ctl(c: &mut Client, command: &CtlCommand) -> Result<serde_json::Value, Li
             let s = c.status()?;
             json!({"port": c.port(), "status": to_json(&s), "client": c.stats()})
         }
-        CtlCommand::Get => to_json(&c.get_params()?),
+        CtlCommand::Get => names::as_json(&c.get_params()?)?,
         CtlCommand::Set { pairs } => {
             if pairs.len() % 2 != 0 {
                 return Err(LinkError::Invalid(format!(
@@ -349,36 +363,29 @@ pub fn ctl(c: &mut Client, command: &CtlCommand) -> Result<serde_json::Value, Li
             }
             let mut p = c.get_params()?;
             for pair in pairs.chunks(2) {
-                p = with_field(&p, &pair[0], &pair[1])?;
+                p = names::set(&p, &pair[0], &pair[1])?;
             }
             let applied = c.set_params(p)?;
-            json!({"ok": true, "applied": applied, "params": to_json(&c.get_params()?)})
+            json!({"ok": true, "applied": applied, "params": names::as_json(&c.get_params()?)?})
         }
-        CtlCommand::Select { dip, controller } => {
+        CtlCommand::Select { dip, law } => {
             let mut p = c.get_params()?;
-            p.dip = match dip {
-                DipArg::Neg => Dip::Negative,
-                DipArg::Pos => Dip::Positive,
-            };
-            p.controller = match controller {
-                LawArg::Esc => ControllerKind::Esc,
-                LawArg::Stc => ControllerKind::Stc,
-            };
+            let name = law.unwrap_or(p.controller.law());
+            p.controller.dip = *dip;
+            p.controller.feedback = FeedbackParams::default_for(name, *dip)
+                .ok_or_else(|| LinkError::Invalid(format!("no law {name}")))?;
             let applied = c.set_params(p)?;
-            json!({"ok": true, "applied": applied})
+            json!({"ok": true, "applied": applied, "params": names::as_json(&p)?})
         }
         CtlCommand::Arm { vb } => {
-            let vb = match vb {
-                Some(v) => *v,
-                None => c.status()?.vb,
-            };
-            json!({"ok": true, "mode": c.arm(vb)?, "vb": to_json(&vb)})
+            let mode = c.arm(*vb)?;
+            json!({"ok": true, "mode": mode, "vb": to_json(&c.status()?.vb)})
         }
         CtlCommand::Start => json!({"ok": true, "mode": c.start()?}),
         CtlCommand::Stop => json!({"ok": true, "mode": c.stop()?}),
         CtlCommand::Ff { state } => {
-            c.set_feedforward(*state == Switch::On)?;
-            json!({"ok": true, "feedforward": *state == Switch::On})
+            c.set_feedforward(*state == OnOff::On)?;
+            json!({"ok": true, "feedforward": *state == OnOff::On})
         }
         CtlCommand::Sweep {
             from,
@@ -395,7 +402,7 @@ pub fn ctl(c: &mut Client, command: &CtlCommand) -> Result<serde_json::Value, Li
                 settle: *settle,
                 average: *average,
             };
-            let ts = f64::from(c.get_params()?.ts);
+            let ts = f64::from(c.get_params()?.controller.ts);
             let expected = f64::from(*points) * f64::from(*settle + *average) * ts;
             let limit = Duration::from_secs_f64(expected * 3.0 + 10.0);
             let (state, pts) = c.sweep(req, limit)?;
@@ -437,6 +444,7 @@ pub fn ctl(c: &mut Client, command: &CtlCommand) -> Result<serde_json::Value, Li
             json!({
                 "ok": true,
                 "dip": rec.dip,
+                "law": rec.params.controller.law(),
                 "passes": rec.passes,
                 "pixels": rec.forward.width(),
                 "lines": rec.forward.height(),
@@ -444,7 +452,7 @@ pub fn ctl(c: &mut Client, command: &CtlCommand) -> Result<serde_json::Value, Li
                 "telemetry_dropped": rec.telemetry_dropped,
                 "reconnects": rec.reconnects,
                 "files": rec.files,
-                "forward_range_v": rec.forward.finite_range(),
+                "image_range_v": rec.image.finite_range(),
             })
         }
         CtlCommand::ResetCounters => {
@@ -454,18 +462,72 @@ pub fn ctl(c: &mut Client, command: &CtlCommand) -> Result<serde_json::Value, Li
     })
 }
 
+/// Options of `sqdm console`.
+#[derive(Args, Debug, Clone)]
+pub struct ConsoleArgs {
+    /// Serial device or tcp://HOST:PORT of the board.
+    #[arg(long, required_unless_present = "emulated")]
+    pub port: Option<String>,
+    /// Run an emulated board in-process instead.
+    #[arg(long, conflicts_with = "port")]
+    pub emulated: bool,
+    /// Pace of the in-process emulated board.
+    #[arg(long, default_value = "real")]
+    pub pace: Pace,
+    /// Pixels per line of the in-process emulated board.
+    #[arg(long, default_value_t = 20)]
+    pub pixels: u16,
+    /// Seconds of telemetry shown.
+    #[arg(long, default_value_t = 10.0)]
+    pub window: f64,
+}
+
+/// Runs `sqdm console` until `q`.
+pub fn run_console(a: ConsoleArgs) -> ExitCode {
+    let mut board = None;
+    let client = match (&a.port, a.emulated) {
+        (Some(port), _) => PortArgs {
+            port: port.clone(),
+            baud: 115_200,
+            timeout_ms: 300,
+            retries: 3,
+        }
+        .connect(),
+        (None, _) => (|| {
+            let cfg = EmulatorConfig::small(BuiltIn::Island, a.pixels, 1.0, a.pace)?;
+            let mut b = EmulatedBoard::start(cfg)?;
+            let pipe = b.connect_in_process();
+            board = Some(b);
+            Client::connect(Box::new(pipe))
+        })(),
+    };
+    let result = client.and_then(|c| crate::console::tui::run(c, a.window));
+    drop(board);
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(3)
+        }
+    }
+}
+
 /// Options of `sqdm potential`.
 #[derive(Args, Debug, Clone)]
 pub struct PotentialArgs {
-    /// V⁻ map (.npy, .gsf or .csv), V.
+    /// V⁻ image (.npy, .gsf or .csv), V: a recording's `neg.npy`.
     #[arg(long)]
     pub vneg: PathBuf,
-    /// V⁺ map (same shape), V.
+    /// V⁺ image (same shape), V: a recording's `pos.npy`.
     #[arg(long)]
     pub vpos: PathBuf,
     /// Output stem: writes STEM.npy, STEM.gsf and STEM.png.
     #[arg(long, default_value = "phi")]
     pub out: PathBuf,
+    /// Score against the spectrum minima in DIR (`vneg.npy`, `vpos.npy`, as
+    /// `sqdm emulate --truth DIR` writes them): MSE and PSNR in the JSON.
+    #[arg(long, value_name = "DIR")]
+    pub truth: Option<PathBuf>,
     /// Reference dip position V0⁻, V (Tab. I: −1.3).
     #[arg(long, default_value_t = -1.3, allow_negative_numbers = true)]
     pub v0_neg: f32,
@@ -477,77 +539,29 @@ pub struct PotentialArgs {
     pub size_angstrom: f64,
 }
 
-fn read_any(path: &std::path::Path, size_angstrom: f64) -> Result<Map2, String> {
-    let ext = path
-        .extension()
-        .and_then(|e| e.to_str())
-        .map(str::to_ascii_lowercase)
-        .unwrap_or_default();
-    let m = size_angstrom * 1e-10;
-    match ext.as_str() {
-        "gsf" => read_gsf(path).map(|f| f.map).map_err(|e| e.to_string()),
-        "npy" => {
-            let map = read_npy(path, m, m).map_err(|e| e.to_string())?;
-            let y = m * map.height() as f64 / map.width().max(1) as f64;
-            map.with_real_size(m, y).map_err(|e| e.to_string())
-        }
-        _ => crate::cli::read_map(path, size_angstrom).map_err(|e| e.to_string()),
+impl PotentialArgs {
+    /// The options of the computation.
+    pub fn options(&self) -> Result<PotentialOptions, String> {
+        Ok(PotentialOptions {
+            vneg: self.vneg.clone(),
+            vpos: self.vpos.clone(),
+            out: self.out.clone(),
+            reference: PotentialReference::new(self.v0_neg, self.dv0).map_err(|e| e.to_string())?,
+            size_angstrom: self.size_angstrom,
+            truth: self.truth.clone(),
+        })
     }
-}
-
-/// Φ* of two dip maps (eq. SQDM), written as `.npy`, `.gsf` and `.png`.
-pub fn potential(a: &PotentialArgs) -> Result<(Map2, Vec<PathBuf>), String> {
-    let reference = PotentialReference::new(a.v0_neg, a.dv0).map_err(|e| e.to_string())?;
-    let vneg = read_any(&a.vneg, a.size_angstrom)?;
-    let vpos = read_any(&a.vpos, a.size_angstrom)?;
-    if vneg.shape() != vpos.shape() {
-        return Err(format!(
-            "{} is {}×{} but {} is {}×{}",
-            a.vneg.display(),
-            vneg.width(),
-            vneg.height(),
-            a.vpos.display(),
-            vpos.width(),
-            vpos.height()
-        ));
-    }
-    let data = vneg
-        .data()
-        .iter()
-        .zip(vpos.data())
-        .map(|(&n, &p)| reference.phi_star(n, p))
-        .collect();
-    let phi = Map2::new(
-        vneg.width(),
-        vneg.height(),
-        data,
-        vneg.x_real_m(),
-        vneg.y_real_m(),
-    )
-    .map_err(|e| e.to_string())?;
-    let stem = a.out.clone();
-    let with = |ext: &str| stem.with_extension(ext);
-    if let Some(dir) = stem.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-    }
-    write_npy(with("npy"), &phi).map_err(|e| e.to_string())?;
-    write_gsf(with("gsf"), &phi, &GsfMeta::titled("Phi* (recorded)")).map_err(|e| e.to_string())?;
-    let plot = crate::io::MapPlot::new("Φ*", "mV", crate::io::Colormap::Viridis).z_scale(1e3);
-    crate::io::render_map_with(&phi, with("png"), &plot).map_err(|e| e.to_string())?;
-    Ok((phi, vec![with("npy"), with("gsf"), with("png")]))
 }
 
 /// Runs `sqdm potential`.
 pub fn run_potential(a: PotentialArgs) -> ExitCode {
-    match potential(&a) {
-        Ok((phi, files)) => {
-            print_json(&json!({
-                "ok": true,
-                "pixels": phi.width(),
-                "lines": phi.height(),
-                "range_v": phi.finite_range(),
-                "files": files,
-            }));
+    match a.options().and_then(|o| potential(&o)) {
+        Ok((_, outcome)) => {
+            let mut v = to_json(&outcome);
+            if let Some(obj) = v.as_object_mut() {
+                obj.insert("ok".into(), json!(true));
+            }
+            print_json(&v);
             ExitCode::SUCCESS
         }
         Err(e) => {

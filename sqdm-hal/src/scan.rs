@@ -1,0 +1,437 @@
+//! The raster scan: where the tip is at every sample. The one scan
+//! generator of the project: the emulated microscope, the simulator, the
+//! processor-in-the-loop host and the firmware all move the tip with it.
+//!
+//! # Geometry and timing
+//!
+//! A frame is `lines` lines of `pixels` square pixels (pitch
+//! `length / pixels`); every line is scanned forward (x increasing), then
+//! backward, one pass of `round(pass_time / ts)` samples each. Sample `k`
+//! of a pass is taken at pass phase `p = (k + ½) / samples_per_pass`, so a
+//! pass covers the line symmetrically: the backward pass visits the
+//! forward pass's positions mirrored, and at constant speed every pixel
+//! gets the same number of samples in both directions.
+//!
+//! The speed varies within a pass by `speed_variation` v: the fast-axis
+//! speed is proportional to `1 − v·(1 − 6p(1−p))`, from `1 − v` at the
+//! turns to `1 + v/2` mid-line (a scanner slowing down near its turning
+//! points), a polynomial so that the firmware needs no transcendental
+//! function. The pixel under the tip is [`pixel_of`] its position, the
+//! same function the board's line recorder bins the measured x with.
+//!
+//! Everything is `f32` and computed per sample from the sample index (no
+//! running sums), so the firmware and the host produce the same positions
+//! to the bit.
+
+use sqdm_core::{Direction, ParamError};
+
+/// A raster of square pixels: `lines` lines of `pixels` pixels over
+/// `length` Å along x, each line scanned forward then backward, one pass
+/// per `pass_time`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+#[derive(serde::Serialize, serde::Deserialize)]
+pub struct ScanParams {
+    /// Length L of a line, Å (the pixel pitch is `L / pixels` on both axes).
+    pub length: f32,
+    /// Pixels per line (fast axis).
+    pub pixels: u16,
+    /// Lines (slow axis).
+    pub lines: u16,
+    /// Time per pass (one direction of one line), s.
+    pub pass_time: f32,
+    /// Speed variation v within a pass, `0 ≤ v ≤ 0.9` (see the module
+    /// docs). `0` is a constant speed.
+    pub speed_variation: f32,
+}
+
+impl ScanParams {
+    /// A constant-speed raster.
+    pub const fn new(length: f32, pixels: u16, lines: u16, pass_time: f32) -> Self {
+        Self {
+            length,
+            pixels,
+            lines,
+            pass_time,
+            speed_variation: 0.0,
+        }
+    }
+
+    /// The pixel pitch, Å.
+    pub fn pitch(&self) -> f32 {
+        self.length / f32::from(self.pixels.max(1))
+    }
+}
+
+/// Where the tip is at one sample.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct ScanPoint {
+    /// Fast-axis position, Å (0 … L).
+    pub x: f32,
+    /// Slow-axis position, Å: the centre of the current line.
+    pub y: f32,
+    /// Pixel column under the tip, `0..pixels` ([`pixel_of`] `x`).
+    pub px: u16,
+    /// Pixel row (the line), `0..lines`.
+    pub py: u16,
+    /// Pass index in the frame (`2·line` forward, `2·line + 1` backward).
+    pub pass: u32,
+    /// Direction of the pass.
+    pub direction: Direction,
+    /// Sample index within the pass.
+    pub sample_in_pass: u32,
+    /// The frame is complete; the tip stays at the last sample's position.
+    pub finished: bool,
+}
+
+/// The pixel column of position `x` on a line of `pixels` pixels that
+/// starts at `x_start` with `pixels_per_angstrom` pixels per Å:
+/// `⌊(x − x_start)·pixels_per_angstrom⌋`, clamped to `0..pixels`. The scan
+/// generator places the tip with it and the board's line recorder bins the
+/// measured x with it, so their pixels agree to the bit.
+#[inline]
+pub fn pixel_of(x: f32, x_start: f32, pixels_per_angstrom: f32, pixels: u16) -> u16 {
+    let c = (x - x_start) * pixels_per_angstrom;
+    let last = pixels.saturating_sub(1);
+    // In range, the truncation is exact and needs no saturation; below the
+    // first pixel (and NaN) it is 0, from the last pixel on the last.
+    if c >= 1.0 && c < f32::from(last) {
+        c as u16
+    } else if c >= f32::from(last) {
+        last
+    } else {
+        0
+    }
+}
+
+/// Pixels per Å of a line of `pixels` pixels over `span` Å (the scale of
+/// [`pixel_of`]).
+#[inline]
+pub fn pixels_per_angstrom(pixels: u16, span: f32) -> f32 {
+    f32::from(pixels) / span
+}
+
+/// The raster scan, advanced one sample at a time.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct ScanGenerator {
+    params: ScanParams,
+    ts: f32,
+    samples_per_pass: u32,
+    phase_per_sample: f32,
+    pixels_per_angstrom: f32,
+    pitch: f32,
+    pass: u32,
+    k: u32,
+    /// The point of the current sample, kept up to date by `advance` (the
+    /// per-pass parts change only at a turn).
+    point: ScanPoint,
+}
+
+impl ScanGenerator {
+    /// A raster sampled every `ts` s, at its first sample. Errors name the
+    /// field: `scan.length` (1e-3 … 1e7 Å), `scan.pixels`, `scan.lines`
+    /// (≥ 1), `scan.pass_time` (at least one sample per pixel and two per
+    /// pass, at most 2³¹ samples), `scan.speed_variation` (0 … 0.9), `ts`
+    /// (10 µs … 1 s).
+    pub fn new(params: ScanParams, ts: f32) -> Result<Self, ParamError> {
+        ParamError::check("ts", ts, 1e-5, 1.0)?;
+        ParamError::check("scan.length", params.length, 1e-3, 1e7)?;
+        ParamError::check("scan.pixels", f32::from(params.pixels), 1.0, 65535.0)?;
+        ParamError::check("scan.lines", f32::from(params.lines), 1.0, 65535.0)?;
+        ParamError::check("scan.speed_variation", params.speed_variation, 0.0, 0.9)?;
+        let samples = f64::from(params.pass_time) / f64::from(ts);
+        let least = f64::from(params.pixels).max(2.0);
+        if !(samples.is_finite() && (least..=2_147_483_648.0).contains(&samples)) {
+            return Err(ParamError::range(
+                "scan.pass_time",
+                params.pass_time,
+                (least * f64::from(ts)) as f32,
+                (2_147_483_648.0 * f64::from(ts)) as f32,
+            ));
+        }
+        let samples_per_pass = round_half_up(samples) as u32;
+        let mut g = Self {
+            params,
+            ts,
+            samples_per_pass,
+            phase_per_sample: 1.0 / samples_per_pass as f32,
+            pixels_per_angstrom: pixels_per_angstrom(params.pixels, params.length),
+            pitch: params.pitch(),
+            pass: 0,
+            k: 0,
+            point: ScanPoint {
+                x: 0.0,
+                y: 0.0,
+                px: 0,
+                py: 0,
+                pass: 0,
+                direction: Direction::Forward,
+                sample_in_pass: 0,
+                finished: false,
+            },
+        };
+        g.restart();
+        Ok(g)
+    }
+
+    /// The raster parameters.
+    pub fn params(&self) -> &ScanParams {
+        &self.params
+    }
+
+    /// The sample period, s.
+    pub fn ts(&self) -> f32 {
+        self.ts
+    }
+
+    /// Samples per pass, `round(pass_time / ts)`.
+    pub fn samples_per_pass(&self) -> u32 {
+        self.samples_per_pass
+    }
+
+    /// Passes per frame, `2·lines`.
+    pub fn passes(&self) -> u32 {
+        2 * u32::from(self.params.lines)
+    }
+
+    /// Samples per frame.
+    pub fn samples_per_frame(&self) -> u64 {
+        u64::from(self.passes()) * u64::from(self.samples_per_pass)
+    }
+
+    /// Whether the frame is complete.
+    pub fn is_finished(&self) -> bool {
+        self.pass >= self.passes()
+    }
+
+    /// Whether the current sample is the frame's last one (or the frame is
+    /// complete): a recorder closes the last pass here, since no turn
+    /// follows it.
+    pub fn at_frame_end(&self) -> bool {
+        self.point.finished
+            || (self.pass + 1 >= self.passes() && self.k + 1 >= self.samples_per_pass)
+    }
+
+    /// Back to the first sample of the frame.
+    pub fn restart(&mut self) {
+        self.pass = 0;
+        self.k = 0;
+        self.point.finished = false;
+        self.begin_pass(0);
+        self.place(0);
+    }
+
+    /// Moves to the next sample (stays put once the frame is complete).
+    #[inline]
+    pub fn advance(&mut self) {
+        if self.point.finished {
+            return;
+        }
+        self.k += 1;
+        if self.k >= self.samples_per_pass {
+            if self.pass + 1 >= self.passes() {
+                // The frame is complete: the tip stays at the last sample.
+                self.pass = self.passes();
+                self.k = 0;
+                self.point.finished = true;
+                return;
+            }
+            self.k = 0;
+            self.pass += 1;
+            self.begin_pass(self.pass);
+        }
+        self.place(self.k);
+    }
+
+    /// The parts of the point that change at a turn.
+    fn begin_pass(&mut self, pass: u32) {
+        let p = &mut self.point;
+        p.pass = pass;
+        p.direction = if pass % 2 == 0 {
+            Direction::Forward
+        } else {
+            Direction::Backward
+        };
+        p.py = (pass / 2).min(u32::from(self.params.lines) - 1) as u16;
+        p.y = (f32::from(p.py) + 0.5) * self.pitch;
+    }
+
+    /// The position of sample `k` of the current pass.
+    #[inline]
+    fn place(&mut self, k: u32) {
+        let p = (k as f32 + 0.5) * self.phase_per_sample;
+        let v = self.params.speed_variation;
+        // ∫ 1 − v(1 − 6p + 6p²) dp = p − v·p(1 − p)(1 − 2p); monotonic for v < 1.
+        // (At v = 0 the polynomial term is exactly 0: skipping it changes
+        // no bit.)
+        let s = if v == 0.0 {
+            p
+        } else {
+            p - v * p * (1.0 - p) * (1.0 - 2.0 * p)
+        };
+        let l = self.params.length;
+        let x = match self.point.direction {
+            Direction::Forward => l * s,
+            Direction::Backward => l * (1.0 - s),
+        };
+        self.point.x = x;
+        self.point.px = pixel_of(x, 0.0, self.pixels_per_angstrom, self.params.pixels);
+        self.point.sample_in_pass = k;
+    }
+
+    /// The tip position at the current sample.
+    #[inline]
+    pub fn point(&self) -> ScanPoint {
+        self.point
+    }
+}
+
+/// Rounds a non-negative `f64` (≤ 2³¹) to the nearest integer, ties up.
+fn round_half_up(x: f64) -> f64 {
+    ((x + 0.5) as u64) as f64
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::float_cmp)]
+mod tests {
+    extern crate std;
+
+    use super::*;
+    use std::vec::Vec;
+
+    const TS: f32 = 5e-3;
+
+    fn scan(pixels: u16, lines: u16, pass_time: f32) -> ScanGenerator {
+        ScanGenerator::new(ScanParams::new(100.0, pixels, lines, pass_time), TS).unwrap()
+    }
+
+    #[test]
+    fn raster_geometry_directions_and_pixels() {
+        let mut s = scan(10, 3, 0.2); // 40 samples per pass
+        assert_eq!(s.samples_per_pass(), 40);
+        assert_eq!(s.passes(), 6);
+        assert_eq!(s.samples_per_frame(), 240);
+        let mut points = Vec::new();
+        while !s.is_finished() {
+            points.push(s.point());
+            s.advance();
+        }
+        assert_eq!(points.len(), 240);
+        for (pass, chunk) in points.chunks(40).enumerate() {
+            let forward = pass % 2 == 0;
+            for w in chunk.windows(2) {
+                assert!(if forward {
+                    w[1].x > w[0].x
+                } else {
+                    w[1].x < w[0].x
+                });
+            }
+            let mut per_pixel = [0u32; 10];
+            for p in chunk {
+                assert_eq!(p.pass, pass as u32);
+                assert_eq!(p.py, (pass / 2) as u16);
+                assert_eq!(p.y, (p.py as f32 + 0.5) * 10.0);
+                assert_eq!(p.px, ((p.x / 10.0) as u16).min(9));
+                assert!(!p.finished);
+                per_pixel[usize::from(p.px)] += 1;
+            }
+            // Sampled at the middle of each period: 4 samples per pixel in
+            // both directions.
+            assert_eq!(per_pixel, [4; 10], "pass {pass}");
+        }
+        // Symmetric: the first sample half a period in, the backward pass
+        // mirrored.
+        assert_eq!(points[0].x, 100.0 * 0.5 / 40.0);
+        assert!((points[40].x - (100.0 - points[0].x)).abs() < 1e-4);
+        let last = s.point();
+        assert!(last.finished);
+        assert_eq!(last.x, points[239].x);
+        s.advance();
+        assert_eq!(s.point(), last);
+        s.restart();
+        assert_eq!(s.point(), points[0]);
+    }
+
+    #[test]
+    fn speed_varies_within_a_pass() {
+        let v = 0.6;
+        let params = ScanParams {
+            speed_variation: v,
+            ..ScanParams::new(100.0, 10, 1, 1.0)
+        };
+        let mut s = ScanGenerator::new(params, TS).unwrap(); // 200 samples
+        let xs: Vec<f32> = (0..200)
+            .map(|_| {
+                let x = s.point().x;
+                s.advance();
+                x
+            })
+            .collect();
+        // The speed between samples k and k+1 is the profile at phase
+        // (k + 1)/200: 1 − v(1 − 6p(1 − p)), slow at the turns, fast mid-line.
+        let profile = |p: f32| 1.0 - v * (1.0 - 6.0 * p * (1.0 - p));
+        let mean = 100.0 / 200.0;
+        for k in [0usize, 50, 99, 150, 198] {
+            let speed = (xs[k + 1] - xs[k]) / mean;
+            let expected = profile((k + 1) as f32 / 200.0);
+            assert!(
+                (speed - expected).abs() < 1e-3,
+                "{k}: {speed} vs {expected}"
+            );
+        }
+        assert!(profile(0.0) == 1.0 - v && profile(0.5) == 1.0 + v / 2.0);
+        assert!(xs.windows(2).all(|w| w[1] > w[0]));
+        assert!(xs[0] > 0.0 && xs[199] < 100.0);
+    }
+
+    #[test]
+    fn pixel_of_clamps_and_agrees_with_the_pitch() {
+        let scale = pixels_per_angstrom(200, 600.0);
+        assert_eq!(pixel_of(0.0, 0.0, scale, 200), 0);
+        assert_eq!(pixel_of(2.99, 0.0, scale, 200), 0);
+        assert_eq!(pixel_of(3.01, 0.0, scale, 200), 1);
+        assert_eq!(pixel_of(600.0, 0.0, scale, 200), 199);
+        assert_eq!(pixel_of(1e9, 0.0, scale, 200), 199);
+        assert_eq!(pixel_of(-5.0, 0.0, scale, 200), 0);
+        assert_eq!(pixel_of(f32::NAN, 0.0, scale, 200), 0);
+        assert_eq!(pixel_of(13.0, 10.0, scale, 200), 1);
+    }
+
+    #[test]
+    fn scan_parameters_are_validated_by_name() {
+        let bad = |p: ScanParams, ts: f32| ScanGenerator::new(p, ts).unwrap_err().field;
+        let ok = ScanParams::new(100.0, 10, 2, 1.0);
+        assert_eq!(bad(ScanParams { length: 0.0, ..ok }, TS), "scan.length");
+        assert_eq!(bad(ScanParams { pixels: 0, ..ok }, TS), "scan.pixels");
+        assert_eq!(bad(ScanParams { lines: 0, ..ok }, TS), "scan.lines");
+        // Fewer samples per pass than pixels.
+        let short = ScanParams {
+            pass_time: 0.045,
+            ..ok
+        };
+        let e = ScanGenerator::new(short, TS).unwrap_err();
+        assert_eq!(e.field, "scan.pass_time");
+        assert!(
+            matches!(e.problem, sqdm_core::Problem::OutOfRange { min, .. } if (min - 0.05).abs() < 1e-6),
+            "{e:?}"
+        );
+        assert_eq!(
+            bad(
+                ScanParams {
+                    pass_time: f32::NAN,
+                    ..ok
+                },
+                TS
+            ),
+            "scan.pass_time"
+        );
+        let fast = ScanParams {
+            speed_variation: 1.0,
+            ..ok
+        };
+        assert_eq!(bad(fast, TS), "scan.speed_variation");
+        assert_eq!(bad(ok, 0.0), "ts");
+    }
+}

@@ -1,0 +1,134 @@
+//! `sqdm pil`.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::Args;
+use sqdm_core::Dip;
+
+use super::choice;
+use crate::link::pil::{default_elf, format_report, run_pil, PilOptions};
+use crate::sim::run::Numeric;
+use crate::sim::sample::BuiltIn;
+
+fn parse_law(s: &str) -> Result<&'static str, String> {
+    sqdm_core::FeedbackParams::NAMES
+        .iter()
+        .find(|n| **n == s)
+        .copied()
+        .ok_or_else(|| {
+            format!(
+                "{s:?} is no feedback law (use {})",
+                sqdm_core::FeedbackParams::NAMES.join(", ")
+            )
+        })
+}
+
+fn parse_dip(s: &str) -> Result<Dip, String> {
+    match s {
+        "neg" => Ok(Dip::Negative),
+        "pos" => Ok(Dip::Positive),
+        _ => Err(format!("{s:?}: use neg or pos")),
+    }
+}
+
+/// Options of `sqdm pil`.
+#[derive(Args, Debug)]
+pub struct PilArgs {
+    /// The PIL firmware ELF (default: the one `cargo build --release` in
+    /// firmware-examples/qemu-mps2-an386-pil, or qemu-mps2-an385-pil with
+    /// `--numeric fixed`, leaves in this tree).
+    #[arg(long)]
+    pub elf: Option<PathBuf>,
+    /// The number type of the firmware's loop: f32 (Cortex-M4F, an386) or
+    /// fixed (ARMv6-M code on the an385 machine); the simulator's run it is
+    /// compared with uses the same.
+    #[arg(long, default_value = "f32", value_parser = choice::<Numeric>(&Numeric::NAMES))]
+    pub numeric: Numeric,
+    /// The QEMU executable.
+    #[arg(long, default_value = "qemu-system-arm")]
+    pub qemu: PathBuf,
+    /// Connect to a QEMU already running the firmware with
+    /// `-serial tcp::PORT,server=on` (HOST:PORT) instead of launching one.
+    #[arg(long)]
+    pub connect: Option<String>,
+    /// Built-in sample.
+    #[arg(long, default_value = "island", value_parser = choice::<BuiltIn>(&BuiltIn::NAMES))]
+    pub sample: BuiltIn,
+    /// Pixels per line (= lines).
+    #[arg(long, default_value_t = 20)]
+    pub pixels: u16,
+    /// Side of the scan, Å.
+    #[arg(long, default_value_t = 600.0)]
+    pub length: f32,
+    /// Samples per pixel and pass (Ts = 5 ms).
+    #[arg(long, default_value_t = 10)]
+    pub dwell: u32,
+    /// Noise seed.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Pings to time before the scan.
+    #[arg(long, default_value_t = 2000)]
+    pub pings: u32,
+    /// Feedback law: esc, stc or tracker.
+    #[arg(long, default_value = "tracker", value_parser = parse_law)]
+    pub controller: &'static str,
+    /// Dip: neg or pos.
+    #[arg(long, default_value = "neg", value_parser = parse_dip)]
+    pub dip: Dip,
+    /// Exit 1 if max |ΔVb| between the board and the simulator exceeds
+    /// this, V.
+    #[arg(long)]
+    pub max_dvb: Option<f64>,
+    /// Print the report as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `sqdm pil`: exit 0 on success, 1 on an error or a difference above
+/// `--max-dvb`.
+pub fn run_pil_cmd(a: PilArgs) -> ExitCode {
+    let o = PilOptions {
+        elf: a.elf.unwrap_or_else(|| default_elf(a.numeric)),
+        qemu: a.qemu,
+        connect: a.connect,
+        sample: a.sample,
+        pixels: a.pixels,
+        length: a.length,
+        dwell: a.dwell,
+        seed: a.seed,
+        pings: a.pings,
+        law: a.controller,
+        dip: a.dip,
+        numeric: a.numeric,
+        progress: true,
+    };
+    let report = match run_pil(&o) {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    if a.json {
+        match serde_json::to_string_pretty(&report) {
+            Ok(s) => println!("{s}"),
+            Err(e) => {
+                eprintln!("error: {e}");
+                return ExitCode::FAILURE;
+            }
+        }
+    } else {
+        println!("{}", format_report(&report));
+    }
+    match a.max_dvb {
+        Some(limit) if report.max_abs_dvb.is_nan() || report.max_abs_dvb > limit => {
+            eprintln!(
+                "error: max |ΔVb| = {:.3e} V exceeds --max-dvb {limit:.3e} V",
+                report.max_abs_dvb
+            );
+            ExitCode::FAILURE
+        }
+        _ => ExitCode::SUCCESS,
+    }
+}

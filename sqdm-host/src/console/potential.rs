@@ -1,0 +1,129 @@
+//! `sqdm potential`: Φ* from two dip images (a board's recording, or any
+//! maps), scored against the truth when one is given.
+
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+use sqdm_core::PotentialReference;
+
+use crate::io::{read_gsf, read_npy, write_gsf, write_npy, GsfMeta, Map2};
+use crate::sim::metrics::{error_stats, ErrorStats};
+
+/// What `sqdm potential` combines.
+#[derive(Clone, Debug)]
+pub struct PotentialOptions {
+    /// The V⁻ image (`.npy`, `.gsf` or `.csv`), V: a recording's `neg.npy`.
+    pub vneg: PathBuf,
+    /// The V⁺ image, V.
+    pub vpos: PathBuf,
+    /// Output stem: STEM.npy, STEM.gsf, STEM.png.
+    pub out: PathBuf,
+    /// The reference of eq. (SQDM).
+    pub reference: PotentialReference,
+    /// Side of the scan along x, Å (CSV and NPY carry no size).
+    pub size_angstrom: f64,
+    /// A folder with the true spectrum minima `vneg.npy`, `vpos.npy` (as
+    /// `sqdm emulate --truth` writes them) to score the images against.
+    pub truth: Option<PathBuf>,
+}
+
+/// What `sqdm potential` produced.
+#[derive(Clone, Debug, Serialize)]
+pub struct PotentialOutcome {
+    /// Pixels per line.
+    pub pixels: usize,
+    /// Lines.
+    pub lines: usize,
+    /// The Φ* range, V.
+    pub range_v: Option<(f64, f64)>,
+    /// Files written.
+    pub files: Vec<PathBuf>,
+    /// Φ* against the truth's Φ* (with `--truth`).
+    pub phi_vs_truth: Option<ErrorStats>,
+    /// V⁻ against the truth (with `--truth`).
+    pub vneg_vs_truth: Option<ErrorStats>,
+    /// V⁺ against the truth (with `--truth`).
+    pub vpos_vs_truth: Option<ErrorStats>,
+}
+
+/// Reads a map: `.gsf` with its size, `.npy`/`.csv` over `size_angstrom`.
+pub fn read_any(path: &Path, size_angstrom: f64) -> Result<Map2, String> {
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase)
+        .unwrap_or_default();
+    let m = size_angstrom * 1e-10;
+    match ext.as_str() {
+        "gsf" => read_gsf(path).map(|f| f.map).map_err(|e| e.to_string()),
+        "npy" => {
+            let map = read_npy(path, m, m).map_err(|e| e.to_string())?;
+            let y = m * map.height() as f64 / map.width().max(1) as f64;
+            map.with_real_size(m, y).map_err(|e| e.to_string())
+        }
+        _ => crate::cli::read_map(path, size_angstrom).map_err(|e| e.to_string()),
+    }
+}
+
+fn same_shape(a: &Map2, pa: &Path, b: &Map2, pb: &Path) -> Result<(), String> {
+    if a.shape() != b.shape() {
+        return Err(format!(
+            "{} is {}×{} but {} is {}×{}",
+            pa.display(),
+            a.width(),
+            a.height(),
+            pb.display(),
+            b.width(),
+            b.height()
+        ));
+    }
+    Ok(())
+}
+
+/// Φ* of two dip images (eq. SQDM), written as `.npy`, `.gsf` and `.png`,
+/// and its figures against the truth.
+pub fn potential(a: &PotentialOptions) -> Result<(Map2, PotentialOutcome), String> {
+    let reference = a.reference;
+    let vneg = read_any(&a.vneg, a.size_angstrom)?;
+    let vpos = read_any(&a.vpos, a.size_angstrom)?;
+    same_shape(&vneg, &a.vneg, &vpos, &a.vpos)?;
+    let phi_of = |n: &Map2, p: &Map2| {
+        n.zip_with(p, |n, p| reference.phi_star(n, p))
+            .map_err(|e| e.to_string())
+    };
+    let phi = phi_of(&vneg, &vpos)?;
+    let (mut phi_vs, mut vneg_vs, mut vpos_vs) = (None, None, None);
+    if let Some(dir) = &a.truth {
+        let (tn, tp) = (dir.join("vneg.npy"), dir.join("vpos.npy"));
+        let truth_neg = read_any(&tn, a.size_angstrom)?;
+        let truth_pos = read_any(&tp, a.size_angstrom)?;
+        same_shape(&vneg, &a.vneg, &truth_neg, &tn)?;
+        same_shape(&vpos, &a.vpos, &truth_pos, &tp)?;
+        vneg_vs = Some(error_stats(&vneg, &truth_neg));
+        vpos_vs = Some(error_stats(&vpos, &truth_pos));
+        phi_vs = Some(error_stats(&phi, &phi_of(&truth_neg, &truth_pos)?));
+    }
+    let stem = a.out.clone();
+    let with = |ext: &str| stem.with_extension(ext);
+    if let Some(dir) = stem.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    }
+    write_npy(with("npy"), &phi).map_err(|e| e.to_string())?;
+    write_gsf(with("gsf"), &phi, &GsfMeta::titled("Phi* (recorded)")).map_err(|e| e.to_string())?;
+    let title = match &phi_vs {
+        Some(s) => format!("Φ* (recorded), PSNR {:.2} dB", s.psnr_db),
+        None => "Φ* (recorded)".to_string(),
+    };
+    let plot = crate::io::MapPlot::new(&title, "mV", crate::io::Colormap::Viridis).z_scale(1e3);
+    crate::io::render_map_with(&phi, with("png"), &plot).map_err(|e| e.to_string())?;
+    let outcome = PotentialOutcome {
+        pixels: phi.width(),
+        lines: phi.height(),
+        range_v: phi.finite_range(),
+        files: vec![with("npy"), with("gsf"), with("png")],
+        phi_vs_truth: phi_vs,
+        vneg_vs_truth: vneg_vs,
+        vpos_vs_truth: vpos_vs,
+    };
+    Ok((phi, outcome))
+}

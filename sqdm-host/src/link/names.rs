@@ -1,0 +1,229 @@
+//! A board's parameters by name, as `sqdm ctl get/set` and the console show
+//! and edit them. The names are sqdm-core's own (its errors name fields the
+//! same way): `ts`, `dip`, `law`, `tracker.bandwidth`, `esc.gain`,
+//! `stc.reference.dip_widths`, `feedforward.window`, `limits.slew_rate`,
+//! `spectrum.c1`, `dips.v_neg`. They come from serde, so a new field of a
+//! core type appears here by itself.
+//!
+//! The wire carries the law that runs and only its parameters, so:
+//!
+//! * `law NAME` switches the law, with sqdm-core's defaults for the dip
+//!   ([`FeedbackParams::default_for`]);
+//! * `dip neg|pos` switches the dip and resets the law's parameters to
+//!   their defaults for it (the sign of a gain or an offset belongs to one
+//!   dip); later names in the same `set` change them;
+//! * a parameter of a law that is not running is refused, naming the law
+//!   that runs and how to switch.
+
+use serde_json::{Map, Value};
+use sqdm_core::{Dip, FeedbackParams};
+use sqdm_hal::protocol::BoardParams;
+
+use super::error::LinkError;
+
+/// The JSON tree of `p` (every `f32` as its shortest decimal).
+fn tree(p: &BoardParams) -> Result<Value, LinkError> {
+    let text = serde_json::to_string(p).map_err(|e| LinkError::Invalid(e.to_string()))?;
+    serde_json::from_str(&text).map_err(|e| LinkError::Invalid(e.to_string()))
+}
+
+fn leaves(prefix: &str, v: &Value, out: &mut Vec<(String, Value)>) {
+    match v {
+        Value::Object(map) => {
+            for (k, child) in map {
+                let p = if prefix.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{prefix}.{k}")
+                };
+                leaves(&p, child, out);
+            }
+        }
+        other => out.push((prefix.to_string(), other.clone())),
+    }
+}
+
+/// The flat name of a path in the JSON tree of [`BoardParams`].
+fn flat(path: &str) -> String {
+    for (from, to) in [
+        ("controller.feedback.", ""),
+        ("controller.", ""),
+        ("model.", ""),
+    ] {
+        if let Some(rest) = path.strip_prefix(from) {
+            return format!("{to}{rest}");
+        }
+    }
+    path.to_string()
+}
+
+/// Every parameter of `p` by name with its value, `law` first.
+pub fn named_values(p: &BoardParams) -> Result<Vec<(String, Value)>, LinkError> {
+    let mut raw = Vec::new();
+    leaves("", &tree(p)?, &mut raw);
+    let mut out = vec![(
+        "law".to_string(),
+        Value::String(p.controller.law().to_string()),
+    )];
+    out.extend(raw.into_iter().map(|(k, v)| (flat(&k), v)));
+    Ok(out)
+}
+
+/// Every settable name of `p`.
+pub fn names(p: &BoardParams) -> Vec<String> {
+    named_values(p)
+        .map(|v| v.into_iter().map(|(k, _)| k).collect())
+        .unwrap_or_default()
+}
+
+/// The parameters by name, as one JSON object (`sqdm ctl get`).
+pub fn as_json(p: &BoardParams) -> Result<Value, LinkError> {
+    let mut m = Map::new();
+    for (k, v) in named_values(p)? {
+        m.insert(k, v);
+    }
+    Ok(Value::Object(m))
+}
+
+fn parse_value(text: &str) -> Value {
+    serde_json::from_str(text).unwrap_or_else(|_| Value::String(text.to_string()))
+}
+
+fn default_law(name: &str, dip: Dip) -> Result<FeedbackParams, LinkError> {
+    FeedbackParams::default_for(name, dip).ok_or_else(|| {
+        LinkError::Invalid(format!(
+            "law {name:?}: no such feedback law (use {})",
+            FeedbackParams::NAMES.join(", ")
+        ))
+    })
+}
+
+/// `p` with parameter `name` set to `value` (JSON, or a bare word taken as
+/// a string). Refuses unknown names (listing the known ones) and a
+/// parameter of a law that is not running.
+pub fn set(p: &BoardParams, name: &str, value: &str) -> Result<BoardParams, LinkError> {
+    let mut p = *p;
+    let dip = p.controller.dip;
+    match name {
+        "law" => {
+            p.controller.feedback = default_law(value.trim_matches('"'), dip)?;
+            return Ok(p);
+        }
+        "dip" => {
+            let new: Dip = serde_json::from_value(parse_value(value))
+                .map_err(|_| LinkError::Invalid(format!("dip = {value}: use neg or pos")))?;
+            p.controller.dip = new;
+            p.controller.feedback = default_law(p.controller.law(), new)?;
+            return Ok(p);
+        }
+        _ => {}
+    }
+    let running = p.controller.law();
+    if let Some((law, _)) = name.split_once('.') {
+        if FeedbackParams::NAMES.contains(&law) && law != running {
+            return Err(LinkError::Invalid(format!(
+                "{name}: the board runs the {running} law, not {law}; switch first (sqdm ctl set law {law}), then set its parameters"
+            )));
+        }
+    }
+    // The tree path of the flat name.
+    let path = if FeedbackParams::NAMES
+        .iter()
+        .any(|l| name.starts_with(&format!("{l}.")))
+    {
+        format!("controller.feedback.{name}")
+    } else if name.starts_with("spectrum.") || name.starts_with("dips.") {
+        format!("model.{name}")
+    } else {
+        format!("controller.{name}")
+    };
+    let mut t = tree(&p)?;
+    let mut node = &mut t;
+    for key in path.split('.') {
+        node = match node.get_mut(key) {
+            Some(n)
+                if !matches!(n, Value::Null) || key == path.rsplit('.').next().unwrap_or("") =>
+            {
+                n
+            }
+            _ => {
+                return Err(LinkError::Invalid(format!(
+                    "unknown parameter {name:?} (known: {})",
+                    names(&p).join(", ")
+                )))
+            }
+        };
+    }
+    if node.is_object() {
+        return Err(LinkError::Invalid(format!(
+            "{name} is a group; set one of its members (known: {})",
+            names(&p).join(", ")
+        )));
+    }
+    *node = parse_value(value);
+    serde_json::from_value(t).map_err(|e| LinkError::Invalid(format!("{name} = {value}: {e}")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn board() -> BoardParams {
+        BoardParams::tracker(Dip::Negative, 600.0, 20)
+    }
+
+    #[test]
+    fn names_are_the_cores_and_the_law_comes_first() {
+        let n = names(&board());
+        assert_eq!(n[0], "law");
+        for want in [
+            "ts",
+            "dip",
+            "tracker.bandwidth",
+            "tracker.offset_widths",
+            "feedforward.window",
+            "limits.slew_rate",
+            "spectrum.c1",
+            "dips.v_neg",
+        ] {
+            assert!(n.iter().any(|x| x == want), "{want} missing from {n:?}");
+        }
+        assert_eq!(as_json(&board()).unwrap()["law"], "tracker");
+    }
+
+    #[test]
+    fn set_by_name_switches_laws_and_refuses_the_others() {
+        let p = set(&board(), "tracker.bandwidth", "12").unwrap();
+        let FeedbackParams::Tracker(t) = p.controller.feedback else {
+            panic!()
+        };
+        assert_eq!(t.bandwidth, 12.0);
+        let e = set(&board(), "esc.gain", "1e-5").unwrap_err().to_string();
+        assert!(
+            e.contains("runs the tracker law") && e.contains("set law esc"),
+            "{e}"
+        );
+        let p = set(&board(), "law", "esc").unwrap();
+        assert_eq!(p.controller.law(), "esc");
+        assert!(set(&p, "esc.gain", "1e-5").is_ok());
+        let p = set(&board(), "dip", "pos").unwrap();
+        assert_eq!(p.controller.dip, Dip::Positive);
+        assert_eq!(
+            p.controller.feedback,
+            FeedbackParams::default_for("tracker", Dip::Positive).unwrap()
+        );
+        let e = set(&board(), "law", "pid").unwrap_err().to_string();
+        assert!(e.contains("esc, stc, tracker"), "{e}");
+        let e = set(&board(), "tracker.bandwdith", "1")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("unknown parameter") && e.contains("tracker.bandwidth"),
+            "{e}"
+        );
+        let e = set(&board(), "limits", "1").unwrap_err().to_string();
+        assert!(e.contains("is a group"), "{e}");
+        let p = set(&board(), "spectrum.c1", "-1.25").unwrap();
+        assert_eq!(p.model.spectrum.c1, -1.25);
+    }
+}

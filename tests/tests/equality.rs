@@ -1,0 +1,114 @@
+//! One loop from simulator to board: for the same map, seed and settings,
+//! `sqdm simulate` and a recording from the emulated board give the same
+//! per-pass dip maps to the bit, the same dip images, and the same Φ* PSNR
+//! when `sqdm potential --truth` scores the recording. (The PIL firmware
+//! against the simulator is `pil.rs`.)
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::float_cmp)]
+
+use std::time::Duration;
+
+use sqdm_core::{Dip, PotentialReference};
+use sqdm_hal::protocol::BoardParams;
+use sqdm_host::console::{potential, PotentialOptions};
+use sqdm_host::io::{write_npy, Map2};
+use sqdm_host::link::{
+    record, Client, EmulatedBoard, EmulatorConfig, LinkError, Pace, RecordOptions,
+};
+use sqdm_host::sim::run::{simulate, SimConfig};
+use sqdm_host::sim::sample::BuiltIn;
+
+fn same_bits(a: &Map2, b: &Map2, what: &str) {
+    assert_eq!(a.shape(), b.shape(), "{what}");
+    let differ = a
+        .data()
+        .iter()
+        .zip(b.data())
+        .filter(|(x, y)| x.to_bits() != y.to_bits())
+        .count();
+    assert_eq!(differ, 0, "{what}: {differ} pixels differ");
+}
+
+#[test]
+fn a_recording_from_the_emulated_board_is_the_simulation() {
+    // The island at 20×20 px and the paper's scan speed (18 s per 600 Å
+    // pass, 2 h per dip map at 200 px), both dips, the sqdm tracker.
+    let pixels = 20;
+    let sample = BuiltIn::Island
+        .build(pixels, 600.0, &PotentialReference::paper())
+        .unwrap();
+    let mut cfg = SimConfig::paper(sample);
+    cfg.scan_time_s = 2.0 * pixels as f64 * 18.0;
+    cfg.laws = vec!["tracker"];
+    cfg.seed = 4;
+    let sim = simulate(&cfg, &|_| {}).unwrap();
+    let sim_phi = &sim.potentials[0];
+
+    let dir = std::env::temp_dir().join(format!("sqdm-equality-{}", std::process::id()));
+    let mut emu = EmulatorConfig::from_sim(&cfg, Dip::Negative, "tracker", Pace::Fast).unwrap();
+    // What the board scans, as `sqdm emulate --truth DIR` writes it.
+    let (truth_neg, truth_pos) = emu.truth().unwrap();
+    let truth = dir.join("truth");
+    std::fs::create_dir_all(&truth).unwrap();
+    write_npy(truth.join("vneg.npy"), &truth_neg).unwrap();
+    write_npy(truth.join("vpos.npy"), &truth_pos).unwrap();
+    emu.vb0 = 0.0;
+    let mut board = EmulatedBoard::start(emu).unwrap();
+    let mut c = Client::connect(Box::new(board.connect_in_process())).unwrap();
+    c.set_timeout(Duration::from_secs(2));
+
+    for dip in [Dip::Negative, Dip::Positive] {
+        // The board is set up over the link with the simulation's
+        // controller and model for this dip (a SetParams), armed at its
+        // operating point, the feedforward on before the start.
+        let setup = cfg.setup(dip, "tracker").unwrap();
+        c.stop().unwrap();
+        c.set_params(BoardParams {
+            controller: setup.controller,
+            model: setup.model,
+        })
+        .unwrap();
+        c.arm(None).unwrap();
+        c.set_feedforward(true).unwrap();
+        let rec = record(
+            &mut c,
+            &mut || Err(LinkError::Invalid("no reconnect in this test".into())),
+            &RecordOptions {
+                out: dir.clone(),
+                lines: pixels as u32,
+                decimation: 0,
+                limit: Duration::from_secs(300),
+                start: true,
+            },
+        )
+        .unwrap();
+        let s = sim.dips.iter().find(|d| d.dip == dip).unwrap();
+        assert_eq!(rec.passes, 2 * pixels);
+        same_bits(&rec.forward, &s.scan.maps.forward, "forward passes");
+        same_bits(&rec.backward, &s.scan.maps.backward, "backward passes");
+        same_bits(&rec.image, &s.map, "dip image");
+        assert_eq!(rec.basis, s.basis);
+    }
+    board.shutdown();
+
+    // `sqdm potential --vneg neg.npy --vpos pos.npy --truth DIR`.
+    let (phi, outcome) = potential(&PotentialOptions {
+        vneg: dir.join("neg.npy"),
+        vpos: dir.join("pos.npy"),
+        out: dir.join("phi"),
+        reference: cfg.reference,
+        size_angstrom: 600.0,
+        truth: Some(truth),
+    })
+    .unwrap();
+    same_bits(&phi, &sim_phi.image, "Φ*");
+    let score = outcome.phi_vs_truth.unwrap();
+    eprintln!(
+        "Φ* PSNR: recording {} dB, simulation {} dB",
+        score.psnr_db, sim_phi.record.psnr_db
+    );
+    assert_eq!(score.psnr_db.to_bits(), sim_phi.record.psnr_db.to_bits());
+    // A real image of the island (20 px of 30 Å: the first line, before
+    // the feedforward engages, dominates the error).
+    assert!(score.psnr_db > 35.0);
+    let _ = std::fs::remove_dir_all(&dir);
+}

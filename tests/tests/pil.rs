@@ -1,0 +1,110 @@
+//! Processor in the loop through QEMU: the controller on the emulated
+//! Cortex-M (the f32 firmware `qemu-mps2-an386-pil` on the M4F, the
+//! fixed-point `qemu-mps2-an385-pil` in ARMv6-M code), the microscope on
+//! the host, every sample over QEMU's UART — against the simulator's run of
+//! the same scan: the same per-sample biases and per-pass maps to the bit.
+//!
+//! The QEMU tests need the firmware ELFs and `qemu-system-arm`; they run
+//! when `SQDM_PIL_ELF` / `SQDM_PIL_FX_ELF` name the ELFs
+//! (`firmware-examples/run-qemu.sh pil`, part of `scripts/test-all`, builds
+//! them and sets them) and are skipped otherwise.
+
+use std::path::PathBuf;
+
+use sqdm_host::link::pil::{format_report, run_pil, PilError, PilOptions};
+use sqdm_host::sim::run::Numeric;
+
+#[test]
+fn missing_firmware_and_missing_qemu_are_clear_errors() {
+    let o = PilOptions {
+        elf: PathBuf::from("/nonexistent/qemu-mps2-an386-pil"),
+        pings: 0,
+        progress: false,
+        ..PilOptions::default()
+    };
+    let e = run_pil(&o).unwrap_err();
+    assert!(matches!(e, PilError::ElfMissing(_)), "{e}");
+    assert!(e.to_string().contains("cargo build --release"), "{e}");
+
+    let o = PilOptions {
+        // Any existing file passes the ELF check; QEMU is what is missing.
+        elf: PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("Cargo.toml"),
+        qemu: PathBuf::from("/nonexistent/qemu-system-arm"),
+        ..o
+    };
+    let e = run_pil(&o).unwrap_err();
+    assert!(matches!(e, PilError::QemuMissing(_)), "{e}");
+    assert!(
+        e.to_string().contains("apt-get install qemu-system-arm"),
+        "{e}"
+    );
+
+    let o = PilOptions { pixels: 65, ..o };
+    let e = run_pil(&o).unwrap_err();
+    assert!(e.to_string().contains("--pixels 65"), "{e}");
+}
+
+fn through_qemu(var: &str, numeric: Numeric, expected: &str) {
+    let Some(elf) = std::env::var_os(var) else {
+        eprintln!(
+            "skipped: {var} is not set (firmware-examples/run-qemu.sh pil builds the ELF and runs this test)"
+        );
+        return;
+    };
+    let (pixels, dwell) = (20u16, 5u32);
+    let o = PilOptions {
+        elf: PathBuf::from(elf),
+        pixels,
+        dwell,
+        seed: 7,
+        pings: 500,
+        numeric,
+        progress: false,
+        ..PilOptions::default()
+    };
+    let r = run_pil(&o).unwrap_or_else(|e| panic!("PIL run failed: {e}"));
+    println!("{}", format_report(&r));
+    assert_eq!(r.law, "tracker");
+    assert_eq!(r.numeric, expected);
+    // Every sample of the raster crossed the UART: lines × passes × pixels × dwell.
+    assert_eq!(
+        r.samples,
+        u64::from(pixels) * 2 * u64::from(pixels) * u64::from(dwell)
+    );
+    // The board armed at its own operating point, the simulator's.
+    assert_eq!(r.board_start_v.to_bits(), r.simulator_start_v.to_bits());
+    // The same code on x86-64 and on the Cortex-M, IEEE single precision
+    // without fused multiply-adds (f32) or integer arithmetic (fixed
+    // point): the bias sequences and the board's recorded maps equal the
+    // simulator's to the bit.
+    assert_eq!(
+        r.differing_samples, 0,
+        "max |ΔVb| = {:e} V over {} samples",
+        r.max_abs_dvb, r.samples
+    );
+    assert_eq!(r.max_abs_dvb, 0.0);
+    assert_eq!(r.passes, (2 * usize::from(pixels), 2 * usize::from(pixels)));
+    assert_eq!(
+        r.differing_pixels, 0,
+        "maps differ by {:e} V",
+        r.map_max_abs_diff
+    );
+    // A real image of the sample, and the same one.
+    assert!(
+        r.psnr_simulator_db.is_finite() && r.psnr_simulator_db > 40.0,
+        "{}",
+        r.psnr_simulator_db
+    );
+    assert_eq!(r.psnr_pil_db.to_bits(), r.psnr_simulator_db.to_bits());
+    assert!(r.samples_per_s > 0.0 && r.pings_per_s > 0.0);
+}
+
+#[test]
+fn an_f32_scan_through_qemu_is_the_simulators() {
+    through_qemu("SQDM_PIL_ELF", Numeric::F32, "f32");
+}
+
+#[test]
+fn a_fixed_point_scan_through_qemu_is_the_simulators() {
+    through_qemu("SQDM_PIL_FX_ELF", Numeric::Fixed, "fx");
+}
