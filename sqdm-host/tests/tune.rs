@@ -498,10 +498,10 @@ fn parse_err(text: &str) -> String {
 
 #[test]
 fn garbage_csv_errors_name_file_line_column() {
-    assert_eq!(
-        parse_err("Vb,df\n1,2\n"),
-        r#"sweep.csv:1:1: "Vb" is not a number"#
-    );
+    // A header row is read (issue 13); one that names no bias column is not.
+    let with_header = parse_sweep(Path::new("sweep.csv"), b"Vb,df\n1,2\n").unwrap();
+    assert_eq!(with_header, vec![(1.0, 2.0)]);
+    assert!(parse_err("a,b,c\n1,2,3\n").starts_with("sweep.csv:1: no bias column"));
     assert_eq!(
         parse_err("1,2,3\n4,5,6\n"),
         "sweep.csv:1:3: expected 2 columns (Vb in V, Δf in Hz), found 3"

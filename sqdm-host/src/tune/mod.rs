@@ -33,7 +33,10 @@ pub mod fit;
 pub use derive::{derive_params, DeriveError, DeriveOptions, Derived, DipTuning};
 pub use fit::{fit_spectrum, FitError, FitModel, FitOptions, SpectrumFit, PARAM_NAMES};
 
-use crate::io::csv::{parse_csv_rows, CsvError, CsvPos};
+use crate::io::csv::{CsvError, CsvPos};
+use crate::io::spectrum::{
+    read_spectrum, SpectrumData, SpectrumError, SpectrumFormat, SpectrumMeta, SpectrumOptions,
+};
 use crate::io::{plot_sweep, Panel, PlotError, Series, SeriesStyle};
 use serde::Serialize;
 use serde_json::{json, Map, Value};
@@ -58,6 +61,9 @@ pub enum TuneError {
         /// Columns found.
         found: usize,
     },
+    /// The sweep file could not be read (`file:line:column: …`).
+    #[error("{0}")]
+    Spectrum(#[from] SpectrumError),
     /// The sweep could not be fitted.
     #[error("{source_name}: {error}")]
     Fit {
@@ -83,34 +89,32 @@ pub enum TuneError {
     Plot(#[from] PlotError),
 }
 
-/// Parses a sweep CSV (two columns: Vb in V, Δf in Hz; no header; rows in
-/// measurement order). `source` names the input in errors.
+/// Parses a sweep with the default [`SpectrumOptions`]: a Nanonis `.dat`,
+/// a Createc `.VERT` or a CSV (two columns Vb in V, Δf in Hz, or columns
+/// found by a header row), recognised from the content; rows in
+/// measurement order. `source` names the input in errors.
 pub fn parse_sweep(source: &Path, bytes: &[u8]) -> Result<Vec<(f64, f64)>, TuneError> {
-    let rows = parse_csv_rows(source, bytes)?;
-    let found = rows.first().map_or(0, Vec::len);
-    if found != 2 {
-        return Err(TuneError::Columns {
-            pos: CsvPos {
-                file: source.to_path_buf(),
-                line: Some(1),
-                column: Some(found.min(2) + 1),
-            },
-            found,
-        });
-    }
-    Ok(rows
-        .iter()
-        .filter_map(|r| match r.as_slice() {
-            [v, f] => Some((*v, *f)),
-            _ => None,
-        })
-        .collect())
+    Ok(parse_sweep_with(source, bytes, &SpectrumOptions::default())?.points)
 }
 
-/// Reads a sweep CSV file (see [`parse_sweep`]).
+/// Parses a sweep with `opts` (the Δf column, the direction, the format;
+/// see [`crate::io::spectrum`]), keeping the metadata.
+pub fn parse_sweep_with(
+    source: &Path,
+    bytes: &[u8],
+    opts: &SpectrumOptions,
+) -> Result<SpectrumData, TuneError> {
+    Ok(crate::io::spectrum::parse_spectrum(source, bytes, opts)?)
+}
+
+/// Reads a sweep file (see [`parse_sweep`]).
 pub fn read_sweep(path: &Path) -> Result<Vec<(f64, f64)>, TuneError> {
-    let bytes = std::fs::read(path).map_err(|source| CsvError::io(path, source))?;
-    parse_sweep(path, &bytes)
+    Ok(read_sweep_with(path, &SpectrumOptions::default())?.points)
+}
+
+/// Reads a sweep file with `opts` (see [`parse_sweep_with`]).
+pub fn read_sweep_with(path: &Path, opts: &SpectrumOptions) -> Result<SpectrumData, TuneError> {
+    Ok(read_spectrum(path, opts)?)
 }
 
 fn format_value(v: f64) -> String {
@@ -511,7 +515,9 @@ pub enum DipArg {
 /// Options of `sqdm tune`.
 #[derive(clap::Args, Debug, Clone)]
 pub struct TuneArgs {
-    /// Measured sweep: CSV of Vb (V), Δf (Hz) per line, no header, rows in
+    /// Measured sweep: a Nanonis bias-spectroscopy .dat, a Createc .VERT,
+    /// or CSV (Vb in V, Δf in Hz; with or without a header row; comma or
+    /// whitespace separated), recognised from the content; rows in
     /// measurement order.
     #[arg(
         long,
@@ -520,6 +526,18 @@ pub struct TuneArgs {
         conflicts_with = "synthetic"
     )]
     pub sweep: Option<PathBuf>,
+    /// The Δf column of --sweep: a Nanonis column name [default: "OC M1
+    /// Freq. Shift (Hz)", its [AVG] variant if present], a Createc channel
+    /// (DF, ADC1, …), a CSV header name or a CSV column number.
+    #[arg(long, value_name = "NAME", requires = "sweep")]
+    pub column: Option<String>,
+    /// Read the backward sweep of --sweep (Nanonis [bwd] column; Createc
+    /// VertSpecBack second half).
+    #[arg(long, requires = "sweep")]
+    pub bwd: bool,
+    /// The format of --sweep [default: recognised from the content].
+    #[arg(long, value_enum, requires = "sweep")]
+    pub format: Option<SpectrumFormat>,
     /// Generate and fit a synthetic sweep of the paper's spectrum (Tab. I,
     /// dips at −1.3 V and 4.3 V) through the emulated PLL and noise.
     #[arg(long)]
@@ -610,6 +628,7 @@ pub fn run_tune(a: &TuneArgs) -> Result<String, TuneError> {
         }
     }
     let mut notes = String::new();
+    let mut sweep_meta: Option<SpectrumMeta> = None;
     let (points, name, lag) = if a.synthetic {
         let range = match &a.range {
             Some(r) => parse_range(r)?,
@@ -657,7 +676,27 @@ pub fn run_tune(a: &TuneArgs) -> Result<String, TuneError> {
                 "give --sweep FILE or --synthetic".into(),
             ));
         };
-        let pts = read_sweep(path)?;
+        let opts = SpectrumOptions {
+            column: a.column.clone(),
+            backward: a.bwd,
+            format: a.format,
+        };
+        let data = read_sweep_with(path, &opts)?;
+        let _ = writeln!(
+            notes,
+            "sweep: {}, {} points, Vb from {:?}, Δf from {:?}{}",
+            data.meta.format,
+            data.points.len(),
+            data.meta.bias_column,
+            data.meta.column,
+            if data.meta.backward {
+                " (backward, in measurement order)"
+            } else {
+                ""
+            }
+        );
+        sweep_meta = Some(data.meta);
+        let pts = data.points;
         let lag = a.dwell.map_or(0.0, |d| FitOptions::lag_of(a.pll_omega, d));
         (pts, path.display().to_string(), lag)
     };
@@ -691,8 +730,15 @@ pub fn run_tune(a: &TuneArgs) -> Result<String, TuneError> {
         let _ = writeln!(notes, "parameter set written to {}", path.display());
     }
     if a.json {
-        let text = serde_json::to_string_pretty(&report.to_json())
-            .map_err(|e| TuneError::Io(e.to_string()))?;
+        let mut j = report.to_json();
+        if let (Some(m), Value::Object(o)) = (&sweep_meta, &mut j) {
+            o.insert(
+                "sweep".into(),
+                json!({"file": m.file, "format": m.format, "bias_column": m.bias_column,
+                       "column": m.column, "backward": m.backward}),
+            );
+        }
+        let text = serde_json::to_string_pretty(&j).map_err(|e| TuneError::Io(e.to_string()))?;
         Ok(text + "\n")
     } else {
         Ok(format!("{notes}{}", report.to_text()))
