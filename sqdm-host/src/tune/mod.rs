@@ -529,14 +529,14 @@ pub struct TuneArgs {
     /// The Δf column of --sweep: a Nanonis column name [default: "OC M1
     /// Freq. Shift (Hz)", its [AVG] variant if present], a Createc channel
     /// (DF, ADC1, …), a CSV header name or a CSV column number.
-    #[arg(long, value_name = "NAME", requires = "sweep")]
+    #[arg(long, value_name = "NAME")]
     pub column: Option<String>,
     /// Read the backward sweep of --sweep (Nanonis [bwd] column; Createc
     /// VertSpecBack second half).
-    #[arg(long, requires = "sweep")]
+    #[arg(long)]
     pub bwd: bool,
     /// The format of --sweep [default: recognised from the content].
-    #[arg(long, value_enum, requires = "sweep")]
+    #[arg(long, value_enum)]
     pub format: Option<SpectrumFormat>,
     /// Generate and fit a synthetic sweep of the paper's spectrum (Tab. I,
     /// dips at −1.3 V and 4.3 V) through the emulated PLL and noise.
@@ -611,6 +611,18 @@ pub fn run_tune(a: &TuneArgs) -> Result<String, TuneError> {
         if !(s.is_finite() && s > 0.0) {
             return Err(TuneError::Invalid(format!(
                 "--noise-sigma {s}: must be a positive number of Hz"
+            )));
+        }
+    }
+    if a.synthetic {
+        let sweep_only = [
+            ("--column", a.column.is_some()),
+            ("--bwd", a.bwd),
+            ("--format", a.format.is_some()),
+        ];
+        if let Some((flag, _)) = sweep_only.iter().find(|(_, given)| *given) {
+            return Err(TuneError::Invalid(format!(
+                "{flag} applies to a measured --sweep FILE only"
             )));
         }
     }

@@ -9,7 +9,7 @@
 //! …
 //! DATA
 //!     4096     512    -312    128 …   points, x, y, channel code, …
-//! 0	-2000.000	0.0	…            tab-separated rows: index, V (mV), Z,
+//! 0 -2000.000 0.0 …               tab-separated rows: index, V (mV), Z,
 //! …                                (STMAFM 4: one more DAC column), then
 //!                                  one column per channel-code bit
 //! ```

@@ -186,7 +186,7 @@ pub fn parse_csv(
             };
             match (vb, df) {
                 (Some(v), Some(f)) => (v, f, false),
-                _ if n.len() == 2 && opts.column.is_none() => (0, 1, true),
+                (None, None) if n.len() == 2 && opts.column.is_none() => (0, 1, true),
                 (None, _) => {
                     return Err(SpectrumError::line(
                         file,

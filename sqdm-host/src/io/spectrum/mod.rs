@@ -482,7 +482,7 @@ pub fn pick_column(columns: &[String], wanted: &str, backward: bool) -> Result<u
     let own = |c: &ColumnName| {
         c.modifiers
             .iter()
-            .all(|m| m == "bwd" || m == "filt" || extra.iter().any(|e| *e == m))
+            .all(|m| m == "bwd" || m == "filt" || extra.contains(&m))
     };
     if let Some((i, _)) = candidates.iter().find(|(_, c)| own(c)) {
         return Ok(*i);
