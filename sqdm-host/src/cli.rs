@@ -56,6 +56,15 @@ pub fn read_map(path: &Path, size_angstrom: f64) -> Result<Map2, SimError> {
             )))
         }
     };
+    if let Some(i) = map.data().iter().position(|v| !v.is_finite()) {
+        let (x, y) = (i % map.width(), i / map.width());
+        return Err(SimError::Io(format!(
+            "{}: pixel (x, y) = ({x}, {y}) is {}: a dip map must be finite everywhere \
+             (fill failed fits, e.g. with `sqdm grid --fill nearest`)",
+            path.display(),
+            map.data()[i]
+        )));
+    }
     let y_m = x_m * map.height() as f64 / map.width() as f64;
     map.with_real_size(x_m, y_m)
         .map_err(|e| SimError::Io(format!("{}: {e}", path.display())))

@@ -2,6 +2,7 @@
 #![forbid(unsafe_code)]
 pub mod cli;
 pub mod console;
+pub mod grid;
 pub mod io;
 pub mod link;
 pub mod sim;

@@ -45,6 +45,9 @@ enum Command {
     /// Fit the spectrum model to a Δf(Vb) sweep and derive every controller
     /// parameter (ESC, STC) from it.
     Tune(sqdm_host::tune::TuneArgs),
+    /// Fit every pixel of a grid spectroscopy file (Nanonis .3ds) and write
+    /// V∓ and Φ* maps (.npy, .gsf, .png) with report.json.
+    Grid(sqdm_host::grid::GridArgs),
 }
 
 /// Options of `sqdm experiment`.
@@ -356,6 +359,7 @@ fn main() -> std::process::ExitCode {
         Command::Potential(a) => return sqdm_host::console::run_potential(a),
         Command::Pil(a) => return sqdm_host::link::pil::run_pil_cmd(a),
         Command::Tune(a) => tune_cmd(a),
+        Command::Grid(a) => return sqdm_host::grid::run_grid_cmd(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
