@@ -12,10 +12,22 @@
 //! so that the data start at a multiple of 64 bytes, as NumPy itself does.
 //!
 //! The header dict is parsed here (a ~100-line parser for the Python literal
-//! subset NumPy writes) rather than with `npyz`/`ndarray-npy`: only one shape
-//! and four dtypes are needed, the crates would add dependencies (and, for
-//! `ndarray-npy`, all of `ndarray`), and owning the parser lets every error
-//! name the file and the exact problem.
+//! subset NumPy writes) rather than with `npyz`, for two measured reasons
+//! (npyz 0.9.1, issue 13):
+//!
+//! - npyz **panics** on a 100-byte file whose header says `'shape':
+//!   (4294967296, 4294967296)`: `NpyHeader` multiplies the shape with
+//!   `Iterator::product`, which overflows (`attempt to multiply with
+//!   overflow`) under the project's test profile (`overflow-checks = true`)
+//!   and wraps silently in release; this parser rejects such a shape with a
+//!   one-line error before allocating (see the `errors_are_clear` test);
+//! - npyz's header errors are multi-line (its Python-literal parser prints a
+//!   pest diagnostic with a caret line), where every error here is one line
+//!   that names the file.
+//!
+//! npyz stays a dev-dependency: `tests/npy_npyz.rs` checks that npyz reads
+//! what [`write_npy`] writes and that this reader agrees with npyz on files
+//! npyz writes (every version, dtype and order this module supports).
 
 use std::path::{Path, PathBuf};
 
