@@ -35,11 +35,11 @@ pub struct GridArgs {
     /// Output directory (maps as .npy, .gsf, .png and report.json).
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
-    /// The Δf channel [default: "OC M1 Freq. Shift (Hz)", its [AVG]
+    /// The Δf channel [default: "OC M1 Freq. Shift (Hz)", its `[AVG]`
     /// variant if present].
     #[arg(long, value_name = "NAME")]
     pub column: Option<String>,
-    /// Fit the backward channel ([bwd]).
+    /// Fit the backward channel (`[bwd]`).
     #[arg(long)]
     pub bwd: bool,
     /// Noise σ of Δf, Hz [default: estimated per pixel].
@@ -204,6 +204,12 @@ pub fn run_grid(a: &GridArgs) -> Result<String, GridError> {
     let g = read_3ds(&file)?;
     super::check_grid(&file, &g, &opts)?;
     let bar = progress_bar((g.nx * g.ny) as u64, "fitting");
+    // The shared bar counts samples; this one counts pixels.
+    if let Ok(style) = indicatif::ProgressStyle::with_template(
+        "{msg:>12} [{bar:40}] {percent:>3}% {human_pos}/{human_len} pixels, eta {eta}",
+    ) {
+        bar.set_style(style.progress_chars("=> "));
+    }
     let run = || fit_grid(&file, &g, &opts, &|n| bar.inc(n));
     let fit = match a.threads {
         Some(t) => rayon::ThreadPoolBuilder::new()
@@ -227,9 +233,10 @@ pub fn run_grid(a: &GridArgs) -> Result<String, GridError> {
     );
     let _ = writeln!(
         out,
-        "fitted {px} pixels in {:.2} s on {} threads: {:.2} ms per pixel (wall), {:.2} ms fit time per pixel",
+        "fitted {px} pixels in {:.2} s on {} thread{}: {:.2} ms per pixel (wall), {:.2} ms fit time per pixel",
         fit.wall_s,
         fit.threads,
+        if fit.threads == 1 { "" } else { "s" },
         1e3 * fit.wall_s / px.max(1) as f64,
         1e3 * fit.fit_cpu_s / px.max(1) as f64
     );

@@ -527,11 +527,11 @@ pub struct TuneArgs {
     )]
     pub sweep: Option<PathBuf>,
     /// The Δf column of --sweep: a Nanonis column name [default: "OC M1
-    /// Freq. Shift (Hz)", its [AVG] variant if present], a Createc channel
+    /// Freq. Shift (Hz)", its `[AVG]` variant if present], a Createc channel
     /// (DF, ADC1, …), a CSV header name or a CSV column number.
     #[arg(long, value_name = "NAME")]
     pub column: Option<String>,
-    /// Read the backward sweep of --sweep (Nanonis [bwd] column; Createc
+    /// Read the backward sweep of --sweep (Nanonis `[bwd]` column; Createc
     /// VertSpecBack second half).
     #[arg(long)]
     pub bwd: bool,

@@ -8,7 +8,7 @@
 //! measured (e.g. the start of filtered columns).
 //!
 //! The bias column is `Bias calc (V)`, else `Bias (V)`. The Δf column is
-//! [`NANONIS_DF_COLUMN`](super::NANONIS_DF_COLUMN) or the `--column` name,
+//! [`super::NANONIS_DF_COLUMN`] or the `--column` name,
 //! picked by [`pick_column`]: `[AVG]` preferred, `[bwd]` on request. A
 //! backward column shares its rows with the forward bias; it was measured
 //! from the last row to the first, so it is returned in that order.
