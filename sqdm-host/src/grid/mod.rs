@@ -220,7 +220,7 @@ fn sweep_is_bias(signal: &str) -> bool {
 }
 
 /// Checks a grid before any fit: a bias sweep, the Δf channel, finite
-/// sweep ranges within ±[`VB_LIMIT`]. Returns the channel index.
+/// sweep ends within ±[`VB_LIMIT`]. Returns the channel index.
 pub fn check_grid(file: &Path, g: &Grid3ds, opts: &GridFitOptions) -> Result<usize, GridError> {
     if !sweep_is_bias(&g.sweep_signal) {
         return Err(GridError::Invalid(format!(
@@ -244,10 +244,12 @@ pub fn check_grid(file: &Path, g: &Grid3ds, opts: &GridFitOptions) -> Result<usi
             let s = g.sweep(x, y).unwrap_or_default();
             let (a, b) = (s.first().copied(), s.last().copied());
             let ok = |v: Option<f64>| v.is_some_and(|v| v.is_finite() && v.abs() <= VB_LIMIT);
-            if !(ok(a) && ok(b) && a != b) {
+            // A pixel with Sweep Start = Sweep End (not measured, e.g. in an
+            // aborted grid) is not an error here: its fit fails and is counted.
+            if !(ok(a) && ok(b)) {
                 return Err(GridError::Invalid(format!(
-                    "{}: pixel (x, y) = ({x}, {y}): sweep {} … {} V; the bias must run between two \
-                     different values within -{VB_LIMIT} … {VB_LIMIT} V",
+                    "{}: pixel (x, y) = ({x}, {y}): sweep {} … {} V; the bias must be finite \
+                     and within -{VB_LIMIT} … {VB_LIMIT} V",
                     file.display(),
                     a.unwrap_or(f64::NAN),
                     b.unwrap_or(f64::NAN)
