@@ -9,8 +9,10 @@
 //!   (durations, named choices, map loading, progress bars).
 
 pub mod board;
+pub mod grid;
 pub mod pil;
 pub mod simulate;
+pub mod tune;
 
 use crate::io::{read_csv, read_npy, Map2};
 use crate::sim::sample::Sample;
@@ -52,7 +54,10 @@ enum Command {
     Pil(pil::PilArgs),
     /// Fit the spectrum model to a Δf(Vb) sweep and derive every controller
     /// parameter (ESC, STC) from it.
-    Tune(crate::tune::TuneArgs),
+    Tune(tune::TuneArgs),
+    /// Fit every pixel of a grid spectroscopy file (Nanonis .3ds) and write
+    /// V∓ and Φ* maps (.npy, .gsf, .png) with report.json.
+    Grid(grid::GridArgs),
 }
 
 /// Parses the command line and runs the command; the process's exit code.
@@ -67,7 +72,8 @@ pub fn main() -> ExitCode {
         Command::Console(a) => return board::run_console(a),
         Command::Potential(a) => return board::run_potential(a),
         Command::Pil(a) => return pil::run_pil_cmd(a),
-        Command::Tune(a) => crate::tune::run_tune(&a)
+        Command::Grid(a) => return grid::run_grid_cmd(a),
+        Command::Tune(a) => tune::run_tune(&a)
             .map(|text| print!("{text}"))
             .map_err(|e| SimError::Invalid(e.to_string())),
     };
@@ -138,6 +144,15 @@ pub fn read_map(path: &Path, size_angstrom: f64) -> Result<Map2, SimError> {
             )))
         }
     };
+    if let Some(i) = map.data().iter().position(|v| !v.is_finite()) {
+        let (x, y) = (i % map.width(), i / map.width());
+        return Err(SimError::Io(format!(
+            "{}: pixel (x, y) = ({x}, {y}) is {}: a dip map must be finite everywhere \
+             (fill failed fits, e.g. with `sqdm grid --fill nearest`)",
+            path.display(),
+            map.data()[i]
+        )));
+    }
     let y_m = x_m * map.height() as f64 / map.width() as f64;
     map.with_real_size(x_m, y_m)
         .map_err(|e| SimError::Io(format!("{}: {e}", path.display())))

@@ -33,13 +33,14 @@ pub mod fit;
 pub use derive::{derive_params, DeriveError, DeriveOptions, Derived, DipTuning};
 pub use fit::{fit_spectrum, FitError, FitModel, FitOptions, SpectrumFit, PARAM_NAMES};
 
-use crate::io::csv::{parse_csv_rows, CsvError, CsvPos};
+use crate::io::csv::{CsvError, CsvPos};
+use crate::io::spectrum::{read_spectrum, SpectrumData, SpectrumError, SpectrumOptions};
 use crate::io::{plot_sweep, Panel, PlotError, Series, SeriesStyle};
 use serde::Serialize;
 use serde_json::{json, Map, Value};
 use sqdm_core::{Dip, DipPositions, ParamError, Plant, PlantParams, SpectrumParams};
 use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// Sample period of the plant in [`synthetic_sweep`], s (the loop's 5 ms).
 pub const SWEEP_TS: f64 = 5e-3;
@@ -58,6 +59,9 @@ pub enum TuneError {
         /// Columns found.
         found: usize,
     },
+    /// The sweep file could not be read (`file:line:column: …`).
+    #[error("{0}")]
+    Spectrum(#[from] SpectrumError),
     /// The sweep could not be fitted.
     #[error("{source_name}: {error}")]
     Fit {
@@ -83,34 +87,32 @@ pub enum TuneError {
     Plot(#[from] PlotError),
 }
 
-/// Parses a sweep CSV (two columns: Vb in V, Δf in Hz; no header; rows in
-/// measurement order). `source` names the input in errors.
+/// Parses a sweep with the default [`SpectrumOptions`]: a Nanonis `.dat`,
+/// a Createc `.VERT` or a CSV (two columns Vb in V, Δf in Hz, or columns
+/// found by a header row), recognised from the content; rows in
+/// measurement order. `source` names the input in errors.
 pub fn parse_sweep(source: &Path, bytes: &[u8]) -> Result<Vec<(f64, f64)>, TuneError> {
-    let rows = parse_csv_rows(source, bytes)?;
-    let found = rows.first().map_or(0, Vec::len);
-    if found != 2 {
-        return Err(TuneError::Columns {
-            pos: CsvPos {
-                file: source.to_path_buf(),
-                line: Some(1),
-                column: Some(found.min(2) + 1),
-            },
-            found,
-        });
-    }
-    Ok(rows
-        .iter()
-        .filter_map(|r| match r.as_slice() {
-            [v, f] => Some((*v, *f)),
-            _ => None,
-        })
-        .collect())
+    Ok(parse_sweep_with(source, bytes, &SpectrumOptions::default())?.points)
 }
 
-/// Reads a sweep CSV file (see [`parse_sweep`]).
+/// Parses a sweep with `opts` (the Δf column, the direction, the format;
+/// see [`crate::io::spectrum`]), keeping the metadata.
+pub fn parse_sweep_with(
+    source: &Path,
+    bytes: &[u8],
+    opts: &SpectrumOptions,
+) -> Result<SpectrumData, TuneError> {
+    Ok(crate::io::spectrum::parse_spectrum(source, bytes, opts)?)
+}
+
+/// Reads a sweep file (see [`parse_sweep`]).
 pub fn read_sweep(path: &Path) -> Result<Vec<(f64, f64)>, TuneError> {
-    let bytes = std::fs::read(path).map_err(|source| CsvError::io(path, source))?;
-    parse_sweep(path, &bytes)
+    Ok(read_sweep_with(path, &SpectrumOptions::default())?.points)
+}
+
+/// Reads a sweep file with `opts` (see [`parse_sweep_with`]).
+pub fn read_sweep_with(path: &Path, opts: &SpectrumOptions) -> Result<SpectrumData, TuneError> {
+    Ok(read_spectrum(path, opts)?)
 }
 
 fn format_value(v: f64) -> String {
@@ -497,206 +499,6 @@ pub fn plot_fit(path: &Path, points: &[(f64, f64)], fit: &SpectrumFit) -> Result
     ];
     plot_sweep(path, "Spectrum fit", "Vb (V)", &panels)?;
     Ok(())
-}
-
-/// Which dip a one-dip sweep holds (`sqdm tune --dip`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum DipArg {
-    /// The negative dip.
-    Neg,
-    /// The positive dip.
-    Pos,
-}
-
-/// Options of `sqdm tune`.
-#[derive(clap::Args, Debug, Clone)]
-pub struct TuneArgs {
-    /// Measured sweep: CSV of Vb (V), Δf (Hz) per line, no header, rows in
-    /// measurement order.
-    #[arg(
-        long,
-        value_name = "FILE",
-        required_unless_present = "synthetic",
-        conflicts_with = "synthetic"
-    )]
-    pub sweep: Option<PathBuf>,
-    /// Generate and fit a synthetic sweep of the paper's spectrum (Tab. I,
-    /// dips at −1.3 V and 4.3 V) through the emulated PLL and noise.
-    #[arg(long)]
-    pub synthetic: bool,
-    /// Noise seed of the synthetic sweep [default: 1].
-    #[arg(long)]
-    pub seed: Option<u64>,
-    /// Save the synthetic sweep as CSV.
-    #[arg(long, value_name = "FILE")]
-    pub write_sweep: Option<PathBuf>,
-    /// Vb range of the synthetic sweep, `LO,HI` in V [default: -1.8,4.8].
-    #[arg(long, value_name = "LO,HI", allow_hyphen_values = true)]
-    pub range: Option<String>,
-    /// Points of the synthetic sweep [default: 3301].
-    #[arg(long)]
-    pub points: Option<usize>,
-    /// Dwell per point (e.g. 500ms). Synthetic: the sweep is generated
-    /// with it [default: 500ms]. Both: the fit models the PLL lag of this
-    /// dwell; without it a measured sweep is assumed settled (dwell ≥ 5/ω_PLL).
-    #[arg(long, value_parser = crate::cli::parse_duration)]
-    pub dwell: Option<f64>,
-    /// PLL bandwidth ω_PLL, rad/s.
-    #[arg(long, default_value_t = 10.0)]
-    pub pll_omega: f64,
-    /// Noise σ of Δf, Hz [default: estimated from the sweep; synthetic
-    /// sweeps are generated with 0.03].
-    #[arg(long)]
-    pub noise_sigma: Option<f64>,
-    /// Loop sample period of the derived controller.
-    #[arg(long, default_value = "5ms", value_parser = crate::cli::parse_duration)]
-    pub ts: f64,
-    /// Fit only this dip (for a local sweep whose dip is misidentified).
-    #[arg(long, value_enum)]
-    pub dip: Option<DipArg>,
-    /// Print one JSON object (fit, params, derived) instead of the report.
-    #[arg(long)]
-    pub json: bool,
-    /// Draw data, fit and residuals to a PNG.
-    #[arg(long, value_name = "FILE.png")]
-    pub plot: Option<PathBuf>,
-    /// Write the derived parameter set (the `params` object) as JSON, for
-    /// `sqdm simulate --params FILE`.
-    #[arg(long, value_name = "FILE")]
-    pub write_params: Option<PathBuf>,
-}
-
-fn parse_range(text: &str) -> Result<(f64, f64), TuneError> {
-    let bad = || {
-        TuneError::Invalid(format!(
-            "--range {text:?}: expected LO,HI in volts, e.g. -1.45,-1.15"
-        ))
-    };
-    let (a, b) = text
-        .split_once(',')
-        .or_else(|| text.split_once(':'))
-        .ok_or_else(bad)?;
-    let a: f64 = a.trim().parse().map_err(|_| bad())?;
-    let b: f64 = b.trim().parse().map_err(|_| bad())?;
-    Ok((a, b))
-}
-
-/// Runs `sqdm tune`; returns what it prints on stdout.
-pub fn run_tune(a: &TuneArgs) -> Result<String, TuneError> {
-    if !(a.pll_omega.is_finite() && a.pll_omega > 0.0) {
-        return Err(TuneError::Invalid(format!(
-            "--pll-omega {}: must be a positive rate in s⁻¹",
-            a.pll_omega
-        )));
-    }
-    if let Some(s) = a.noise_sigma {
-        if !(s.is_finite() && s > 0.0) {
-            return Err(TuneError::Invalid(format!(
-                "--noise-sigma {s}: must be a positive number of Hz"
-            )));
-        }
-    }
-    if !a.synthetic {
-        let synthetic_only = [
-            ("--seed", a.seed.is_some()),
-            ("--write-sweep", a.write_sweep.is_some()),
-            ("--range", a.range.is_some()),
-            ("--points", a.points.is_some()),
-        ];
-        if let Some((flag, _)) = synthetic_only.iter().find(|(_, given)| *given) {
-            return Err(TuneError::Invalid(format!(
-                "{flag} applies to --synthetic sweeps only"
-            )));
-        }
-    }
-    let mut notes = String::new();
-    let (points, name, lag) = if a.synthetic {
-        let range = match &a.range {
-            Some(r) => parse_range(r)?,
-            None => (-1.8, 4.8),
-        };
-        let dwell = sweep_dwell(a.dwell.unwrap_or(0.5));
-        let plant = PlantParams {
-            pll_omega: a.pll_omega as f32,
-            noise_sigma: a.noise_sigma.unwrap_or(0.03) as f32,
-            ..PlantParams::paper()
-        };
-        let seed = a.seed.unwrap_or(1);
-        let pts = synthetic_sweep(
-            &SpectrumParams::paper(),
-            SpectrumParams::paper_positions(),
-            range,
-            a.points.unwrap_or(3301),
-            dwell,
-            &plant,
-            seed,
-        )?;
-        let _ = writeln!(
-            notes,
-            "synthetic sweep: Tab. I spectrum, V⁻ = −1.3 V, V⁺ = 4.3 V, {} points over {} … {} V, \
-             dwell {} s, ω_PLL = {} s⁻¹, σ = {} Hz, seed {seed}",
-            pts.len(),
-            range.0,
-            range.1,
-            dwell,
-            plant.pll_omega,
-            plant.noise_sigma
-        );
-        if let Some(path) = &a.write_sweep {
-            write_sweep(path, &pts)?;
-            let _ = writeln!(notes, "sweep written to {}", path.display());
-        }
-        (
-            pts,
-            "synthetic".to_string(),
-            FitOptions::lag_of(a.pll_omega, dwell),
-        )
-    } else {
-        let Some(path) = &a.sweep else {
-            return Err(TuneError::Invalid(
-                "give --sweep FILE or --synthetic".into(),
-            ));
-        };
-        let pts = read_sweep(path)?;
-        let lag = a.dwell.map_or(0.0, |d| FitOptions::lag_of(a.pll_omega, d));
-        (pts, path.display().to_string(), lag)
-    };
-    let opts = TuneOptions {
-        fit: FitOptions {
-            noise_sigma: a.noise_sigma,
-            lag,
-            only: a.dip.map(|d| match d {
-                DipArg::Neg => Dip::Negative,
-                DipArg::Pos => Dip::Positive,
-            }),
-            ..FitOptions::default()
-        },
-        derive: DeriveOptions {
-            pll_omega: a.pll_omega,
-            ts: a.ts,
-            noise_sigma: a.noise_sigma,
-            ..DeriveOptions::default()
-        },
-    };
-    let report = tune(&points, &opts, &name)?;
-    if let Some(path) = &a.plot {
-        plot_fit(path, &points, &report.fit)?;
-        let _ = writeln!(notes, "figure written to {}", path.display());
-    }
-    if let Some(path) = &a.write_params {
-        let text = serde_json::to_string_pretty(&report.derived.params)
-            .map_err(|e| TuneError::Io(e.to_string()))?;
-        std::fs::write(path, text + "\n")
-            .map_err(|e| TuneError::Io(format!("{}: {e}", path.display())))?;
-        let _ = writeln!(notes, "parameter set written to {}", path.display());
-    }
-    if a.json {
-        let text = serde_json::to_string_pretty(&report.to_json())
-            .map_err(|e| TuneError::Io(e.to_string()))?;
-        Ok(text + "\n")
-    } else {
-        Ok(format!("{notes}{}", report.to_text()))
-    }
 }
 
 /// `--params auto`: procedure step 1 done by the program. A sweep of the
