@@ -1,6 +1,6 @@
 /* Memory map of QEMU's mps2-an385 and mps2-an386 (QEMU 7.2, hw/arm/mps2.c;
  * confirmed with `info mtree` in the QEMU monitor).
- * Copied to OUT_DIR/memory.x by each firmware crate's build.rs.
+ * Installed as OUT_DIR/memory.x by each MPS2 crate's build.rs (fw-build).
  * Deliberately NOT named memory.x here: a memory.x in the linker's working
  * directory would silently take precedence over the OUT_DIR copy. */
 MEMORY
