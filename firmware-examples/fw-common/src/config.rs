@@ -3,13 +3,20 @@
 //!
 //! Also compiled into `fw-common/build.rs` (by `#[path]`), which
 //! precomputes the expected image from [`controller_params`]`(Variant::Nominal)`,
-//! [`scan_params`] and [`plant_params`]: only `sqdm_core::`, `sqdm_hal::`
-//! and `super::geometry` paths here, no `crate::`.
+//! [`operating_point`], [`scan_params`] and [`plant_params`]: only
+//! `sqdm_core::`, `sqdm_hal::` and `super::geometry` paths here, no `crate::`.
+//!
+//! The law is sqdm's **tracker** (`FeedbackParams::default_for("tracker",
+//! DIP)`: background removal, a PI whose zero cancels the PLL pole,
+//! bandwidth λ = 20 s⁻¹, dip-loss recovery), and the loop starts at
+//! `ControllerParams::operating_point`, the one start-bias function of
+//! sqdm-core (never a `match` on the law here).
 
 use super::geometry::{LINES, LINE_ANGSTROM, MAP_COLUMNS, SAMPLES_PER_PASS};
+use sqdm_core::law::DEFAULT_TRACKER_BANDWIDTH;
 use sqdm_core::{
-    ControllerParams, Dip, FeedbackParams, FeedforwardParams, FeedforwardSource, LimitParams,
-    PlantParams, StcParams,
+    ControllerParams, Dip, DipPositions, FeedbackParams, FeedforwardParams, LimitParams,
+    OperatingPoint, ParamError, PlantParams, SpectrumModel, TrackerParams,
 };
 use sqdm_hal::emulation::ScanParams;
 
@@ -50,31 +57,52 @@ pub fn scan_params() -> ScanParams {
     )
 }
 
-/// How much too high [`Variant::GainTooHigh`]'s STC gain is.
-pub const GAIN_TOO_HIGH_FACTOR: f32 = 1000.0;
+/// The PLL bandwidth ω_PLL the tracker of [`Variant::PllModelTooSlow`]
+/// assumes, rad/s: 40× below the plant's 10 s⁻¹.
+pub const BROKEN_PLL_OMEGA: f32 = 0.25;
+
+/// The operating point of [`Variant::OuterSlope`], dip widths: the nominal
+/// 0.7 with the wrong sign for the negative dip.
+pub const OUTER_SLOPE_OFFSET_WIDTHS: f32 = -0.7;
 
 /// Which parameter set to run.
 // (defmt::Format is implemented in lib.rs: this file is also compiled into
 // build.rs, which has the features but not the defmt crate.)
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Variant {
-    /// Tab. III STC for the negative dip, feedforward from the mean of the
-    /// last forward and backward pass (`BothPasses`).
+    /// The tracker for the negative dip at its defaults
+    /// (`FeedbackParams::default_for("tracker", DIP)`: steepest point,
+    /// λ = 20 s⁻¹, ω_PLL = 10 s⁻¹), feedforward one bin per map cell from
+    /// the previous pass, engaging after the first line.
     Nominal,
-    /// K_STC 1000× Tab. III (40 V/(Hz·s)): accepted by `TwoDof::new` (the
-    /// sign is right, |K| ≤ 100), but unstable. Linearised at the operating
-    /// point (slope s = Δf′, PLL step-invariant coefficient a, one sample of
-    /// delay) the loop's characteristic polynomial is
-    /// `z² − (2 − a)·z + (1 − a) + a·K·Ts·s`, stable iff `K·Ts·s < 1`;
-    /// Tab. III gives 0.0084, this set 8.4: the oscillation grows until the
-    /// bias leaves the dip, and the image self-check fails by far.
-    /// (100× is still stable, 0.84; 300×, 2.5, settles into a limit cycle
-    /// whose pixel means are nearly right — too subtle for a demo failure.)
-    GainTooHigh,
-    /// K_STC with the wrong sign for the dip's inner slope: `TwoDof::new`
-    /// rejects it (`WrongGainSign`). The firmware must end the run as a
-    /// failure (exit 1), not panic.
-    WrongSign,
+    /// The tracker told that the PLL bandwidth is ω_PLL = 0.25 s⁻¹
+    /// ([`BROKEN_PLL_OMEGA`], the plant's is 10 s⁻¹), closed-loop bandwidth
+    /// λ = 20 s⁻¹ as nominal: accepted by `TwoDof::new` (ω_PLL only has to
+    /// lie below Nyquist), but unstable.
+    ///
+    /// No closed-loop bandwidth λ alone can do this: with the PI zero on
+    /// the PLL pole the linearised loop (plant PLL b/(z − a), a = e^(−ω·Ts);
+    /// the tracker's PLL model of the background, one sample later; dip
+    /// slope S = 42.7 Hz/V and background slope 3.9 Hz/V at the operating
+    /// point) is stable up to λ ≈ 330 s⁻¹, and `TwoDof::new` accepts
+    /// λ ≤ 0.2/Ts = 40 s⁻¹ (measured: λ = 5…40 all pass the check).
+    /// The PI's proportional gain is kp = λ/(S·ω_PLL), so a PLL model that
+    /// is too slow raises it: the characteristic polynomial (degree 4) gets
+    /// a real root through z = −1 at ω_PLL = 0.549 s⁻¹ (λ/ω_PLL = 36.4), a
+    /// period-two oscillation. At 0.25 s⁻¹ that root is −3.31: the
+    /// oscillation grows ×3.3 per sample, the bias leaves the dip, the Δf
+    /// channel saturates and the loop enters SafeHold (measured on the host:
+    /// Vb error ≈ 1.7 V RMS). Between 0.55 and ≈ 1.2 s⁻¹ the linear loop is
+    /// stable but kp amplifies the 0.03 Hz noise to 14–26 mV per sample, a
+    /// dip width: the loop is knocked off the dip too (measured at 1.0 and
+    /// 1.2 s⁻¹); at 1.5–2 s⁻¹ it rings at the slew limit with 0.8–1.8 mV RMS
+    /// — failing too, but too subtle for a demonstration.
+    PllModelTooSlow,
+    /// The operating point on the dip's outer slope
+    /// ([`OUTER_SLOPE_OFFSET_WIDTHS`]): `TwoDof::new` rejects it
+    /// (`tracker.offset_widths`, `Problem::OuterSlope`). The firmware must
+    /// end the run as a failure (exit 1), not panic.
+    OuterSlope,
 }
 
 /// The plant (emulated microscope): Tab. I spectrum, ω_PLL = 10 s⁻¹,
@@ -83,35 +111,61 @@ pub const fn plant_params() -> PlantParams {
     PlantParams::paper()
 }
 
+/// The spectrum model the controller is built on: the plant's own spectrum
+/// (the emulated microscope is Tab. I, so this is the exact fit) with the
+/// dips at the first sample.
+pub const fn spectrum_model(first: DipPositions) -> SpectrumModel {
+    SpectrumModel {
+        spectrum: plant_params().spectrum,
+        dips: first,
+    }
+}
+
+/// The nominal tracker's parameters (the defaults of sqdm-core).
+fn nominal_tracker() -> TrackerParams {
+    match FeedbackParams::default_for("tracker", DIP) {
+        Some(FeedbackParams::Tracker(t)) => t,
+        // "tracker" is one of FeedbackParams::NAMES; this arm only keeps
+        // the function total.
+        _ => TrackerParams::for_dip(DIP, DEFAULT_TRACKER_BANDWIDTH),
+    }
+}
+
 /// The controller parameters of `variant`.
 pub fn controller_params(variant: Variant) -> ControllerParams {
-    let nominal = StcParams::paper(DIP);
-    let stc = match variant {
+    let nominal = nominal_tracker();
+    let tracker = match variant {
         Variant::Nominal => nominal,
-        Variant::GainTooHigh => StcParams {
-            gain: nominal.gain * GAIN_TOO_HIGH_FACTOR,
+        Variant::PllModelTooSlow => TrackerParams {
+            pll_omega: BROKEN_PLL_OMEGA,
             ..nominal
         },
-        Variant::WrongSign => StcParams {
-            gain: -nominal.gain,
+        Variant::OuterSlope => TrackerParams {
+            offset_widths: OUTER_SLOPE_OFFSET_WIDTHS,
             ..nominal
         },
     };
     ControllerParams {
         ts: TS,
         dip: DIP,
-        feedback: FeedbackParams::Stc(stc),
-        feedforward: FeedforwardParams {
-            x_start: 0.0,
-            x_end: LINE_ANGSTROM,
-            bins: FF_BINS as u16,
-            window: FF_WINDOW,
-            source: FeedforwardSource::BothPasses,
-        },
+        feedback: FeedbackParams::Tracker(tracker),
+        feedforward: FeedforwardParams::per_pixel(LINE_ANGSTROM, FF_BINS as u16, FF_WINDOW),
         limits: LimitParams {
             vb_min: BIAS_LIMITS_V.0,
             vb_max: BIAS_LIMITS_V.1,
             ..LimitParams::default_limits()
         },
     }
+}
+
+/// Where the loop of `params` starts and what its bias stands for, with
+/// the dips at `first` (the first sample): sqdm-core's
+/// `ControllerParams::operating_point` on [`spectrum_model`]. The firmware
+/// starts there; `build.rs` derives the expected image from it.
+pub fn operating_point(
+    params: &ControllerParams,
+    first: DipPositions,
+) -> Result<OperatingPoint, ParamError> {
+    let model = spectrum_model(first);
+    params.operating_point(&model.build()?, model.dips)
 }

@@ -6,8 +6,8 @@
 //!   ([`EmbeddedMap`]), behind the converter model of the intended board
 //!   (ADS8688 inputs, AD5791 bias DAC: every value is quantised to codes);
 //! * the loop: [`SampleLoop`] — pass detection from the measured x, the
-//!   2DOF controller (`TwoDof::step_f32`), the bias write, safe hold and
-//!   overrun policy;
+//!   2DOF controller (`TwoDof::step_f32`: sqdm's tracker + feedforward),
+//!   the bias write, safe hold and overrun policy;
 //! * the image: the mean Vb per image pixel over its forward-pass samples.
 //!
 //! Generic over the controller's number type `T` (`f32`, or sqdm-core's
@@ -18,11 +18,11 @@ use crate::config::{self, Variant, FF_BINS};
 use crate::geometry::{self, LINES, PIXELS, SAMPLES_PER_LINE, TOTAL_SAMPLES};
 use crate::map::EmbeddedMap;
 use sqdm_core::num::Accumulator;
-use sqdm_core::{Feedback, ParamError, Real, Spectrum, TwoDof};
+use sqdm_core::{ControllerParams, Direction, ParamError, Real, TwoDof};
 use sqdm_hal::emulation::{Converters, DipMap, PlantFrontEnd, ScanGenerator};
 use sqdm_hal::frontend::{
     AxisCalibration, BiasError, BiasOutput, BiasRange, CalibrationError, DeltaFCalibration,
-    DeltaFInput, Direction, LineDetector, Position, PositionCalibration, PositionInput, ReadError,
+    DeltaFInput, LineDetector, Position, PositionCalibration, PositionInput, ReadError,
 };
 use sqdm_hal::sample_loop::{
     ConfigError, Counters, Deadline, LoopConfig, Mode, SampleLoop, TickReport,
@@ -37,7 +37,7 @@ pub enum Phase {
     /// The emulated converters: plant, scan generator, dip map, code
     /// quantisation (on a board: the SPI transfers instead).
     FrontEnd,
-    /// Image and feedforward-enable bookkeeping of this module.
+    /// Image bookkeeping of this module.
     Record,
 }
 
@@ -137,29 +137,30 @@ pub struct ScanLoop<T: Real> {
     sl: SampleLoop<T, FF_BINS>,
     fe: EmulatedFrontEnd,
     ticks: u32,
-    feedforward_on: bool,
     image: [[Accumulator<f32>; PIXELS]; LINES],
     counts: [[u16; PIXELS]; LINES],
 }
 
 impl<T: Real> ScanLoop<T> {
-    /// Builds front end and loop for `variant` and starts the loop
-    /// (`SampleLoop::resume`). The bias starts at the STC operating point of
-    /// the first sample (procedure step 2: move to the reference point), the
-    /// DAC and the plant's PLL settled there.
+    /// Builds front end and loop for `variant` ([`config::controller_params`])
+    /// and starts it; see [`ScanLoop::with_params`].
     pub fn new(variant: Variant) -> Result<Self, SetupError> {
-        let params = config::controller_params(variant);
+        Self::with_params(&config::controller_params(variant))
+    }
+
+    /// Builds front end and loop for `params` and starts the loop
+    /// (`SampleLoop::resume`) with the feedforward switched on (it engages
+    /// by itself after `params.feedforward.engage_after_passes` passes).
+    /// The controller is built on [`config::spectrum_model`] at the dips
+    /// under the first sample, and the bias starts at its operating point
+    /// ([`config::operating_point`], procedure step 2: move to the
+    /// reference point), the DAC and the plant's PLL settled there.
+    pub fn with_params(params: &ControllerParams) -> Result<Self, SetupError> {
         let scan = ScanGenerator::new(config::scan_params(), params.ts)?;
-        let start = scan.point();
-        let first = EmbeddedMap.dips_at(start.px, start.py);
-        let plant_params = config::plant_params();
-        let spectrum = Spectrum::new(plant_params.spectrum)?;
-        let controller = TwoDof::<T>::new(&params, &spectrum, first, FF_BINS)?;
-        let vb0 = match controller.feedback() {
-            Feedback::Stc(stc) => stc.operating_point(),
-            // ESC and any other law: start at the dip minimum.
-            _ => spectrum.dip_minimum(params.dip, first)? as f32,
-        };
+        let first = EmbeddedMap.dips_at(&scan.point());
+        let model = config::spectrum_model(first);
+        let controller = TwoDof::<T>::new(params, &model.build()?, model.dips, FF_BINS)?;
+        let vb0 = config::operating_point(params, first)?.bias;
         let axis = AxisCalibration::new(config::POSITION_ANGSTROM_PER_VOLT, 0.0)?;
         let converters = Converters::ads8688_ad5791(
             DeltaFCalibration::new(config::DELTA_F_HZ_PER_VOLT, 0.0)?,
@@ -168,7 +169,7 @@ impl<T: Real> ScanLoop<T> {
         let (lo, hi) = config::BIAS_LIMITS_V;
         let window = BiasRange::new(lo, hi, &converters.bias_scale)?;
         let fe = PlantFrontEnd::new(
-            &plant_params,
+            &config::plant_params(),
             config::PLANT_SEED,
             vb0,
             scan,
@@ -178,12 +179,12 @@ impl<T: Real> ScanLoop<T> {
         .with_converters(converters)?;
         let detector = LineDetector::new(config::LINE_HYSTERESIS_ANGSTROM)?;
         let mut sl = SampleLoop::new(controller, vb0, LoopConfig::new(window, detector))?;
+        sl.set_feedforward(true);
         sl.resume();
         Ok(Self {
             sl,
             fe,
             ticks: 0,
-            feedforward_on: false,
             image: [[Accumulator::new(0.0); PIXELS]; LINES],
             counts: [[0; PIXELS]; LINES],
         })
@@ -262,12 +263,6 @@ impl<T: Real> ScanLoop<T> {
                 acc.add(report.vb);
                 *n = n.saturating_add(1);
             }
-        }
-        // The second detected pass starts at the first turn: from then on
-        // a completed pass exists to predict from.
-        if !self.feedforward_on && report.passes >= 2 {
-            self.sl.set_feedforward(true);
-            self.feedforward_on = true;
         }
         probe.mark(Phase::Record);
         Some(report)

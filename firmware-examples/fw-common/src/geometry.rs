@@ -9,10 +9,10 @@
 //!
 //! sqdm-hal's [`ScanGenerator`](sqdm_hal::emulation::ScanGenerator) scans
 //! [`LINES`] lines of [`LINE_ANGSTROM`], forward then backward, one pass in
-//! [`PASS_TIME_S`]. Its dip map is piecewise constant per *map cell*
-//! (`DipMap::dips_at(px, py)`); to keep the dips from jumping by a whole
-//! image pixel at a time, the map has [`SUB`] cells per image pixel along
-//! the fast axis ([`MAP_COLUMNS`] in all). The image has [`PIXELS`] ×
+//! [`SAMPLES_PER_PASS`] samples. Its dip map is piecewise constant per *map cell*
+//! (`DipMap::dips_at(point)` looks up `point.px`, `point.py`); to keep the
+//! dips from jumping by a whole image pixel at a time, the map has [`SUB`]
+//! cells per image pixel along the fast axis ([`MAP_COLUMNS`] in all). The image has [`PIXELS`] ×
 //! [`LINES`] pixels: image pixel `i` of line `j` is the mean Vb over the
 //! forward-pass samples over map cells `SUB·i .. SUB·i + SUB − 1` of row `j`.
 //!

@@ -5,7 +5,7 @@
 //! sqdm-hal's `PlantFrontEnd` (sqdm-core's plant under sqdm-hal's raster
 //! scan over a small embedded potential map, [`map`], geometry in
 //! [`geometry`]) driven by sqdm-hal's `SampleLoop` with sqdm-core's
-//! `TwoDof` (STC + feedforward, [`config`]), all in
+//! `TwoDof` (sqdm's tracker + feedforward, [`config`]), all in
 //! [`emulation::ScanLoop`]. At the end [`selfcheck`] compares the image
 //! with the one `build.rs` precomputed on the host.
 //!
@@ -31,8 +31,8 @@ impl defmt::Format for config::Variant {
     fn format(&self, f: defmt::Formatter<'_>) {
         let name = match self {
             config::Variant::Nominal => "Nominal",
-            config::Variant::GainTooHigh => "GainTooHigh",
-            config::Variant::WrongSign => "WrongSign",
+            config::Variant::PllModelTooSlow => "PllModelTooSlow",
+            config::Variant::OuterSlope => "OuterSlope",
         };
         defmt::write!(f, "{=str}", name)
     }

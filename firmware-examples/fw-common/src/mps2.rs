@@ -74,9 +74,13 @@ pub fn start_idle_warp_helper() {
 }
 
 /// Base address of CMSDK APB UART0 on MPS2 (QEMU: the first `-serial`).
+/// The same on mps2-an385 and mps2-an386: hw/arm/mps2.c builds both
+/// machines' APB UARTs in one branch (`uartbase[] = {0x40004000, …}`), and
+/// QEMU 7.2's `info mtree` shows `uart` at `0x40004000` on both.
 pub const UART0_BASE: usize = 0x4000_4000;
-/// NVIC interrupt number of UART0's receive interrupt (QEMU hw/arm/mps2.c:
-/// UART n has RX IRQ `{0, 2, 4, 18, 20}[n]`, TX one above).
+/// NVIC interrupt number of UART0's receive interrupt (QEMU hw/arm/mps2.c,
+/// the same branch for an385 and an386: UART n has RX IRQ
+/// `{0, 2, 4, 18, 20}[n]`, TX one above).
 pub const UART0_RX_IRQ: u16 = 0;
 /// BAUDDIV for 115 200 Bd at [`SYSCLK_HZ`] (QEMU ignores settings below 16
 /// and does not model the bit time: bytes move as fast as QEMU runs).

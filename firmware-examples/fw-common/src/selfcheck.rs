@@ -3,15 +3,15 @@
 //! The image the loop produced is compared with the one precomputed on the
 //! host by `build.rs` from the spectrum model alone (see [`crate::map`]):
 //!
-//! * **checked: Vb image vs the STC operating point** (`EXPECTED_VB`),
-//!   RMS and max over the pixels within [`BOUNDS`]: tests the loop itself —
-//!   tracking lag, feedforward, noise, numerics;
+//! * **checked: Vb image vs the tracker's operating point** (`EXPECTED_VB`:
+//!   the dip parameter plus the operating offset), RMS and max over the
+//!   pixels within [`BOUNDS`]: tests the loop itself — tracking lag,
+//!   feedforward, noise, numerics;
 //! * **reported: Φ\* image vs the sample's potential** (`PHI_MEAN`): the
-//!   end-to-end measurement, `Φ*_img = VMIN_REF − (Vb − e_STC)`. Its error
-//!   is the Vb error plus the STC's systematic error (e_STC is constant only
-//!   to first order over the map; `build.rs` computes that part exactly as
-//!   `PHI_STC_SYSTEMATIC_*`), so a bound on it would add nothing to the Vb
-//!   check;
+//!   end-to-end measurement, `Φ*_img = V0⁻ − (Vb − OP_OFFSET)`. The
+//!   tracker's bias stands for the dip parameter (it removes the
+//!   background), so this error is the Vb error with the sign flipped and
+//!   a bound on it would add nothing to the Vb check;
 //!
 //! plus the run's integrity: exactly the raster's samples ran, in the right
 //! virtual time, without overrun or latched fault.
@@ -70,18 +70,23 @@ pub struct Bounds {
     pub vb_max: f32,
 }
 
-/// The bounds the firmware checks: 1.0 mV RMS, 2.5 mV max.
+/// The bounds the firmware checks: 0.15 mV RMS, 0.6 mV max.
 ///
-/// The error is tracking lag of the slow STC (K·Δf′ ≈ 1.7 s⁻¹ against
-/// 0.5 s per pixel) behind what the feedforward from the previous line
-/// cannot predict; measured 0.58 mV RMS / 1.42 mV max (identical on both
-/// QEMU images, 0.1 % off on the host). The bounds leave ~1.7× margin and
-/// still fail clearly when the feedforward is off (2.55 / 7.6 mV, host) or
-/// the loop is unstable (`Variant::GainTooHigh`: ~75 mV). Both are a small
-/// fraction of the dip width w⁻ = 22 mV.
+/// The error is mostly Δf noise through the loop (the tracker's
+/// proportional gain λ/(S·ω_PLL) ≈ 0.047 V/Hz puts the 0.03 Hz noise on
+/// Vb as ≈ 1.4 mV per sample, averaged over the 100 samples of a pixel)
+/// plus the lag where the dip moves fastest, which the feedforward from
+/// the previous pass mostly removes. Measured on the host
+/// (`cargo test -p fw-common --release -- --nocapture`): 0.0981 mV RMS /
+/// 0.403 mV max (`f32`), 0.0981 / 0.402 mV (`Fx`); the QEMU images' figures
+/// are in the README. The bounds leave ≈ 1.5× margin and fail when the
+/// feedforward never engages (0.247 / 0.654 mV), when the bandwidth is 4×
+/// too low (λ = 5 s⁻¹: 0.235 / 0.654 mV), and by far when the loop is
+/// unstable (`Variant::PllModelTooSlow`: ≈ 1.7 V RMS, the loop leaves the
+/// dip). Both are a small fraction of the dip width w⁻ = 22 mV.
 pub const BOUNDS: Bounds = Bounds {
-    vb_rms: 1.0e-3,
-    vb_max: 2.5e-3,
+    vb_rms: 0.15e-3,
+    vb_max: 0.6e-3,
 };
 
 /// What one run recorded.

@@ -3,7 +3,9 @@
 //!
 //! A binary provides only what must live in it — the `#[entry]`, the
 //! `#[exception] SysTick` and a `static` [`LoopCell`] for its number type —
-//! and calls [`run`] and [`on_systick`]:
+//! and calls [`run`] and [`on_systick`]. Which parameter set runs is
+//! [`VARIANT`], chosen here once for every image by this crate's features
+//! (`broken-params`, `broken-sign`; the binaries forward them):
 //!
 //! * [`run`] builds the emulated measurement ([`fw_common::emulation::ScanLoop`]:
 //!   sqdm-hal's `SampleLoop` with sqdm-core's 2DOF controller, on sqdm-hal's
@@ -35,12 +37,26 @@ use defmt::Format;
 
 use fw_common::config::{self, Variant, TS_US};
 use fw_common::emulation::{Phase, Probe, ScanLoop};
-use fw_common::geometry::{LINES, PIXELS, TOTAL_SAMPLES};
+use fw_common::geometry::{LINES, PIXELS, TOTAL_SAMPLES, V0_NEG};
 use fw_common::map;
 use fw_common::mps2;
 use fw_common::selfcheck::{evaluate, map_error, RunRecord, BOUNDS};
 use sqdm_core::{Feedback, Real};
+use sqdm_hal::drivers::ad5791::Ad5791Config;
 use sqdm_hal::sample_loop::{Deadline, Events, TickReport};
+
+/// The parameter set of this build: [`Variant::Nominal`], or with feature
+/// `broken-params` [`Variant::PllModelTooSlow`] (accepted, unstable: the
+/// image check must fail), or with `broken-sign` [`Variant::OuterSlope`]
+/// (rejected by `TwoDof::new`: a failed run, not a panic).
+#[cfg(not(any(feature = "broken-params", feature = "broken-sign")))]
+pub const VARIANT: Variant = Variant::Nominal;
+/// The parameter set of this build (see the nominal build's docs).
+#[cfg(feature = "broken-params")]
+pub const VARIANT: Variant = Variant::PllModelTooSlow;
+/// The parameter set of this build (see the nominal build's docs).
+#[cfg(all(feature = "broken-sign", not(feature = "broken-params")))]
+pub const VARIANT: Variant = Variant::OuterSlope;
 
 /// SysTick reload for Ts at the 25 MHz core clock (124 999).
 pub const RELOAD: u32 = mps2::systick_reload(TS_US);
@@ -271,7 +287,7 @@ const DRIVER_SAMPLES: u32 = 64;
 /// the drivers could not be built.
 #[inline(never)]
 fn driver_counts() -> Option<u32> {
-    use sqdm_hal::drivers::ad5791::{Ad5791, Ad5791Bias, Ad5791Config};
+    use sqdm_hal::drivers::ad5791::{Ad5791, Ad5791Bias};
     use sqdm_hal::drivers::ads8688::{
         Ads8688, Ads8688Config, Ads8688Inputs, Channel, InputChannels, InputRange,
     };
@@ -279,13 +295,9 @@ fn driver_counts() -> Option<u32> {
         AxisCalibration, BiasOutput, BiasRange, DeltaFCalibration, DeltaFInput, FrontEnd,
         PositionCalibration, PositionInput,
     };
-    let dac = Ad5791Config::new(10.0, -10.0).ok()?;
-    let window = BiasRange::new(
-        config::BIAS_LIMITS_V.0,
-        config::BIAS_LIMITS_V.1,
-        dac.scale(),
-    )
-    .ok()?;
+    let dac = Ad5791Config::board().ok()?;
+    let (lo, hi) = config::BIAS_LIMITS_V;
+    let window = BiasRange::new(lo, hi, dac.scale()).ok()?;
     let bias = Ad5791Bias::new(Ad5791::new(MockSpi, dac), window).ok()?;
     let adc = Ads8688Config::with_internal_reference([InputRange::PlusMinus2_5Vref; 8]).ok()?;
     let axis = AxisCalibration::new(config::POSITION_ANGSTROM_PER_VOLT, 0.0).ok()?;
@@ -359,10 +371,11 @@ fn log_line<T: Real>(cell: &LoopCell<T>, j: u32) {
     );
 }
 
-/// Runs the emulated measurement with `variant` on the controller number
+/// Runs the emulated measurement with [`VARIANT`] on the controller number
 /// type `T` and leaves QEMU with the self-check's verdict. `board` and
 /// `numeric` only label the log.
-pub fn run<T: Real>(cell: &'static LoopCell<T>, board: &str, numeric: &str, variant: Variant) -> ! {
+pub fn run<T: Real>(cell: &'static LoopCell<T>, board: &str, numeric: &str) -> ! {
+    let variant = VARIANT;
     let Some(mut cp) = cortex_m::Peripherals::take() else {
         fail("core peripherals already taken")
     };
@@ -387,33 +400,40 @@ pub fn run<T: Real>(cell: &'static LoopCell<T>, board: &str, numeric: &str, vari
             fail("SELF-CHECK FAIL: controller parameters rejected");
         }
     };
-    if let Feedback::Stc(stc) = lp.controller().feedback() {
-        let k_ts_s = stc.params().gain * params.ts * stc.slope();
+    let op = lp.controller().operating_point();
+    defmt::info!(
+        "{=str}: start bias (ControllerParams::operating_point) {=f32} V = V- + {=f32} mV",
+        params.law(),
+        op.bias,
+        op.image.offset() * 1e3
+    );
+    if let Feedback::Tracker(t) = lp.controller().feedback() {
+        let p = t.params();
         defmt::info!(
-            "STC: df_ref = {=f32} Hz, V_ref = {=f32} V, e_STC = {=f32} mV, slope = {=f32} Hz/V, K*slope = {=f32} 1/s, K*Ts*slope = {=f32} (stable iff < 1)",
-            stc.reference_hz(),
-            stc.operating_point(),
-            stc.offset() * 1e3,
-            stc.slope(),
-            stc.loop_rate(),
-            k_ts_s
+            "tracker: slope S = {=f32} Hz/V, bandwidth {=f32} 1/s, PLL model {=f32} 1/s, kp = bandwidth/(S*omega_PLL) = {=f32} V/Hz",
+            t.slope(),
+            p.bandwidth,
+            p.pll_omega,
+            p.bandwidth / (t.slope() * p.pll_omega)
         );
-        // The build-time expectation must describe this very STC.
-        if (stc.reference_hz() - map::F_REF_HZ).abs() > 1e-5
-            || (stc.operating_point() - map::V_REF_FIRST).abs() > 1e-6
-        {
-            defmt::error!(
-                "build-time expectation is for df_ref = {=f32} Hz, V_ref = {=f32} V",
-                map::F_REF_HZ,
-                map::V_REF_FIRST
-            );
-            fail("SELF-CHECK FAIL: firmware STC differs from build.rs's");
-        }
+    }
+    // The build-time expectation must describe this very loop: build.rs
+    // computed the same operating point on the host.
+    if variant == Variant::Nominal
+        && (op.bias.to_bits() != map::OP_BIAS.to_bits()
+            || op.image.offset().to_bits() != map::OP_OFFSET.to_bits())
+    {
+        defmt::error!(
+            "build-time expectation is for a start bias of {=f32} V, offset {=f32} V",
+            map::OP_BIAS,
+            map::OP_OFFSET
+        );
+        fail("SELF-CHECK FAIL: firmware operating point differs from build.rs's");
     }
     defmt::info!(
-        "expected image: STC offset over the map {=f32}..{=f32} mV; bounds {}",
-        map::STC_OFFSET_RANGE.0 * 1e3,
-        map::STC_OFFSET_RANGE.1 * 1e3,
+        "expected image: {=u32}..{=u32} forward samples per pixel; bounds {}",
+        map::SAMPLES_PER_PIXEL.0,
+        map::SAMPLES_PER_PIXEL.1,
         BOUNDS
     );
     critical_section::with(|cs| {
@@ -503,7 +523,7 @@ pub fn run<T: Real>(cell: &'static LoopCell<T>, board: &str, numeric: &str, vari
     rec.vb = map_error(&img, &map::EXPECTED_VB);
     let mut phi = img;
     for v in phi.iter_mut().flatten() {
-        *v = map::VMIN_REF - (*v - map::STC_OFFSET_FIRST);
+        *v = V0_NEG - (*v - map::OP_OFFSET);
     }
     rec.phi = map_error(&phi, &map::PHI_MEAN);
 
@@ -517,13 +537,11 @@ pub fn run<T: Real>(cell: &'static LoopCell<T>, board: &str, numeric: &str, vari
         BOUNDS.vb_max * 1e3
     );
     defmt::info!(
-        "Phi* image - sample potential (reported, not checked): rms {=f32} mV, max {=f32} mV at px {}, mean {=f32} mV; of which STC systematic (build.rs): rms {=f32} mV, max {=f32} mV",
+        "Phi* image = V0- - (Vb - offset) vs sample potential (reported, not checked: the Vb error, sign flipped): rms {=f32} mV, max {=f32} mV at px {}, mean {=f32} mV",
         rec.phi.rms * 1e3,
         rec.phi.max * 1e3,
         rec.phi.worst,
-        rec.phi.mean * 1e3,
-        map::PHI_STC_SYSTEMATIC.0 * 1e3,
-        map::PHI_STC_SYSTEMATIC.1 * 1e3
+        rec.phi.mean * 1e3
     );
     defmt::info!(
         "sample loop: mode {}, faults {}, {}",

@@ -13,7 +13,12 @@
 //! the host's emulated board runs — with capability `PIL`: every request
 //! (identify, parameters, arm, start, feedforward, status, lines, sweep)
 //! works as on any board, and each `PilSample` runs one tick of the loop at
-//! once, in lockstep with the host instead of SysTick.
+//! once, in lockstep with the host instead of SysTick. Its power-up law is
+//! sqdm's tracker ([`power_up_params`]); the microscope is the host's, so
+//! the board refuses `Arm`/`Start` until the host pushed its parameters and
+//! spectrum model (`Handler::require_model`). Generic over the loop's
+//! number type: `f32` on the M4F image, sqdm-core's `Fx` on the ARMv6-M
+//! image (`qemu-mps2-an385-pil`).
 //!
 //! UART0 is polled; its receive interrupt is enabled in the UART and the
 //! NVIC only so that `wfi` wakes when a byte arrives, while PRIMASK stays
@@ -23,13 +28,14 @@
 use cortex_m::interrupt::InterruptNumber;
 use cortex_m::peripheral::NVIC;
 use fw_common::config;
-use fw_common::geometry::{LINE_ANGSTROM, PIXELS, V0_NEG};
+use fw_common::geometry::{LINE_ANGSTROM, PIXELS};
 use fw_common::mps2::{self, Uart};
-use sqdm_core::{Dip, Real, Spectrum, SpectrumParams};
-use sqdm_hal::frontend::{BiasRange, CodeScale, LineDetector};
+use sqdm_core::Real;
+use sqdm_hal::drivers::ad5791::Ad5791Config;
+use sqdm_hal::frontend::{BiasRange, LineDetector};
 use sqdm_hal::protocol::{
-    board, BoardParams, Capabilities, ControllerKind, Core, Handler, Identity, MAGIC,
-    PROTOCOL_VERSION, SWEEP_CAPACITY, TELEMETRY_RING,
+    board, BoardParams, Capabilities, Core, Handler, Identity, MAGIC, PROTOCOL_VERSION,
+    SWEEP_CAPACITY, TELEMETRY_RING,
 };
 use sqdm_hal::sample_loop::LoopConfig;
 
@@ -84,18 +90,14 @@ pub fn identity(board_name: &str, numeric: &str) -> Identity {
     }
 }
 
-/// The parameters at power-up (the host sets its own): Tab. III STC on the
-/// negative dip, feedforward per pixel of the firmware's raster, the
-/// firmware's clamp.
+/// The parameters at power-up (the host sets its own before it arms):
+/// sqdm's tracker on the firmware's dip (`BoardParams::tracker`), feedforward
+/// per pixel of the firmware's raster, the firmware's clamp, the paper's
+/// Tab. I as the model.
 pub fn power_up_params() -> BoardParams {
-    let mut p = BoardParams::paper(
-        Dip::Negative,
-        ControllerKind::Stc,
-        LINE_ANGSTROM,
-        PIXELS as u16,
-    );
-    p.limits.vb_min = config::BIAS_LIMITS_V.0;
-    p.limits.vb_max = config::BIAS_LIMITS_V.1;
+    let mut p = BoardParams::tracker(config::DIP, LINE_ANGSTROM, PIXELS as u16);
+    p.controller.limits.vb_min = config::BIAS_LIMITS_V.0;
+    p.controller.limits.vb_max = config::BIAS_LIMITS_V.1;
     p
 }
 
@@ -103,29 +105,39 @@ pub fn power_up_params() -> BoardParams {
 /// returns. A set-up error is a failed run (exit 1). `board_name` and
 /// `numeric` go into the identity.
 pub fn run<T: Real>(board_name: &str, numeric: &str) -> ! {
-    let Ok(dac) = CodeScale::<20>::from_end_codes(-10.0, 10.0) else {
-        fail("PIL: DAC scale")
+    let Ok(dac) = Ad5791Config::board() else {
+        fail("PIL: DAC references")
     };
     let (lo, hi) = config::BIAS_LIMITS_V;
-    let Ok(window) = BiasRange::new(lo, hi, &dac) else {
+    let Ok(window) = BiasRange::new(lo, hi, dac.scale()) else {
         fail("PIL: bias window")
     };
     let Ok(detector) = LineDetector::new(config::LINE_HYSTERESIS_ANGSTROM) else {
         fail("PIL: line detector")
     };
+    let params = power_up_params();
+    // The DAC rests at the power-up law's operating point on its model
+    // (sqdm-core's one start-bias function); the host arms at its own.
+    let vb0 = match params.operating_point() {
+        Ok(op) => op.bias,
+        Err(e) => {
+            defmt::error!("PIL: power-up operating point: {}", e);
+            fail("PIL: set-up failed")
+        }
+    };
     let built = board::<T, PIL_BINS, PIL_LINES>(
-        power_up_params(),
-        Spectrum::paper(),
-        SpectrumParams::paper_positions(),
+        params,
         LoopConfig::new(window, detector),
-        V0_NEG,
+        vb0,
         identity(board_name, numeric),
     );
     let (mut core, mut handler): (
         Core<T, PIL_BINS, PIL_LINES>,
         Handler<T, PIL_BINS, PIL_LINES>,
     ) = match built {
-        Ok(b) => b,
+        // The microscope is the host's: its spectrum is whatever the host
+        // says, so the board arms only after a SetParams pushed the model.
+        Ok((core, handler)) => (core, handler.require_model()),
         Err(e) => {
             defmt::error!(
                 "PIL: power-up parameters rejected: {}",
@@ -142,10 +154,13 @@ pub fn run<T: Real>(board_name: &str, numeric: &str) -> ! {
     // never cleared, so the interrupt is never taken.
     unsafe { NVIC::unmask(Uart0Rx) };
     defmt::info!(
-        "{=str} ({=str}): processor-in-the-loop board on UART0, {=u32} bins",
+        "{=str} ({=str}): processor-in-the-loop board on UART0, {=u32} bins, {=u32} lines; core {=u32} B, handler {=u32} B (on the stack); waits for the host's SetParams",
         board_name,
         numeric,
-        PIL_BINS as u32
+        PIL_BINS as u32,
+        PIL_LINES as u32,
+        ::core::mem::size_of::<Core<T, PIL_BINS, PIL_LINES>>() as u32,
+        ::core::mem::size_of::<Handler<T, PIL_BINS, PIL_LINES>>() as u32
     );
     let mut send = |frame: &[u8]| {
         uart.write(frame);

@@ -15,8 +15,8 @@
 //!
 //! Every Ts = 5 ms SysTick runs one sample of sqdm-core's plant model (the
 //! microscope: spectrum, PLL, noise) under a raster scan of a small
-//! embedded potential map, and sqdm-core's `TwoDof<f32>` (STC + feedforward)
-//! controlling it. At the end the Vb image is checked against the image
+//! embedded potential map, and sqdm-core's `TwoDof<Fx>` (sqdm's tracker +
+//! feedforward) controlling it. At the end the Vb image is checked against the image
 //! precomputed on the host by `fw-common/build.rs`, and QEMU exits through
 //! semihosting: 0 = pass, 1 = fail (also on a rejected parameter set, and on
 //! panic via panic-semihosting's `exit`). See `fw_qemu` for the run.
@@ -27,17 +27,9 @@ use cortex_m_rt::{entry, exception};
 use defmt_semihosting as _; // global defmt logger over semihosting
 use panic_semihosting as _; // panic => message on host stdout + exit(1)
 
-use fw_common::config::Variant;
 use fw_qemu::LoopCell;
 #[cfg(not(feature = "soft-f32"))]
 use sqdm_core::Fx;
-
-#[cfg(not(any(feature = "broken-params", feature = "broken-sign")))]
-const VARIANT: Variant = Variant::Nominal;
-#[cfg(feature = "broken-params")]
-const VARIANT: Variant = Variant::GainTooHigh;
-#[cfg(all(feature = "broken-sign", not(feature = "broken-params")))]
-const VARIANT: Variant = Variant::WrongSign;
 
 /// The controller's number type: fixed point (or soft-float `f32` with
 /// `--features soft-f32`).
@@ -64,6 +56,5 @@ fn main() -> ! {
         } else {
             "ARMv6-M code on Cortex-M3, controller in fixed point Fx = I24F40"
         },
-        VARIANT,
     )
 }

@@ -3,7 +3,7 @@
 //!
 //! Every Ts = 5 ms SysTick runs one sample of sqdm-core's plant model (the
 //! microscope: spectrum, PLL, noise) under a raster scan of a small
-//! embedded potential map, and sqdm-core's `TwoDof<f32>` (STC + feedforward)
+//! embedded potential map, and sqdm-core's `TwoDof<f32>` (sqdm's tracker + feedforward)
 //! controlling it. At the end the Vb image is checked against the image
 //! precomputed on the host by `fw-common/build.rs`, and QEMU exits through
 //! semihosting: 0 = pass, 1 = fail (also on a rejected parameter set, and on
@@ -15,15 +15,7 @@ use cortex_m_rt::{entry, exception};
 use defmt_semihosting as _; // global defmt logger over semihosting
 use panic_semihosting as _; // panic => message on host stdout + exit(1)
 
-use fw_common::config::Variant;
 use fw_qemu::LoopCell;
-
-#[cfg(not(any(feature = "broken-params", feature = "broken-sign")))]
-const VARIANT: Variant = Variant::Nominal;
-#[cfg(feature = "broken-params")]
-const VARIANT: Variant = Variant::GainTooHigh;
-#[cfg(all(feature = "broken-sign", not(feature = "broken-params")))]
-const VARIANT: Variant = Variant::WrongSign;
 
 /// The loop, in the controller's number type: `f32` (hardware FPU).
 static LOOP: LoopCell<f32> = LoopCell::new();
@@ -35,10 +27,5 @@ fn SysTick() {
 
 #[entry]
 fn main() -> ! {
-    fw_qemu::run(
-        &LOOP,
-        "qemu-mps2-an386",
-        "Cortex-M4F, f32 on the FPU",
-        VARIANT,
-    )
+    fw_qemu::run(&LOOP, "qemu-mps2-an386", "Cortex-M4F, f32 on the FPU")
 }
