@@ -5,23 +5,29 @@
 #   1. cargo build --release             -> flash/RAM sizes via llvm-size
 #   2. run on QEMU                        -> must PASS (exit 0): the emulated raster
 #                                            scan's image is within the self-check bounds
-#   3. --features broken-params           -> must FAIL (exit 1): STC gain 1000x, the
-#                                            loop loses the dip, the image check fails
-#   4. --features broken-sign             -> must FAIL (exit 1): wrong gain sign,
-#                                            rejected by TwoDof::new, a failed run (no panic)
+#   3. --features broken-params           -> must FAIL (exit 1): the tracker's PLL model
+#                                            40x too slow, the loop is unstable, loses the
+#                                            dip, the image check fails
+#   4. --features broken-sign             -> must FAIL (exit 1): operating point on the
+#                                            outer slope, rejected by TwoDof::new, a failed
+#                                            run (no panic)
 #   5. --features force-panic             -> must FAIL (exit 1) with the panic text:
 #                                            a panic ends the run, it does not hang
 #   6. --features force-hang              -> must be detected as a hang (timeout 5 s,
 #                                            exit 124): the script cannot wait forever
 # A hang (timeout, exit 124) is an error everywhere except in step 6.
-# `pil` (also part of `all`): builds qemu-mps2-an386-pil and runs the host's processor-in-the-loop
-# test (sqdm-host/tests/pil.rs, SQDM_PIL_ELF set): a 20x20 px scan with the controller on QEMU's
-# Cortex-M4F, the plant on the host, every sample over the emulated UART, must give the host's map
-# (max |dVb| <= 1e-6 V); prints the measured difference and the UART throughput.
+# `pil` (also part of `all`): builds both processor-in-the-loop images, qemu-mps2-an386-pil (f32 on
+# the Cortex-M4F) and qemu-mps2-an385-pil (fixed point, ARMv6-M code on mps2-an385), and runs the
+# root workspace's test (tests/tests/pil.rs, `cargo test --profile ci -p sqdm-tests --test pil`,
+# SQDM_PIL_ELF and SQDM_PIL_FX_ELF set): a 20x20 px scan with the controller on QEMU, the plant on
+# the host, every sample over the emulated UART, must equal the simulator's run of the same scan to
+# the bit (0 differing samples and map pixels, the same start bias), for both images; prints the
+# comparison and the UART throughput.
 # Exit status: 0 iff every expectation held.
-# Env: QEMU_TIMEOUT (s, default 120); FW_NO_INSTALL=1 to never install tools
-# (otherwise missing rustup targets/llvm-tools, defmt-print and, as root,
-# Debian's qemu-system-arm are installed).
+# Env: QEMU_TIMEOUT (s, default 120, per QEMU run); PIL_TIMEOUT (s, default 1800: the PIL
+# step's cargo test, including its first build of the root workspace); FW_NO_INSTALL=1 to
+# never install tools (otherwise missing rustup targets/llvm-tools, defmt-print and, as
+# root, Debian's qemu-system-arm are installed).
 set -uo pipefail
 here=$(cd "$(dirname "$0")" && pwd)
 which=${1:-all}
@@ -44,7 +50,11 @@ export CARGO_TARGET_DIR="$here/target"
 # ---- tools ------------------------------------------------------------------
 install_ok() { [ "${FW_NO_INSTALL:-0}" != 1 ]; }
 need_targets=()
-[ $pil = 1 ] && ! rustup target list --installed 2>/dev/null | grep -qx thumbv7em-none-eabihf && need_targets+=(thumbv7em-none-eabihf)
+if [ $pil = 1 ]; then
+  for t in thumbv7em-none-eabihf thumbv6m-none-eabi; do
+    rustup target list --installed 2>/dev/null | grep -qx "$t" || need_targets+=("$t")
+  done
+fi
 for b in "${boards[@]}"; do
   rustup target list --installed 2>/dev/null | grep -qx "${target[$b]}" || need_targets+=("${target[$b]}")
 done
@@ -74,6 +84,14 @@ record() { # name expected got detail
 }
 exit_name() { case $1 in 0) echo pass ;; 1) echo fail ;; 124) echo hang ;; *) echo "rc$1" ;; esac; }
 
+# Berkeley: text = code + rodata + vectors (flash), data = initialised RAM
+# (flash copy + RAM), bss = zeroed RAM. Stack (from the top of RAM) not included.
+size_line() { # name elf
+  local text data bss _
+  read -r text data bss _ < <("$LLVM_SIZE" "$2" | awk 'NR==2')
+  echo "SIZE $1: flash = $((text + data)) B (text $text + data $data), static RAM = $((data + bss)) B (data $data + bss $bss)"
+}
+
 run_variant() { # board features expect(pass|fail|hang) [must-contain] [timeout]
   local b=$1 feat=$2 expect=$3 must=${4:-} tmo=${5:-${QEMU_TIMEOUT:-120}}
   local crate="$here/qemu-mps2-$b" name="qemu-mps2-$b${feat:+ --features $feat}"
@@ -86,10 +104,7 @@ run_variant() { # board features expect(pass|fail|hang) [must-contain] [timeout]
   if [ -z "$feat" ]; then
     echo "-- size ($LLVM_SIZE):"
     "$LLVM_SIZE" "$elf"
-    # Berkeley: text = code + rodata + vectors (flash), data = initialised
-    # RAM (flash copy + RAM), bss = zeroed RAM. Stack (from the top of RAM) not included.
-    read -r text data bss _ < <("$LLVM_SIZE" "$elf" | awk 'NR==2')
-    echo "SIZE qemu-mps2-$b: flash = $((text + data)) B (text $text + data $data), static RAM = $((data + bss)) B (data $data + bss $bss)"
+    size_line "qemu-mps2-$b" "$elf"
   fi
   local out rc
   out=$(cd "$crate" && QEMU_TIMEOUT=$tmo "$here/qemu-run.sh" "$b" "$elf" 2>&1)
@@ -114,24 +129,38 @@ done
 for b in "${boards[@]}"; do (cd "$here/qemu-mps2-$b" && cargo build --release --quiet); done
 
 # Processor in the loop: the firmware here, the host test in the root workspace.
+declare -A pil_target=([an386]=thumbv7em-none-eabihf [an385]=thumbv6m-none-eabi)
 run_pil() {
-  local name="pil: qemu-mps2-an386-pil + sqdm-host/tests/pil.rs"
-  local elf="$here/target/thumbv7em-none-eabihf/release/qemu-mps2-an386-pil"
+  local name="pil: an386-pil (f32) + an385-pil (fx) vs simulator"
+  local b elf
+  declare -A pil_elf
   echo
   echo "==== $name (expect pass)"
-  if ! (cd "$here/qemu-mps2-an386-pil" && cargo build --release --quiet); then
-    record "$name" pass build "cargo build failed"; return
-  fi
-  echo "-- size ($LLVM_SIZE):"
-  "$LLVM_SIZE" "$elf"
+  for b in an386 an385; do
+    elf="$here/target/${pil_target[$b]}/release/qemu-mps2-$b-pil"
+    pil_elf[$b]=$elf
+    if ! (cd "$here/qemu-mps2-$b-pil" && cargo build --release --quiet); then
+      record "$name" pass build "cargo build of qemu-mps2-$b-pil failed"; return
+    fi
+    echo "-- size ($LLVM_SIZE):"
+    "$LLVM_SIZE" "$elf"
+    size_line "qemu-mps2-$b-pil" "$elf"
+  done
   local out rc
-  out=$(cd "$here/.." && CARGO_TARGET_DIR="${root_target_dir:-$here/../target}" SQDM_PIL_ELF="$elf" \
-        timeout -k 5 "${QEMU_TIMEOUT:-120}" cargo test --profile ci -p sqdm-host --test pil -- --nocapture 2>&1)
+  out=$(cd "$here/.." && CARGO_TARGET_DIR="${root_target_dir:-$here/../target}" \
+        SQDM_PIL_ELF="${pil_elf[an386]}" SQDM_PIL_FX_ELF="${pil_elf[an385]}" \
+        timeout -k 5 "${PIL_TIMEOUT:-1800}" cargo test --profile ci -p sqdm-tests --test pil -- --nocapture 2>&1)
   rc=$?
   printf '%s\n' "$out" | grep -vE '^\s*(Compiling|Finished|Running)' || true
   local got; got=$(exit_name $rc)
-  local must="PIL vs host: max |ΔVb|" detail
-  if grep -qF -- "$must" <<<"$out"; then detail="output has the comparison"; else detail="output LACKS '$must'"; got="$got-no-msg"; fi
+  # Both images must have run (a test whose ELF variable is unset is skipped).
+  local n detail
+  n=$(grep -cF -- "PIL vs simulator: max |ΔVb|" <<<"$out")
+  if [ "$n" = 2 ] && grep -qF -- "(f32), law" <<<"$out" && grep -qF -- "(fx), law" <<<"$out"; then
+    detail="both images compared: $(grep -oE '[0-9]+ of [0-9]+ samples differ' <<<"$out" | paste -sd ',' -)"
+  else
+    detail="output LACKS the f32 and fx comparisons ($n found)"; got="$got-no-msg"
+  fi
   record "$name" pass "$got" "$detail"
 }
 [ $pil = 1 ] && run_pil
