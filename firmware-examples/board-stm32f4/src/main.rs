@@ -13,16 +13,24 @@
 //!   monitor x/y.
 //! * Each `SpiDevice` is an embedded-hal-bus `ExclusiveDevice` (the HAL's
 //!   `SpiBus` + a GPIO chip select): one device per bus, no sharing.
-//! * TIM2 interrupts every Ts = 5 ms and runs sqdm-hal's
-//!   `SampleLoop::tick` on the converter front end; the overrun deadline is
-//!   the TIM2 interrupt pending again at the end of the tick. The DWT cycle
-//!   counter times every tick (the silicon number behind the README's
-//!   estimate).
+//! * TIM2 interrupts every Ts = 5 ms and runs sqdm-hal's board `Core::tick`
+//!   (the `SampleLoop`, line recorder, telemetry, sweep) on the converter
+//!   front end; the overrun deadline is the TIM2 interrupt pending again at
+//!   the end of the tick. The DWT cycle counter times every tick (the
+//!   silicon number behind the README's estimate).
 //! * `main` logs a status line once per second over defmt-RTT and sleeps.
 //!
-//! The STC reference is resolved against the paper's spectrum (Tab. I):
-//! on an instrument, fit the spectrum first and build the controller from
-//! the fit (the host tools do that).
+//! **The loop stays unarmed (Idle) until a fitted spectrum model has been
+//! pushed.** The controller is sqdm's tracker (`BoardParams::tracker`),
+//! built by sqdm-hal's `board` with `Handler::require_model`: the tracker
+//! removes the background, and the paper's Tab. I, the only model the
+//! firmware has, is not this instrument's background. The board refuses
+//! `Arm`/`Start` until the host sends a `SetParams` with the spectrum it
+//! fitted from its own sweep. This firmware has no link yet (a later issue
+//! serves the protocol over USART2), so it never resumes the loop: each
+//! tick reads the inputs (pass detection keeps running), writes nothing,
+//! and the DAC stays at 0 V (without a model there is no operating point
+//! to move to). It says so in its log.
 #![no_std]
 #![no_main]
 
@@ -42,8 +50,8 @@ use stm32f4xx_hal::rcc::Config;
 use stm32f4xx_hal::spi::{Mode, Phase, Polarity, Spi};
 use stm32f4xx_hal::timer::{CounterHz, Event, Flag};
 
-use fw_common::config::{self, Variant, FF_BINS, TS_US};
-use sqdm_core::{Feedback, Spectrum, SpectrumParams, TwoDof};
+use fw_common::config::{self, FF_BINS, TS_US};
+use fw_common::geometry::LINE_ANGSTROM;
 use sqdm_hal::drivers::ad5791::{Ad5791, Ad5791Bias, Ad5791Config};
 use sqdm_hal::drivers::ads8688::{
     Ads8688, Ads8688Config, Ads8688Inputs, Channel, InputChannels, InputRange,
@@ -51,12 +59,20 @@ use sqdm_hal::drivers::ads8688::{
 use sqdm_hal::frontend::{
     AxisCalibration, BiasRange, DeltaFCalibration, FrontEnd, LineDetector, PositionCalibration,
 };
-use sqdm_hal::sample_loop::{LoopConfig, SampleLoop, TickReport};
+use sqdm_hal::protocol::{
+    board, BoardParams, Capabilities, Core, Identity, MAGIC, PROTOCOL_VERSION, SWEEP_CAPACITY,
+    TELEMETRY_RING,
+};
+use sqdm_hal::sample_loop::{LoopConfig, TickReport};
 
 /// Core clock, Hz.
 const HCLK_HZ: u32 = 168_000_000;
 /// Sample rate, Hz (Ts = 5 ms).
 const SAMPLE_HZ: u32 = 1_000_000 / TS_US;
+/// Completed lines the board's recorder keeps.
+const BOARD_LINES: usize = 4;
+/// The bias the DAC is set to at power-up, V: no model, no operating point.
+const VB_POWER_UP: f32 = 0.0;
 
 /// SPI mode 1 (CPOL = 0, CPHA = 1), what both converters use.
 const MODE_1: Mode = Mode {
@@ -69,9 +85,12 @@ type AdcSpi = ExclusiveDevice<Spi<SPI2>, PB12<Output<PushPull>>, NoDelay>;
 /// The board's analog front end: ADS8688 inputs, AD5791 bias.
 type Board = FrontEnd<Ads8688Inputs<AdcSpi>, Ad5791Bias<DacSpi>>;
 
+/// The board's loop side (sqdm-hal): sample loop, lines, telemetry, sweep.
+type BoardCore = Core<f32, FF_BINS, BOARD_LINES>;
+
 /// Everything the TIM2 handler owns.
 struct Shared {
-    lp: SampleLoop<f32, FF_BINS>,
+    core: BoardCore,
     fe: Board,
     timer: CounterHz<TIM2>,
     last: Option<TickReport>,
@@ -95,7 +114,7 @@ fn TIM2() {
         s.timer.clear_flags(Flag::Update);
         // Overrun: the next update already pending at the end of the tick.
         let mut late = || NVIC::is_pending(Interrupt::TIM2);
-        s.last = Some(s.lp.tick(&mut s.fe, &mut late));
+        s.last = Some(s.core.tick(&mut s.fe, &mut late));
     });
     let cycles = DWT::cycle_count().wrapping_sub(start);
     LAST_CYCLES.store(cycles, Ordering::Relaxed);
@@ -162,19 +181,15 @@ fn main() -> ! {
     );
     let Ok(adc_dev) = ExclusiveDevice::new_no_delay(adc_bus, gpiob.pb12.into_push_pull_output());
 
-    // The controller, validated outside any interrupt.
-    let params = config::controller_params(Variant::Nominal);
-    let dips = SpectrumParams::paper_positions();
-    let Ok(controller) = TwoDof::<f32>::new(&params, &Spectrum::paper(), dips, FF_BINS) else {
-        halt("controller parameters")
-    };
-    let vb0 = match controller.feedback() {
-        Feedback::Stc(stc) => stc.operating_point(),
-        _ => dips.v_neg,
-    };
+    // The controller: sqdm's tracker, validated outside any interrupt. Its
+    // model is Tab. I until the host pushes a fitted one (see the crate docs).
+    let mut params = BoardParams::tracker(config::DIP, LINE_ANGSTROM, FF_BINS as u16);
+    params.controller.limits.vb_min = config::BIAS_LIMITS_V.0;
+    params.controller.limits.vb_max = config::BIAS_LIMITS_V.1;
+    let vb0 = VB_POWER_UP;
 
     // Converters.
-    let Ok(dac_config) = Ad5791Config::new(10.0, -10.0) else {
+    let Ok(dac_config) = Ad5791Config::board() else {
         halt("AD5791 references")
     };
     let (lo, hi) = config::BIAS_LIMITS_V;
@@ -212,10 +227,30 @@ fn main() -> ! {
     let Ok(detector) = LineDetector::new(config::LINE_HYSTERESIS_ANGSTROM) else {
         halt("line detector")
     };
-    let Ok(mut lp) = SampleLoop::new(controller, vb0, LoopConfig::new(window, detector)) else {
-        halt("sample loop configuration")
+    let identity = Identity {
+        magic: MAGIC,
+        protocol: PROTOCOL_VERSION,
+        firmware: heapless::String::try_from("sqdm-board").unwrap_or_default(),
+        version: [0, 1, 0],
+        board: heapless::String::try_from("stm32f407").unwrap_or_default(),
+        capabilities: Capabilities::SWEEP | Capabilities::TELEMETRY | Capabilities::LINES,
+        bins: FF_BINS as u16,
+        lines: BOARD_LINES as u16,
+        telemetry: TELEMETRY_RING as u16,
+        sweep_points: SWEEP_CAPACITY as u16,
+        numeric: heapless::String::try_from("f32").unwrap_or_default(),
     };
-    lp.resume();
+    // Idle at VB_POWER_UP; the handler refuses Arm/Start until a SetParams
+    // pushes a model. Nothing here ever resumes the loop.
+    let Ok((core, handler)) = board::<f32, FF_BINS, BOARD_LINES>(
+        params,
+        LoopConfig::new(window, detector),
+        vb0,
+        identity,
+    ) else {
+        halt("controller parameters")
+    };
+    let handler = handler.require_model();
 
     // TIM2 (APB1 timer clock 84 MHz) at the sample rate.
     let mut timer = dp.TIM2.counter_hz(&mut rcc);
@@ -225,18 +260,23 @@ fn main() -> ! {
     timer.listen(Event::Update);
     critical_section::with(|cs| {
         SHARED.borrow_ref_mut(cs).replace(Shared {
-            lp,
+            core,
             fe,
             timer,
             last: None,
         });
     });
     defmt::info!(
-        "board-stm32f4: {=u32} MHz, Ts = {=u32} us, Vb0 = {=f32} V; {}",
+        "board-stm32f4: {=u32} MHz, Ts = {=u32} us, DAC at {=f32} V; {}",
         HCLK_HZ / 1_000_000,
         TS_US,
         vb0,
-        params
+        params.controller
+    );
+    defmt::warn!(
+        "loop Idle, unarmed: waiting for a pushed spectrum model (model required: {=bool}). The {=str} removes the spectrum's background, and the paper's Tab. I is no background for a real instrument: the host must fit this instrument's sweep and push it (SetParams). No link yet (the protocol over USART2 comes later), so the loop stays Idle.",
+        handler.model_required(),
+        params.controller.law()
     );
     // SAFETY: the handler's state is in place; unmasking cannot break a
     // critical section (none is active here).
@@ -252,7 +292,7 @@ fn main() -> ! {
                 SHARED
                     .borrow_ref(cs)
                     .as_ref()
-                    .map(|s| (s.last, *s.lp.counters()))
+                    .map(|s| (s.last, *s.core.sample_loop().counters()))
             });
             if let Some((Some(r), counters)) = last {
                 defmt::info!(
