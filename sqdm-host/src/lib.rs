@@ -7,5 +7,6 @@ pub mod io;
 pub mod laws;
 pub mod link;
 pub mod params;
+pub mod progress;
 pub mod sim;
 pub mod tune;

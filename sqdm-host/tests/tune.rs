@@ -22,7 +22,7 @@ fn stc_of(laws: &LawSet) -> StcParams {
     }
 }
 use sqdm_host::params::{LawSet, ParamSet};
-use sqdm_host::tune::fit::{SpectrumModel, V_NEG, V_POS, W_NEG, W_POS};
+use sqdm_host::tune::fit::{SpectrumCurve, V_NEG, V_POS, W_NEG, W_POS};
 use sqdm_host::tune::*;
 use std::path::Path;
 
@@ -95,7 +95,7 @@ fn fixed_seed_full_sweep_recovers_tab_i() {
         assert!(e.abs() < 1e-3, "{dip:?} minimum off by {e}");
     }
     // The rest of Tab. I, against the reported errors.
-    let t = SpectrumModel::from_params(&SpectrumParams::paper(), SpectrumParams::paper_positions());
+    let t = SpectrumCurve::from_params(&SpectrumParams::paper(), SpectrumParams::paper_positions());
     for (i, name) in PARAM_NAMES.iter().enumerate() {
         let se = f.stderr[i].unwrap();
         let z = (f.values[i] - t.p[i]) / se;
@@ -364,7 +364,7 @@ fn derived_parameters_build_follow_the_guidelines_and_hit_their_rates() {
         }
         assert!((t.stc_damping - 1.0).abs() < 1e-9);
         // The steepest point of the inner slope.
-        let m = SpectrumModel::from_params(truth.params(), dips);
+        let m = SpectrumCurve::from_params(truth.params(), dips);
         let slope = |v: f64| m.derivatives(v)[1].abs();
         let v = t.stc_v_ref;
         assert!(slope(v) >= slope(v - 0.05 * t.width) && slope(v) >= slope(v + 0.05 * t.width));

@@ -2,12 +2,12 @@
 //! in [`crate::grid`]).
 
 use super::choice;
-use crate::cli::progress_bar;
 use crate::grid::{
     fit_grid, synthetic_grid, write_outputs, write_synthetic, Fill, GridError, GridFitOptions,
     SyntheticOptions,
 };
 use crate::io::grid3ds::read_3ds;
+use crate::progress::progress_bar;
 use crate::sim::sample::BuiltIn;
 use std::fmt::Write as _;
 use std::path::PathBuf;

@@ -14,13 +14,9 @@ pub mod pil;
 pub mod simulate;
 pub mod tune;
 
-use crate::io::{read_csv, read_npy, Map2};
-use crate::sim::sample::Sample;
 use crate::sim::SimError;
 use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::{Parser, Subcommand};
-use indicatif::{ProgressBar, ProgressStyle};
-use std::path::Path;
 use std::process::ExitCode;
 
 /// Scanning quantum dot microscopy: simulate, tune and drive the control loop.
@@ -125,78 +121,8 @@ pub fn parse_duration(text: &str) -> Result<f64, String> {
     Ok(seconds)
 }
 
-/// Reads a map from `.csv` or `.npy` (by extension) for a scan of side
-/// `size_angstrom` along x; the y size follows from the pixel pitch.
-pub fn read_map(path: &Path, size_angstrom: f64) -> Result<Map2, SimError> {
-    let ext = path
-        .extension()
-        .and_then(|e| e.to_str())
-        .map(str::to_ascii_lowercase)
-        .unwrap_or_default();
-    let x_m = size_angstrom * 1e-10;
-    let map = match ext.as_str() {
-        "csv" => read_csv(path, x_m, x_m).map_err(|e| SimError::Io(e.to_string()))?,
-        "npy" => read_npy(path, x_m, x_m).map_err(|e| SimError::Io(e.to_string()))?,
-        _ => {
-            return Err(SimError::Io(format!(
-                "{}: unknown map format (use .csv or .npy)",
-                path.display()
-            )))
-        }
-    };
-    if let Some(i) = map.data().iter().position(|v| !v.is_finite()) {
-        let (x, y) = (i % map.width(), i / map.width());
-        return Err(SimError::Io(format!(
-            "{}: pixel (x, y) = ({x}, {y}) is {}: a dip map must be finite everywhere \
-             (fill failed fits, e.g. with `sqdm grid --fill nearest`)",
-            path.display(),
-            map.data()[i]
-        )));
-    }
-    let y_m = x_m * map.height() as f64 / map.width() as f64;
-    map.with_real_size(x_m, y_m)
-        .map_err(|e| SimError::Io(format!("{}: {e}", path.display())))
-}
-
-/// A user sample from two dip maps of the same shape.
-pub fn user_sample(vneg: &Path, vpos: &Path, size_angstrom: f64) -> Result<Sample, SimError> {
-    let v_neg = read_map(vneg, size_angstrom)?;
-    let v_pos = read_map(vpos, size_angstrom)?;
-    if v_neg.shape() != v_pos.shape() {
-        return Err(SimError::Invalid(format!(
-            "{} is {}×{} but {} is {}×{}: the maps must have the same shape",
-            vneg.display(),
-            v_neg.width(),
-            v_neg.height(),
-            vpos.display(),
-            v_pos.width(),
-            v_pos.height()
-        )));
-    }
-    let name = vneg
-        .file_stem()
-        .and_then(|s| s.to_str())
-        .unwrap_or("user")
-        .to_string();
-    Ok(Sample {
-        name,
-        v_neg,
-        v_pos,
-        phi: None,
-    })
-}
-
-/// A progress bar over `total` samples (hidden when stderr is not a terminal).
-pub fn progress_bar(total: u64, what: &str) -> ProgressBar {
-    let bar = ProgressBar::new(total);
-    if let Ok(style) = ProgressStyle::with_template(
-        "{msg:>12} [{bar:40}] {percent:>3}% {human_pos}/{human_len} samples, eta {eta}",
-    ) {
-        bar.set_style(style.progress_chars("=> "));
-    }
-    bar.set_message(what.to_string());
-    bar
-}
+pub use crate::progress::progress_bar;
+pub use crate::sim::sample::{read_map, user_sample};
 
 #[cfg(test)]
 mod tests {

@@ -61,7 +61,7 @@ pub fn read_any(path: &Path, size_angstrom: f64) -> Result<Map2, String> {
             let y = m * map.height() as f64 / map.width().max(1) as f64;
             map.with_real_size(m, y).map_err(|e| e.to_string())
         }
-        _ => crate::cli::read_map(path, size_angstrom).map_err(|e| e.to_string()),
+        _ => crate::sim::sample::read_map(path, size_angstrom).map_err(|e| e.to_string()),
     }
 }
 

@@ -15,9 +15,10 @@
 //!
 //! The scan: after `Arm` the tip is parked at the first pixel (the sweep
 //! measures the spectrum there); the first `Start` after an arm starts
-//! the raster frame from its first sample, with the noise seed of the
-//! configuration, at the bias the DAC holds. When the frame ends the last
-//! pass is closed into the line store.
+//! the raster frame from its first sample, with the noise stream of the
+//! dip tracked (`scan_seed`), the DAC and the PLL settled at the armed
+//! bias, exactly as the simulator starts a scan. When the frame's last
+//! sample has been read, the last pass is closed into the line store.
 
 use std::net::{SocketAddr, TcpListener};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -602,9 +603,12 @@ fn tick_thread(s: &Shared, cfg: &EmulatorConfig, mut front: Front) {
         }
         if !scanning_started && core.sample_loop().mode().is_running() {
             // The first start after an arm starts the frame, with the noise
-            // stream of the dip the loop tracks.
+            // stream of the dip the loop tracks, the DAC and the PLL settled
+            // at the armed bias (also when no tick wrote it between the arm
+            // and the start: the run must not depend on that race).
             let dip = core.sample_loop().controller().params().dip;
-            if let Ok(f) = scanning(cfg, ts, dip, front.applied()) {
+            let vb = core.sample_loop().vb();
+            if let Ok(f) = scanning(cfg, ts, dip, vb) {
                 front = f;
                 scanning_started = true;
             }

@@ -597,7 +597,7 @@ pub fn run_pil(o: &PilOptions) -> Result<PilReport, PilError> {
     let board_start = configure(&mut client).map_err(|e| fail(&mut qemu, e.into()))?;
 
     let n = setup.scan.microscope.samples()?;
-    let bar = crate::cli::progress_bar(n, "PIL (QEMU)");
+    let bar = crate::progress::progress_bar(n, "PIL (QEMU)");
     if !o.progress {
         bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }

@@ -22,9 +22,10 @@
 //! are not copies of each other.
 
 use super::SimError;
-use crate::io::{Map2, MapError};
+use crate::io::{read_csv, read_npy, Map2, MapError};
 use sqdm_core::noise::Pcg32;
 use sqdm_core::PotentialReference;
+use std::path::Path;
 
 /// A sample ready to scan: the dip-position maps fed to the plant.
 #[derive(Clone, Debug)]
@@ -53,6 +54,67 @@ impl Sample {
             })
             .collect()
     }
+}
+
+/// Reads a map from `.csv` or `.npy` (by extension) for a scan of side
+/// `size_angstrom` along x; the y size follows from the pixel pitch.
+pub fn read_map(path: &Path, size_angstrom: f64) -> Result<Map2, SimError> {
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase)
+        .unwrap_or_default();
+    let x_m = size_angstrom * 1e-10;
+    let map = match ext.as_str() {
+        "csv" => read_csv(path, x_m, x_m).map_err(|e| SimError::Io(e.to_string()))?,
+        "npy" => read_npy(path, x_m, x_m).map_err(|e| SimError::Io(e.to_string()))?,
+        _ => {
+            return Err(SimError::Io(format!(
+                "{}: unknown map format (use .csv or .npy)",
+                path.display()
+            )))
+        }
+    };
+    if let Some(i) = map.data().iter().position(|v| !v.is_finite()) {
+        let (x, y) = (i % map.width(), i / map.width());
+        return Err(SimError::Io(format!(
+            "{}: pixel (x, y) = ({x}, {y}) is {}: a dip map must be finite everywhere \
+             (fill failed fits, e.g. with `sqdm grid --fill nearest`)",
+            path.display(),
+            map.data()[i]
+        )));
+    }
+    let y_m = x_m * map.height() as f64 / map.width() as f64;
+    map.with_real_size(x_m, y_m)
+        .map_err(|e| SimError::Io(format!("{}: {e}", path.display())))
+}
+
+/// A user sample from two dip maps of the same shape.
+pub fn user_sample(vneg: &Path, vpos: &Path, size_angstrom: f64) -> Result<Sample, SimError> {
+    let v_neg = read_map(vneg, size_angstrom)?;
+    let v_pos = read_map(vpos, size_angstrom)?;
+    if v_neg.shape() != v_pos.shape() {
+        return Err(SimError::Invalid(format!(
+            "{} is {}×{} but {} is {}×{}: the maps must have the same shape",
+            vneg.display(),
+            v_neg.width(),
+            v_neg.height(),
+            vpos.display(),
+            v_pos.width(),
+            v_pos.height()
+        )));
+    }
+    let name = vneg
+        .file_stem()
+        .and_then(|s| s.to_str())
+        .unwrap_or("user")
+        .to_string();
+    Ok(Sample {
+        name,
+        v_neg,
+        v_pos,
+        phi: None,
+    })
 }
 
 /// The built-in samples.

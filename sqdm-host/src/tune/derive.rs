@@ -44,7 +44,7 @@
 // partial_cmp form would obscure.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
-use super::fit::{SpectrumFit, SpectrumModel};
+use super::fit::{SpectrumCurve, SpectrumFit};
 use crate::params::ParamSet;
 use serde::Serialize;
 use sqdm_core::{
@@ -213,7 +213,7 @@ impl Derived {
 /// The sine-averaged gradient `(2/a)·⟨Δf(V + a·sin θ)·sin θ⟩` (exact for
 /// polynomials of degree < 64): what the ESC's demodulator estimates once
 /// the PLL and high-pass are compensated.
-pub fn dithered_gradient(model: &SpectrumModel, v: f64, a: f64) -> f64 {
+pub fn dithered_gradient(model: &SpectrumCurve, v: f64, a: f64) -> f64 {
     let m = 64;
     let mut acc = 0.0;
     for i in 0..m {
