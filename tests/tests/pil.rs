@@ -23,8 +23,16 @@ fn missing_firmware_and_missing_qemu_are_clear_errors() {
         ..PilOptions::default()
     };
     let e = run_pil(&o).unwrap_err();
-    assert!(matches!(e, PilError::ElfMissing(_)), "{e}");
+    assert!(matches!(e, PilError::ElfMissing(..)), "{e}");
     assert!(e.to_string().contains("cargo build --release"), "{e}");
+    assert!(e.to_string().contains("qemu-mps2-an386-pil"), "{e}");
+    // The fixed-point image is another crate: the message names it.
+    let fx = PilOptions {
+        numeric: Numeric::Fixed,
+        ..o.clone()
+    };
+    let e = run_pil(&fx).unwrap_err().to_string();
+    assert!(e.contains("firmware-examples/qemu-mps2-an385-pil"), "{e}");
 
     let o = PilOptions {
         // Any existing file passes the ELF check; QEMU is what is missing.

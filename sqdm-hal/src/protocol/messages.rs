@@ -890,5 +890,19 @@ mod tests {
             sweep: status,
         });
         assert!(postcard::to_slice(&st, &mut buf).is_ok());
+        // Every law's parameters, with the model, in a GetParams answer and a
+        // SetParams request.
+        for name in FeedbackParams::NAMES {
+            let feedback = FeedbackParams::default_for(name, Dip::Positive).unwrap();
+            let p = BoardParams::new(Dip::Positive, feedback, f32::MAX, u16::MAX);
+            assert!(
+                postcard::to_slice(&Response::Params(p), &mut buf).is_ok(),
+                "{name}"
+            );
+            assert!(
+                postcard::to_slice(&Request::SetParams(p), &mut buf).is_ok(),
+                "{name}"
+            );
+        }
     }
 }

@@ -141,8 +141,8 @@ pub enum PilError {
     #[error("{0} not found: install QEMU (Debian: apt-get install qemu-system-arm), pass --qemu PATH, or --connect to a running one")]
     QemuMissing(String),
     /// The firmware has not been built.
-    #[error("PIL firmware {0} not found: build it with `cd firmware-examples/qemu-mps2-an386-pil && cargo build --release` (or pass --elf PATH)")]
-    ElfMissing(PathBuf),
+    #[error("PIL firmware {0} not found: build it with `cd firmware-examples/{1} && cargo build --release` (or pass --elf PATH)")]
+    ElfMissing(PathBuf, &'static str),
     /// QEMU could not be started.
     #[error("cannot start {qemu}: {detail}")]
     Spawn {
@@ -361,7 +361,7 @@ pub fn qemu_args(elf: &Path, numeric: Numeric, port: u16) -> Vec<String> {
 
 fn launch(o: &PilOptions) -> Result<(Qemu, TcpTransport), PilError> {
     if !o.elf.is_file() {
-        return Err(PilError::ElfMissing(o.elf.clone()));
+        return Err(PilError::ElfMissing(o.elf.clone(), firmware(o.numeric).0));
     }
     let io = |e: std::io::Error| PilError::Io(e.to_string());
     let listener = TcpListener::bind("127.0.0.1:0").map_err(io)?;
