@@ -23,13 +23,13 @@
 //! compiler lists every `match` that needs the new arm; none has a `_`
 //! fallback that would silently pick another law's behaviour.
 
+use crate::command::{Command, LoopView};
 use crate::error::ParamError;
 use crate::esc::{Esc, EscParams, EscState};
 use crate::num::Real;
 use crate::spectrum::{Dip, DipPositions, Spectrum};
 use crate::stc::{Stc, StcParams};
 use crate::tracker::{Tracker, TrackerParams, TrackerState};
-use crate::twodof::ControllerParams;
 
 /// Which feedback law, with its parameters (the only list of laws).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -153,32 +153,6 @@ impl<T: Real> FeedbackState<T> {
             s.bias_set(vb);
         }
     }
-}
-
-/// What the 2DOF loop is to do with its feedback integrator this sample.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub enum Command<T> {
-    /// Add this increment, V (the ordinary feedback step).
-    Add(T),
-    /// Keep the integrator (the law holds the bias).
-    Hold,
-    /// Move the bias to this value, V, through the slew limit.
-    MoveTo(T),
-}
-
-/// The loop as a law sees it at a sample.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct LoopView<T> {
-    /// The image bias Vb after the previous sample, V.
-    pub vb: T,
-    /// The bias the DAC held during the last period (Vb_mod), V.
-    pub vb_written: T,
-    /// The slew limit per sample, V.
-    pub max_step: T,
-    /// The output clamp, V.
-    pub vb_min: T,
-    /// The output clamp, V.
-    pub vb_max: T,
 }
 
 /// What one step of a law produces.
@@ -373,24 +347,5 @@ impl<T: Real> Feedback<T> {
                 recovering: false,
             },
         }
-    }
-}
-
-impl ControllerParams {
-    /// Where this loop settles at the first pixel `dips` of `spectrum` (the
-    /// start bias and what its bias stands for): the one place every
-    /// simulator, board, firmware and host tool gets it from.
-    pub fn operating_point(
-        &self,
-        spectrum: &Spectrum,
-        dips: DipPositions,
-    ) -> Result<OperatingPoint, ParamError> {
-        Feedback::<f32>::new(&self.feedback, spectrum, self.dip, dips, self.ts)?
-            .operating_point(spectrum, self.dip, dips)
-    }
-
-    /// The law's name.
-    pub fn law(&self) -> &'static str {
-        self.feedback.name()
     }
 }

@@ -12,6 +12,7 @@
     )
 )]
 
+pub mod command;
 pub mod dither;
 pub mod error;
 pub mod esc;
@@ -31,6 +32,7 @@ pub mod stc;
 pub mod tracker;
 pub mod twodof;
 
+pub use command::{Command, LoopView};
 pub use error::{Guideline, Guidelines, ParamError, Problem};
 pub use esc::{Esc, EscParams, EscState, GainCompensation};
 pub use feedforward::{
@@ -38,10 +40,7 @@ pub use feedforward::{
 };
 pub use filter::FirstOrder;
 pub use fx::Fx;
-pub use law::{
-    Command, Feedback, FeedbackParams, FeedbackState, ImageReference, LawStep, LoopView,
-    OperatingPoint,
-};
+pub use law::{Feedback, FeedbackParams, FeedbackState, ImageReference, LawStep, OperatingPoint};
 pub use num::Real;
 pub use plant::{Plant, PlantParams};
 pub use potential::PotentialReference;

@@ -33,9 +33,9 @@
 //! around where the previous pass had it; see its docs). The 2DOF loop
 //! ([`crate::twodof`]) only carries out the [`Command`] it returns.
 
+use crate::command::{Command, LoopView};
 use crate::error::{ParamError, Problem};
 use crate::filter::FirstOrder;
-use crate::law::{Command, LoopView};
 use crate::num::{coefficient, level, Real};
 use crate::spectrum::{Dip, DipPositions, Spectrum};
 

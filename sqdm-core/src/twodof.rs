@@ -25,11 +25,12 @@
 //!   last `Vb` (no dither) and latches a fault flag. It stays held until
 //!   [`TwoDof::clear_faults`], after which it resumes from the held bias.
 
+use crate::command::{Command, LoopView};
 use crate::error::ParamError;
 use crate::feedforward::{
     Direction, Feedforward, FeedforwardParams, FeedforwardState, PredictCache,
 };
-use crate::law::{Command, Feedback, FeedbackParams, FeedbackState, LoopView, OperatingPoint};
+use crate::law::{Feedback, FeedbackParams, FeedbackState, OperatingPoint};
 use crate::num::{coefficient, level, Accumulator, Real};
 use crate::spectrum::{Dip, DipPositions, Spectrum};
 
@@ -500,5 +501,24 @@ impl<T: Real> TwoDof<T> {
             *status |= Status::CLAMPED;
         }
         (vb, vb_mod)
+    }
+}
+
+impl ControllerParams {
+    /// Where this loop settles at the first pixel `dips` of `spectrum` (the
+    /// start bias and what its bias stands for): the one place every
+    /// simulator, board, firmware and host tool gets it from.
+    pub fn operating_point(
+        &self,
+        spectrum: &Spectrum,
+        dips: DipPositions,
+    ) -> Result<OperatingPoint, ParamError> {
+        Feedback::<f32>::new(&self.feedback, spectrum, self.dip, dips, self.ts)?
+            .operating_point(spectrum, self.dip, dips)
+    }
+
+    /// The law's name.
+    pub fn law(&self) -> &'static str {
+        self.feedback.name()
     }
 }

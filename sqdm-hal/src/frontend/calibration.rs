@@ -1,70 +1,7 @@
 //! Validated plain-data calibrations: Δf and position scales, the safe bias window.
 
 use super::code::CodeScale;
-
-/// Names a calibration or configuration field, so an error says which
-/// number was wrong.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-#[cfg_attr(feature = "defmt", derive(defmt::Format))]
-pub enum CalibrationField {
-    /// [`DeltaFCalibration`] gain, Hz/V.
-    HzPerVolt,
-    /// [`DeltaFCalibration`] offset, Hz.
-    OffsetHz,
-    /// [`AxisCalibration`] gain, Å/V.
-    AngstromPerVolt,
-    /// [`AxisCalibration`] offset, Å.
-    OffsetAngstrom,
-    /// [`BiasRange`] lower limit, V.
-    MinVolts,
-    /// [`BiasRange`] upper limit, V.
-    MaxVolts,
-    /// Lower end of a [`CodeScale`] span, V.
-    SpanLowVolts,
-    /// Upper end of a [`CodeScale`] span, V.
-    SpanHighVolts,
-    /// [`LineDetector`](super::LineDetector) hysteresis, Å.
-    HysteresisAngstrom,
-    /// An ADC reference voltage, V (ADS8688 `REFIO`).
-    ReferenceVolts,
-    /// A DAC's positive reference, V (AD5791 `VREFP`).
-    PositiveReferenceVolts,
-    /// A DAC's negative reference, V (AD5791 `VREFN`).
-    NegativeReferenceVolts,
-}
-
-/// Why a calibration or configuration was rejected.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-#[cfg_attr(feature = "defmt", derive(defmt::Format))]
-pub enum CalibrationError {
-    /// The field is NaN or ±∞.
-    NotFinite(CalibrationField),
-    /// The field is zero where that would make the conversion
-    /// non-invertible (a gain).
-    Zero(CalibrationField),
-    /// The field must be strictly positive.
-    NotPositive(CalibrationField),
-    /// `lower` must be strictly below `upper`.
-    NotBelow {
-        /// The field that should be the smaller.
-        lower: CalibrationField,
-        /// The field that should be the larger.
-        upper: CalibrationField,
-    },
-    /// The field lies outside what the converter can produce or measure.
-    OutsideConverterSpan(CalibrationField),
-    /// The field lies outside the limits stated in the datasheet (see the
-    /// docs of the constructor that returned this).
-    OutsideDatasheetLimits(CalibrationField),
-}
-
-pub(crate) fn finite(value: f32, field: CalibrationField) -> Result<f32, CalibrationError> {
-    if value.is_finite() {
-        Ok(value)
-    } else {
-        Err(CalibrationError::NotFinite(field))
-    }
-}
+use super::error::{finite, CalibrationError, CalibrationField};
 
 fn finite_nonzero(value: f32, field: CalibrationField) -> Result<f32, CalibrationError> {
     if finite(value, field)? == 0.0 {

@@ -1,6 +1,6 @@
 //! Converter codes: straight-binary newtypes and the volts↔code scales.
 
-use super::calibration::{CalibrationError, CalibrationField};
+use super::error::{CalibrationError, CalibrationField};
 
 /// A `BITS`-wide converter code in straight (offset) binary: `0` is the
 /// most negative voltage of the converter's span and [`Code::MAX`] the

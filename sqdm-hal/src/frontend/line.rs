@@ -1,6 +1,6 @@
 //! Scan passes from the measured x: pure logic, no hardware.
 
-use super::calibration::{finite, CalibrationError, CalibrationField};
+use super::error::{finite, CalibrationError, CalibrationField};
 use sqdm_core::Direction;
 
 /// The line detector's hysteresis on the emulated boards, the simulator

@@ -31,11 +31,9 @@
 //!   [`FrontEnd`]: what the sample loop calls.
 //! * [`LineDetector`]: pure logic turning the x stream into scan passes.
 
-pub use calibration::{
-    AxisCalibration, BiasRange, CalibrationError, CalibrationField, DeltaFCalibration,
-    PositionCalibration,
-};
+pub use calibration::{AxisCalibration, BiasRange, DeltaFCalibration, PositionCalibration};
 pub use code::{Code, CodeScale, RangeEnd, Saturated, ToCodeError};
+pub use error::{CalibrationError, CalibrationField};
 pub use io::{
     AnalogFrontEnd, BiasError, BiasOutput, DeltaFInput, FrontEnd, Position, PositionInput,
     ReadError, Signal,
@@ -44,6 +42,7 @@ pub use line::{LineDetector, PassStart, DEFAULT_HYSTERESIS_ANGSTROM};
 
 mod calibration;
 mod code;
+mod error;
 mod io;
 mod line;
 
