@@ -95,6 +95,17 @@ impl<T: Real> FirstOrder<T> {
         y
     }
 
+    /// One low-pass step that returns the advanced state, `y[n] = y[n−1] +
+    /// b·(x[n] − y[n−1])`: the same pole and DC gain as [`Self::lowpass`]
+    /// without its sample of delay (for a filter inside a feedback loop,
+    /// where the delay would cost phase).
+    #[inline]
+    pub fn lowpass_current(&self, state: &mut T, x: T) -> T {
+        let y = *state + self.b * (x - *state);
+        *state = y;
+        y
+    }
+
     /// [`Self::lowpass`] of an input given in two parts, `x = early + late`,
     /// the caller passing `late` already multiplied by [`Self::input_gain`]:
     /// `a·y + b·early + (b·late)`, so that `late` enters with one addition

@@ -38,6 +38,16 @@ impl PlantParams {
     }
 }
 
+/// The σ per sample, Hz, of white noise with the one-sided amplitude
+/// spectral density `asd` (Hz/√Hz) sampled every `ts` (s): `σ =
+/// asd·√(1/(2·Ts))`, the noise power `asd²` spread over the band from 0 to
+/// the Nyquist frequency 1/(2·Ts). A PLL's output noise has a density, so
+/// a faster loop sees more noise per sample; the paper's σ = 0.03 Hz at
+/// 5 ms is 3.0 mHz/√Hz.
+pub fn noise_sigma_for_asd(asd: f32, ts: f32) -> f32 {
+    asd * libm::sqrtf(0.5 / ts)
+}
+
 impl Default for PlantParams {
     fn default() -> Self {
         Self::paper()
@@ -137,6 +147,42 @@ impl Plant {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A noise density is a property of time, not of samples: Δf averaged
+    /// over a time T has variance asd²/(2T) whatever the sample period
+    /// (white noise: σ²/N with N = T/Ts samples and σ² = asd²/(2·Ts)).
+    #[test]
+    fn a_noise_density_gives_the_same_averaged_noise_at_every_sample_period() {
+        let asd = 3e-3f32;
+        let block = 0.1f64;
+        let expected = (asd as f64).powi(2) / (2.0 * block);
+        let dips = SpectrumParams::paper_positions();
+        for ts in [50e-6f32, 1e-3, 5e-3] {
+            let params = PlantParams {
+                noise_sigma: noise_sigma_for_asd(asd, ts),
+                ..PlantParams::paper()
+            };
+            // Far from both dips, the PLL settled: Δf is the constant
+            // background plus noise.
+            let v = 1.5f32;
+            let mut plant = Plant::new(&params, ts, 7, v, dips).unwrap();
+            let n = (block / ts as f64).round() as usize;
+            let blocks = 400usize;
+            let mut means = [0.0f64; 400];
+            for m in means.iter_mut() {
+                *m = (0..n).map(|_| plant.step(v, dips) as f64).sum::<f64>() / n as f64;
+            }
+            let mean = means.iter().sum::<f64>() / blocks as f64;
+            let var = means.iter().map(|m| (m - mean).powi(2)).sum::<f64>() / (blocks - 1) as f64;
+            // 400 blocks: the variance estimate's relative sd is √(2/399) ≈ 7 %.
+            assert!(
+                (var / expected - 1.0).abs() < 0.25,
+                "Ts = {ts}: block variance {var:e}, expected {expected:e}"
+            );
+        }
+        // The paper's σ = 0.03 Hz at 5 ms.
+        assert!((noise_sigma_for_asd(3e-3, 5e-3) - 0.03).abs() < 1e-6);
+    }
 
     #[test]
     fn pll_step_response_is_first_order_with_one_sample_delay() {

@@ -17,18 +17,47 @@
 //!    `Ki/Kp = ω_PLL`, the open loop is `Kp·S·ω_PLL/s` (S the dip slope at
 //!    the operating point): a first-order closed loop whose bandwidth
 //!    `λ = Ki·S` is chosen directly, instead of the second-order loop the
-//!    PLL pole makes of a pure integrator.
+//!    PLL pole makes of a pure integrator. With the roll-off of point 3
+//!    λ stays the velocity constant (a dip moving at v lags by v/λ) and
+//!    the slowest closed-loop pole moves to 1.12·λ (the other two are
+//!    real, at 14.8·λ and 24·λ).
+//! 3. **A controller with a bandwidth of its own.** A bare proportional
+//!    term passes every sample's Δf noise to the bias unfiltered: a kick
+//!    of Kp·σ per sample (≈ 1.4 mV RMS on the negative dip), whose rate of
+//!    change, Kp·σ/Ts, grows without bound as the sample period shrinks.
+//!    The loop's output slew limit (there to stop the bias from jumping
+//!    volts, not to filter noise) then clips the kicks, and the
+//!    integrator's anti-windup turns the clipping into a bias: the loop
+//!    degraded as Ts shrank and lost the dip at 200 µs. So the PI acts on
+//!    the error low-passed twice at ω_r = [`ROLLOFF_PER_BANDWIDTH`]·λ, a
+//!    corner fixed in s⁻¹, not in samples:
+//!    `C(s) = Ki·(1 + s/ω_PLL)/s · 1/(1 + s/ω_r)²` and the open loop
+//!    `K/s · 1/(1 + s/ω_r)²`, K = Ki·S, the same continuous-time loop at
+//!    every Ts (the roll-off discretised by backward Euler, whose delay is
+//!    the continuous pole's).
+//!    Two poles, not one, because the slew limit bounds a *rate*: white
+//!    noise of density A through one pole has a derivative of unbounded
+//!    variance (its per-sample step grows as 1/√Ts against a limit that
+//!    shrinks as Ts, which lost the dip at 100 µs under a constant noise
+//!    density), through two poles a derivative of RMS A·√(ω_r³/8): with
+//!    A = 3 mHz/√Hz, λ = 20 s⁻¹ (ω_r = 400 s⁻¹) and Kp ≈ 0.07 V/Hz about
+//!    0.6 V/s, inside the 5 V/s limit at every sample rate.
 //!
 //! Per sample (velocity form, one integrator in [`crate::twodof`]):
 //!
 //! ```text
 //! y  = Δf − PLL(b(Vb_written))          dip term, Hz
 //! e  = y_ref − y
-//! ΔVb = Ki·Ts·e + Kp·(e − e_prev)
+//! ē  = ē + b_r·(e − ē)                   low-pass at ω_r, b_r = ω_r·Ts/(1 + ω_r·Ts)
+//! ê  = ê + b_r·(ē − ê)                   and again
+//! ΔVb = Ki·Ts·ê + Kp·(ê − ê_prev)
 //! ```
 //!
 //! The signal `y` also says whether the loop is on the dip at all: off the
-//! dip it is ≈ 0 on either side. [`TrackerStep::off_dip`] flags that, and
+//! dip it is ≈ 0 on either side. [`TrackerStep::off_dip`] flags that per
+//! sample; the loss counts only once it has lasted [`DETECT_TIME_S`] (the
+//! raw `y` carries each sample's noise: at 50 µs and 3 mHz/√Hz, σ = 0.3 Hz,
+//! and one sample in 25 of a loop sitting on the dip looks off it), and
 //! [`Tracker::law_step`] re-acquires the dip (hold, then a widening search
 //! around where the previous pass had it; see its docs). The 2DOF loop
 //! ([`crate::twodof`]) only carries out the [`Command`] it returns.
@@ -44,6 +73,31 @@ use crate::spectrum::{Dip, DipPositions, Spectrum};
 /// Long against the ≈ 0.2 s a loop runs away before it flags the loss,
 /// short against the time a scan moves the dip by a width.
 pub const ANCHOR_TIME_S: f32 = 1.0;
+
+/// How long the dip term must stay below the off-dip level before the
+/// loop counts the dip as lost and holds, s: one sample from Ts = 500 µs
+/// up (the decision as it was), 10 samples at 50 µs, where a single
+/// sample's noise (σ = 0.3 Hz at 3 mHz/√Hz) crosses the level one time in
+/// 25 and a per-sample decision held the loop on noise (ten in a row: one
+/// time in 10¹⁴). Short, because at a real loss every sample of delay lets
+/// the integrator run further: 5 ms cost the island at 40 px, 10 min,
+/// 1.5 dB at 200 µs; filtering `y` through the roll-off instead cost the
+/// step sample at 10 min 5.6 dB.
+pub const DETECT_TIME_S: f32 = 0.5e-3;
+
+/// Corner of the error's low-pass in units of the loop bandwidth λ:
+/// `ω_r = 20·λ`, twice. The two poles cost the open loop `λ/s` at its
+/// crossover 2·atan(1/20) ≈ 6° of phase (closed-loop poles all real, at
+/// 1.12, 14.8 and 24·λ) and cut the proportional path's noise above ω_r
+/// by 40 dB per decade. Measured on the island (`sqdm simulate
+/// --controller tracker`): against no roll-off, 2 h unchanged (76.0 dB),
+/// 15 min 60.1 against 60.7 dB; with 10·λ 15 min fell to 57.5 dB (the
+/// extra lag at the fast scan), with 40·λ the slew limit acted again at
+/// 50 µs under a constant noise density (56.2 against 59.2 dB, 50 px,
+/// 10 min). Above Nyquist (λ·Ts > π/20) the corner is beyond what the
+/// sampled loop can resolve and the discrete filter passes the error
+/// nearly unchanged, which is what a loop that slow needs.
+pub const ROLLOFF_PER_BANDWIDTH: f32 = 20.0;
 
 /// Tracker parameters (units in the field docs).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -114,6 +168,8 @@ pub struct Tracker<T> {
     c2: T,
     c3: T,
     pll: FirstOrder<T>,
+    /// The error's low-pass at ω_r = [`ROLLOFF_PER_BANDWIDTH`]·λ (run twice).
+    rolloff: FirstOrder<T>,
     reference: T,
     /// Per-sample integral gain plus proportional gain: the increment is
     /// `pi_gain·e[n] − proportional_gain·e[n−1]` (= ki·Ts·e + kp·(e[n] − e[n−1])).
@@ -130,6 +186,8 @@ pub struct Tracker<T> {
     /// Samples on the dip after which a search is over (four detection
     /// periods).
     settled_after: u32,
+    /// Samples off the dip before the loss counts ([`DETECT_TIME_S`]).
+    detect_after: u32,
     /// Per-sample gain of the anchor's low-pass, Ts / [`ANCHOR_TIME_S`].
     anchor_gain: T,
     params: TrackerParams,
@@ -141,6 +199,11 @@ pub struct Tracker<T> {
 pub struct TrackerState<T> {
     background: T,
     bias: T,
+    /// The error low-passed once at ω_r (ē), Hz.
+    half_filtered_error: T,
+    /// The error low-passed twice at ω_r (ê), Hz.
+    filtered_error: T,
+    /// ê at the previous sample, Hz.
     previous_error: T,
     error_valid: bool,
     primed: bool,
@@ -152,6 +215,8 @@ pub struct TrackerState<T> {
 struct Recovery<T> {
     /// Consecutive samples off the dip (0 while on it).
     off_dip_samples: u32,
+    /// Off the dip for [`DETECT_TIME_S`] or more: the loss is real.
+    lost: bool,
     /// The bias the loop is moving to, if a search step is under way.
     target: Option<T>,
     /// The fixed centre of the current search.
@@ -171,11 +236,14 @@ impl<T: Real> TrackerState<T> {
         Self {
             background: T::ZERO,
             bias: T::ZERO,
+            half_filtered_error: T::ZERO,
+            filtered_error: T::ZERO,
             previous_error: T::ZERO,
             error_valid: false,
             primed: false,
             recovery: Recovery {
                 off_dip_samples: 0,
+                lost: false,
                 target: None,
                 search_base: None,
                 anchor: vb,
@@ -194,7 +262,7 @@ impl<T: Real> TrackerState<T> {
     /// Whether the loop is off the dip or re-acquiring it (its bias is then
     /// no measurement).
     pub fn recovering(&self) -> bool {
-        self.recovery.target.is_some() || self.recovery.off_dip_samples > 0
+        self.recovery.target.is_some() || self.recovery.lost
     }
 
     /// Forget the last error (after a hold or a jump of the bias), so the
@@ -253,6 +321,18 @@ impl<T: Real> Tracker<T> {
             100.0,
         )?;
         let pll = FirstOrder::new("tracker.pll_omega", params.pll_omega, ts)?;
+        // Backward Euler, b_r = ω_r·Ts/(1 + ω_r·Ts): of the one-pole
+        // discretisations the one whose delay at low frequency, 1/ω_r, is
+        // the continuous pole's at every Ts (the step-invariant pole,
+        // b_r = 1 − e^(−ω_r·Ts), has (e^(ω_r·Ts) − 1)⁻¹·Ts: 0.58/ω_r at
+        // ω_r·Ts = 1, and the loop drifts from its design as Ts grows).
+        // As a FirstOrder with the corner whose step-invariant pole this is.
+        let rolloff_ts = f64::from(ROLLOFF_PER_BANDWIDTH * params.bandwidth) * f64::from(ts);
+        let rolloff = FirstOrder::new(
+            "tracker.bandwidth",
+            (libm::log1p(rolloff_ts) / f64::from(ts)) as f32,
+            ts,
+        )?;
         let recover_after = if params.recover_after_s > 0.0 {
             ((params.recover_after_s / ts) as u32).max(1)
         } else {
@@ -274,6 +354,8 @@ impl<T: Real> Tracker<T> {
                 Problem::OuterSlope,
             ));
         }
+        // λ is the loop's velocity constant (a dip moving at v lags by
+        // v/λ, what the bandwidth schedule trades against noise).
         let ki = params.bandwidth as f64 / slope;
         let kp = ki / params.pll_omega as f64;
         let p = spectrum.params();
@@ -288,6 +370,7 @@ impl<T: Real> Tracker<T> {
             c2: coefficient("spectrum.c2", c2, c2)?,
             c3: level("spectrum.c3", c3, c3)?,
             pll,
+            rolloff,
             reference: level("tracker.offset_widths", params.offset_widths, y_ref as f32)?,
             pi_gain: coefficient(
                 "tracker.bandwidth",
@@ -318,6 +401,7 @@ impl<T: Real> Tracker<T> {
             slope: slope as f32,
             operating_offset: (v_ref - center) as f32,
             recover_after,
+            detect_after: ((DETECT_TIME_S / ts).round() as u32).max(1),
             settled_after: 4 * recover_after,
             anchor_gain: coefficient("tracker.recover_after_s", ts, ts / ANCHOR_TIME_S)?,
             params: *params,
@@ -366,21 +450,30 @@ impl<T: Real> Tracker<T> {
         }
         let b_seen = self.pll.lowpass(&mut state.background, b);
         let vb_seen = self.pll.lowpass(&mut state.bias, vb_written);
-        let y = delta_f - b_seen;
         // e = y_ref − y, with Δf entering last: the simulated loop waits for
         // this result every sample.
         let error = (self.reference + b_seen) - delta_f;
         state.primed = true;
         if !state.error_valid {
+            // A fresh start (or after a hold or a jump): the filter starts
+            // at the present error and the proportional term does not kick.
+            state.half_filtered_error = error;
+            state.filtered_error = error;
             state.previous_error = error;
             state.error_valid = true;
         }
-        let dvb = self.pi_gain * error - self.proportional_gain * state.previous_error;
-        state.previous_error = error;
+        let half_filtered = self
+            .rolloff
+            .lowpass_current(&mut state.half_filtered_error, error);
+        let filtered = self
+            .rolloff
+            .lowpass_current(&mut state.filtered_error, half_filtered);
+        let dvb = self.pi_gain * filtered - self.proportional_gain * state.previous_error;
+        state.previous_error = filtered;
         TrackerStep {
             dvb,
             error,
-            off_dip: y.abs_val() < self.off_dip_level,
+            off_dip: (delta_f - b_seen).abs_val() < self.off_dip_level,
             // e = y_ref − y ≈ −S·(PLL(Vb) − V∓ − offset)  ⇒  V∓ ≈ PLL(Vb) − offset + e/S
             estimate: vb_seen - self.offset_t + error * self.inverse_slope,
         }
@@ -439,6 +532,7 @@ impl<T: Real> Tracker<T> {
             if (view.vb - target).abs_val() <= view.max_step {
                 r.target = None;
                 r.off_dip_samples = 0;
+                r.lost = false;
                 state.error_valid = false;
             } else {
                 // Head for the target; the slew limit paces the move.
@@ -446,8 +540,26 @@ impl<T: Real> Tracker<T> {
             }
         }
         let r = &mut state.recovery;
-        if !off_dip {
-            r.off_dip_samples = 0;
+        if off_dip {
+            r.off_dip_samples = r.off_dip_samples.saturating_add(1);
+            // One noisy sample is not a lost dip: the PI steps on until the
+            // dip term has been gone for DETECT_TIME_S.
+            r.lost |= r.off_dip_samples >= self.detect_after;
+            if r.lost {
+                r.on_dip_samples = 0;
+            }
+        } else {
+            r.on_dip_samples = r.on_dip_samples.saturating_add(1);
+            // Nor is one noisy sample near the dip's tail the dip back: a
+            // lost dip is found again once it has been there for
+            // DETECT_TIME_S (else at 50 µs a flicker every few hundred
+            // samples restarted the count to the search forever).
+            if !r.lost || r.on_dip_samples >= self.detect_after {
+                r.off_dip_samples = 0;
+                r.lost = false;
+            }
+        }
+        if !r.lost {
             // The search base when no earlier pass is known: the bias
             // while on the dip, averaged over ANCHOR_TIME_S, so it still
             // sits near where the dip was after the few tenths of a second
@@ -456,17 +568,14 @@ impl<T: Real> Tracker<T> {
             // Landing on the dip's outer slope looks "on the dip" briefly
             // before the loop runs off it again: the search only ends after
             // the loop has stayed on the dip for four detection periods.
-            r.on_dip_samples = r.on_dip_samples.saturating_add(1);
             if r.on_dip_samples > self.settled_after {
                 r.attempt = 0;
                 r.search_base = None;
             }
             return None;
         }
-        r.on_dip_samples = 0;
         // Off the dip the error says nothing about the direction: hold the
         // bias instead of letting the integrator run away.
-        r.off_dip_samples = r.off_dip_samples.saturating_add(1);
         if r.off_dip_samples <= self.recover_after {
             return Some(Command::Hold);
         }
@@ -546,7 +655,10 @@ mod tests {
 
     #[test]
     fn closed_loop_rate_is_the_chosen_bandwidth() {
-        // The PI zero cancels the PLL pole: a step response of rate λ.
+        // The PI zero cancels the PLL pole: the loop is K/(s·(1 + s/ω_r)²)
+        // with K = λ, whose step response decays at its slowest pole,
+        // the root of s·(1 + s/ω_r)² + λ in (−2λ, −λ) (found by bisection
+        // here; 1.12·λ for ω_r = 20·λ).
         let spectrum = Spectrum::paper();
         let dips = SpectrumParams::paper_positions();
         let lambda = 8.0f32;
@@ -576,7 +688,23 @@ mod tests {
         }
         // e(t) ≈ e0·exp(−λt): after 0.1 s and 0.2 s.
         let r1 = (errs[39] / errs[19]).ln() / -0.1;
-        assert!((r1 / lambda as f64 - 1.0).abs() < 0.15, "rate {r1}");
+        let lambda = lambda as f64;
+        let omega_r = ROLLOFF_PER_BANDWIDTH as f64 * lambda;
+        let characteristic = |s: f64| s * (1.0 + s / omega_r).powi(2) + lambda;
+        let (mut lo, mut hi) = (-2.0 * lambda, -lambda);
+        for _ in 0..60 {
+            let mid = 0.5 * (lo + hi);
+            if characteristic(mid) > 0.0 {
+                hi = mid;
+            } else {
+                lo = mid;
+            }
+        }
+        let slowest = -0.5 * (lo + hi);
+        assert!(
+            (r1 / slowest - 1.0).abs() < 0.05,
+            "rate {r1}, slowest pole {slowest}"
+        );
     }
 
     #[test]

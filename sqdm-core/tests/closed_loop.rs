@@ -379,9 +379,170 @@ fn tracker_runs_the_same_in_fixed_point() {
         Feedback::Tracker(t) => t.operating_offset(),
         _ => unreachable!(),
     };
-    let end = *a.last().unwrap();
+    // The mean over the last 5 s (one sample carries the bias noise,
+    // ≈ 0.3 mV RMS).
+    let last = &a[a.len() - 1000..];
+    let end = last.iter().sum::<f32>() / last.len() as f32;
     assert!(
-        (end - (start.v_neg - 0.06 + offset)).abs() < 0.5e-3,
-        "{end}"
+        (end - (start.v_neg - 0.06 + offset)).abs() < 0.1e-3,
+        "{end} against {}",
+        start.v_neg - 0.06 + offset
     );
+}
+
+/// The tracker on the plant with per-sample noise σ, from `offset_mv` mV
+/// off its operating point, for `seconds` at period `ts`. Returns Vb − the
+/// operating point (V) at every sample and the samples the slew limit
+/// acted on.
+fn tracker_run(ts: f32, seconds: f32, noise: f32, offset_mv: f32) -> (Vec<f64>, usize, usize) {
+    let spectrum = Spectrum::paper();
+    let dips = SpectrumParams::paper_positions();
+    let p = params(
+        Dip::Negative,
+        FeedbackParams::Tracker(TrackerParams::for_dip(Dip::Negative, 20.0)),
+        ts,
+    );
+    let ctrl = TwoDof::<f32>::new(&p, &spectrum, dips, N).unwrap();
+    let offset = match ctrl.feedback() {
+        Feedback::Tracker(t) => t.operating_offset(),
+        _ => unreachable!(),
+    };
+    let target = dips.v_neg + offset;
+    let vb0 = target + offset_mv * 1e-3;
+    let mut st = TwoDofState::<f32, N>::new(vb0);
+    let mut plant = Plant::new(&plant_params(noise), ts, 5, vb0, dips).unwrap();
+    let mut vb_mod = vb0;
+    let mut slewed = 0;
+    let mut recovering = 0;
+    let errors = (0..(seconds / ts).round() as usize)
+        .map(|_| {
+            let o = ctrl.step(&mut st, plant.step(vb_mod, dips), 300.0);
+            vb_mod = o.vb_mod;
+            slewed += o.status.has(Status::SLEW_LIMITED) as usize;
+            recovering += o.status.has(Status::RECOVERING) as usize;
+            (o.vb - target) as f64
+        })
+        .collect();
+    (errors, slewed, recovering)
+}
+
+/// The tracker's continuous-time design, integrated by RK4 in f64: bias
+/// error x, the PLL's view of it q (rate ω_PLL) and the error's low-pass z
+/// (corner ω_r), with C(s) = Ki·(1 + s/ω_PLL)/s on z:
+/// `x' = −λ·(z + z'/ω_PLL)`, `q' = ω_PLL·(x − q)`, `z' = ω_r·(q − z)`,
+/// all from x = q = z = e0 (the plant's PLL and the tracker settled at the
+/// start bias). Returns x at `t`.
+fn continuous_tracker(e0: f64, lambda: f64, omega_pll: f64, omega_r: f64, t: f64) -> f64 {
+    // x: the loop's bias error, q: the PLL's output, z1, z2: the error's
+    // two low-pass stages at ω_r (the controller sees z2).
+    let f = |s: [f64; 4]| {
+        let [x, q, z1, z2] = s;
+        let dz2 = omega_r * (z1 - z2);
+        [
+            -lambda * (z2 + dz2 / omega_pll),
+            omega_pll * (x - q),
+            omega_r * (q - z1),
+            dz2,
+        ]
+    };
+    let steps = 100_000;
+    let h = t / steps as f64;
+    let mut s = [e0; 4];
+    let add = |s: [f64; 4], k: [f64; 4], c: f64| core::array::from_fn(|i| s[i] + c * k[i]);
+    for _ in 0..steps {
+        let k1 = f(s);
+        let k2 = f(add(s, k1, h / 2.0));
+        let k3 = f(add(s, k2, h / 2.0));
+        let k4 = f(add(s, k3, h));
+        for i in 0..4 {
+            s[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
+        }
+    }
+    s[0]
+}
+
+#[test]
+fn the_tracker_is_one_continuous_time_loop_at_every_sample_period() {
+    // Noise-free, 2 mV off: at 50 µs as at 10 ms the sampled loop follows
+    // its continuous-time design (λ = 20 s⁻¹, ω_PLL = 10 s⁻¹, two poles at
+    // ω_r = 20·λ),
+    // compared at the same times; the sample period only changes the
+    // discretisation. (The plant's one-sample delay is matched by the one
+    // in the tracker's PLL model, so the design has none.) Within 2 % of
+    // the start offset (measured: ≤ 0.5 % up to 1 ms, 1.3 % at
+    // 5 ms, 2.7 % at 10 ms).
+    let lambda = 20.0f64;
+    let omega_r = sqdm_core::tracker::ROLLOFF_PER_BANDWIDTH as f64 * lambda;
+    for ts in [50e-6f32, 200e-6, 1e-3, 5e-3, 10e-3] {
+        let (e, _, _) = tracker_run(ts, 0.3, 0.0, 2.0);
+        // At 10 ms ω_r·Ts = 4: the roll-off's corner and the two fast
+        // closed-loop poles (14.8·λ, 24·λ) lie at or above Nyquist, where
+        // no discretisation follows them: 3 % there.
+        let tolerance = if ts > 5e-3 { 0.03 } else { 0.02 };
+        for t in [0.01f64, 0.03, 0.05, 0.1, 0.15, 0.2] {
+            let i = (t / ts as f64).round() as usize - 1;
+            let expected = continuous_tracker(2e-3, lambda, 10.0, omega_r, t);
+            assert!(
+                (e[i] - expected).abs() < tolerance * 2e-3,
+                "Ts = {ts} s, t = {t} s: error {:.4} mV, continuous design {:.4} mV",
+                e[i] * 1e3,
+                expected * 1e3
+            );
+        }
+    }
+}
+
+#[test]
+fn noise_never_reaches_the_slew_limit_and_a_faster_loop_is_quieter() {
+    // σ = 0.03 Hz per sample at every Ts: a faster loop averages more
+    // samples per unit time, so Vb's noise falls about as √Ts (white noise
+    // through the same continuous-time loop). The slew limit (5 V/s) is for
+    // jumps, never for the noise: it must not act once.
+    let mut sd = Vec::new();
+    for ts in [50e-6f32, 200e-6, 1e-3, 5e-3] {
+        let (e, slewed, _) = tracker_run(ts, 4.0, 0.03, 0.0);
+        assert_eq!(
+            slewed, 0,
+            "Ts = {ts} s: the slew limit acted on {slewed} samples"
+        );
+        let late = &e[e.len() / 4..];
+        let mean = late.iter().sum::<f64>() / late.len() as f64;
+        let var = late.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / late.len() as f64;
+        sd.push((ts, var.sqrt()));
+    }
+    let at_5ms = sd[3].1;
+    for &(ts, s) in &sd[..3] {
+        let sqrt_ratio = (ts as f64 / 5e-3).sqrt();
+        assert!(
+            s < 2.0 * sqrt_ratio * at_5ms,
+            "Ts = {ts} s: Vb noise {:.4} mV against {:.4} mV at 5 ms (√Ts scaling: {:.4})",
+            s * 1e3,
+            at_5ms * 1e3,
+            sqrt_ratio * at_5ms * 1e3
+        );
+    }
+}
+
+#[test]
+fn noise_of_a_constant_density_never_reaches_the_slew_limit_nor_looks_like_a_loss() {
+    // A PLL's output noise has a constant density (3 mHz/√Hz, the paper's
+    // 0.03 Hz per sample at 5 ms): per sample σ grows as 1/√Ts, 0.3 Hz at
+    // 50 µs. Through the tracker's two roll-off poles the bias moves at
+    // ≈ Kp·A·√(ω_r³/8) ≈ 0.6 V/s RMS whatever Ts, so the 5 V/s slew limit
+    // must not act once. (With one pole the per-sample step grows as
+    // 1/√Ts against a limit that shrinks as Ts: it acted at 100 µs.)
+    for ts in [50e-6f32, 100e-6, 200e-6, 1e-3, 5e-3, 10e-3] {
+        let sigma = sqdm_core::plant::noise_sigma_for_asd(3e-3, ts);
+        let (_, slewed, recovering) = tracker_run(ts, 2.0, sigma, 0.0);
+        assert_eq!(
+            slewed, 0,
+            "Ts = {ts} s, σ = {sigma} Hz: the slew limit acted on {slewed} samples"
+        );
+        // Nor does the noise look like a lost dip (a per-sample decision
+        // held the loop on one sample in 25 at 50 µs).
+        assert_eq!(
+            recovering, 0,
+            "Ts = {ts} s, σ = {sigma} Hz: {recovering} samples flagged recovering"
+        );
+    }
 }

@@ -136,6 +136,16 @@ fn bad_inputs_give_errors_not_panics() {
 }
 
 fn sqdm_potential_mse(sample: BuiltIn, pixels: usize, scan_time_s: f64, seed: u64) -> (f64, bool) {
+    tracker_potential_mse(sample, pixels, scan_time_s, seed, 5e-3)
+}
+
+fn tracker_potential_mse(
+    sample: BuiltIn,
+    pixels: usize,
+    scan_time_s: f64,
+    seed: u64,
+    ts: f64,
+) -> (f64, bool) {
     let s = sample
         .build(pixels, 600.0, &PotentialReference::paper())
         .unwrap();
@@ -143,6 +153,7 @@ fn sqdm_potential_mse(sample: BuiltIn, pixels: usize, scan_time_s: f64, seed: u6
     cfg.laws = vec!["tracker"];
     cfg.scan_time_s = scan_time_s;
     cfg.seed = seed;
+    cfg.ts = ts;
     let out = simulate(&cfg, &|_| {}).unwrap();
     let p = &out.potentials[0].record;
     (p.mse_v2, p.lost)
@@ -158,6 +169,30 @@ fn sqdm_mse_falls_as_the_scan_time_rises() {
         .map(|&t| sqdm_potential_mse(BuiltIn::Island, 100, t, 2).0)
         .collect();
     assert!(mse[0] > mse[1] && mse[1] > mse[2], "{mse:?}");
+}
+
+#[test]
+fn the_tracker_works_at_every_sample_period() {
+    // σ per sample fixed (the paper's plant): a faster loop averages more
+    // samples, so it can only do better. Before the tracker's error had a
+    // low-pass of its own, the slew limit clipped its per-sample noise:
+    // on this map 500 µs lost 2 dB and 200 µs lost the negative dip; and
+    // at 50 µs, before the dip's loss and return were decided over a time
+    // rather than a sample, the recovery never finished (the map's edge
+    // throws the negative loop off the dip: 24.5 dB, now 42.6 dB).
+    let psnr = |ts: f64| {
+        let (mse, lost) = tracker_potential_mse(BuiltIn::Island, 40, 600.0, 3, ts);
+        assert!(!lost, "Ts = {ts} s: a dip was lost");
+        sqdm_host::sim::metrics::psnr_db(mse)
+    };
+    let at_5ms = psnr(5e-3);
+    for ts in [1e-3, 200e-6, 50e-6] {
+        let p = psnr(ts);
+        assert!(
+            p >= at_5ms - 1.0,
+            "Ts = {ts} s: {p:.2} dB, 5 ms: {at_5ms:.2} dB"
+        );
+    }
 }
 
 #[test]

@@ -49,6 +49,14 @@ pub struct EmulateArgs {
     /// the next one's).
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Sample period of the board's loop and of the emulated plant (e.g.
+    /// 5ms, 200us), 50 µs … 10 ms.
+    #[arg(long, default_value = "5ms", value_parser = parse_duration)]
+    pub ts: f64,
+    /// Δf noise as a density, Hz/√Hz: σ per sample = asd·√(1/(2·Ts))
+    /// [default: σ = 0.03 Hz per sample, the paper's].
+    #[arg(long, value_name = "HZ_PER_SQRT_HZ", value_parser = crate::cli::parse_noise_asd)]
+    pub noise_asd: Option<f64>,
     /// Write the spectrum minima the board scans (`vneg.npy`, `vpos.npy`:
     /// what `sqdm potential --truth` scores a recording against) into DIR.
     #[arg(long, value_name = "DIR")]
@@ -64,10 +72,20 @@ impl EmulateArgs {
         if !(2..=256).contains(&self.pixels) {
             return Err(format!("--pixels {}: must lie in 2..=256", self.pixels));
         }
-        let mut cfg =
-            EmulatorConfig::small(self.sample, self.pixels, self.pass_time as f32, self.pace)
-                .map_err(|e| e.to_string())?;
+        crate::cli::check_sample_period(self.ts, crate::cli::BOARD_TS_RANGE)?;
+        let mut cfg = EmulatorConfig::small_at(
+            self.sample,
+            self.pixels,
+            self.pass_time as f32,
+            self.pace,
+            self.ts,
+        )
+        .map_err(|e| e.to_string())?;
         cfg.microscope.seed = self.seed;
+        if let Some(asd) = self.noise_asd {
+            cfg.microscope.plant.noise_sigma =
+                sqdm_core::plant::noise_sigma_for_asd(asd as f32, self.ts as f32);
+        }
         Ok(cfg)
     }
 }

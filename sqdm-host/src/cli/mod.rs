@@ -121,6 +121,52 @@ pub fn parse_duration(text: &str) -> Result<f64, String> {
     Ok(seconds)
 }
 
+/// Largest `--noise-asd`, Hz/√Hz: 0.1 gives σ = 1 Hz per sample at 5 ms
+/// and 10 Hz at 50 µs, already far beyond a working PLL.
+pub const NOISE_ASD_MAX: f64 = 0.1;
+
+/// Parses `--noise-asd`: the one-sided amplitude spectral density of the
+/// Δf noise, Hz/√Hz, in [0, [`NOISE_ASD_MAX`]] (0: a noise-free plant).
+pub fn parse_noise_asd(text: &str) -> Result<f64, String> {
+    let v: f64 = text
+        .trim()
+        .parse()
+        .map_err(|_| "expected a number of Hz/√Hz, e.g. 3e-3".to_string())?;
+    if !(v.is_finite() && (0.0..=NOISE_ASD_MAX).contains(&v)) {
+        return Err(format!(
+            "must lie in [0, {NOISE_ASD_MAX}] Hz/√Hz (the paper's plant is 3e-3)"
+        ));
+    }
+    Ok(v)
+}
+
+/// Checks a `--ts` sample period against `range` (s), before any work:
+/// `--ts 1 h: must lie in 10 µs … 1 s`.
+pub fn check_sample_period(ts: f64, range: (f64, f64)) -> Result<(), String> {
+    use simulate::format_duration;
+    if (range.0..=range.1).contains(&ts) {
+        Ok(())
+    } else {
+        Err(format!(
+            "--ts {}: must lie in {} … {}",
+            format_duration(ts),
+            format_duration(range.0),
+            format_duration(range.1)
+        ))
+    }
+}
+
+/// `--ts` of a plant and loop on the host (simulate, tune): the core's
+/// sample-period range, 10 µs … 1 s.
+pub const HOST_TS_RANGE: (f64, f64) = (
+    sqdm_core::filter::TS_RANGE.0 as f64,
+    sqdm_core::filter::TS_RANGE.1 as f64,
+);
+
+/// `--ts` of the emulated board: 50 µs … 10 ms, the rates a DSP board
+/// runs the loop at (and the tracker is tested at).
+pub const BOARD_TS_RANGE: (f64, f64) = (50e-6, 10e-3);
+
 pub use crate::progress::progress_bar;
 pub use crate::sim::sample::{read_map, user_sample};
 

@@ -142,6 +142,12 @@ pub struct SimulateArgs {
     /// Sample period (e.g. 5ms, 50us).
     #[arg(long, default_value = "5ms", value_parser = parse_duration)]
     ts: f64,
+    /// Δf noise as a density, Hz/√Hz (one-sided ASD): σ per sample =
+    /// asd·√(1/(2·Ts)), so a faster loop sees more noise per sample, as
+    /// from a real PLL [default: σ = 0.03 Hz per sample at every Ts, the
+    /// paper's; that is 3e-3 at 5 ms].
+    #[arg(long, value_name = "HZ_PER_SQRT_HZ", value_parser = crate::cli::parse_noise_asd)]
+    noise_asd: Option<f64>,
     /// Noise seed.
     #[arg(long, default_value_t = 1)]
     seed: u64,
@@ -213,9 +219,13 @@ pub fn simulate_cmd(a: SimulateArgs) -> Result<(), SimError> {
             a.speed_variation
         )));
     }
+    crate::cli::check_sample_period(a.ts, crate::cli::HOST_TS_RANGE).map_err(SimError::Invalid)?;
     let mut cfg = SimConfig::paper(sample);
     cfg.scan_time_s = a.scan_time;
     cfg.ts = a.ts;
+    if let Some(asd) = a.noise_asd {
+        cfg.plant.noise_sigma = sqdm_core::plant::noise_sigma_for_asd(asd as f32, a.ts as f32);
+    }
     cfg.seed = a.seed;
     cfg.numeric = a.numeric;
     cfg.interpolation = a.interpolation;
@@ -259,18 +269,19 @@ pub fn simulate_cmd(a: SimulateArgs) -> Result<(), SimError> {
             "laws": cfg.laws,
             "params": cfg.params,
             "plant": cfg.plant,
+            "noise_asd_hz_per_sqrt_hz": a.noise_asd,
             "controller_model": cfg.controller_model,
             "front_end": "ideal (no converter quantisation)",
             "elapsed_s": elapsed,
         }),
     )?;
     println!(
-        "sample {}, {}×{} px, {} per dip map, Ts = {} ms, laws {}, seed {}",
+        "sample {}, {}×{} px, {} per dip map, Ts = {}, laws {}, seed {}",
         cfg.sample.name,
         cfg.pixels(),
         cfg.sample.v_neg.height(),
         format_duration(cfg.scan_time_s),
-        cfg.ts * 1e3,
+        format_duration(cfg.ts),
         cfg.laws.join(", "),
         cfg.seed
     );
@@ -289,12 +300,18 @@ pub fn simulate_cmd(a: SimulateArgs) -> Result<(), SimError> {
 
 /// A duration as people write it: `2 h`, `30 min`, `90 s`.
 pub fn format_duration(s: f64) -> String {
+    // Six significant digits: the f64 of "100us" is 9.999999999999999e-5.
+    let short = |v: f64| format!("{}", (v * 1e6).round() / 1e6);
     if s >= 3600.0 && (s / 3600.0).fract() == 0.0 {
         format!("{} h", s / 3600.0)
     } else if s >= 60.0 {
-        format!("{} min", s / 60.0)
+        format!("{} min", short(s / 60.0))
+    } else if s >= 1.0 {
+        format!("{} s", short(s))
+    } else if s >= 1e-3 {
+        format!("{} ms", short(s * 1e3))
     } else {
-        format!("{s} s")
+        format!("{} µs", short(s * 1e6))
     }
 }
 

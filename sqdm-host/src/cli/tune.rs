@@ -5,13 +5,14 @@ use std::fmt::Write as _;
 use std::path::PathBuf;
 
 use serde_json::{json, Value};
+use sqdm_core::plant::noise_sigma_for_asd;
 use sqdm_core::{Dip, PlantParams, SpectrumParams};
 
 use crate::io::spectrum::{SpectrumFormat, SpectrumMeta, SpectrumOptions};
 use crate::tune::fit::FitOptions;
 use crate::tune::{
     plot_fit, read_sweep_with, sweep_dwell, synthetic_sweep, tune, write_sweep, DeriveOptions,
-    TuneError, TuneOptions,
+    TuneError, TuneOptions, SWEEP_TS,
 };
 
 /// Which dip a one-dip sweep holds (`sqdm tune --dip`).
@@ -77,6 +78,14 @@ pub struct TuneArgs {
     /// sweeps are generated with 0.03].
     #[arg(long)]
     pub noise_sigma: Option<f64>,
+    /// Δf noise as a density, Hz/√Hz, instead of --noise-sigma: a
+    /// synthetic sweep is generated with σ = asd·√(1/(2·5 ms)) per point
+    /// (its plant's period), and the controller is derived for σ =
+    /// asd·√(1/(2·Ts)) at its --ts; a measured sweep's σ is still
+    /// estimated from it for the fit.
+    #[arg(long, value_name = "HZ_PER_SQRT_HZ", conflicts_with = "noise_sigma",
+          value_parser = crate::cli::parse_noise_asd)]
+    pub noise_asd: Option<f64>,
     /// Loop sample period of the derived controller.
     #[arg(long, default_value = "5ms", value_parser = crate::cli::parse_duration)]
     pub ts: f64,
@@ -117,6 +126,12 @@ pub fn run_tune(a: &TuneArgs) -> Result<String, TuneError> {
             "--pll-omega {}: must be a positive rate in s⁻¹",
             a.pll_omega
         )));
+    }
+    crate::cli::check_sample_period(a.ts, crate::cli::HOST_TS_RANGE).map_err(TuneError::Invalid)?;
+    if a.noise_asd == Some(0.0) {
+        return Err(TuneError::Invalid(
+            "--noise-asd 0: tune derives the controller for a noise level, so it must be positive (e.g. 3e-3)".into(),
+        ));
     }
     if let Some(s) = a.noise_sigma {
         if !(s.is_finite() && s > 0.0) {
@@ -160,7 +175,10 @@ pub fn run_tune(a: &TuneArgs) -> Result<String, TuneError> {
         let dwell = sweep_dwell(a.dwell.unwrap_or(0.5));
         let plant = PlantParams {
             pll_omega: a.pll_omega as f32,
-            noise_sigma: a.noise_sigma.unwrap_or(0.03) as f32,
+            noise_sigma: match a.noise_asd {
+                Some(asd) => noise_sigma_for_asd(asd as f32, SWEEP_TS as f32),
+                None => a.noise_sigma.unwrap_or(0.03) as f32,
+            },
             ..PlantParams::paper()
         };
         let seed = a.seed.unwrap_or(1);
@@ -236,7 +254,10 @@ pub fn run_tune(a: &TuneArgs) -> Result<String, TuneError> {
         derive: DeriveOptions {
             pll_omega: a.pll_omega,
             ts: a.ts,
-            noise_sigma: a.noise_sigma,
+            noise_sigma: a
+                .noise_asd
+                .map(|asd| f64::from(noise_sigma_for_asd(asd as f32, a.ts as f32)))
+                .or(a.noise_sigma),
             ..DeriveOptions::default()
         },
     };

@@ -127,7 +127,7 @@ impl EmulatorConfig {
     }
 
     /// A `pixels × pixels` scan of a built-in sample of side 600 Å, one
-    /// pass per `pass_time` s, Ts = 5 ms, the `sqdm` tracker on the
+    /// pass per `pass_time` s, Ts = 5 ms (other periods: [`Self::small_at`]), the `sqdm` tracker on the
     /// negative dip with the paper's feedforward and limits, on the
     /// paper's plant, starting at the tracker's operating point.
     pub fn small(
@@ -135,6 +135,18 @@ impl EmulatorConfig {
         pixels: u16,
         pass_time: f32,
         pace: Pace,
+    ) -> Result<Self, LinkError> {
+        Self::small_at(sample, pixels, pass_time, pace, 5e-3)
+    }
+
+    /// [`Self::small`] sampled every `ts` s (the board's loop and the
+    /// plant alike).
+    pub fn small_at(
+        sample: BuiltIn,
+        pixels: u16,
+        pass_time: f32,
+        pace: Pace,
+        ts: f64,
     ) -> Result<Self, LinkError> {
         let length = 600.0f32;
         let built = sample.build(
@@ -145,6 +157,7 @@ impl EmulatorConfig {
         let mut cfg = SimConfig::paper(built);
         cfg.scan_time_s = 2.0 * f64::from(pixels) * f64::from(pass_time);
         cfg.params = ParamSet::paper();
+        cfg.ts = ts;
         // The board is told no scan speed: the tracker's default bandwidth.
         let mut s = Self::from_sim(&cfg, Dip::Negative, "tracker", pace)?;
         s.params.controller.feedback =
