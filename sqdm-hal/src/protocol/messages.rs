@@ -457,6 +457,12 @@ pub struct BoardStatus {
     pub lines: LineStatus,
     /// Sweep.
     pub sweep: SweepStatus,
+    /// The longest sample tick since boot or `ResetCounters`, in core
+    /// clock cycles, as the board measures it (the STM32F4 board: the DWT
+    /// cycle counter around its timer interrupt's tick). `None`: the board
+    /// does not measure it (the emulated and the QEMU boards: QEMU models
+    /// no cycle counter). Added in protocol version 3.
+    pub tick_cycles_max: Option<u32>,
 }
 
 /// Part of a completed line: pixel means of Vb (no dither) over one pass.
@@ -888,6 +894,7 @@ mod tests {
                 oldest: u32::MAX,
             },
             sweep: status,
+            tick_cycles_max: Some(u32::MAX),
         });
         assert!(postcard::to_slice(&st, &mut buf).is_ok());
         // Every law's parameters, with the model, in a GetParams answer and a

@@ -15,12 +15,16 @@
 //!   swap, answer, stream).
 //! * [`pil`]: processor in the loop, the front end over a sample received
 //!   from the host.
+//! * [`link`]: the board's link loop over a byte stream ([`serve`]: bytes
+//!   → handler → answers, then events) and the bounded receive ring
+//!   ([`RxRing`]) between a UART interrupt and it; every firmware board
+//!   runs it.
 //!
 //! # Byte layout
 //!
 //! ```text
 //! offset  size  field
-//! 0       1     version   = 2
+//! 0       1     version   = 3
 //! 1       1     channel   1 request (host→board), 2 response, 3 event (board→host)
 //! 2       2     seq       u16 little-endian; a response echoes its request's seq,
 //!                         events are numbered on their own (gaps = frames lost)
@@ -34,7 +38,7 @@
 //! little-endian, `bool` as one byte, an enum as its variant index
 //! (varint) followed by its fields in order, a `heapless::Vec`/`String`
 //! as a varint length and its elements. For example `Ping { nonce: 7 }`
-//! is the payload `00 07`, its frame `01 01 2A 00 00 07 crc crc` (seq 42).
+//! is the payload `00 07`, its frame `03 01 2A 00 00 07 crc crc` (seq 42).
 //!
 //! # Requests and their answers
 //!
@@ -51,7 +55,7 @@
 //! | `AbortSweep` | `Ack` | |
 //! | `GetSweep{offset}` | `Sweep(SweepChunk)` | ≤ 32 points |
 //! | `Subscribe{decimation}` | `Ack`, then `Event::Telemetry` | ≤ 12 samples per frame; 0 = off |
-//! | `Status` | `Status(BoardStatus)` | mode, loop counters, link counters, drops |
+//! | `Status` | `Status(BoardStatus)` | mode, loop counters, link counters, drops, the longest tick in cycles (boards that measure it) |
 //! | `GetLine{pass, offset}` | `Line(LineChunk)` | ≤ 64 pixels; the last `L` passes are kept |
 //! | `ResetCounters` | `Ack` | |
 //! | `EndPass` | `Ack` | closes the pass being recorded (a frame's last pass has no turn after it) |
@@ -62,7 +66,14 @@
 //! postcard is not self-describing: a peer of another version would
 //! misread every message, so the version byte is checked before the
 //! payload and a frame of another version is answered
-//! `Error(VersionMismatch)` (and counted). Version 2 carries sqdm-core's
+//! `Error(VersionMismatch)` (and counted). Nothing is appended to a
+//! message without a new version: postcard encodes a struct as its fields
+//! in order with no length, so a peer of the old layout would fail on (or
+//! ignore) the extra bytes of a new field and a new peer could not decode
+//! an old one. Version 3 appends `tick_cycles_max: Option<u32>` to
+//! [`BoardStatus`] (the longest sample tick in core cycles; `None` on a
+//! board that does not measure it); every other message is as in
+//! version 2. Version 2 carries sqdm-core's
 //! `ControllerParams` and `SpectrumModel` in `BoardParams` (every law,
 //! the tracker included, and the model the law compensates), drops
 //! `Select` (a `SetParams` does it), makes `Arm`'s bias optional and adds
@@ -78,6 +89,7 @@
 
 pub mod board;
 pub mod frame;
+pub mod link;
 pub mod messages;
 pub mod pil;
 
@@ -87,6 +99,7 @@ pub use frame::{
     FrameDecoder, FrameError, Header, CRC_LEN, HEADER_LEN, MAX_COBS, MAX_FRAME, MAX_PAYLOAD,
     MAX_WIRE, PROTOCOL_VERSION,
 };
+pub use link::{serve, RxRing, Served, RX_CHUNK};
 pub use messages::*;
 pub use pil::{HostReadError, PilFrontEnd};
 

@@ -601,33 +601,62 @@ fn a_board_that_needs_a_model_refuses_to_arm_until_one_is_pushed() {
 }
 
 #[test]
-fn a_version_1_host_gets_the_typed_version_mismatch() {
+fn older_hosts_get_the_typed_version_mismatch() {
     // A version-1 frame (the protocol before the tracker went on the
-    // wire): its payload would be misread, so the board answers with the
+    // wire) and a version-2 frame (before `BoardStatus::tick_cycles_max`):
+    // their payloads would be misread, so the board answers with the
     // typed error and changes nothing.
     let mut b = TestBoard::new();
-    let mut w = [0u8; MAX_WIRE];
-    let n = encode_message(
-        Header {
-            version: 1,
-            channel: Channel::Request,
-            seq: 9,
-        },
-        &Request::GetParams,
-        &mut w,
-    )
-    .unwrap();
-    b.out.clear();
-    b.feed(&w[..n]);
-    let frames = frames_of(&b.out);
-    let (h, payload) = &frames[0];
-    assert_eq!(h.unwrap().seq, 9);
-    let r: Response = postcard::from_bytes(payload).unwrap();
-    assert_eq!(
-        r,
-        Response::Error(WireError::VersionMismatch { board: 2, host: 1 })
-    );
-    assert_eq!(b.handler.link_counters().version_mismatch, 1);
+    for (seq, version) in [(9u16, 1u8), (10, 2)] {
+        let mut w = [0u8; MAX_WIRE];
+        let n = encode_message(
+            Header {
+                version,
+                channel: Channel::Request,
+                seq,
+            },
+            &Request::GetParams,
+            &mut w,
+        )
+        .unwrap();
+        b.out.clear();
+        b.feed(&w[..n]);
+        let frames = frames_of(&b.out);
+        let (h, payload) = &frames[0];
+        assert_eq!(h.unwrap().seq, seq);
+        let r: Response = postcard::from_bytes(payload).unwrap();
+        assert_eq!(
+            r,
+            Response::Error(WireError::VersionMismatch {
+                board: 3,
+                host: version
+            })
+        );
+    }
+    assert_eq!(b.handler.link_counters().version_mismatch, 2);
+}
+
+#[test]
+fn the_tick_cycles_are_reported_only_by_a_board_that_measures_them() {
+    let mut b = TestBoard::new();
+    let status = |b: &mut TestBoard| match b.request(Request::Status) {
+        Response::Status(s) => s,
+        other => panic!("{other:?}"),
+    };
+    // The test board, like the emulated and the QEMU boards, has no
+    // cycle counter.
+    assert_eq!(status(&mut b).tick_cycles_max, None);
+    for cycles in [1200, 5300, 800] {
+        b.run(1);
+        b.core.record_tick_cycles(cycles);
+    }
+    assert_eq!(status(&mut b).tick_cycles_max, Some(5300));
+    // ResetCounters starts a new worst case; a measuring board keeps
+    // saying it measures.
+    assert_eq!(b.request(Request::ResetCounters), Response::Ack);
+    assert_eq!(status(&mut b).tick_cycles_max, Some(0));
+    b.core.record_tick_cycles(900);
+    assert_eq!(status(&mut b).tick_cycles_max, Some(900));
 }
 
 #[test]

@@ -34,6 +34,9 @@ pub struct Core<T, const N: usize, const L: usize> {
     pub(super) last_pil: Option<PilBias>,
     /// The last step was a re-acquisition (the tracker's recovery).
     pub(super) recovering: bool,
+    /// Longest tick in core cycles, from the board's own measurement
+    /// ([`Core::record_tick_cycles`]); `None` while it reports none.
+    pub(super) tick_cycles_max: Option<u32>,
 }
 
 impl<T: Real, const N: usize, const L: usize> Core<T, N, L> {
@@ -54,7 +57,21 @@ impl<T: Real, const N: usize, const L: usize> Core<T, N, L> {
             arms: 0,
             last_pil: None,
             recovering: false,
+            tick_cycles_max: None,
         }
+    }
+
+    /// Records how long one tick took, in core clock cycles (a board with
+    /// a cycle counter calls this after each [`Core::tick`]); the longest
+    /// is reported in [`BoardStatus::tick_cycles_max`]. A board that never
+    /// calls it reports `None`.
+    pub fn record_tick_cycles(&mut self, cycles: u32) {
+        self.tick_cycles_max = Some(self.tick_cycles_max.map_or(cycles, |m| m.max(cycles)));
+    }
+
+    /// The longest tick recorded, in core clock cycles.
+    pub fn tick_cycles_max(&self) -> Option<u32> {
+        self.tick_cycles_max
     }
 
     /// Processor in the loop: one [`Core::tick`] on a sample measured by
@@ -296,6 +313,7 @@ impl<T: Real, const N: usize, const L: usize> Core<T, N, L> {
                 oldest: self.lines.oldest(),
             },
             sweep: self.sweep.status(),
+            tick_cycles_max: self.tick_cycles_max,
         }
     }
 }

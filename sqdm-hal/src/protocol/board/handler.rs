@@ -406,6 +406,9 @@ impl<T: Real, const N: usize, const L: usize> Handler<T, N, L> {
                     c.sample_loop.reset_counters();
                     c.telemetry_dropped = 0;
                     c.telemetry_sent = 0;
+                    // A measuring board keeps reporting a number (0 until
+                    // the next tick), so `None` still means "not measured".
+                    c.tick_cycles_max = c.tick_cycles_max.map(|_| 0);
                 });
                 Response::Ack
             }
