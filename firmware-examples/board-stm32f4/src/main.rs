@@ -1,4 +1,4 @@
-//! sqdm on a real STM32F407 board (e.g. STM32F4DISCOVERY with the converter
+//! sqdm on a real STM32F407 board (STM32F407G-DISC1 with the converter
 //! boards wired to its headers): **build-only** on the dev/CI machines — it
 //! needs the hardware and a probe (probe-rs), neither of which exists there.
 //!
@@ -13,28 +13,56 @@
 //!   monitor x/y.
 //! * Each `SpiDevice` is an embedded-hal-bus `ExclusiveDevice` (the HAL's
 //!   `SpiBus` + a GPIO chip select): one device per bus, no sharing.
-//! * TIM2 interrupts every Ts = 5 ms and runs sqdm-hal's board `Core::tick`
-//!   (the `SampleLoop`, line recorder, telemetry, sweep) on the converter
-//!   front end; the overrun deadline is the TIM2 interrupt pending again at
-//!   the end of the tick. The DWT cycle counter times every tick (the
-//!   silicon number behind the README's estimate).
-//! * `main` logs a status line once per second over defmt-RTT and sleeps.
+//! * **Link**: sqdm-hal's wire protocol on USART2 (PA2 TX, PA3 RX, AF7,
+//!   115 200 Bd 8N1), the ST-LINK/V2-A's virtual COM port on the
+//!   STM32F407G-DISC1 once its two VCP lines are wired to PA2/PA3 (see the
+//!   firmware README), so `sqdm ctl --port /dev/ttyACM0 …` and `sqdm
+//!   console --port /dev/ttyACM0` talk to it as to the emulated board.
+//!   The board is sqdm-hal's `Core` + `Handler` (`board(..)`), served by
+//!   sqdm-hal's `protocol::serve`, the link loop the PIL boards run too.
 //!
-//! **The loop stays unarmed (Idle) until a fitted spectrum model has been
-//! pushed.** The controller is sqdm's tracker (`BoardParams::tracker`),
-//! built by sqdm-hal's `board` with `Handler::require_model`: the tracker
-//! removes the background, and the paper's Tab. I, the only model the
-//! firmware has, is not this instrument's background. The board refuses
-//! `Arm`/`Start` until the host sends a `SetParams` with the spectrum it
-//! fitted from its own sweep. This firmware has no link yet (a later issue
-//! serves the protocol over USART2), so it never resumes the loop: each
-//! tick reads the inputs (pass detection keeps running), writes nothing,
-//! and the DAC stays at 0 V (without a model there is no operating point
-//! to move to). It says so in its log.
+//! Contexts (priorities: USART2 above TIM2 above thread mode):
+//!
+//! ```text
+//! USART2 (RXNE)   every byte → RxRing (1 KiB; full: drop + count; never waits)
+//! TIM2 (every Ts) take the core (critical section, a pointer), Core::tick on the
+//!                 converter front end with interrupts enabled, DWT cycles of the
+//!                 tick → Core::record_tick_cycles, put the core back
+//! thread          serve: ≤ 64 bytes from the ring → Handler (decode, validate with
+//!                 sqdm-core outside any lock, answer) → events; the core locked only
+//!                 in the handler's short sections (copy a status, swap a validated
+//!                 controller, pop telemetry); frames sent blocking (thread mode
+//!                 only); sleeps in `wfi` when idle
+//! ```
+//!
+//! The tick runs outside a critical section so that a received byte is
+//! taken within a few µs even during the longest tick (at 115 200 Bd the
+//! USART holds one byte for 87 µs; a tick at a pass turn is estimated at
+//! 60–90 µs). The thread cannot observe the core taken: TIM2 preempts it
+//! and puts the core back before thread mode resumes.
+//!
+//! **The loop stays unarmed (Idle, DAC at 0 V) until a fitted spectrum
+//! model has been pushed.** The controller is sqdm's tracker
+//! (`BoardParams::tracker`), built by sqdm-hal's `board` with
+//! `Handler::require_model`: the tracker removes the background, and the
+//! paper's Tab. I, the only model the firmware has, is not this
+//! instrument's background. The board refuses `Arm`/`Start` until the host
+//! sends a `SetParams` with the spectrum it fitted from its own sweep
+//! (`sqdm ctl sweep`, `sqdm tune`, `sqdm ctl set …`); until then each tick
+//! reads the inputs (pass detection keeps running) and writes nothing.
+//!
+//! **Measured here**: nothing on silicon (no board). The worst-case tick
+//! in core cycles is measured by the firmware itself (DWT `CYCCNT` around
+//! the tick in TIM2) and reported in `status` as `tick_cycles_max`; QEMU
+//! models neither this chip nor the DWT, so that number exists only on a
+//! board.
 #![no_std]
 #![no_main]
+// The only `unsafe` is unmasking interrupts and setting their priorities
+// (`enable_interrupts`, with its reasons); everything else is safe code.
+#![deny(unsafe_code)]
 
-use core::cell::RefCell;
+use core::cell::{Cell, RefCell};
 use core::sync::atomic::{AtomicU32, Ordering};
 
 use cortex_m::peripheral::{DWT, NVIC};
@@ -42,13 +70,15 @@ use cortex_m_rt::entry;
 use critical_section::Mutex;
 use defmt_rtt as _;
 use embedded_hal_bus::spi::{ExclusiveDevice, NoDelay};
+use embedded_hal_nb::serial::{Read, Write};
 use panic_probe as _;
 use stm32f4xx_hal::gpio::{Output, PushPull, PA4, PB12};
-use stm32f4xx_hal::pac::{self, interrupt, Interrupt, SPI1, SPI2, TIM2};
+use stm32f4xx_hal::pac::{self, interrupt, Interrupt, SPI1, SPI2, TIM2, USART2};
 use stm32f4xx_hal::prelude::*;
 use stm32f4xx_hal::rcc::Config;
+use stm32f4xx_hal::serial::{self, Rx, RxListen};
 use stm32f4xx_hal::spi::{Mode, Phase, Polarity, Spi};
-use stm32f4xx_hal::timer::{CounterHz, Event, Flag};
+use stm32f4xx_hal::timer::{CounterUs, Event, Flag};
 
 use fw_common::config::{self, FF_BINS, TS_US};
 use fw_common::geometry::LINE_ANGSTROM;
@@ -60,19 +90,31 @@ use sqdm_hal::frontend::{
     AxisCalibration, BiasRange, DeltaFCalibration, FrontEnd, LineDetector, PositionCalibration,
 };
 use sqdm_hal::protocol::{
-    board, BoardParams, Capabilities, Core, Identity, MAGIC, PROTOCOL_VERSION, SWEEP_CAPACITY,
-    TELEMETRY_RING,
+    board, serve, BoardParams, Capabilities, Core, Identity, Lock, RxRing, MAGIC, PROTOCOL_VERSION,
+    SWEEP_CAPACITY, TELEMETRY_RING,
 };
 use sqdm_hal::sample_loop::{LoopConfig, TickReport};
 
 /// Core clock, Hz.
 const HCLK_HZ: u32 = 168_000_000;
-/// Sample rate, Hz (Ts = 5 ms).
+/// Sample rate at power-up, Hz (Ts = 5 ms; a `SetParams` may change Ts
+/// while the loop is stopped, and the timer follows).
 const SAMPLE_HZ: u32 = 1_000_000 / TS_US;
+/// Link baud rate (the ST-LINK/V2-A's VCP and `sqdm ctl`'s default).
+const BAUD: u32 = 115_200;
 /// Completed lines the board's recorder keeps.
 const BOARD_LINES: usize = 4;
+/// Received bytes buffered between the USART2 interrupt and the link: two
+/// largest frames (a `SetParams` and the next request while the link
+/// thread is still sending a telemetry frame, 38 ms at 115 200 Bd).
+const RX_RING: usize = 1024;
 /// The bias the DAC is set to at power-up, V: no model, no operating point.
 const VB_POWER_UP: f32 = 0.0;
+/// NVIC priorities (upper four bits on the STM32F4; lower is more urgent):
+/// the receive interrupt preempts the sample tick, so no byte waits for
+/// a tick.
+const PRIO_USART2: u8 = 0x40;
+const PRIO_TIM2: u8 = 0x80;
 
 /// SPI mode 1 (CPOL = 0, CPHA = 1), what both converters use.
 const MODE_1: Mode = Mode {
@@ -88,43 +130,125 @@ type Board = FrontEnd<Ads8688Inputs<AdcSpi>, Ad5791Bias<DacSpi>>;
 /// The board's loop side (sqdm-hal): sample loop, lines, telemetry, sweep.
 type BoardCore = Core<f32, FF_BINS, BOARD_LINES>;
 
-/// Everything the TIM2 handler owns.
+/// What the TIM2 handler works on; the link reaches the core through
+/// [`CoreLock`].
 struct Shared {
     core: BoardCore,
     fe: Board,
-    timer: CounterHz<TIM2>,
+    timer: CounterUs<TIM2>,
+    /// The sample period the timer runs, µs.
+    ts_us: u32,
     last: Option<TickReport>,
 }
 
-static SHARED: Mutex<RefCell<Option<Shared>>> = Mutex::new(RefCell::new(None));
-/// Longest tick in core cycles (DWT), and the latest.
+/// The shared state, lent out as a pointer: TIM2 takes it for its tick
+/// (inside a critical section only for the take and the return), the
+/// link borrows it inside one short critical section per access.
+static SHARED: Mutex<Cell<Option<&'static mut Shared>>> = Mutex::new(Cell::new(None));
+
+/// USART2's receiver and the bytes it received, owned by its interrupt
+/// and drained by the link.
+struct Receiver {
+    rx: Rx<USART2>,
+    ring: RxRing<RX_RING>,
+}
+
+static RECEIVER: Mutex<RefCell<Option<Receiver>>> = Mutex::new(RefCell::new(None));
+/// Longest tick in core cycles (DWT), and the latest, for the log.
 static MAX_CYCLES: AtomicU32 = AtomicU32::new(0);
 static LAST_CYCLES: AtomicU32 = AtomicU32::new(0);
 /// Ticks run (single writer: TIM2).
 static TICKS: AtomicU32 = AtomicU32::new(0);
 
-defmt::timestamp!("{=u32:us}", TICKS.load(Ordering::Relaxed) * TS_US);
+defmt::timestamp!(
+    "{=u32:us}",
+    TICKS.load(Ordering::Relaxed).wrapping_mul(TS_US)
+);
 
 #[interrupt]
 fn TIM2() {
     let start = DWT::cycle_count();
-    critical_section::with(|cs| {
-        let mut guard = SHARED.borrow_ref_mut(cs);
-        let Some(s) = guard.as_mut() else { return };
-        s.timer.clear_flags(Flag::Update);
-        // Overrun: the next update already pending at the end of the tick.
-        let mut late = || NVIC::is_pending(Interrupt::TIM2);
-        s.last = Some(s.core.tick(&mut s.fe, &mut late));
-    });
+    let Some(s) = critical_section::with(|cs| SHARED.borrow(cs).take()) else {
+        return;
+    };
+    // Interrupts stay enabled from here: USART2 may preempt the tick.
+    s.timer.clear_flags(Flag::Update);
+    // Overrun: the next update already pending at the end of the tick.
+    let mut late = || NVIC::is_pending(Interrupt::TIM2);
+    s.last = Some(s.core.tick(&mut s.fe, &mut late));
     let cycles = DWT::cycle_count().wrapping_sub(start);
+    s.core.record_tick_cycles(cycles);
+    critical_section::with(|cs| SHARED.borrow(cs).set(Some(s)));
     LAST_CYCLES.store(cycles, Ordering::Relaxed);
-    if cycles > MAX_CYCLES.load(Ordering::Relaxed) {
-        MAX_CYCLES.store(cycles, Ordering::Relaxed);
+    MAX_CYCLES.fetch_max(cycles, Ordering::Relaxed);
+    TICKS.fetch_add(1, Ordering::Relaxed);
+}
+
+#[interrupt]
+fn USART2() {
+    critical_section::with(|cs| {
+        let mut guard = RECEIVER.borrow_ref_mut(cs);
+        let Some(r) = guard.as_mut() else { return };
+        // Bounded: at most a few bytes can be pending (DR + an error).
+        for _ in 0..4 {
+            match r.rx.read() {
+                Ok(b) => {
+                    r.ring.push(b);
+                }
+                // Overrun, noise, framing: the byte is lost (the HAL read
+                // DR to clear the flag). Count it; the frame fails its CRC.
+                Err(nb::Error::Other(_)) => r.ring.count_drop(),
+                Err(nb::Error::WouldBlock) => break,
+            }
+        }
+    });
+}
+
+/// `f` on the shared state, in a critical section (keep `f` short: the
+/// tick and the receiver wait for it).
+fn with_shared<R>(f: impl FnOnce(&mut Shared) -> R) -> Option<R> {
+    critical_section::with(|cs| {
+        let cell = SHARED.borrow(cs);
+        let s = cell.take()?;
+        let r = f(s);
+        cell.set(Some(s));
+        Some(r)
+    })
+}
+
+/// The link's access to the core (sqdm-hal's [`Lock`]): one critical
+/// section per access.
+struct CoreLock;
+
+impl Lock<BoardCore> for CoreLock {
+    fn with<R>(&mut self, f: impl FnOnce(&mut BoardCore) -> R) -> R {
+        let mut f = Some(f);
+        loop {
+            let r = with_shared(|s| f.take().map(|f| f(&mut s.core))).flatten();
+            if let Some(r) = r {
+                return r;
+            }
+            // Not reached: the link runs only after the state is in place,
+            // and TIM2 returns it before thread mode resumes.
+            cortex_m::asm::nop();
+        }
     }
-    TICKS.store(
-        TICKS.load(Ordering::Relaxed).wrapping_add(1),
-        Ordering::Relaxed,
-    );
+}
+
+/// Unmasks TIM2 and USART2 with USART2 preempting TIM2.
+#[allow(unsafe_code)]
+fn enable_interrupts(nvic: &mut NVIC) {
+    // SAFETY: no priority-based critical section (BASEPRI) is used
+    // anywhere, every critical section masks all interrupts (PRIMASK), so
+    // priorities cannot break one. Unmasking is sound because the state
+    // both handlers use is in place (they also tolerate its absence), and
+    // no critical section is active here.
+    unsafe {
+        nvic.set_priority(Interrupt::USART2, PRIO_USART2);
+        nvic.set_priority(Interrupt::TIM2, PRIO_TIM2);
+        NVIC::unmask(Interrupt::USART2);
+        NVIC::unmask(Interrupt::TIM2);
+    }
 }
 
 /// Logs why set-up stopped and parks the core (the DAC keeps whatever it
@@ -138,6 +262,11 @@ fn halt(why: &str) -> ! {
 
 #[entry]
 fn main() -> ! {
+    // The shared state's home: cortex-m-rt hands `#[entry]`'s statics out
+    // as `&'static mut`, so the TIM2 handler and the link can pass a
+    // pointer to it around instead of copying ~17 KB per tick.
+    static mut STATE: Option<Shared> = None;
+
     let (Some(dp), Some(mut cp)) = (pac::Peripherals::take(), cortex_m::Peripherals::take()) else {
         halt("peripherals already taken")
     };
@@ -180,6 +309,17 @@ fn main() -> ! {
         &mut rcc,
     );
     let Ok(adc_dev) = ExclusiveDevice::new_no_delay(adc_bus, gpiob.pb12.into_push_pull_output());
+
+    // The link: USART2 on PA2 (TX) / PA3 (RX), AF7, 8N1.
+    let Ok(link) = dp.USART2.serial::<u8>(
+        (gpioa.pa2.into_alternate(), gpioa.pa3.into_alternate()),
+        serial::Config::default().baudrate(BAUD.bps()),
+        &mut rcc,
+    ) else {
+        halt("USART2 baud rate")
+    };
+    let (mut tx, mut rx) = link.split();
+    rx.listen();
 
     // The controller: sqdm's tracker, validated outside any interrupt. Its
     // model is Tab. I until the host pushes a fitted one (see the crate docs).
@@ -231,7 +371,7 @@ fn main() -> ! {
         magic: MAGIC,
         protocol: PROTOCOL_VERSION,
         firmware: heapless::String::try_from("sqdm-board").unwrap_or_default(),
-        version: [0, 1, 0],
+        version: [0, 2, 0],
         board: heapless::String::try_from("stm32f407").unwrap_or_default(),
         capabilities: Capabilities::SWEEP | Capabilities::TELEMETRY | Capabilities::LINES,
         bins: FF_BINS as u16,
@@ -241,7 +381,7 @@ fn main() -> ! {
         numeric: heapless::String::try_from("f32").unwrap_or_default(),
     };
     // Idle at VB_POWER_UP; the handler refuses Arm/Start until a SetParams
-    // pushes a model. Nothing here ever resumes the loop.
+    // pushes a model.
     let Ok((core, handler)) = board::<f32, FF_BINS, BOARD_LINES>(
         params,
         LoopConfig::new(window, detector),
@@ -250,62 +390,117 @@ fn main() -> ! {
     ) else {
         halt("controller parameters")
     };
-    let handler = handler.require_model();
+    let mut handler = handler.require_model();
 
     // TIM2 (APB1 timer clock 84 MHz) at the sample rate.
-    let mut timer = dp.TIM2.counter_hz(&mut rcc);
-    if timer.start(SAMPLE_HZ.Hz()).is_err() {
+    let mut timer = dp.TIM2.counter_us(&mut rcc);
+    if timer.start(TS_US.micros()).is_err() {
         halt("TIM2 period");
     }
     timer.listen(Event::Update);
+    let state: &'static mut Shared = STATE.insert(Shared {
+        core,
+        fe,
+        timer,
+        ts_us: TS_US,
+        last: None,
+    });
     critical_section::with(|cs| {
-        SHARED.borrow_ref_mut(cs).replace(Shared {
-            core,
-            fe,
-            timer,
-            last: None,
+        SHARED.borrow(cs).set(Some(state));
+        RECEIVER.borrow_ref_mut(cs).replace(Receiver {
+            rx,
+            ring: RxRing::new(),
         });
     });
     defmt::info!(
-        "board-stm32f4: {=u32} MHz, Ts = {=u32} us, DAC at {=f32} V; {}",
+        "board-stm32f4: {=u32} MHz, Ts = {=u32} us, link USART2 {=u32} Bd, DAC at {=f32} V; {}",
         HCLK_HZ / 1_000_000,
         TS_US,
+        BAUD,
         vb0,
         params.controller
     );
     defmt::warn!(
-        "loop Idle, unarmed: waiting for a pushed spectrum model (model required: {=bool}). The {=str} removes the spectrum's background, and the paper's Tab. I is no background for a real instrument: the host must fit this instrument's sweep and push it (SetParams). No link yet (the protocol over USART2 comes later), so the loop stays Idle.",
+        "loop Idle, unarmed: waiting for a pushed spectrum model (model required: {=bool}). The {=str} removes the spectrum's background, and the paper's Tab. I is no background for a real instrument: fit this instrument's sweep on the host and push it (SetParams).",
         handler.model_required(),
         params.controller.law()
     );
-    // SAFETY: the handler's state is in place; unmasking cannot break a
-    // critical section (none is active here).
-    unsafe { NVIC::unmask(Interrupt::TIM2) };
+    enable_interrupts(&mut cp.NVIC);
 
+    // Frames go out byte by byte, blocking in thread mode only (the tick
+    // and the receiver preempt it); the USART cannot fail to send.
+    let mut send = |frame: &[u8]| frame.iter().all(|&b| nb::block!(tx.write(b)).is_ok());
+    let pop = |buf: &mut [u8]| {
+        critical_section::with(|cs| {
+            RECEIVER
+                .borrow_ref_mut(cs)
+                .as_mut()
+                .map_or(0, |r| r.ring.pop_into(buf))
+        })
+    };
+    let mut lock = CoreLock;
     let mut logged = 0u32;
     loop {
-        cortex_m::asm::wfi();
+        let served = serve(&mut handler, &mut lock, pop, &mut send);
+        follow_sample_period();
+        if served.idle() {
+            // Sleep until the next interrupt (a byte or the next tick). The
+            // ring is checked with interrupts masked: a byte that arrives
+            // after the check still wakes `wfi` (it wakes on a pending
+            // interrupt even under PRIMASK), and is handled right after.
+            critical_section::with(|cs| {
+                let empty = RECEIVER
+                    .borrow_ref(cs)
+                    .as_ref()
+                    .is_none_or(|r| r.ring.is_empty());
+                if empty {
+                    cortex_m::asm::wfi();
+                }
+            });
+        }
         let ticks = TICKS.load(Ordering::Relaxed);
         if ticks.wrapping_sub(logged) >= SAMPLE_HZ {
             logged = ticks;
-            let last = critical_section::with(|cs| {
-                SHARED
-                    .borrow_ref(cs)
-                    .as_ref()
-                    .map(|s| (s.last, *s.core.sample_loop().counters()))
-            });
-            if let Some((Some(r), counters)) = last {
-                defmt::info!(
-                    "Vb {=f32} V, df {=f32} Hz, x {=f32} A, mode {}; tick {=u32} cycles (max {=u32}); {}",
-                    r.vb,
-                    r.delta_f,
-                    r.x,
-                    r.mode,
-                    LAST_CYCLES.load(Ordering::Relaxed),
-                    MAX_CYCLES.load(Ordering::Relaxed),
-                    counters
-                );
-            }
+            log_status(&handler.link_counters());
         }
+    }
+}
+
+/// After a `SetParams` that changed Ts (only accepted while the loop is
+/// stopped), the timer follows: the loop's Ts and the timer's are one.
+fn follow_sample_period() {
+    let _ = with_shared(|s| {
+        let ts_us = libm::roundf(s.core.ts() * 1e6) as u32;
+        if ts_us != s.ts_us && ts_us > 0 && s.timer.start(ts_us.micros()).is_ok() {
+            s.ts_us = ts_us;
+        }
+    });
+}
+
+/// Once per second over defmt-RTT: the last tick, its cycles, the
+/// counters, the link.
+fn log_status(link: &sqdm_hal::protocol::LinkCounters) {
+    let last = with_shared(|s| (s.last, *s.core.sample_loop().counters(), s.ts_us));
+    let (rx_queued, rx_dropped) = critical_section::with(|cs| {
+        RECEIVER
+            .borrow_ref(cs)
+            .as_ref()
+            .map_or((0, 0), |r| (r.ring.len(), r.ring.dropped()))
+    });
+    if let Some((Some(r), counters, ts_us)) = last {
+        defmt::info!(
+            "Vb {=f32} V, df {=f32} Hz, x {=f32} A, mode {}, Ts {=u32} us; tick {=u32} cycles (max {=u32}); {}; link {}, rx queued {=usize} dropped {=u32}",
+            r.vb,
+            r.delta_f,
+            r.x,
+            r.mode,
+            ts_us,
+            LAST_CYCLES.load(Ordering::Relaxed),
+            MAX_CYCLES.load(Ordering::Relaxed),
+            counters,
+            link,
+            rx_queued,
+            rx_dropped
+        );
     }
 }

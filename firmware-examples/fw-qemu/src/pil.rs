@@ -34,7 +34,7 @@ use sqdm_core::Real;
 use sqdm_hal::drivers::ad5791::Ad5791Config;
 use sqdm_hal::frontend::{BiasRange, LineDetector};
 use sqdm_hal::protocol::{
-    board, BoardParams, Capabilities, Core, Handler, Identity, MAGIC, PROTOCOL_VERSION,
+    board, serve, BoardParams, Capabilities, Core, Handler, Identity, MAGIC, PROTOCOL_VERSION,
     SWEEP_CAPACITY, TELEMETRY_RING,
 };
 use sqdm_hal::sample_loop::LoopConfig;
@@ -45,8 +45,6 @@ use crate::fail;
 pub const PIL_BINS: usize = 64;
 /// Completed lines the PIL board keeps.
 pub const PIL_LINES: usize = 8;
-/// Received bytes handled per wake-up at most.
-const RX_CHUNK: usize = 64;
 
 /// UART0's receive interrupt, as the NVIC numbers it.
 #[derive(Clone, Copy)]
@@ -166,28 +164,31 @@ pub fn run<T: Real>(board_name: &str, numeric: &str) -> ! {
         uart.write(frame);
         true
     };
-    let mut buf = [0u8; RX_CHUNK];
+    // The link loop every firmware board runs (sqdm-hal's `serve`): the
+    // received bytes into the handler, the answers and events out.
+    let mut core = &mut core;
     loop {
         // Clear first, then read until empty: a byte that arrives after
         // the last read raises the (now low) interrupt line again and
         // wakes the `wfi` below, so none is slept through.
         uart.clear_rx_interrupt();
         NVIC::unpend(Uart0Rx);
-        let mut n = 0;
-        for slot in buf.iter_mut() {
-            match uart.try_read() {
-                Some(b) => {
-                    *slot = b;
-                    n += 1;
+        let read = |buf: &mut [u8]| {
+            let mut n = 0;
+            for slot in buf.iter_mut() {
+                match uart.try_read() {
+                    Some(b) => {
+                        *slot = b;
+                        n += 1;
+                    }
+                    None => break,
                 }
-                None => break,
             }
-        }
-        if n == 0 {
+            n
+        };
+        let served = serve(&mut handler, &mut core, read, &mut send);
+        if served.received == 0 {
             cortex_m::asm::wfi();
-            continue;
         }
-        handler.receive(buf.get(..n).unwrap_or(&[]), &mut core, &mut send);
-        handler.poll(&mut core, &mut send);
     }
 }
