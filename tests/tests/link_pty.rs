@@ -126,6 +126,14 @@ fn every_request_round_trips_over_a_pty() {
     assert!(st.feedforward);
     assert!(st.link.requests >= 15);
     assert_eq!(st.link.crc_errors + st.link.framing_errors, 0);
+    // The emulated board has no cycle counter: it reports no tick cycles
+    // (the STM32F4 board reports its DWT count), and `ctl status` says so.
+    assert_eq!(st.tick_cycles_max, None);
+    let json = ctl(&mut c, &CtlCommand::Status).unwrap();
+    assert_eq!(
+        json["status"].get("tick_cycles_max"),
+        Some(&serde_json::Value::Null)
+    );
 
     // Lines.
     wait_for(Duration::from_secs(10), || {

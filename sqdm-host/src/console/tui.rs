@@ -351,8 +351,13 @@ impl Console {
             };
             let c = &s.counters;
             let l = &s.link;
+            // Only a board with a cycle counter reports its longest tick.
+            let tick = s
+                .tick_cycles_max
+                .map(|n| format!("  tick max {n} cyc"))
+                .unwrap_or_default();
             let line2 = format!(
-                " faults {faults}  holds {}  Δf err {}  bias err {}  overruns {}  | link: req {} crc {} framing {} oversize {} unknown {}  telemetry {:.0}/s dropped {}",
+                " faults {faults}  holds {}  Δf err {}  bias err {}  overruns {}{tick}  | link: req {} crc {} framing {} oversize {} unknown {}  telemetry {:.0}/s dropped {}",
                 c.holds, c.delta_f_errors + c.delta_f_saturations, c.bias_errors + c.bias_refusals, c.overruns,
                 l.requests, l.crc_errors, l.framing_errors, l.oversize, l.unknown, self.rate, s.telemetry.dropped
             );
