@@ -405,6 +405,12 @@ pub struct Counters {
     pub swaps: u32,
 }
 
+/// Marks the path that calls it as rarely taken (the branch layout and
+/// register allocation then favour the other one).
+#[cold]
+#[inline(never)]
+fn cold_path() {}
+
 #[inline]
 fn bump(counter: &mut u32) {
     *counter = counter.saturating_add(1);
@@ -545,6 +551,7 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
     /// state after each kind of error). Never panics, never blocks, never
     /// allocates; calls `read_delta_f`, `read_position` once each and
     /// `write_bias` at most once.
+    #[inline]
     pub fn tick<F: AnalogFrontEnd, D: Deadline>(
         &mut self,
         fe: &mut F,
@@ -553,11 +560,98 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
         let t = self.ticks;
         self.ticks = self.ticks.wrapping_add(1);
         bump(&mut self.counters.ticks);
-        let was_holding = matches!(self.mode, Mode::SafeHold(_));
-        let mut events = 0u16;
 
         // Inputs, in every mode.
-        let delta_f = fe.read_delta_f().map_err(|e| {
+        let delta_f = fe.read_delta_f();
+        let position = fe.read_position();
+
+        // The common tick: both readings good, running. (A running loop has
+        // no pending hold write: `enter_hold` leaves Running and `resume`
+        // clears it.) Everything else — converter errors, holds, faults,
+        // refused writes, overruns — takes the out-of-line paths, which keep
+        // the sample instructions of the common tick few.
+        if let (Ok(df), Ok(p), Mode::Running) = (&delta_f, &position, self.mode) {
+            debug_assert!(!self.hold_write_pending);
+            let (df, p) = (*df, *p);
+            let mut events = Events::STEPPED;
+
+            // Pass detection before the step: the sample at the turn is
+            // recorded into the new pass.
+            if let Some(start) = self.config.detector.update(p.x_angstrom) {
+                self.pass_started(start.direction);
+                events |= Events::PASS_START;
+            }
+
+            let out = self.controller.step_f32(&mut self.state, df, p.x_angstrom);
+            bump(&mut self.counters.steps);
+            if out.status.0 & (Status::CLAMPED | Status::SLEW_LIMITED | Status::HOLDING) != 0 {
+                self.count_limits(out.status);
+                if out.status.has(Status::HOLDING) {
+                    // The controller latched a fault; its output is the held
+                    // bias, written by `finish` as the entry write.
+                    bump(&mut self.counters.faults);
+                    self.enter_hold(HoldReason::Fault(self.state.faults()));
+                    return self.finish(fe, deadline, t, events, false, Some(out), Ok(df), Ok(p));
+                }
+            }
+            let vb_mod = match fe.write_bias(out.vb_mod.to_f32()) {
+                Ok(v) => v,
+                Err(e) => {
+                    events |= Events::BIAS_ERROR;
+                    self.bias_write_failed(&e);
+                    return self.finish(fe, deadline, t, events, false, Some(out), Ok(df), Ok(p));
+                }
+            };
+            self.dac_v = vb_mod;
+            events |= Events::WROTE;
+
+            // Overrun: did this tick run into the next period?
+            let mut status = out.status;
+            if deadline.missed() {
+                events |= self.overrun();
+                if events & Events::ENTERED_HOLD != 0 {
+                    status.0 |= Status::HOLDING;
+                }
+            } else {
+                self.consecutive_overruns = 0;
+            }
+            return TickReport {
+                t,
+                mode: self.mode,
+                vb: out.vb.to_f32(),
+                vb_mod,
+                delta_f: df,
+                x: p.x_angstrom,
+                y: p.y_angstrom,
+                error: out.error.to_f32(),
+                estimate: out.estimate.to_f32(),
+                feedforward: out.feedforward.to_f32(),
+                status,
+                faults: self.state.faults(),
+                events: Events(events),
+                passes: self.config.detector.pass_count(),
+            };
+        }
+        self.tick_other(fe, deadline, t, delta_f, position)
+    }
+
+    /// The tick when a reading failed or the loop is not running (the
+    /// common tick is [`Self::tick`]'s first branch). Inlined, behind a
+    /// cold marker: as a call it would return its report through memory,
+    /// and the common tick's report would then be stored there too.
+    #[inline(always)]
+    fn tick_other<F: AnalogFrontEnd, D: Deadline>(
+        &mut self,
+        fe: &mut F,
+        deadline: &mut D,
+        t: u64,
+        delta_f: Result<f32, ReadError<<F as crate::frontend::DeltaFInput>::Error>>,
+        position: Result<Position, ReadError<<F as crate::frontend::PositionInput>::Error>>,
+    ) -> TickReport {
+        cold_path();
+        let was_holding = matches!(self.mode, Mode::SafeHold(_));
+        let mut events = 0u16;
+        let delta_f = delta_f.map_err(|e| {
             events |= Events::DELTA_F_ERROR;
             match e {
                 ReadError::Converter(_) => {
@@ -570,7 +664,7 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
                 }
             }
         });
-        let position = fe.read_position().map_err(|e| {
+        let position = position.map_err(|e| {
             events |= Events::POSITION_ERROR;
             match e {
                 ReadError::Converter(_) => {
@@ -588,8 +682,7 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
         // the turn is recorded into the new pass.
         if let Ok(p) = position {
             if let Some(start) = self.config.detector.update(p.x_angstrom) {
-                self.controller.begin_pass(&mut self.state, start.direction);
-                bump(&mut self.counters.passes);
+                self.pass_started(start.direction);
                 events |= Events::PASS_START;
             }
         }
@@ -605,12 +698,7 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
                     let out = self.controller.step_f32(&mut self.state, df, x_angstrom);
                     events |= Events::STEPPED;
                     bump(&mut self.counters.steps);
-                    if out.status.has(Status::CLAMPED) {
-                        bump(&mut self.counters.clamped);
-                    }
-                    if out.status.has(Status::SLEW_LIMITED) {
-                        bump(&mut self.counters.slew_limited);
-                    }
+                    self.count_limits(out.status);
                     if out.status.has(Status::HOLDING) {
                         // The controller latched a fault; its output is the
                         // held bias, written below as the entry write.
@@ -624,8 +712,7 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
                             }
                             Err(e) => {
                                 events |= Events::BIAS_ERROR;
-                                let kind = self.count_bias_error(&e);
-                                self.enter_hold(HoldReason::Converter(kind));
+                                self.bias_write_failed(&e);
                             }
                         }
                     }
@@ -633,7 +720,35 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
                 }
             }
         }
+        self.finish(
+            fe,
+            deadline,
+            t,
+            events,
+            was_holding,
+            output,
+            delta_f,
+            position,
+        )
+    }
 
+    /// The end of a tick that left the common path: the entry write of the
+    /// held bias, the overrun check and the report (inlined, for the same
+    /// reason as [`Self::tick_other`]).
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn finish<F: AnalogFrontEnd, D: Deadline>(
+        &mut self,
+        fe: &mut F,
+        deadline: &mut D,
+        t: u64,
+        mut events: u16,
+        was_holding: bool,
+        output: Option<sqdm_core::Output<T>>,
+        delta_f: Result<f32, ConverterFault>,
+        position: Result<Position, ConverterFault>,
+    ) -> TickReport {
+        cold_path();
         // The one write of the held bias on entry into SafeHold.
         if self.hold_write_pending {
             self.hold_write_pending = false;
@@ -651,14 +766,7 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
 
         // Overrun: did this tick run into the next period?
         if deadline.missed() {
-            events |= Events::OVERRUN;
-            bump(&mut self.counters.overruns);
-            self.consecutive_overruns = self.consecutive_overruns.saturating_add(1);
-            if let OverrunPolicy::HoldAfter(limit) = self.config.overruns {
-                if self.mode == Mode::Running && self.consecutive_overruns >= limit.max(1) {
-                    self.enter_hold(HoldReason::Overrun);
-                }
-            }
+            events |= self.overrun();
         } else {
             self.consecutive_overruns = 0;
         }
@@ -698,6 +806,52 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
             events: Events(events),
             passes: self.config.detector.pass_count(),
         }
+    }
+
+    /// A scan pass began (out of line: once per pass, and the feedforward
+    /// smooths the finished pass here).
+    #[cold]
+    #[inline(never)]
+    fn pass_started(&mut self, direction: sqdm_core::Direction) {
+        self.controller.begin_pass(&mut self.state, direction);
+        bump(&mut self.counters.passes);
+    }
+
+    /// Counts the clamp and slew limit flags of a step.
+    #[inline]
+    fn count_limits(&mut self, status: Status) {
+        if status.has(Status::CLAMPED) {
+            bump(&mut self.counters.clamped);
+        }
+        if status.has(Status::SLEW_LIMITED) {
+            bump(&mut self.counters.slew_limited);
+        }
+    }
+
+    /// A failed write of the controller's output: counted, and SafeHold.
+    #[cold]
+    #[inline(never)]
+    fn bias_write_failed<E>(&mut self, e: &BiasError<E>) {
+        let kind = self.count_bias_error(e);
+        self.enter_hold(HoldReason::Converter(kind));
+    }
+
+    /// An overrun: counted, and the policy applied. Returns the events
+    /// (`OVERRUN`, and `ENTERED_HOLD` if the policy made a running loop
+    /// hold). Out of line: a tick that overran has no time to spare anyway.
+    #[cold]
+    #[inline(never)]
+    fn overrun(&mut self) -> u16 {
+        let mut events = Events::OVERRUN;
+        bump(&mut self.counters.overruns);
+        self.consecutive_overruns = self.consecutive_overruns.saturating_add(1);
+        if let OverrunPolicy::HoldAfter(limit) = self.config.overruns {
+            if self.mode == Mode::Running && self.consecutive_overruns >= limit.max(1) {
+                self.enter_hold(HoldReason::Overrun);
+                events |= Events::ENTERED_HOLD;
+            }
+        }
+        events
     }
 
     fn count_bias_error<E>(&mut self, e: &BiasError<E>) -> ConverterFault {
