@@ -65,12 +65,24 @@ pub trait DipMap {
     /// The dip positions where the tip is (a map of pixels looks up
     /// `point.px`, `point.py`; one that interpolates uses `point.x`).
     fn dips_at(&self, point: &ScanPoint) -> DipPositions;
+
+    /// Whether [`Self::dips_at`] depends on `point.px` and `point.py` alone
+    /// (for the map's lifetime): then [`PlantFrontEnd`] looks the dips up
+    /// only when the tip enters another pixel, not at every sample. The
+    /// default, `false`, looks up every sample.
+    fn pixel_only(&self) -> bool {
+        false
+    }
 }
 
 /// Any `Fn(px, py) -> DipPositions` is a map of pixels.
 impl<F: Fn(u16, u16) -> DipPositions> DipMap for F {
     fn dips_at(&self, point: &ScanPoint) -> DipPositions {
         self(point.px, point.py)
+    }
+
+    fn pixel_only(&self) -> bool {
+        true
     }
 }
 
@@ -82,6 +94,10 @@ pub struct ConstantMap(pub DipPositions);
 impl DipMap for ConstantMap {
     fn dips_at(&self, _point: &ScanPoint) -> DipPositions {
         self.0
+    }
+
+    fn pixel_only(&self) -> bool {
+        true
     }
 }
 
@@ -103,6 +119,10 @@ impl<const W: usize, const H: usize> DipMap for PeriodicMap<W, H> {
         // W or H = 0 has no cell; the paper's positions stand in.
         cell.copied()
             .unwrap_or(sqdm_core::SpectrumParams::paper_positions())
+    }
+
+    fn pixel_only(&self) -> bool {
+        true
     }
 }
 
@@ -224,8 +244,14 @@ pub struct PlantFrontEnd<M> {
     map: M,
     window: BiasRange,
     converters: Option<Converters>,
-    point: ScanPoint,
+    /// `injected != 0 || converters.is_some()`: the per-sample paths test
+    /// this one flag and leave the exact, fault-free case straight.
+    special: bool,
+    /// `map.pixel_only()`, asked once.
+    pixel_only: bool,
     dips: DipPositions,
+    /// The pixel `dips` was looked up at.
+    dips_pixel: (u16, u16),
     applied: f32,
     started: bool,
     samples: u64,
@@ -257,11 +283,13 @@ impl<M: DipMap> PlantFrontEnd<M> {
         Ok(Self {
             plant: Plant::new(plant, scan.ts(), seed, vb0, dips)?,
             scan,
+            pixel_only: map.pixel_only(),
             map,
             window,
             converters: None,
-            point,
+            special: false,
             dips,
+            dips_pixel: (point.px, point.py),
             applied: vb0,
             started: false,
             samples: 0,
@@ -278,6 +306,7 @@ impl<M: DipMap> PlantFrontEnd<M> {
             self.applied = converters.bias_scale.to_volts(code);
         }
         self.converters = Some(converters);
+        self.special = true;
         Ok(self)
     }
 
@@ -285,11 +314,13 @@ impl<M: DipMap> PlantFrontEnd<M> {
     /// may be armed at once).
     pub fn inject(&mut self, injection: Injection) {
         self.injected |= injection.bit();
+        self.special = true;
     }
 
     fn take(&mut self, injection: Injection) -> bool {
         let armed = self.injected & injection.bit() != 0;
         self.injected &= !injection.bit();
+        self.special = self.injected != 0 || self.converters.is_some();
         armed
     }
 
@@ -315,13 +346,14 @@ impl<M: DipMap> PlantFrontEnd<M> {
 
     /// The tip position at the current sample.
     pub fn point(&self) -> ScanPoint {
-        self.point
+        self.scan.point()
     }
 
     /// The pixel (column, row) under the tip at the current sample.
     #[inline]
     pub fn pixel(&self) -> (u16, u16) {
-        (self.point.px, self.point.py)
+        let p = self.scan.point_ref();
+        (p.px, p.py)
     }
 
     /// The dip positions under the tip at the current sample.
@@ -355,13 +387,30 @@ impl<M: DipMap> DeltaFInput for PlantFrontEnd<M> {
         if self.started {
             self.plant.apply(self.applied, self.dips);
             self.scan.advance();
-            self.point = self.scan.point();
-            self.dips = self.map.dips_at(&self.point);
+            let point = self.scan.point_ref();
+            let pixel = (point.px, point.py);
+            if !(self.pixel_only && pixel == self.dips_pixel) {
+                self.dips = self.map.dips_at(point);
+                self.dips_pixel = pixel;
+            }
         }
         self.started = true;
         self.samples += 1;
         // Always drawn, so injections do not shift the noise sequence.
         let hz = self.plant.measure();
+        if self.special {
+            self.delta_f_special(hz)
+        } else {
+            Ok(hz)
+        }
+    }
+}
+
+impl<M: DipMap> PlantFrontEnd<M> {
+    /// The Δf reading with an injection armed or converters.
+    #[cold]
+    #[inline(never)]
+    fn delta_f_special(&mut self, hz: f32) -> Result<f32, ReadError<EmulatedBusError>> {
         if self.injected != 0 {
             if self.take(Injection::DeltaFBusError) {
                 return Err(ReadError::Converter(EmulatedBusError));
@@ -386,10 +435,27 @@ impl<M: DipMap> PositionInput for PlantFrontEnd<M> {
 
     #[inline(always)]
     fn read_position(&mut self) -> Result<Position, ReadError<EmulatedBusError>> {
+        if self.special {
+            return self.position_special();
+        }
+        let p = self.scan.point_ref();
+        Ok(Position {
+            x_angstrom: p.x,
+            y_angstrom: p.y,
+        })
+    }
+}
+
+impl<M: DipMap> PlantFrontEnd<M> {
+    /// The position reading with an injection armed or converters.
+    #[cold]
+    #[inline(never)]
+    fn position_special(&mut self) -> Result<Position, ReadError<EmulatedBusError>> {
         if self.injected != 0 && self.take(Injection::PositionBusError) {
             return Err(ReadError::Converter(EmulatedBusError));
         }
-        let (x, y) = (self.point.x, self.point.y);
+        let p = self.scan.point_ref();
+        let (x, y) = (p.x, p.y);
         match &self.converters {
             None => Ok(Position {
                 x_angstrom: x,
@@ -418,6 +484,25 @@ impl<M: DipMap> BiasOutput for PlantFrontEnd<M> {
     /// next.
     #[inline]
     fn write_bias(&mut self, volts: f32) -> Result<f32, BiasError<EmulatedBusError>> {
+        // (NaN fails `contains`.)
+        if !self.special && self.window.contains(volts) {
+            self.applied = volts;
+            return Ok(volts);
+        }
+        self.write_bias_special(volts)
+    }
+
+    fn bias_range(&self) -> BiasRange {
+        self.window
+    }
+}
+
+impl<M: DipMap> PlantFrontEnd<M> {
+    /// A bias write with an injection armed, converters, or a request the
+    /// window refuses.
+    #[cold]
+    #[inline(never)]
+    fn write_bias_special(&mut self, volts: f32) -> Result<f32, BiasError<EmulatedBusError>> {
         if self.injected != 0 && self.take(Injection::BiasBusError) {
             return Err(BiasError::Converter(EmulatedBusError));
         }
@@ -432,10 +517,6 @@ impl<M: DipMap> BiasOutput for PlantFrontEnd<M> {
         };
         self.applied = actual;
         Ok(actual)
-    }
-
-    fn bias_range(&self) -> BiasRange {
-        self.window
     }
 }
 

@@ -122,6 +122,12 @@ pub struct ScanGenerator {
     phase_per_sample: f32,
     pixels_per_angstrom: f32,
     pitch: f32,
+    /// `speed_variation == 0`, tested per sample.
+    constant_speed: bool,
+    /// The column bin `[lo, hi)` of `point.px`: while `x · pixels_per_angstrom`
+    /// stays inside it, [`pixel_of`] gives `point.px` again (see `place`).
+    column_lo: f32,
+    column_hi: f32,
     pass: u32,
     k: u32,
     /// The point of the current sample, kept up to date by `advance` (the
@@ -159,6 +165,10 @@ impl ScanGenerator {
             phase_per_sample: 1.0 / samples_per_pass as f32,
             pixels_per_angstrom: pixels_per_angstrom(params.pixels, params.length),
             pitch: params.pitch(),
+            constant_speed: params.speed_variation == 0.0,
+            // An empty bin: the first `place` computes the column.
+            column_lo: f32::INFINITY,
+            column_hi: f32::NEG_INFINITY,
             pass: 0,
             k: 0,
             point: ScanPoint {
@@ -262,13 +272,13 @@ impl ScanGenerator {
     #[inline]
     fn place(&mut self, k: u32) {
         let p = (k as f32 + 0.5) * self.phase_per_sample;
-        let v = self.params.speed_variation;
         // ∫ 1 − v(1 − 6p + 6p²) dp = p − v·p(1 − p)(1 − 2p); monotonic for v < 1.
         // (At v = 0 the polynomial term is exactly 0: skipping it changes
         // no bit.)
-        let s = if v == 0.0 {
+        let s = if self.constant_speed {
             p
         } else {
+            let v = self.params.speed_variation;
             p - v * p * (1.0 - p) * (1.0 - 2.0 * p)
         };
         let l = self.params.length;
@@ -277,8 +287,42 @@ impl ScanGenerator {
             Direction::Backward => l * (1.0 - s),
         };
         self.point.x = x;
-        self.point.px = pixel_of(x, 0.0, self.pixels_per_angstrom, self.params.pixels);
+        // `pixel_of(x, 0, …)`, whose `x − 0` is `x` to the bit. A pixel
+        // spans many samples: while the column coordinate stays in the bin
+        // of the last column, that column is the answer (NaN fails the test
+        // and is computed).
+        let c = x * self.pixels_per_angstrom;
+        if !(c >= self.column_lo && c < self.column_hi) {
+            self.set_column(x);
+        }
         self.point.sample_in_pass = k;
+    }
+
+    /// The column of `x` by [`pixel_of`], and its bin: `[px, px + 1)`,
+    /// open towards −∞ for the first column and +∞ for the last, where
+    /// `pixel_of` clamps.
+    #[cold]
+    fn set_column(&mut self, x: f32) {
+        let pixels = self.params.pixels;
+        let px = pixel_of(x, 0.0, self.pixels_per_angstrom, pixels);
+        let last = pixels.saturating_sub(1);
+        self.point.px = px;
+        self.column_lo = if px == 0 {
+            f32::NEG_INFINITY
+        } else {
+            f32::from(px)
+        };
+        self.column_hi = if px >= last {
+            f32::INFINITY
+        } else {
+            f32::from(px) + 1.0
+        };
+    }
+
+    /// The tip position at the current sample, by reference.
+    #[inline]
+    pub fn point_ref(&self) -> &ScanPoint {
+        &self.point
     }
 
     /// The tip position at the current sample.

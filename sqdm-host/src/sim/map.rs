@@ -132,6 +132,11 @@ impl DipMap for DipGrid {
             }
         }
     }
+
+    fn pixel_only(&self) -> bool {
+        // Bilinear lookups move with x inside a pixel.
+        matches!(self.interpolation, Interpolation::Nearest)
+    }
 }
 
 #[cfg(test)]
