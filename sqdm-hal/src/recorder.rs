@@ -51,6 +51,12 @@ pub struct PassRecorder<const N: usize> {
     x_start: f32,
     pixels_per_angstrom: f32,
     pixels: u16,
+    /// The pixel of the last recorded x, and its column bin `[lo, hi)`:
+    /// while `(x − x_start) · pixels_per_angstrom` stays inside it,
+    /// [`pixel_of`] gives that pixel again (a pixel spans many samples).
+    column: u16,
+    column_lo: f32,
+    column_hi: f32,
     y_sum: f64,
     y_count: u32,
     sum: [f64; N],
@@ -72,6 +78,9 @@ impl<const N: usize> PassRecorder<N> {
         x_start: 0.0,
         pixels_per_angstrom: 1.0,
         pixels: 0,
+        column: 0,
+        column_lo: f32::INFINITY,
+        column_hi: f32::NEG_INFINITY,
         y_sum: 0.0,
         y_count: 0,
         sum: [0.0; N],
@@ -94,6 +103,10 @@ impl<const N: usize> PassRecorder<N> {
         self.x_start = x_start;
         self.pixels_per_angstrom = pixels_per_angstrom(pixels, x_end - x_start);
         self.pixels = pixels;
+        // An empty bin: the first sample computes its pixel.
+        self.column = 0;
+        self.column_lo = f32::INFINITY;
+        self.column_hi = f32::NEG_INFINITY;
         self.y_sum = 0.0;
         self.y_count = 0;
         self.sum = [0.0; N];
@@ -107,13 +120,13 @@ impl<const N: usize> PassRecorder<N> {
         if !(self.active && x.is_finite() && value.is_finite()) {
             return;
         }
-        // The pixel of x, as the scan generator computes it.
-        let px = usize::from(pixel_of(
-            x,
-            self.x_start,
-            self.pixels_per_angstrom,
-            self.pixels,
-        ));
+        // The pixel of x, as the scan generator computes it: `pixel_of`,
+        // or the last pixel again while x stays inside its bin.
+        let c = (x - self.x_start) * self.pixels_per_angstrom;
+        if !(c >= self.column_lo && c < self.column_hi) {
+            self.set_column(x);
+        }
+        let px = usize::from(self.column);
         if let (Some(s), Some(c)) = (self.sum.get_mut(px), self.count.get_mut(px)) {
             *s += f64::from(value);
             *c += 1;
@@ -122,6 +135,26 @@ impl<const N: usize> PassRecorder<N> {
             self.y_sum += f64::from(y);
             self.y_count += 1;
         }
+    }
+
+    /// The pixel of `x` by [`pixel_of`], and its bin: `[px, px + 1)`, open
+    /// towards −∞ for the first pixel and +∞ for the last, where `pixel_of`
+    /// clamps.
+    #[cold]
+    fn set_column(&mut self, x: f32) {
+        let px = pixel_of(x, self.x_start, self.pixels_per_angstrom, self.pixels);
+        let last = self.pixels.saturating_sub(1);
+        self.column = px;
+        self.column_lo = if px == 0 {
+            f32::NEG_INFINITY
+        } else {
+            f32::from(px)
+        };
+        self.column_hi = if px >= last {
+            f32::INFINITY
+        } else {
+            f32::from(px) + 1.0
+        };
     }
 
     /// Ends the pass under way into `image`; returns whether there was one.

@@ -102,7 +102,35 @@ impl LineDetector {
 
     /// Feeds one measured x sample, Å; returns the pass that starts with
     /// it, if any. Non-finite samples are ignored (they carry no position).
+    #[inline]
     pub fn update(&mut self, x_angstrom: f32) -> Option<PassStart> {
+        // The sample of almost every tick: moving, and either further along
+        // (the new extreme) or not yet back by the hysteresis. An infinite
+        // x is no position (NaN fails every comparison): it changes nothing.
+        if let State::Moving { direction, extreme } = &mut self.state {
+            let (further, retreat) = match direction {
+                Direction::Forward => (x_angstrom > *extreme, *extreme - x_angstrom),
+                Direction::Backward => (x_angstrom < *extreme, x_angstrom - *extreme),
+            };
+            if further {
+                if x_angstrom.is_finite() {
+                    *extreme = x_angstrom;
+                }
+                return None;
+            }
+            if retreat > self.hysteresis_angstrom {
+                return self.update_other(x_angstrom);
+            }
+            return None;
+        }
+        self.update_other(x_angstrom)
+    }
+
+    /// [`Self::update`] at a turn, or before the first pass (out of line:
+    /// a few samples per pass).
+    #[cold]
+    #[inline(never)]
+    fn update_other(&mut self, x_angstrom: f32) -> Option<PassStart> {
         if !x_angstrom.is_finite() {
             return None;
         }

@@ -369,6 +369,24 @@ impl Recording {
     }
 }
 
+/// A pass began: close the last one and start recording the new one (out
+/// of line: once per pass).
+#[cold]
+#[inline(never)]
+fn begin_pass(
+    vb_rec: &mut Recording,
+    est_rec: &mut Option<Recording>,
+    passes: u32,
+    direction: sqdm_core::Direction,
+    layout: &sqdm_core::FeedforwardParams,
+) {
+    let pass = passes.saturating_sub(1);
+    vb_rec.begin(pass, direction, layout);
+    if let Some(e) = est_rec {
+        e.begin(pass, direction, layout);
+    }
+}
+
 /// Scans one dip map of `setup` with the loop running on numeric type `T`.
 ///
 /// `reference` holds the per-pixel reference bias (the spectrum minimum,
@@ -419,29 +437,30 @@ pub fn run_scan<T: Real>(
         .map(|(t, dv)| ((t / f64::from(m.ts)).round() as u64, dv));
     let line = 2 * spp as u64;
     let mut until_progress = line;
+    // The optional recordings, tested once per sample in the loop below
+    // (a kick, a trace, every Vb, the estimate maps): a plain scan has none.
+    let extras = kick_at.is_some() || opts.trace.is_some() || keep_vb || est_rec.is_some();
     for n in 0..samples {
-        if let Some((at, dv)) = kick_at {
-            if n == at {
-                sl.set_bias((f64::from(sl.vb()) + dv) as f32);
+        if extras {
+            if let Some((at, dv)) = kick_at {
+                if n == at {
+                    sl.set_bias((f64::from(sl.vb()) + dv) as f32);
+                }
             }
         }
         let r = sl.tick(&mut fe, &mut NoDeadline);
         if r.events.has(Events::PASS_START) {
-            let pass = r.passes.saturating_sub(1);
             let direction = sl
                 .detector()
                 .direction()
                 .unwrap_or(sqdm_core::Direction::Forward);
-            vb_rec.begin(pass, direction, &layout);
-            if let Some(e) = &mut est_rec {
-                e.begin(pass, direction, &layout);
-            }
+            // (The report's fields, not a reference to it: that would keep
+            // the whole report in memory every sample.)
+            begin_pass(&mut vb_rec, &mut est_rec, r.passes, direction, &layout);
         }
-        if r.events.has(Events::STEPPED) && !r.status.has(Status::HOLDING) {
+        let recorded = r.events.has(Events::STEPPED) && !r.status.has(Status::HOLDING);
+        if recorded {
             vb_rec.recorder.record(r.x, r.y, r.vb);
-            if let Some(e) = &mut est_rec {
-                e.recorder.record(r.x, r.y, r.estimate);
-            }
         }
         let (px, py) = fe.pixel();
         let pixel = usize::from(py) * w + usize::from(px);
@@ -460,18 +479,25 @@ pub fn run_scan<T: Real>(
         } else {
             run = 0;
         }
-        if let Some(tr) = &opts.trace {
-            let t = n as f64 * f64::from(m.ts);
-            if t <= tr.until_s && n % tr.every.max(1) as u64 == 0 {
-                trace.push(TracePoint {
-                    t,
-                    vb: r.vb,
-                    reference: reference_here as f32,
-                });
+        if extras {
+            if let Some(e) = &mut est_rec {
+                if recorded {
+                    e.recorder.record(r.x, r.y, r.estimate);
+                }
             }
-        }
-        if keep_vb {
-            all_vb.push(r.vb);
+            if let Some(tr) = &opts.trace {
+                let t = n as f64 * f64::from(m.ts);
+                if t <= tr.until_s && n % tr.every.max(1) as u64 == 0 {
+                    trace.push(TracePoint {
+                        t,
+                        vb: r.vb,
+                        reference: reference_here as f32,
+                    });
+                }
+            }
+            if keep_vb {
+                all_vb.push(r.vb);
+            }
         }
         until_progress -= 1;
         if until_progress == 0 {
