@@ -413,7 +413,11 @@ fn cold_path() {}
 
 #[inline]
 fn bump(counter: &mut u32) {
-    *counter = counter.saturating_add(1);
+    // `saturating_add(1)`, as a predicted branch: fewer instructions than
+    // the branch-free form, and taken only after 2³² counts.
+    if *counter != u32::MAX {
+        *counter += 1;
+    }
 }
 
 /// What one tick did: small and `Copy`, for telemetry.
@@ -561,82 +565,87 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
         self.ticks = self.ticks.wrapping_add(1);
         bump(&mut self.counters.ticks);
 
-        // Inputs, in every mode.
-        let delta_f = fe.read_delta_f();
-        let position = fe.read_position();
-
         // The common tick: both readings good, running. (A running loop has
         // no pending hold write: `enter_hold` leaves Running and `resume`
         // clears it.) Everything else — converter errors, holds, faults,
         // refused writes, overruns — takes the out-of-line paths, which keep
-        // the sample instructions of the common tick few.
-        if let (Ok(df), Ok(p), Mode::Running) = (&delta_f, &position, self.mode) {
-            debug_assert!(!self.hold_write_pending);
-            let (df, p) = (*df, *p);
-            let mut events = Events::STEPPED;
-
-            // Pass detection before the step: the sample at the turn is
-            // recorded into the new pass.
-            if let Some(start) = self.config.detector.update(p.x_angstrom) {
-                self.pass_started(start.direction);
-                events |= Events::PASS_START;
+        // the sample instructions of the common tick few. The inputs (read
+        // in every mode, Δf first) are tested as they come, so that the
+        // front end's own success path leads straight on.
+        let df = match fe.read_delta_f() {
+            Ok(df) => df,
+            Err(e) => {
+                let position = fe.read_position();
+                return self.tick_other(fe, deadline, t, Err(e), position);
             }
+        };
+        let p = match fe.read_position() {
+            Ok(p) if self.mode == Mode::Running => p,
+            position => return self.tick_other(fe, deadline, t, Ok(df), position),
+        };
+        debug_assert!(!self.hold_write_pending);
+        let mut events = Events::STEPPED;
 
-            let out = self.controller.step_f32(&mut self.state, df, p.x_angstrom);
-            bump(&mut self.counters.steps);
-            if out.status.0 & (Status::CLAMPED | Status::SLEW_LIMITED | Status::HOLDING) != 0 {
-                self.count_limits(out.status);
-                if out.status.has(Status::HOLDING) {
-                    // The controller latched a fault; its output is the held
-                    // bias, written by `finish` as the entry write.
-                    bump(&mut self.counters.faults);
-                    self.enter_hold(HoldReason::Fault(self.state.faults()));
-                    return self.finish(fe, deadline, t, events, false, Some(out), Ok(df), Ok(p));
-                }
-            }
-            let vb_mod = match fe.write_bias(out.vb_mod.to_f32()) {
-                Ok(v) => v,
-                Err(e) => {
-                    events |= Events::BIAS_ERROR;
-                    self.bias_write_failed(&e);
-                    return self.finish(fe, deadline, t, events, false, Some(out), Ok(df), Ok(p));
-                }
-            };
-            self.dac_v = vb_mod;
-            events |= Events::WROTE;
-
-            // Overrun: did this tick run into the next period?
-            let mut status = out.status;
-            if deadline.missed() {
-                events |= self.overrun();
-                if events & Events::ENTERED_HOLD != 0 {
-                    status.0 |= Status::HOLDING;
-                }
-            } else {
-                self.consecutive_overruns = 0;
-            }
-            return TickReport {
-                t,
-                mode: self.mode,
-                vb: out.vb.to_f32(),
-                vb_mod,
-                delta_f: df,
-                x: p.x_angstrom,
-                y: p.y_angstrom,
-                error: out.error.to_f32(),
-                estimate: out.estimate.to_f32(),
-                feedforward: out.feedforward.to_f32(),
-                status,
-                faults: self.state.faults(),
-                events: Events(events),
-                passes: self.config.detector.pass_count(),
-            };
+        // Pass detection before the step: the sample at the turn is
+        // recorded into the new pass.
+        if let Some(start) = self.config.detector.update(p.x_angstrom) {
+            self.pass_started(start.direction);
+            events |= Events::PASS_START;
         }
-        self.tick_other(fe, deadline, t, delta_f, position)
+
+        let out = self.controller.step_f32(&mut self.state, df, p.x_angstrom);
+        bump(&mut self.counters.steps);
+        if out.status.0 & (Status::CLAMPED | Status::SLEW_LIMITED | Status::HOLDING) != 0 {
+            self.count_limits(out.status);
+            if out.status.has(Status::HOLDING) {
+                // The controller latched a fault; its output is the held
+                // bias, written by `finish` as the entry write.
+                bump(&mut self.counters.faults);
+                self.enter_hold(HoldReason::Fault(self.state.faults()));
+                return self.finish(fe, deadline, t, events, false, Some(out), Ok(df), Ok(p));
+            }
+        }
+        let vb_mod = match fe.write_bias(out.vb_mod.to_f32()) {
+            Ok(v) => v,
+            Err(e) => {
+                events |= Events::BIAS_ERROR;
+                self.bias_write_failed(&e);
+                return self.finish(fe, deadline, t, events, false, Some(out), Ok(df), Ok(p));
+            }
+        };
+        self.dac_v = vb_mod;
+        events |= Events::WROTE;
+
+        // Overrun: did this tick run into the next period?
+        let mut status = out.status;
+        if deadline.missed() {
+            events |= self.overrun();
+            if events & Events::ENTERED_HOLD != 0 {
+                status.0 |= Status::HOLDING;
+            }
+        } else {
+            self.consecutive_overruns = 0;
+        }
+        TickReport {
+            t,
+            mode: self.mode,
+            vb: out.vb.to_f32(),
+            vb_mod,
+            delta_f: df,
+            x: p.x_angstrom,
+            y: p.y_angstrom,
+            error: out.error.to_f32(),
+            estimate: out.estimate.to_f32(),
+            feedforward: out.feedforward.to_f32(),
+            status,
+            faults: self.state.faults(),
+            events: Events(events),
+            passes: self.config.detector.pass_count(),
+        }
     }
 
     /// The tick when a reading failed or the loop is not running (the
-    /// common tick is [`Self::tick`]'s first branch). Inlined, behind a
+    /// common tick is the rest of [`Self::tick`]). Inlined, behind a
     /// cold marker: as a call it would return its report through memory,
     /// and the common tick's report would then be stored there too.
     #[inline(always)]
