@@ -153,6 +153,11 @@ pub struct FeedforwardState<T, const N: usize> {
     last: Option<Direction>,
     generation: u32,
     completed: u32,
+    /// The bin `record` filled last and its coordinate span `[lo, hi)`:
+    /// the next sample usually falls in it again (a bin spans many).
+    record_bin: usize,
+    record_lo: T,
+    record_hi: T,
 }
 
 impl<T: Real, const N: usize> FeedforwardState<T, N> {
@@ -167,6 +172,10 @@ impl<T: Real, const N: usize> FeedforwardState<T, N> {
             last: None,
             generation: 0,
             completed: 0,
+            // An empty span: the first sample finds its bin.
+            record_bin: 0,
+            record_lo: T::from_index(1),
+            record_hi: T::ZERO,
         }
     }
 
@@ -374,13 +383,23 @@ impl<T: Real> Feedforward<T> {
             return;
         }
         let u = self.bin_coordinate(x);
-        if u < T::ZERO {
-            return;
-        }
-        let i = u.to_index() as usize;
-        if i >= self.bins {
-            return;
-        }
+        // In the last bin's span, `to_index` gives that bin again: for
+        // `i ≤ u < i + 1`, `u ≥ 0` truncates to `i`.
+        let i = if u >= state.record_lo && u < state.record_hi {
+            state.record_bin
+        } else {
+            if u < T::ZERO {
+                return;
+            }
+            let i = u.to_index() as usize;
+            if i >= self.bins {
+                return;
+            }
+            state.record_bin = i;
+            state.record_lo = T::from_index(i as i32);
+            state.record_hi = T::from_index(i as i32 + 1);
+            i
+        };
         if let (Some(sum), Some(count)) = (state.sum.get_mut(i), state.count.get_mut(i)) {
             if *count < u16::MAX {
                 sum.add(vb);
