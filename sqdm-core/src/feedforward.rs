@@ -153,6 +153,10 @@ pub struct FeedforwardState<T, const N: usize> {
     last: Option<Direction>,
     generation: u32,
     completed: u32,
+    /// Counts the changes of what a prediction reads (`generation` and
+    /// `recording`, both changed only by `begin_pass` and `clear`): the
+    /// key of a [`PredictCache`], one comparison.
+    epoch: u32,
     /// The bin `record` filled last and its coordinate span `[lo, hi)`:
     /// the next sample usually falls in it again (a bin spans many).
     record_bin: usize,
@@ -172,6 +176,7 @@ impl<T: Real, const N: usize> FeedforwardState<T, N> {
             last: None,
             generation: 0,
             completed: 0,
+            epoch: 0,
             // An empty span: the first sample finds its bin.
             record_bin: 0,
             record_lo: T::from_index(1),
@@ -205,8 +210,10 @@ impl<T: Real, const N: usize> FeedforwardState<T, N> {
     /// Drops all recorded data (e.g. after changing the bin layout).
     pub fn clear(&mut self) {
         let generation = self.generation.wrapping_add(1);
+        let epoch = self.epoch.wrapping_add(1);
         *self = Self::new();
         self.generation = generation;
+        self.epoch = epoch;
     }
 
     #[inline]
@@ -238,7 +245,7 @@ struct Piece<T> {
 /// (part of a loop's running state; starts empty).
 #[derive(Clone, Copy, Debug, PartialEq, Default)]
 pub struct PredictCache<T> {
-    key: (u32, Option<Direction>),
+    key: u32,
     piece: Option<Piece<T>>,
 }
 
@@ -246,7 +253,7 @@ impl<T> PredictCache<T> {
     /// An empty cache.
     pub const fn new() -> Self {
         Self {
-            key: (0, None),
+            key: 0,
             piece: None,
         }
     }
@@ -327,6 +334,7 @@ impl<T: Real> Feedforward<T> {
             *count = 0;
         }
         state.recording = Some(direction);
+        state.epoch = state.epoch.wrapping_add(1);
     }
 
     fn finish<const N: usize>(&self, state: &mut FeedforwardState<T, N>, done: Direction) {
@@ -466,8 +474,8 @@ impl<T: Real> Feedforward<T> {
     /// two bin centres of the same data, the prediction is one linear
     /// piece, evaluated from the cache with the full path's own operations
     /// (bit-identical); the full lookup runs once per bin and pass. The
-    /// cache is keyed to the data's generation and the pass being
-    /// recorded, so it never serves a stale line. `BothPasses` is not
+    /// cache is keyed to a count of the changes of the data and of the
+    /// pass being recorded, so it never serves a stale line. `BothPasses` is not
     /// cached (its mean of two lines rounds differently).
     #[inline(always)]
     pub fn predict_cached<const N: usize>(
@@ -477,7 +485,7 @@ impl<T: Real> Feedforward<T> {
         x: T,
     ) -> Option<T> {
         let u = self.bin_coordinate(x) - self.half;
-        let key = (state.generation, state.recording);
+        let key = state.epoch;
         if let Some(p) = &cache.piece {
             if cache.key == key && u >= p.lo && u < p.hi {
                 return Some(p.base + (u - p.lo) * p.slope);
