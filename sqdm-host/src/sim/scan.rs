@@ -440,6 +440,13 @@ pub fn run_scan<T: Real>(
     // The optional recordings, tested once per sample in the loop below
     // (a kick, a trace, every Vb, the estimate maps): a plain scan has none.
     let extras = kick_at.is_some() || opts.trace.is_some() || keep_vb || est_rec.is_some();
+    // Samples to the next trace point (`n % every == 0`), counted down in
+    // the trace branch: a `%` of the sample index there is turned into a
+    // counter that runs every sample, traced or not.
+    let mut trace_in = 0usize;
+    let mut last_pixel = fe.pixel();
+    let mut pixel = usize::from(last_pixel.1) * w + usize::from(last_pixel.0);
+    let mut reference_here = reference.get(pixel).copied().unwrap_or(f64::NAN);
     for n in 0..samples {
         if extras {
             if let Some((at, dv)) = kick_at {
@@ -462,9 +469,13 @@ pub fn run_scan<T: Real>(
         if recorded {
             vb_rec.recorder.record(r.x, r.y, r.vb);
         }
-        let (px, py) = fe.pixel();
-        let pixel = usize::from(py) * w + usize::from(px);
-        let reference_here = reference.get(pixel).copied().unwrap_or(f64::NAN);
+        // The pixel and its reference change every few samples only.
+        let here = fe.pixel();
+        if here != last_pixel {
+            last_pixel = here;
+            pixel = usize::from(here.1) * w + usize::from(here.0);
+            reference_here = reference.get(pixel).copied().unwrap_or(f64::NAN);
+        }
         let vb = f64::from(r.vb);
         if r.status.has(Status::RECOVERING) {
             recovering_samples += 1;
@@ -487,13 +498,17 @@ pub fn run_scan<T: Real>(
             }
             if let Some(tr) = &opts.trace {
                 let t = n as f64 * f64::from(m.ts);
-                if t <= tr.until_s && n % tr.every.max(1) as u64 == 0 {
+                if t <= tr.until_s && trace_in == 0 {
                     trace.push(TracePoint {
                         t,
                         vb: r.vb,
                         reference: reference_here as f32,
                     });
                 }
+                trace_in = match trace_in {
+                    0 => tr.every.max(1) - 1,
+                    k => k - 1,
+                };
             }
             if keep_vb {
                 all_vb.push(r.vb);
