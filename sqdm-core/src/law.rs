@@ -111,6 +111,9 @@ pub const DEFAULT_TRACKER_BANDWIDTH: f32 = 20.0;
 /// The feedback law in the loop's numeric type (built and validated from
 /// [`FeedbackParams`] by [`Feedback::new`]).
 #[derive(Clone, Copy, Debug, PartialEq)]
+// A tag byte of its own (not a niche in a field): the per-sample dispatch
+// on the law is then one byte compare, not a niche decoding.
+#[repr(u8)]
 pub enum Feedback<T> {
     /// Extremum seeking.
     Esc(Esc<T>),
@@ -124,6 +127,8 @@ pub enum Feedback<T> {
 /// sample (or after the law changed): the next step starts the law's
 /// state from the loop's bias.
 #[derive(Clone, Copy, Debug, PartialEq)]
+// A tag byte of its own, as `Feedback`'s.
+#[repr(u8)]
 pub enum FeedbackState<T> {
     /// No state yet: the next step creates it.
     Fresh,
