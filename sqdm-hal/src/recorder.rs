@@ -117,14 +117,22 @@ impl<const N: usize> PassRecorder<N> {
     /// values are not recorded.
     #[inline]
     pub fn record(&mut self, x: f32, y: f32, value: f32) {
-        if !(self.active && x.is_finite() && value.is_finite()) {
+        if !self.active {
             return;
         }
         // The pixel of x, as the scan generator computes it: `pixel_of`,
-        // or the last pixel again while x stays inside its bin.
+        // or the last pixel again while x stays inside its bin. The bins
+        // are finite (`set_column`), so a coordinate inside one comes from
+        // a finite x.
         let c = (x - self.x_start) * self.pixels_per_angstrom;
         if !(c >= self.column_lo && c < self.column_hi) {
+            if !x.is_finite() {
+                return;
+            }
             self.set_column(x);
+        }
+        if !value.is_finite() {
+            return;
         }
         let px = usize::from(self.column);
         if let (Some(s), Some(c)) = (self.sum.get_mut(px), self.count.get_mut(px)) {
@@ -137,21 +145,18 @@ impl<const N: usize> PassRecorder<N> {
         }
     }
 
-    /// The pixel of `x` by [`pixel_of`], and its bin: `[px, px + 1)`, open
-    /// towards −∞ for the first pixel and +∞ for the last, where `pixel_of`
-    /// clamps.
+    /// The pixel of `x` by [`pixel_of`], and its bin: `[px, px + 1)`,
+    /// reaching down to `f32::MIN` for the first pixel and up to `f32::MAX`
+    /// for the last, where `pixel_of` clamps (finite bounds: a coordinate
+    /// inside is finite; beyond them it is computed again).
     #[cold]
     fn set_column(&mut self, x: f32) {
         let px = pixel_of(x, self.x_start, self.pixels_per_angstrom, self.pixels);
         let last = self.pixels.saturating_sub(1);
         self.column = px;
-        self.column_lo = if px == 0 {
-            f32::NEG_INFINITY
-        } else {
-            f32::from(px)
-        };
+        self.column_lo = if px == 0 { f32::MIN } else { f32::from(px) };
         self.column_hi = if px >= last {
-            f32::INFINITY
+            f32::MAX
         } else {
             f32::from(px) + 1.0
         };

@@ -108,12 +108,22 @@ impl LineDetector {
         // (the new extreme) or not yet back by the hysteresis. An infinite
         // x is no position (NaN fails every comparison): it changes nothing.
         if let State::Moving { direction, extreme } = &mut self.state {
-            let (further, retreat) = match direction {
-                Direction::Forward => (x_angstrom > *extreme, *extreme - x_angstrom),
-                Direction::Backward => (x_angstrom < *extreme, x_angstrom - *extreme),
+            // Further along, and finite: beyond a finite extreme, only the
+            // infinity of that side remains to exclude.
+            let (further, finite, retreat) = match direction {
+                Direction::Forward => (
+                    x_angstrom > *extreme,
+                    x_angstrom < f32::INFINITY,
+                    *extreme - x_angstrom,
+                ),
+                Direction::Backward => (
+                    x_angstrom < *extreme,
+                    x_angstrom > f32::NEG_INFINITY,
+                    x_angstrom - *extreme,
+                ),
             };
             if further {
-                if x_angstrom.is_finite() {
+                if finite {
                     *extreme = x_angstrom;
                 }
                 return None;
