@@ -97,6 +97,11 @@ impl<const N: usize> PassRecorder<N> {
     /// way is dropped: call [`Self::finish`] first to keep it.
     pub fn begin(&mut self, pass: u32, direction: Direction, x_start: f32, x_end: f32, bins: u16) {
         let pixels = bins.min(u16::try_from(N).unwrap_or(u16::MAX));
+        // Only the pixels of a pass are ever recorded into, so the sums
+        // beyond the larger of the last and the new pass's pixels are
+        // zero already: clearing up to there clears all (a pass of few
+        // pixels in a large buffer does not clear the whole buffer).
+        let used = usize::from(pixels.max(self.pixels)).min(N);
         self.active = pixels > 0;
         self.pass = pass;
         self.direction = direction;
@@ -109,8 +114,10 @@ impl<const N: usize> PassRecorder<N> {
         self.column_hi = f32::NEG_INFINITY;
         self.y_sum = 0.0;
         self.y_count = 0;
-        self.sum = [0.0; N];
-        self.count = [0; N];
+        if let (Some(sum), Some(count)) = (self.sum.get_mut(..used), self.count.get_mut(..used)) {
+            sum.fill(0.0);
+            count.fill(0);
+        }
     }
 
     /// Adds `value` at measured position (`x`, `y`) Å; non-finite x or
@@ -176,13 +183,20 @@ impl<const N: usize> PassRecorder<N> {
         } else {
             f32::NAN
         };
-        for ((v, s), c) in image.values.iter_mut().zip(&self.sum).zip(&self.count) {
+        // Beyond the pass's pixels nothing was recorded (no count: NaN).
+        let pixels = usize::from(self.pixels).min(N);
+        let (line, beyond) = image
+            .values
+            .split_at_mut_checked(pixels)
+            .unwrap_or((&mut [], &mut []));
+        for ((v, s), c) in line.iter_mut().zip(&self.sum).zip(&self.count) {
             *v = if *c > 0 {
                 (*s / f64::from(*c)) as f32
             } else {
                 f32::NAN
             };
         }
+        beyond.fill(f32::NAN);
         true
     }
 
