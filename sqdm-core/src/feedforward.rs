@@ -153,6 +153,10 @@ pub struct FeedforwardState<T, const N: usize> {
     last: Option<Direction>,
     generation: u32,
     completed: u32,
+    /// The bins of the pass being recorded (`Feedforward::bins` at its
+    /// `begin_pass`): the sums beyond are zero, so clearing them is
+    /// clearing all.
+    recorded_bins: usize,
     /// Counts the changes of what a prediction reads (`generation` and
     /// `recording`, both changed only by `begin_pass` and `clear`): the
     /// key of a [`PredictCache`], one comparison.
@@ -176,6 +180,7 @@ impl<T: Real, const N: usize> FeedforwardState<T, N> {
             last: None,
             generation: 0,
             completed: 0,
+            recorded_bins: 0,
             epoch: 0,
             // An empty span: the first sample finds its bin.
             record_bin: 0,
@@ -329,10 +334,14 @@ impl<T: Real> Feedforward<T> {
                 self.finish(state, done);
             }
         }
-        for (sum, count) in state.sum.iter_mut().zip(state.count.iter_mut()) {
+        // Only bins below `bins` are recorded into: beyond the larger of
+        // the last pass's and this layout's bins the sums are zero already.
+        let dirty = state.recorded_bins.max(self.bins);
+        for (sum, count) in state.sum.iter_mut().zip(state.count.iter_mut()).take(dirty) {
             sum.set(T::ZERO);
             *count = 0;
         }
+        state.recorded_bins = self.bins;
         state.recording = Some(direction);
         state.epoch = state.epoch.wrapping_add(1);
     }
