@@ -412,6 +412,7 @@ pub struct Counters {
 fn cold_path() {}
 
 #[inline]
+#[allow(clippy::implicit_saturating_add)] // deliberately the branch (see below)
 fn bump(counter: &mut u32) {
     // `saturating_add(1)`, as a predicted branch: fewer instructions than
     // the branch-free form, and taken only after 2³² counts.
