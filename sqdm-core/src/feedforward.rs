@@ -153,6 +153,19 @@ pub struct FeedforwardState<T, const N: usize> {
     last: Option<Direction>,
     generation: u32,
     completed: u32,
+    /// The bins of the pass being recorded (`Feedforward::bins` at its
+    /// `begin_pass`): the sums beyond are zero, so clearing them is
+    /// clearing all.
+    recorded_bins: usize,
+    /// Counts the changes of what a prediction reads (`generation` and
+    /// `recording`, both changed only by `begin_pass` and `clear`): the
+    /// key of a [`PredictCache`], one comparison.
+    epoch: u32,
+    /// The bin `record` filled last and its coordinate span `[lo, hi)`:
+    /// the next sample usually falls in it again (a bin spans many).
+    record_bin: usize,
+    record_lo: T,
+    record_hi: T,
 }
 
 impl<T: Real, const N: usize> FeedforwardState<T, N> {
@@ -167,6 +180,12 @@ impl<T: Real, const N: usize> FeedforwardState<T, N> {
             last: None,
             generation: 0,
             completed: 0,
+            recorded_bins: 0,
+            epoch: 0,
+            // An empty span: the first sample finds its bin.
+            record_bin: 0,
+            record_lo: T::from_index(1),
+            record_hi: T::ZERO,
         }
     }
 
@@ -196,8 +215,10 @@ impl<T: Real, const N: usize> FeedforwardState<T, N> {
     /// Drops all recorded data (e.g. after changing the bin layout).
     pub fn clear(&mut self) {
         let generation = self.generation.wrapping_add(1);
+        let epoch = self.epoch.wrapping_add(1);
         *self = Self::new();
         self.generation = generation;
+        self.epoch = epoch;
     }
 
     #[inline]
@@ -229,7 +250,7 @@ struct Piece<T> {
 /// (part of a loop's running state; starts empty).
 #[derive(Clone, Copy, Debug, PartialEq, Default)]
 pub struct PredictCache<T> {
-    key: (u32, Option<Direction>),
+    key: u32,
     piece: Option<Piece<T>>,
 }
 
@@ -237,7 +258,7 @@ impl<T> PredictCache<T> {
     /// An empty cache.
     pub const fn new() -> Self {
         Self {
-            key: (0, None),
+            key: 0,
             piece: None,
         }
     }
@@ -313,11 +334,16 @@ impl<T: Real> Feedforward<T> {
                 self.finish(state, done);
             }
         }
-        for (sum, count) in state.sum.iter_mut().zip(state.count.iter_mut()) {
+        // Only bins below `bins` are recorded into: beyond the larger of
+        // the last pass's and this layout's bins the sums are zero already.
+        let dirty = state.recorded_bins.max(self.bins);
+        for (sum, count) in state.sum.iter_mut().zip(state.count.iter_mut()).take(dirty) {
             sum.set(T::ZERO);
             *count = 0;
         }
+        state.recorded_bins = self.bins;
         state.recording = Some(direction);
+        state.epoch = state.epoch.wrapping_add(1);
     }
 
     fn finish<const N: usize>(&self, state: &mut FeedforwardState<T, N>, done: Direction) {
@@ -374,13 +400,23 @@ impl<T: Real> Feedforward<T> {
             return;
         }
         let u = self.bin_coordinate(x);
-        if u < T::ZERO {
-            return;
-        }
-        let i = u.to_index() as usize;
-        if i >= self.bins {
-            return;
-        }
+        // In the last bin's span, `to_index` gives that bin again: for
+        // `i ≤ u < i + 1`, `u ≥ 0` truncates to `i`.
+        let i = if u >= state.record_lo && u < state.record_hi {
+            state.record_bin
+        } else {
+            if u < T::ZERO {
+                return;
+            }
+            let i = u.to_index() as usize;
+            if i >= self.bins {
+                return;
+            }
+            state.record_bin = i;
+            state.record_lo = T::from_index(i as i32);
+            state.record_hi = T::from_index(i as i32 + 1);
+            i
+        };
         if let (Some(sum), Some(count)) = (state.sum.get_mut(i), state.count.get_mut(i)) {
             if *count < u16::MAX {
                 sum.add(vb);
@@ -447,8 +483,8 @@ impl<T: Real> Feedforward<T> {
     /// two bin centres of the same data, the prediction is one linear
     /// piece, evaluated from the cache with the full path's own operations
     /// (bit-identical); the full lookup runs once per bin and pass. The
-    /// cache is keyed to the data's generation and the pass being
-    /// recorded, so it never serves a stale line. `BothPasses` is not
+    /// cache is keyed to a count of the changes of the data and of the
+    /// pass being recorded, so it never serves a stale line. `BothPasses` is not
     /// cached (its mean of two lines rounds differently).
     #[inline(always)]
     pub fn predict_cached<const N: usize>(
@@ -458,7 +494,7 @@ impl<T: Real> Feedforward<T> {
         x: T,
     ) -> Option<T> {
         let u = self.bin_coordinate(x) - self.half;
-        let key = (state.generation, state.recording);
+        let key = state.epoch;
         if let Some(p) = &cache.piece {
             if cache.key == key && u >= p.lo && u < p.hi {
                 return Some(p.base + (u - p.lo) * p.slope);
