@@ -29,7 +29,7 @@
 //!    volts, not to filter noise) then clips the kicks, and the
 //!    integrator's anti-windup turns the clipping into a bias: the loop
 //!    degraded as Ts shrank and lost the dip at 200 µs. So the PI acts on
-//!    the error low-passed twice at ω_r = [`ROLLOFF_PER_BANDWIDTH`]·λ, a
+//!    the error low-passed twice at ω_r = 20·λ (at least 400 s⁻¹, [`rolloff_omega`]), a
 //!    corner fixed in s⁻¹, not in samples:
 //!    `C(s) = Ki·(1 + s/ω_PLL)/s · 1/(1 + s/ω_r)²` and the open loop
 //!    `K/s · 1/(1 + s/ω_r)²`, K = Ki·S, the same continuous-time loop at
@@ -98,6 +98,20 @@ pub const DETECT_TIME_S: f32 = 0.5e-3;
 /// sampled loop can resolve and the discrete filter passes the error
 /// nearly unchanged, which is what a loop that slow needs.
 pub const ROLLOFF_PER_BANDWIDTH: f32 = 20.0;
+
+/// The lowest roll-off corner, s⁻¹: 20·λ at the scheduled λ = 20 s⁻¹. A
+/// slower loop keeps it (its Kp, ∝ λ, passes proportionally less noise,
+/// so it needs no lower corner), because a corner near the PLL's pole
+/// costs a slow loop its margin at the sample's edges: with 20·λ, λ = 1
+/// lost the dip on the island at 2 h (Φ* 54.6 → 47.5 dB, 782 pixels
+/// recovered), λ = 3 fell 67.1 → 65.9 dB.
+pub const ROLLOFF_MIN_OMEGA: f32 = 400.0;
+
+/// The roll-off's corner for loop bandwidth λ (s⁻¹):
+/// `max(ROLLOFF_PER_BANDWIDTH·λ, ROLLOFF_MIN_OMEGA)`.
+pub fn rolloff_omega(bandwidth: f32) -> f32 {
+    (ROLLOFF_PER_BANDWIDTH * bandwidth).max(ROLLOFF_MIN_OMEGA)
+}
 
 /// Tracker parameters (units in the field docs).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -168,7 +182,7 @@ pub struct Tracker<T> {
     c2: T,
     c3: T,
     pll: FirstOrder<T>,
-    /// The error's low-pass at ω_r = [`ROLLOFF_PER_BANDWIDTH`]·λ (run twice).
+    /// The error's low-pass at ω_r = [`rolloff_omega`] (run twice).
     rolloff: FirstOrder<T>,
     reference: T,
     /// Per-sample integral gain plus proportional gain: the increment is
@@ -327,7 +341,7 @@ impl<T: Real> Tracker<T> {
         // b_r = 1 − e^(−ω_r·Ts), has (e^(ω_r·Ts) − 1)⁻¹·Ts: 0.58/ω_r at
         // ω_r·Ts = 1, and the loop drifts from its design as Ts grows).
         // As a FirstOrder with the corner whose step-invariant pole this is.
-        let rolloff_ts = f64::from(ROLLOFF_PER_BANDWIDTH * params.bandwidth) * f64::from(ts);
+        let rolloff_ts = f64::from(rolloff_omega(params.bandwidth)) * f64::from(ts);
         let rolloff = FirstOrder::new(
             "tracker.bandwidth",
             (libm::log1p(rolloff_ts) / f64::from(ts)) as f32,
@@ -689,7 +703,7 @@ mod tests {
         // e(t) ≈ e0·exp(−λt): after 0.1 s and 0.2 s.
         let r1 = (errs[39] / errs[19]).ln() / -0.1;
         let lambda = lambda as f64;
-        let omega_r = ROLLOFF_PER_BANDWIDTH as f64 * lambda;
+        let omega_r = rolloff_omega(lambda as f32) as f64;
         let characteristic = |s: f64| s * (1.0 + s / omega_r).powi(2) + lambda;
         let (mut lo, mut hi) = (-2.0 * lambda, -lambda);
         for _ in 0..60 {

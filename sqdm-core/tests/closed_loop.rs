@@ -472,7 +472,7 @@ fn the_tracker_is_one_continuous_time_loop_at_every_sample_period() {
     // the start offset (measured: ≤ 0.5 % up to 1 ms, 1.3 % at
     // 5 ms, 2.7 % at 10 ms).
     let lambda = 20.0f64;
-    let omega_r = sqdm_core::tracker::ROLLOFF_PER_BANDWIDTH as f64 * lambda;
+    let omega_r = sqdm_core::tracker::rolloff_omega(lambda as f32) as f64;
     for ts in [50e-6f32, 200e-6, 1e-3, 5e-3, 10e-3] {
         let (e, _, _) = tracker_run(ts, 0.3, 0.0, 2.0);
         // At 10 ms ω_r·Ts = 4: the roll-off's corner and the two fast
