@@ -415,7 +415,7 @@ impl<T: Real> Tracker<T> {
             slope: slope as f32,
             operating_offset: (v_ref - center) as f32,
             recover_after,
-            detect_after: ((DETECT_TIME_S / ts).round() as u32).max(1),
+            detect_after: (libm::roundf(DETECT_TIME_S / ts) as u32).max(1),
             settled_after: 4 * recover_after,
             anchor_gain: coefficient("tracker.recover_after_s", ts, ts / ANCHOR_TIME_S)?,
             params: *params,
