@@ -60,6 +60,7 @@ pub enum GainCompensation {
 #[derive(Clone, Copy, Debug, PartialEq)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
 #[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(deny_unknown_fields))]
 pub struct EscParams {
     /// Dither amplitude a_d, V (paper: 1 mV).
     pub dither_amplitude: f32,

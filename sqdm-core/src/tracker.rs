@@ -49,6 +49,7 @@ pub const ANCHOR_TIME_S: f32 = 1.0;
 #[derive(Clone, Copy, Debug, PartialEq)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
 #[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(deny_unknown_fields))]
 pub struct TrackerParams {
     /// Operating point: offset from the dip minimum in dip widths, on the
     /// inner slope (positive for the negative dip, negative for the

@@ -38,6 +38,7 @@ use crate::spectrum::{Dip, DipPositions, Spectrum};
 #[derive(Clone, Copy, Debug, PartialEq)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
 #[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(deny_unknown_fields))]
 pub struct LimitParams {
     /// Lowest bias the DAC may be given, V.
     pub vb_min: f32,

@@ -4,6 +4,7 @@ pub mod cli;
 pub mod console;
 pub mod grid;
 pub mod io;
+pub mod json;
 pub mod laws;
 pub mod link;
 pub mod params;

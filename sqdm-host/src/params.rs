@@ -92,9 +92,10 @@ impl LawSet {
 
 impl Serialize for LawSet {
     fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        // Through text, so every f32 is its shortest decimal (crate::json).
         let mut map = serde_json::Map::new();
         for p in &self.0 {
-            if let Ok(serde_json::Value::Object(one)) = serde_json::to_value(p) {
+            if let serde_json::Value::Object(one) = crate::json::value(p) {
                 map.extend(one);
             }
         }
@@ -102,26 +103,136 @@ impl Serialize for LawSet {
     }
 }
 
-impl<'de> Deserialize<'de> for LawSet {
-    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
-        let map = serde_json::Map::<String, serde_json::Value>::deserialize(d)?;
+/// The value of one entry `"name": {…}` of a law map: `null` (what
+/// earlier versions wrote for "the default") or the law's parameters,
+/// read by [`FeedbackParams`]' own deserializer straight from the file's
+/// (so errors keep their position and unknown fields are refused where
+/// they are).
+struct LawValue(String);
+
+impl<'de> serde::de::DeserializeSeed<'de> for LawValue {
+    type Value = Option<FeedbackParams>;
+    fn deserialize<D: Deserializer<'de>>(self, d: D) -> Result<Self::Value, D::Error> {
+        d.deserialize_option(self)
+    }
+}
+
+impl<'de> serde::de::Visitor<'de> for LawValue {
+    type Value = Option<FeedbackParams>;
+    fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "the parameters of {} or null", self.0)
+    }
+    fn visit_none<E: serde::de::Error>(self) -> Result<Self::Value, E> {
+        Ok(None)
+    }
+    fn visit_unit<E: serde::de::Error>(self) -> Result<Self::Value, E> {
+        Ok(None)
+    }
+    fn visit_some<D: Deserializer<'de>>(self, d: D) -> Result<Self::Value, D::Error> {
+        FeedbackParams::deserialize(Variant { name: self.0, body: d }).map(Some)
+    }
+}
+
+/// An enum variant `name` whose body is the deserializer `body`.
+struct Variant<D> {
+    name: String,
+    body: D,
+}
+
+impl<'de, D: Deserializer<'de>> Deserializer<'de> for Variant<D> {
+    type Error = D::Error;
+    fn deserialize_any<V: serde::de::Visitor<'de>>(self, v: V) -> Result<V::Value, D::Error> {
+        v.visit_enum(self)
+    }
+    serde::forward_to_deserialize_any! {
+        bool i8 i16 i32 i64 i128 u8 u16 u32 u64 u128 f32 f64 char str string
+        bytes byte_buf option unit unit_struct newtype_struct seq tuple
+        tuple_struct map struct enum identifier ignored_any
+    }
+}
+
+impl<'de, D: Deserializer<'de>> serde::de::EnumAccess<'de> for Variant<D> {
+    type Error = D::Error;
+    type Variant = Body<D>;
+    fn variant_seed<V: serde::de::DeserializeSeed<'de>>(
+        self,
+        seed: V,
+    ) -> Result<(V::Value, Body<D>), D::Error> {
+        let tag = seed.deserialize(serde::de::value::StringDeserializer::<D::Error>::new(
+            self.name,
+        ))?;
+        Ok((tag, Body(self.body)))
+    }
+}
+
+/// The body of a [`Variant`].
+struct Body<D>(D);
+
+impl<'de, D: Deserializer<'de>> serde::de::VariantAccess<'de> for Body<D> {
+    type Error = D::Error;
+    fn unit_variant(self) -> Result<(), D::Error> {
+        serde::de::IgnoredAny::deserialize(self.0).map(|_| ())
+    }
+    fn newtype_variant_seed<T: serde::de::DeserializeSeed<'de>>(
+        self,
+        seed: T,
+    ) -> Result<T::Value, D::Error> {
+        seed.deserialize(self.0)
+    }
+    fn tuple_variant<V: serde::de::Visitor<'de>>(
+        self,
+        len: usize,
+        v: V,
+    ) -> Result<V::Value, D::Error> {
+        self.0.deserialize_tuple(len, v)
+    }
+    fn struct_variant<V: serde::de::Visitor<'de>>(
+        self,
+        fields: &'static [&'static str],
+        v: V,
+    ) -> Result<V::Value, D::Error> {
+        self.0.deserialize_struct("", fields, v)
+    }
+}
+
+struct LawSetVisitor;
+
+impl<'de> serde::de::Visitor<'de> for LawSetVisitor {
+    type Value = LawSet;
+    fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "a map of feedback laws ({})",
+            FeedbackParams::NAMES.join(", ")
+        )
+    }
+    fn visit_map<A: serde::de::MapAccess<'de>>(self, mut map: A) -> Result<LawSet, A::Error> {
         let mut set = LawSet::default();
-        for (name, value) in map {
-            if value.is_null() {
-                // `"tracker": null` (what earlier versions wrote): the default.
-                continue;
+        while let Some(name) = map.next_key::<String>()? {
+            if !FeedbackParams::NAMES.contains(&name.as_str()) {
+                return Err(serde::de::Error::custom(format!(
+                    "unknown feedback law {name:?} (known: {})",
+                    FeedbackParams::NAMES.join(", ")
+                )));
             }
-            let one = serde_json::json!({ name.clone(): value });
-            let p: FeedbackParams = serde_json::from_value(one)
-                .map_err(|e| serde::de::Error::custom(format!("{name}: {e}")))?;
-            set.set(p);
+            if let Some(p) = map.next_value_seed(LawValue(name))? {
+                set.set(p);
+            }
         }
         Ok(set)
     }
 }
 
-/// A full parameter set (`--params FILE` reads this as JSON).
+impl<'de> Deserialize<'de> for LawSet {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        d.deserialize_map(LawSetVisitor)
+    }
+}
+
+/// A full parameter set (`--params FILE` reads this as JSON; an unknown
+/// key anywhere is an error naming its position).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ParamSet {
     /// Negative dip.
     pub neg: LawSet,
@@ -216,19 +327,53 @@ impl ParamSet {
         })
     }
 
-    /// Reads a parameter set from a JSON file.
+    /// Reads a parameter set from a JSON file: a set as `sqdm tune
+    /// --write-params` writes it, or the whole document `sqdm tune --json`
+    /// prints (its `params` object is the set). Unknown keys are errors
+    /// with their `file:line:column`.
     pub fn from_file(path: &Path) -> Result<Self, ParamsError> {
         let text = std::fs::read_to_string(path).map_err(|e| ParamsError::Io {
             path: path.display().to_string(),
             message: e.to_string(),
         })?;
-        serde_json::from_str(&text).map_err(|e| ParamsError::Syntax {
+        Self::from_json(path, &text)
+    }
+
+    /// [`Self::from_file`] on the text of `path`.
+    pub fn from_json(path: &Path, text: &str) -> Result<Self, ParamsError> {
+        let syntax = |e: serde_json::Error| ParamsError::Syntax {
             path: path.display().to_string(),
             line: e.line(),
             column: e.column(),
             message: strip_position(&e.to_string()),
-        })
+        };
+        // `sqdm tune --json` output has `fit` and `params` at the top.
+        let shape: serde_json::Value = serde_json::from_str(text).map_err(syntax)?;
+        let tune_doc = shape.get("fit").is_some() && shape.get("params").is_some();
+        if tune_doc {
+            serde_json::from_str::<TuneDocument>(text)
+                .map(|d| d.params)
+                .map_err(syntax)
+        } else {
+            serde_json::from_str(text).map_err(syntax)
+        }
     }
+}
+
+/// The document `sqdm tune --json` prints: the set is its `params`; the
+/// other members are what the set was derived from.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TuneDocument {
+    params: ParamSet,
+    #[serde(rename = "fit")]
+    _fit: serde::de::IgnoredAny,
+    #[serde(rename = "derived", default)]
+    _derived: Option<serde::de::IgnoredAny>,
+    #[serde(rename = "params_source", default)]
+    _params_source: Option<serde::de::IgnoredAny>,
+    #[serde(rename = "sweep", default)]
+    _sweep: Option<serde::de::IgnoredAny>,
 }
 
 /// serde_json's message without its own " at line L column C" (the error
@@ -268,6 +413,35 @@ mod tests {
         let bad = text.replacen("\"neg\":{", "\"neg\":{\"pid\":{},", 1);
         let e = serde_json::from_str::<ParamSet>(&bad).unwrap_err();
         assert!(e.to_string().contains("pid"), "{e}");
+    }
+
+    #[test]
+    fn unknown_keys_are_refused_where_they_are() {
+        let text = serde_json::to_string_pretty(&ParamSet::paper()).unwrap();
+        let f = Path::new("p.json");
+        // A misspelled key inside a law: its own line and column.
+        let bad = text.replacen("\"dither_amplitude\"", "\"dither_amplitud\"", 1);
+        let line = bad.lines().position(|l| l.contains("dither_amplitud")).unwrap() + 1;
+        let e = ParamSet::from_json(f, &bad).unwrap_err().to_string();
+        assert!(e.starts_with(&format!("p.json:{line}:")), "{e}");
+        assert!(e.contains("unknown field `dither_amplitud`"), "{e}");
+        assert_eq!(e.matches("line").count(), 0, "{e}");
+        // At the top level.
+        let bad = text.replacen("\"limits\"", "\"limit\"", 1);
+        let e = ParamSet::from_json(f, &bad).unwrap_err().to_string();
+        assert!(e.contains("unknown field `limit`"), "{e}");
+        // Inside the limits.
+        let bad = text.replacen("\"slew_rate\"", "\"slew\"", 1);
+        let e = ParamSet::from_json(f, &bad).unwrap_err().to_string();
+        assert!(e.contains("unknown field `slew`"), "{e}");
+    }
+
+    #[test]
+    fn shortest_f32_decimals_are_written() {
+        let text = serde_json::to_string(&ParamSet::paper()).unwrap();
+        // Tab. III's a_d = 1 mV as 0.001, not 0.0010000000474974513.
+        assert!(text.contains(":0.001,") || text.contains(":0.001}"), "{text}");
+        assert!(!text.contains("0000000"), "{text}");
     }
 
     #[test]

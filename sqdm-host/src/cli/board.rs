@@ -94,10 +94,10 @@ pub fn run_emulate(a: EmulateArgs) -> ExitCode {
         let mut out = std::io::stdout();
         let _ = writeln!(out, "{where_}");
         let _ = out.flush();
-        eprintln!(
+        super::note(&format!(
             "sqdm emulated board on {where_} ({} px, pace {:?}); Ctrl-C to stop",
             a.pixels, a.pace
-        );
+        ));
         let started = Instant::now();
         loop {
             std::thread::sleep(Duration::from_millis(100));
@@ -113,7 +113,7 @@ pub fn run_emulate(a: EmulateArgs) -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e}");
+            super::error(&e);
             ExitCode::FAILURE
         }
     }
@@ -282,7 +282,7 @@ pub enum CtlCommand {
 
 fn print_json(v: &serde_json::Value) {
     let text = serde_json::to_string_pretty(v).unwrap_or_else(|_| "{}".into());
-    println!("{text}");
+    super::outln(&text);
 }
 
 /// The JSON and exit code of a failure.
@@ -314,7 +314,7 @@ pub fn run_ctl(a: CtlArgs) -> ExitCode {
         Err(e) => {
             let (v, code) = error_json(&e);
             print_json(&v);
-            eprintln!("error: {e}");
+            super::error(&e);
             ExitCode::from(code)
         }
     }
@@ -323,10 +323,7 @@ pub fn run_ctl(a: CtlArgs) -> ExitCode {
 /// JSON of `v` with every `f32` as its shortest decimal (0.001, not
 /// 0.0010000000474974513).
 pub fn to_json<T: serde::Serialize>(v: &T) -> serde_json::Value {
-    serde_json::to_string(v)
-        .ok()
-        .and_then(|s| serde_json::from_str(&s).ok())
-        .unwrap_or(serde_json::Value::Null)
+    crate::json::value(v)
 }
 
 /// One `ctl` command on a connected client; the JSON to print.
@@ -506,7 +503,7 @@ pub fn run_console(a: ConsoleArgs) -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e}");
+            super::error(&e);
             ExitCode::from(3)
         }
     }
@@ -565,7 +562,7 @@ pub fn run_potential(a: PotentialArgs) -> ExitCode {
             ExitCode::SUCCESS
         }
         Err(e) => {
-            eprintln!("error: {e}");
+            super::error(&e);
             ExitCode::FAILURE
         }
     }

@@ -266,11 +266,11 @@ pub fn run_grid(a: &GridArgs) -> Result<String, GridError> {
 pub fn run_grid_cmd(a: GridArgs) -> ExitCode {
     match run_grid(&a) {
         Ok(text) => {
-            print!("{text}");
+            super::out(&text);
             ExitCode::SUCCESS
         }
         Err(e) => {
-            eprintln!("error: {e}");
+            super::error(&e);
             ExitCode::FAILURE
         }
     }

@@ -56,9 +56,36 @@ enum Command {
     Grid(grid::GridArgs),
 }
 
+/// Exit code of a command-line usage error (clap's convention), except
+/// under `sqdm ctl`, where 2 means "the board refused" ([`CTL_USAGE`]).
+pub const USAGE: u8 = 2;
+/// Exit code of a command-line usage error under `sqdm ctl` (an unknown
+/// flag, a missing value; `sqdm-host/docs/link.md` lists every code).
+pub const CTL_USAGE: u8 = 4;
+
 /// Parses the command line and runs the command; the process's exit code.
+///
+/// Output ends quietly when stdout is closed early (`sqdm … | head -1`):
+/// see [`out`].
 pub fn main() -> ExitCode {
-    let cli = Cli::parse();
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => {
+            let usage = !matches!(
+                e.kind(),
+                clap::error::ErrorKind::DisplayHelp
+                    | clap::error::ErrorKind::DisplayVersion
+                    | clap::error::ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand
+            );
+            // Help goes to stdout (a closed pipe ends quietly), errors to stderr.
+            let _ = e.print();
+            if !usage {
+                return ExitCode::SUCCESS;
+            }
+            let ctl = std::env::args().nth(1).is_some_and(|a| a == "ctl");
+            return ExitCode::from(if ctl { CTL_USAGE } else { USAGE });
+        }
+    };
     let result = match cli.command {
         Command::Demo => simulate::demo(),
         Command::Simulate(a) => simulate::simulate_cmd(a),
@@ -70,16 +97,52 @@ pub fn main() -> ExitCode {
         Command::Pil(a) => return pil::run_pil_cmd(a),
         Command::Grid(a) => return grid::run_grid_cmd(a),
         Command::Tune(a) => tune::run_tune(&a)
-            .map(|text| print!("{text}"))
+            .map(|text| out(&text))
             .map_err(|e| SimError::Invalid(e.to_string())),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e}");
+            error(&e);
             ExitCode::FAILURE
         }
     }
+}
+
+/// Writes `text` to stdout. A reader that closed the pipe (`| head -1`,
+/// `| true`) ends the process quietly with exit status 0: what was asked
+/// for has been done (files are written before the summary is printed),
+/// and the reader wanted no more. Any other write error is reported on
+/// stderr and exits 1.
+pub fn out(text: &str) {
+    use std::io::Write as _;
+    let mut stdout = std::io::stdout().lock();
+    let result = stdout.write_all(text.as_bytes()).and_then(|()| stdout.flush());
+    match result {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => std::process::exit(0),
+        Err(e) => {
+            note(&format!("error: stdout: {e}"));
+            std::process::exit(1);
+        }
+    }
+}
+
+/// [`out`] with a newline.
+pub fn outln(text: &str) {
+    out(&format!("{text}\n"));
+}
+
+/// Writes one line to stderr, ignoring failures (a closed stderr must not
+/// end a run that is otherwise fine).
+pub fn note(line: &str) {
+    use std::io::Write as _;
+    let _ = writeln!(std::io::stderr().lock(), "{line}");
+}
+
+/// `error: …` on stderr, one line.
+pub fn error(e: &dyn std::fmt::Display) {
+    note(&format!("error: {e}"));
 }
 
 /// A clap value parser for a named choice: the listed `names` (shown in

@@ -106,27 +106,27 @@ pub fn run_pil_cmd(a: PilArgs) -> ExitCode {
     let report = match run_pil(&o) {
         Ok(r) => r,
         Err(e) => {
-            eprintln!("error: {e}");
+            super::error(&e);
             return ExitCode::FAILURE;
         }
     };
     if a.json {
         match serde_json::to_string_pretty(&report) {
-            Ok(s) => println!("{s}"),
+            Ok(s) => super::outln(&s),
             Err(e) => {
-                eprintln!("error: {e}");
+                super::error(&e);
                 return ExitCode::FAILURE;
             }
         }
     } else {
-        println!("{}", format_report(&report));
+        super::outln(&format_report(&report));
     }
     match a.max_dvb {
         Some(limit) if report.max_abs_dvb.is_nan() || report.max_abs_dvb > limit => {
-            eprintln!(
+            super::note(&format!(
                 "error: max |ΔVb| = {:.3e} V exceeds --max-dvb {limit:.3e} V",
                 report.max_abs_dvb
-            );
+            ));
             ExitCode::FAILURE
         }
         _ => ExitCode::SUCCESS,

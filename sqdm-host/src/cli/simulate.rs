@@ -1,6 +1,6 @@
 //! `sqdm demo`, `sqdm simulate` and `sqdm experiment`.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use clap::Args;
 use sqdm_core::{
@@ -18,7 +18,7 @@ use crate::sim::map::Interpolation;
 use crate::sim::output::{table, write_outcome, write_report};
 use crate::sim::run::{simulate, Numeric, SimConfig};
 use crate::sim::sample::BuiltIn;
-use crate::sim::scan::ScanSetup;
+use crate::sim::scan::{ScanSetup, FF_CAPACITY};
 use crate::sim::SimError;
 
 /// Options of `sqdm experiment`.
@@ -72,12 +72,12 @@ pub fn experiment_cmd(a: ExperimentArgs) -> Result<(), SimError> {
     let started = std::time::Instant::now();
     let summary = run_experiment(a.which, &cfg, &a.out, &|n| bar.inc(n))?;
     bar.finish_and_clear();
-    print!("{summary}");
-    println!(
+    super::out(&summary);
+    super::outln(&format!(
         "{:.1} s; figures and JSON in {}",
         started.elapsed().as_secs_f64(),
         a.out.display()
-    );
+    ));
     Ok(())
 }
 
@@ -104,19 +104,22 @@ impl std::str::FromStr for Which {
 /// Options of `sqdm simulate`.
 #[derive(Args, Debug)]
 pub struct SimulateArgs {
-    /// Built-in sample.
-    #[arg(long, default_value = "island", value_parser = choice::<BuiltIn>(&BuiltIn::NAMES))]
-    sample: BuiltIn,
-    /// Your own V⁻ map (CSV: rows are lines in scan order, columns x pixels,
-    /// volts, no header; or .npy f64/f32). Needs --vpos.
+    /// Built-in sample [default: island] (not with --vneg/--vpos).
+    #[arg(long, value_parser = choice::<BuiltIn>(&BuiltIn::NAMES))]
+    sample: Option<BuiltIn>,
+    /// Your own V⁻ map: the dip parameter per pixel, V (.npy f64/f32;
+    /// .gsf; .csv or .txt, comma or whitespace separated, no header; rows
+    /// are lines in scan order, the first row scanned first). Needs --vpos.
     #[arg(long, requires = "vpos")]
     vneg: Option<PathBuf>,
-    /// Your own V⁺ map (same format and shape as --vneg).
+    /// Your own V⁺ map (same format and shape as --vneg; above V⁻ at
+    /// every pixel).
     #[arg(long, requires = "vneg")]
     vpos: Option<PathBuf>,
-    /// Side of the scanned square along x, Å.
-    #[arg(long, default_value_t = 600.0)]
-    size_angstrom: f64,
+    /// Side of the scanned square along x, Å [default: 600; a .gsf map
+    /// brings its own].
+    #[arg(long)]
+    size_angstrom: Option<f64>,
     /// Which dip maps to scan: neg, pos or both.
     #[arg(long, default_value = "both", value_parser = choice::<Which>(&["neg", "pos", "both"]))]
     dip: Which,
@@ -130,16 +133,18 @@ pub struct SimulateArgs {
     feedforward: OnOff,
     /// Controller parameters: `paper` (Tab. III; the tracker at its
     /// defaults for the scan speed), `auto` (fit a sweep at the first pixel
-    /// and derive everything from it) or a JSON file.
+    /// and derive everything from it) or a JSON file (what `sqdm tune
+    /// --write-params` writes, or `sqdm tune --json`'s whole output).
     #[arg(long, default_value = "paper")]
     params: String,
     /// Scan time per dip map (e.g. 2h, 30min).
     #[arg(long, default_value = "2h", value_parser = parse_duration)]
     scan_time: f64,
-    /// Pixels per line (built-in samples; user maps bring their own).
-    #[arg(long, default_value_t = 200)]
-    pixels: usize,
-    /// Sample period (e.g. 5ms, 50us).
+    /// Pixels per line (and lines) of a built-in sample, 2 … 1024
+    /// [default: 200] (user maps bring their own).
+    #[arg(long)]
+    pixels: Option<usize>,
+    /// Sample period (e.g. 5ms, 50us), 10 µs … 1 s.
     #[arg(long, default_value = "5ms", value_parser = parse_duration)]
     ts: f64,
     /// Noise seed.
@@ -158,7 +163,8 @@ pub struct SimulateArgs {
     /// What the tracker images: the bias, or its model-based dip estimate.
     #[arg(long, default_value = "bias", value_parser = choice::<ImageSource>(&ImageSource::NAMES))]
     image: ImageSource,
-    /// Output directory.
+    /// Output directory (created; an existing file is refused before any
+    /// work).
     #[arg(long, default_value = "sqdm-out")]
     out: PathBuf,
 }
@@ -192,27 +198,189 @@ impl std::str::FromStr for OnOff {
     }
 }
 
-/// Runs `sqdm simulate`.
+/// Runs `sqdm simulate`: every input is checked (the output folder, the
+/// scan's size and timing, the maps, the parameters of every run) before
+/// the first sample is simulated.
 pub fn simulate_cmd(a: SimulateArgs) -> Result<(), SimError> {
-    let reference = PotentialReference::paper();
-    let sample = match (&a.vneg, &a.vpos) {
-        (Some(n), Some(p)) => user_sample(n, p, a.size_angstrom)?,
-        _ => {
-            if !(2..=1024).contains(&a.pixels) {
-                return Err(SimError::Invalid(format!(
-                    "--pixels {}: must lie in 2..=1024",
-                    a.pixels
-                )));
+    let cfg = simulate_config(&a)?;
+    let bar = progress_bar(cfg.total_samples(), "simulating");
+    let started = std::time::Instant::now();
+    let outcome = simulate(&cfg, &|n| bar.inc(n))?;
+    bar.finish_and_clear();
+    let elapsed = started.elapsed().as_secs_f64();
+    let runs = outcome.records();
+    let mut files = write_outcome(&a.out, &outcome, cfg.feedforward)?;
+    files.push(a.out.join("report.json"));
+    let report = write_report(&a.out, &runs, &files, simulate_report(&cfg, elapsed))?;
+    super::outln(&format!(
+        "sample {}, {}×{} px, {} per dip map, Ts = {} ms, laws {}, seed {}",
+        cfg.sample.name,
+        cfg.pixels(),
+        cfg.lines(),
+        format_duration(cfg.scan_time_s),
+        cfg.ts * 1e3,
+        cfg.laws.join(", "),
+        cfg.seed
+    ));
+    super::out(&table(&runs));
+    super::outln(&format!(
+        "{:.1} s; figures, maps (.npy, .gsf) and {} in {}",
+        elapsed,
+        report
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or("report.json"),
+        a.out.display()
+    ));
+    Ok(())
+}
+
+/// What `report.json` of a simulation says beside its runs.
+fn simulate_report(cfg: &SimConfig, elapsed: f64) -> serde_json::Value {
+    // The parameters every run used, resolved (a law the set does not give
+    // runs at sqdm-core's default for the scan, stated here).
+    let mut controllers = serde_json::Map::new();
+    for &dip in &cfg.dips {
+        let mut laws = serde_json::Map::new();
+        for &law in &cfg.laws {
+            if let Ok(setup) = cfg.setup(dip, law) {
+                laws.insert(law.to_string(), crate::json::value(&setup.controller));
             }
-            a.sample.build(a.pixels, a.size_angstrom, &reference)?
         }
-    };
+        controllers.insert(dip.name().to_string(), serde_json::Value::Object(laws));
+    }
+    crate::json::value(&serde_json::json!({
+        "sample": cfg.sample.name,
+        "pixels_per_line": cfg.pixels(),
+        "lines": cfg.lines(),
+        "size_angstrom": cfg.size_angstrom(),
+        "scan_time_s": cfg.scan_time_s,
+        "seed": cfg.seed,
+        "ts_s": cfg.ts,
+        "numeric": cfg.numeric,
+        "laws": cfg.laws,
+        "feedforward": cfg.feedforward,
+        "params": crate::json::value(&cfg.params),
+        "controllers": controllers,
+        "plant": crate::json::value(&cfg.plant),
+        "controller_model": crate::json::value(&cfg.controller_model),
+        "front_end": "ideal (no converter quantisation)",
+        "elapsed_s": elapsed,
+    }))
+}
+
+/// Bounds of a simulation the machine can hold and run, stated in the
+/// errors that enforce them.
+pub mod bounds {
+    /// Sample period, s (sqdm-hal's scan generator: 10 µs … 1 s).
+    pub const TS: (f64, f64) = (1e-5, 1.0);
+    /// Side of the scan, Å (sqdm-hal's scan generator).
+    pub const SIZE_ANGSTROM: (f64, f64) = (1e-3, 1e7);
+    /// Pixels per line: 2 … the feedforward's bins per line
+    /// ([`crate::sim::scan::FF_CAPACITY`]).
+    pub const PIXELS: (usize, usize) = (2, crate::sim::scan::FF_CAPACITY);
+    /// Lines of a map (the scan generator counts them in 16 bits).
+    pub const LINES: (usize, usize) = (1, 65_535);
+    /// Pixels of a map: 2²⁰ (every run keeps a dozen f64 maps of this size,
+    /// ≈ 8 MB each).
+    pub const MAP_PIXELS: usize = 1 << 20;
+    /// Samples per pass (sqdm-hal's scan generator counts them in 31 bits).
+    pub const SAMPLES_PER_PASS: f64 = 2_147_483_648.0;
+    /// Samples per dip map: 2³² (≈ 3–4 min of one core per map and law at
+    /// ≈ 50 ns per sample; at Ts = 5 ms, 5 965 h per map).
+    pub const SAMPLES_PER_MAP: f64 = 4_294_967_296.0;
+    /// Cost of one simulated sample, s (the tracker's loop, README "Speed"),
+    /// for the time estimate printed before a long run.
+    pub const SECONDS_PER_SAMPLE: f64 = 5e-8;
+}
+
+fn invalid(text: String) -> SimError {
+    SimError::Invalid(text)
+}
+
+/// Creates `dir` (the output folder of a run) or refuses it, before any
+/// work: an existing file, a folder that cannot be created or written.
+pub fn check_out_dir(flag: &str, dir: &Path) -> Result<(), SimError> {
+    if dir.exists() && !dir.is_dir() {
+        return Err(invalid(format!(
+            "{flag} {}: exists and is not a folder (give a folder to write the results into)",
+            dir.display()
+        )));
+    }
+    std::fs::create_dir_all(dir)
+        .map_err(|e| invalid(format!("{flag} {}: cannot create the folder: {e}", dir.display())))?;
+    let probe = dir.join(format!(".sqdm-write-test-{}", std::process::id()));
+    std::fs::write(&probe, b"")
+        .map_err(|e| invalid(format!("{flag} {}: cannot write into the folder: {e}", dir.display())))?;
+    let _ = std::fs::remove_file(&probe);
+    Ok(())
+}
+
+/// The configuration `sqdm simulate` runs, every input checked against
+/// [`bounds`] and every run's controller built and validated (errors in
+/// the options' terms) — before any work.
+pub fn simulate_config(a: &SimulateArgs) -> Result<SimConfig, SimError> {
+    check_out_dir("--out", &a.out)?;
+    let (lo, hi) = bounds::TS;
+    if !(lo..=hi).contains(&a.ts) {
+        return Err(invalid(format!(
+            "--ts {}: the sample period must lie in 10 µs … 1 s",
+            flag_duration(a.ts)
+        )));
+    }
+    if let Some(size) = a.size_angstrom {
+        let (lo, hi) = bounds::SIZE_ANGSTROM;
+        if !(size.is_finite() && (lo..=hi).contains(&size)) {
+            return Err(invalid(format!(
+                "--size-angstrom {size}: the side of the scan must lie in {lo} … {hi:e} Å"
+            )));
+        }
+    }
     if !(0.0..=0.9).contains(&a.speed_variation) {
-        return Err(SimError::Invalid(format!(
+        return Err(invalid(format!(
             "--speed-variation {}: must lie in [0, 0.9]",
             a.speed_variation
         )));
     }
+    let reference = PotentialReference::paper();
+    let (plo, phi) = bounds::PIXELS;
+    let sample = match (&a.vneg, &a.vpos) {
+        (Some(n), Some(p)) => {
+            let ignored = [
+                ("--sample", a.sample.is_some()),
+                ("--pixels", a.pixels.is_some()),
+            ];
+            if let Some((flag, _)) = ignored.iter().find(|(_, given)| *given) {
+                return Err(invalid(format!(
+                    "{flag} applies to built-in samples; the maps given with --vneg/--vpos \
+                     bring their own pixels (drop {flag}, or drop --vneg/--vpos)"
+                )));
+            }
+            let s = user_sample(n, p, a.size_angstrom)?;
+            let (w, h) = s.v_neg.shape();
+            if !(plo..=phi).contains(&w) || !(bounds::LINES.0..=bounds::LINES.1).contains(&h) || w * h > bounds::MAP_PIXELS {
+                return Err(invalid(format!(
+                    "{}: {w}×{h} px: a map may have {plo} … {phi} pixels per line, up to {} lines \
+                     and {} pixels in all",
+                    n.display(),
+                    bounds::LINES.1,
+                    bounds::MAP_PIXELS
+                )));
+            }
+            s
+        }
+        _ => {
+            let pixels = a.pixels.unwrap_or(200);
+            if !(plo..=phi).contains(&pixels) {
+                return Err(invalid(format!(
+                    "--pixels {pixels}: must lie in {plo} … {phi} (the feedforward holds {phi} bins per line)"
+                )));
+            }
+            a.sample
+                .unwrap_or(BuiltIn::Island)
+                .build(pixels, a.size_angstrom.unwrap_or(600.0), &reference)?
+        }
+    };
     let mut cfg = SimConfig::paper(sample);
     cfg.scan_time_s = a.scan_time;
     cfg.ts = a.ts;
@@ -228,74 +396,190 @@ pub fn simulate_cmd(a: SimulateArgs) -> Result<(), SimError> {
         Which::Pos => vec![Dip::Positive],
         Which::Both => vec![Dip::Negative, Dip::Positive],
     };
+    check_timing(&cfg)?;
+    let mut given = None;
     cfg.params = match a.params.as_str() {
         "paper" => ParamSet::paper(),
         "auto" => {
             let first = cfg.sample.dip_positions()[0];
             let (params, model) =
                 crate::tune::auto_params(first, &cfg.plant, cfg.seed + 100, &cfg.params)
-                    .map_err(|e| SimError::Invalid(format!("--params auto: {e}")))?;
+                    .map_err(|e| invalid(format!("--params auto: {e}")))?;
             cfg.controller_model = Some(model);
             params
         }
-        file => ParamSet::from_file(std::path::Path::new(file))
-            .map_err(|e| SimError::Invalid(e.to_string()))?,
+        file => {
+            let p = ParamSet::from_file(Path::new(file)).map_err(|e| invalid(e.to_string()))?;
+            given = Some(p.clone());
+            p
+        }
     };
-    let bar = progress_bar(cfg.total_samples(), "simulating");
-    let started = std::time::Instant::now();
-    let outcome = simulate(&cfg, &|n| bar.inc(n))?;
-    bar.finish_and_clear();
-    let elapsed = started.elapsed().as_secs_f64();
-    let runs = outcome.records();
-    write_outcome(&a.out, &outcome, cfg.feedforward)?;
-    let report = write_report(
-        &a.out,
-        &runs,
-        serde_json::json!({
-            "sample": cfg.sample.name,
-            "seed": cfg.seed,
-            "ts_s": cfg.ts,
-            "numeric": cfg.numeric,
-            "laws": cfg.laws,
-            "params": cfg.params,
-            "plant": cfg.plant,
-            "controller_model": cfg.controller_model,
-            "front_end": "ideal (no converter quantisation)",
-            "elapsed_s": elapsed,
-        }),
-    )?;
-    println!(
-        "sample {}, {}×{} px, {} per dip map, Ts = {} ms, laws {}, seed {}",
-        cfg.sample.name,
+    let source = match a.params.as_str() {
+        "paper" | "auto" => format!("--params {}", a.params),
+        file => file.to_string(),
+    };
+    // Every run the options ask for, and every law the file gives (a
+    // section no run uses is still checked, then named in a warning).
+    for &dip in &cfg.dips {
+        for &law in &cfg.laws {
+            check_run(&cfg, dip, law, &source, a)?;
+        }
+    }
+    if let Some(p) = &given {
+        let mut unused = Vec::new();
+        for dip in [Dip::Negative, Dip::Positive] {
+            for law in p.dip(dip).iter() {
+                check_run(&cfg, dip, law.name(), &source, a)?;
+                if !(cfg.dips.contains(&dip) && cfg.laws.contains(&law.name())) {
+                    unused.push(format!("{}.{}", dip.name(), law.name()));
+                }
+            }
+        }
+        if !unused.is_empty() {
+            super::note(&format!(
+                "warning: {source}: {} not used by this run (--controller {}, --dip {})",
+                unused.join(", "),
+                cfg.laws.join(","),
+                match a.dip {
+                    Which::Neg => "neg",
+                    Which::Pos => "pos",
+                    Which::Both => "both",
+                }
+            ));
+        }
+    }
+    let runs = (cfg.dips.len() * cfg.laws.len()) as f64;
+    let estimate = cfg.total_samples() as f64 * bounds::SECONDS_PER_SAMPLE
+        / runs.min(rayon::current_num_threads() as f64).max(1.0);
+    if estimate > 60.0 {
+        super::note(&format!(
+            "note: {} scans of {:.2e} samples each: about {} on {} cores",
+            runs,
+            cfg.total_samples() as f64 / runs,
+            format_duration(estimate.round()),
+            rayon::current_num_threads()
+        ));
+    }
+    Ok(cfg)
+}
+
+/// The scan's timing against [`bounds`]: at least one sample per pixel
+/// and pass, at most [`bounds::SAMPLES_PER_PASS`] per pass and
+/// [`bounds::SAMPLES_PER_MAP`] per dip map.
+fn check_timing(cfg: &SimConfig) -> Result<(), SimError> {
+    let (lines, pixels) = (cfg.lines() as f64, cfg.pixels() as f64);
+    let per_pass = cfg.pass_time_s() / cfg.ts;
+    let least = pixels.max(2.0);
+    let what = format!(
+        "{} lines of {} px at --ts {}",
+        cfg.lines(),
         cfg.pixels(),
-        cfg.sample.v_neg.height(),
-        format_duration(cfg.scan_time_s),
-        cfg.ts * 1e3,
-        cfg.laws.join(", "),
-        cfg.seed
+        flag_duration(cfg.ts)
     );
-    print!("{}", table(&runs));
-    println!(
-        "{:.1} s; figures, maps (.npy, .gsf) and {} in {}",
-        elapsed,
-        report
-            .file_name()
-            .and_then(|n| n.to_str())
-            .unwrap_or("report.json"),
-        a.out.display()
-    );
+    if !(per_pass.round() >= least) {
+        return Err(invalid(format!(
+            "--scan-time {}: {what} leave {:.0} sample(s) per pass, fewer than one per pixel: \
+             give --scan-time ≥ {} or --ts ≤ {}",
+            flag_duration(cfg.scan_time_s),
+            per_pass.round(),
+            flag_duration(2.0 * lines * least * cfg.ts),
+            flag_duration(cfg.pass_time_s() / least)
+        )));
+    }
+    let per_map = 2.0 * lines * per_pass;
+    let most = (2.0 * lines * bounds::SAMPLES_PER_PASS).min(bounds::SAMPLES_PER_MAP);
+    if per_pass > bounds::SAMPLES_PER_PASS || per_map > most {
+        return Err(invalid(format!(
+            "--scan-time {}: {what} make {per_map:.2e} samples per dip map; at most {most:.2e} \
+             (2³² per map, 2³¹ per pass): give --scan-time ≤ {}",
+            flag_duration(cfg.scan_time_s),
+            flag_duration((most * cfg.ts).floor())
+        )));
+    }
     Ok(())
 }
 
-/// A duration as people write it: `2 h`, `30 min`, `90 s`.
+/// Builds and validates the controller of `law` on `dip` (before any
+/// work), with sqdm-core's field names turned into the options that set
+/// them.
+fn check_run(
+    cfg: &SimConfig,
+    dip: Dip,
+    law: &'static str,
+    source: &str,
+    a: &SimulateArgs,
+) -> Result<(), SimError> {
+    // Everything the scan builds before its first sample: the raster, the
+    // operating point, the front end and the loop in its numeric type.
+    let result = cfg.setup(dip, law).and_then(|s| {
+        s.validate()?;
+        let vb0 = s.operating_point()?.bias;
+        s.front_end(vb0)?;
+        match cfg.numeric {
+            Numeric::F32 => s.sample_loop::<f32, FF_CAPACITY>(vb0).map(drop),
+            Numeric::Fixed => s.sample_loop::<sqdm_core::Fx, FF_CAPACITY>(vb0).map(drop),
+        }
+    });
+    let Err(SimError::Param(e)) = result else {
+        return result;
+    };
+    let given = |what: &str| format!("{what} ({source})");
+    let run = format!("{} on the {} dip", label(law), dip.name());
+    let v = e.value;
+    Err(invalid(match e.field {
+        "tracker.bandwidth" if v * cfg.ts as f32 > 0.2 => format!(
+            "--ts {}: the tracker's bandwidth λ = {v} s⁻¹ ({}) needs Ts ≤ 0.2/λ = {}",
+            flag_duration(cfg.ts),
+            if cfg.params.dip(dip).get(law).is_some() {
+                given("as given")
+            } else {
+                "sqdm-core's default for this scan speed".to_string()
+            },
+            flag_duration(f64::from(0.2 / v))
+        ),
+        "feedforward.window" if cfg.feedforward && (v as usize) > cfg.pixels() => format!(
+            "{} {}: the feedforward's moving mean spans {v} pixels ({}): give at least {v} \
+             pixels per line, a smaller feedforward_window, or --feedforward off",
+            if a.vneg.is_some() { "map width" } else { "--pixels" },
+            cfg.pixels(),
+            given("feedforward_window")
+        ),
+        "scan.length" | "feedforward.x_end" => format!(
+            "--size-angstrom {}: the side of the scan must lie in {} … {:e} Å",
+            cfg.size_angstrom(),
+            bounds::SIZE_ANGSTROM.0,
+            bounds::SIZE_ANGSTROM.1
+        ),
+        _ => format!("{run}: {e} ({source})"),
+    }))
+}
+
+/// A duration as people write it: `2 h`, `30 min`, `90 s`, `5 ms`,
+/// `50 µs` (4 significant digits).
 pub fn format_duration(s: f64) -> String {
-    if s >= 3600.0 && (s / 3600.0).fract() == 0.0 {
-        format!("{} h", s / 3600.0)
+    let (v, unit) = if s >= 3600.0 {
+        (s / 3600.0, "h")
     } else if s >= 60.0 {
-        format!("{} min", s / 60.0)
+        (s / 60.0, "min")
+    } else if s >= 1.0 || s == 0.0 || !s.is_finite() {
+        (s, "s")
+    } else if s >= 1e-3 {
+        (s * 1e3, "ms")
     } else {
-        format!("{s} s")
-    }
+        (s * 1e6, "µs")
+    };
+    let v = if v.is_finite() && v != 0.0 {
+        let k = 10f64.powi(3 - v.abs().log10().floor() as i32);
+        (v * k).round() / k
+    } else {
+        v
+    };
+    format!("{v} {unit}")
+}
+
+/// A duration as a flag takes it (`6.667min`, `750µs`).
+fn flag_duration(s: f64) -> String {
+    format_duration(s).replace(' ', "")
 }
 
 /// `sqdm demo`: every law on both dips of the paper's spectrum, started
@@ -306,7 +590,7 @@ pub fn demo() -> Result<(), SimError> {
     let dips = SpectrumParams::paper_positions();
     let model = SpectrumModel::paper();
     let ts = 5e-3;
-    println!("dip  law         target V   start V    after 5 s  after 30 s  error mV");
+    super::outln("dip  law         target V   start V    after 5 s  after 30 s  error mV");
     for dip in [Dip::Negative, Dip::Positive] {
         let w = spectrum.params().width(dip) as f64;
         for name in FeedbackParams::NAMES {
@@ -331,7 +615,7 @@ pub fn demo() -> Result<(), SimError> {
                     at5 = last;
                 }
             }
-            println!(
+            super::outln(&format!(
                 "{:<4} {:<11} {:>9.5} {:>9.5} {:>10.5} {:>11.5} {:>9.3}",
                 dip.name(),
                 label(name),
@@ -340,7 +624,7 @@ pub fn demo() -> Result<(), SimError> {
                 at5,
                 last,
                 (f64::from(last) - target) * 1e3
-            );
+            ));
         }
     }
     Ok(())

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use serde::Serialize;
 use sqdm_core::PotentialReference;
 
-use crate::io::{read_gsf, read_npy, write_gsf, write_npy, GsfMeta, Map2};
+use crate::io::{write_gsf, write_npy, GsfMeta, Map2};
 use crate::sim::metrics::{error_stats, ErrorStats};
 
 /// What `sqdm potential` combines.
@@ -46,23 +46,15 @@ pub struct PotentialOutcome {
     pub vpos_vs_truth: Option<ErrorStats>,
 }
 
-/// Reads a map: `.gsf` with its size, `.npy`/`.csv` over `size_angstrom`.
+/// Reads a map: `.gsf` with its own size, `.npy`/`.csv`/`.txt` over
+/// `size_angstrom` (see [`crate::sim::sample::read_map_file`]); pixels a
+/// recording left empty (NaN) are kept.
 pub fn read_any(path: &Path, size_angstrom: f64) -> Result<Map2, String> {
-    let ext = path
+    let gsf = path
         .extension()
-        .and_then(|e| e.to_str())
-        .map(str::to_ascii_lowercase)
-        .unwrap_or_default();
-    let m = size_angstrom * 1e-10;
-    match ext.as_str() {
-        "gsf" => read_gsf(path).map(|f| f.map).map_err(|e| e.to_string()),
-        "npy" => {
-            let map = read_npy(path, m, m).map_err(|e| e.to_string())?;
-            let y = m * map.height() as f64 / map.width().max(1) as f64;
-            map.with_real_size(m, y).map_err(|e| e.to_string())
-        }
-        _ => crate::sim::sample::read_map(path, size_angstrom).map_err(|e| e.to_string()),
-    }
+        .is_some_and(|e| e.eq_ignore_ascii_case("gsf"));
+    let size = if gsf { None } else { Some(size_angstrom) };
+    crate::sim::sample::read_map_file(path, size).map_err(|e| e.to_string())
 }
 
 fn same_shape(a: &Map2, pa: &Path, b: &Map2, pb: &Path) -> Result<(), String> {

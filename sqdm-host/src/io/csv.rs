@@ -1,7 +1,10 @@
 //! Dip maps as CSV text.
 //!
-//! Format: one line per scan line, in scan order; one comma-separated value
-//! per x pixel, in volts; no header. Whitespace around values is allowed,
+//! Format: one line per scan line, in scan order; one value per x pixel,
+//! in volts; no header. Values are separated by commas, or, when the first
+//! data line has no comma, by whitespace (`numpy.savetxt`'s default); lines
+//! starting with `#` are comments (`numpy.savetxt(header=…)`) and skipped,
+//! keeping the line numbers of the file. Whitespace around values is allowed,
 //! line endings may be `\n` or `\r\n`, a final newline (and trailing blank
 //! lines) are optional, and a UTF-8 byte-order mark is skipped. Every line
 //! must have the same number of values; every value must be a finite number
@@ -111,10 +114,12 @@ pub enum CsvError {
         text: String,
     },
     /// A line whose number of values differs from the first line's.
-    #[error("{pos}: line has {got} values, expected {expected} (as on line 1)")]
+    #[error("{pos}: line has {got} values, expected {expected} (as on line {first_line})")]
     Ragged {
         /// Where (line only).
         pos: CsvPos,
+        /// The first data line (1-based), which set the width.
+        first_line: usize,
         /// Number of values on the first line.
         expected: usize,
         /// Number of values on this line.
@@ -196,6 +201,17 @@ fn trim(mut b: &[u8]) -> &[u8] {
     b
 }
 
+/// The fields of one line: split at commas, or at runs of whitespace.
+fn split_fields(raw: &[u8], commas: bool) -> Vec<&[u8]> {
+    if commas {
+        raw.split(|&b| b == b',').collect()
+    } else {
+        raw.split(|b| b.is_ascii_whitespace())
+            .filter(|f| !f.is_empty())
+            .collect()
+    }
+}
+
 /// Parses CSV bytes into rows of finite values.
 ///
 /// `source` is only used to name the input in errors.
@@ -209,26 +225,38 @@ pub fn parse_csv_rows(source: &Path, bytes: &[u8]) -> Result<Vec<Vec<f64>>, CsvE
     let lines: Vec<&[u8]> = bytes.split(|&b| b == b'\n').collect();
     // Trailing blank lines (including the empty piece after a final '\n')
     // are allowed; find the last line with content.
+    let comment = |l: &[u8]| trim(l).first() == Some(&b'#');
     let n_lines = lines
         .iter()
-        .rposition(|l| !trim(l).is_empty())
+        .rposition(|l| !trim(l).is_empty() && !comment(l))
         .map_or(0, |i| i + 1);
     if n_lines == 0 {
         return Err(CsvError::Empty {
             pos: pos(None, None),
         });
     }
+    // Comma separated unless the first data line has no comma.
+    let commas = lines
+        .iter()
+        .find(|l| !trim(l).is_empty() && !comment(l))
+        .is_some_and(|l| l.contains(&b','));
     let mut rows: Vec<Vec<f64>> = Vec::with_capacity(n_lines);
     let mut width: Option<usize> = None;
+    let mut first_line = 1;
+    let mut seen_data = false;
     for (i, raw) in lines.iter().take(n_lines).enumerate() {
         let line_no = i + 1;
+        if comment(raw) || (!seen_data && trim(raw).is_empty()) {
+            continue;
+        }
+        seen_data = true;
         if trim(raw).is_empty() {
             return Err(CsvError::BlankLine {
                 pos: pos(Some(line_no), None),
             });
         }
         let mut row = Vec::with_capacity(width.unwrap_or(0));
-        for (j, field) in raw.split(|&b| b == b',').enumerate() {
+        for (j, field) in split_fields(raw, commas).into_iter().enumerate() {
             let col = j + 1;
             let f = trim(field);
             if f.is_empty() {
@@ -252,10 +280,14 @@ pub fn parse_csv_rows(source: &Path, bytes: &[u8]) -> Result<Vec<Vec<f64>>, CsvE
             row.push(value);
         }
         match width {
-            None => width = Some(row.len()),
+            None => {
+                width = Some(row.len());
+                first_line = line_no;
+            }
             Some(w) if w != row.len() => {
                 return Err(CsvError::Ragged {
                     pos: pos(Some(line_no), None),
+                    first_line,
                     expected: w,
                     got: row.len(),
                 })
@@ -384,6 +416,23 @@ mod tests {
     }
 
     #[test]
+    fn reads_numpy_savetxt_default_and_comments() {
+        // numpy.savetxt(f, a) writes "%.18e" values separated by spaces;
+        // header= lines start with "# ".
+        let m = parse("# V, scan order\n1.000000000000000000e+00 -2.5e-01\n\t3 4  \n").unwrap();
+        assert_eq!(m.shape(), (2, 2));
+        assert_eq!(m.data(), &[1.0, -0.25, 3.0, 4.0]);
+        assert_eq!(
+            err("# header\n1 2\n1 2 3\n"),
+            "island_vneg.csv:3: line has 3 values, expected 2 (as on line 2)"
+        );
+        assert_eq!(
+            err("1 2\n1 x\n"),
+            r#"island_vneg.csv:2:2: "x" is not a number"#
+        );
+    }
+
+    #[test]
     fn error_messages_name_file_line_column() {
         let mut s = String::new();
         for _ in 0..16 {
@@ -433,8 +482,8 @@ mod tests {
             r#"island_vneg.csv:1:1: "1;2" is not a number"#
         );
         assert_eq!(
-            err("1 2\n"),
-            r#"island_vneg.csv:1:1: "1 2" is not a number"#
+            err("1 2\n1,2\n"),
+            r#"island_vneg.csv:2:1: "1,2" is not a number"#
         );
         assert_eq!(
             err("x0,x1\n1,2\n"),

@@ -181,6 +181,9 @@ impl Colormap {
 pub struct MapPlot {
     /// Figure title.
     pub title: String,
+    /// A second, smaller title line (empty: none), e.g. the sample, scan
+    /// time and PSNR.
+    pub subtitle: String,
     /// Colour-bar label including the displayed unit, e.g. `"V_b (mV)"`.
     pub z_label: String,
     /// Colour map.
@@ -201,12 +204,19 @@ impl MapPlot {
     pub fn new(title: impl Into<String>, z_label: impl Into<String>, colormap: Colormap) -> Self {
         Self {
             title: title.into(),
+            subtitle: String::new(),
             z_label: z_label.into(),
             colormap,
             z_scale: 1.0,
             z_range: None,
             size: DEFAULT_SIZE,
         }
+    }
+
+    /// Sets [`MapPlot::subtitle`].
+    pub fn subtitle(mut self, subtitle: impl Into<String>) -> Self {
+        self.subtitle = subtitle.into();
+        self
     }
 
     /// Sets [`MapPlot::z_scale`].
@@ -363,7 +373,9 @@ fn render_rgb(
 /// bar labelled `z_label`, the given title and colour map, values as given
 /// (use [`render_map_with`] to scale them, e.g. V → mV, or fix the range).
 ///
-/// Scan line 0 is drawn at the bottom (y = 0 Å), x = 0 Å on the left.
+/// Scan line 0 (row 0 of the map, the first line scanned) is drawn at the
+/// top, y growing downwards, x = 0 Å on the left: the way Gwyddion draws
+/// a `.gsf` (its row 0 at the top), so a map looks the same in both.
 pub fn render_map(
     map: &Map2,
     path: impl AsRef<Path>,
@@ -443,7 +455,7 @@ fn draw_map(
     let (w, h) = opts.size;
     let (w, h) = (i64::from(w), i64::from(h));
     // Layout in pixels.
-    let title_h = 50;
+    let title_h = if opts.subtitle.is_empty() { 50 } else { 74 };
     let left = 75; // y tick labels + y axis label
     let bottom = 60; // x tick labels + x axis label
     let cb_gap = 25;
@@ -471,10 +483,21 @@ fn draw_map(
             plotters::style::text_anchor::HPos::Center,
             plotters::style::text_anchor::VPos::Center,
         )),
-        (i32_of(w / 2), i32_of(title_h / 2 + 2)),
+        (i32_of(w / 2), if opts.subtitle.is_empty() { i32_of(title_h / 2 + 2) } else { 24 }),
     )?;
+    if !opts.subtitle.is_empty() {
+        root.draw_text(
+            &opts.subtitle,
+            &font(15).pos(plotters::style::text_anchor::Pos::new(
+                plotters::style::text_anchor::HPos::Center,
+                plotters::style::text_anchor::VPos::Center,
+            )),
+            (i32_of(w / 2), 56),
+        )?;
+    }
 
-    // Heat map.
+    // Heat map: row 0 at the top (the y axis grows downwards, as in
+    // Gwyddion), so chart y = yr_a − y.
     let map_area = root.clone().shrink(
         (i32_of(x0 - left), i32_of(y0)),
         (u32_of(left + pw), u32_of(ph + bottom)),
@@ -486,12 +509,13 @@ fn draw_map(
     let fx = |v: &f64| tick_label(*v, xr_a, 7);
     // The trailing / leading spaces keep y tick labels off the tick marks
     // (plotters' ab_glyph backend places right-aligned text a few px too far).
-    let fy = |v: &f64| format!("{} ", tick_label(*v, yr_a, 7));
+    // The labels count y from the top edge (chart y = yr_a − y).
+    let fy = |v: &f64| format!("{} ", tick_label(yr_a - *v, yr_a, 7));
     chart
         .configure_mesh()
         .disable_mesh()
         .x_desc("x (Å)")
-        .y_desc("y (Å)")
+        .y_desc("y (Å), first line at the top")
         .x_labels(7)
         .y_labels(7)
         .x_label_formatter(&fx)
@@ -513,8 +537,8 @@ fn draw_map(
             };
             Rectangle::new(
                 [
-                    (x as f64 * dx, y as f64 * dy),
-                    ((x + 1) as f64 * dx, (y + 1) as f64 * dy),
+                    (x as f64 * dx, yr_a - y as f64 * dy),
+                    ((x + 1) as f64 * dx, yr_a - (y + 1) as f64 * dy),
                 ],
                 rgb(c).filled(),
             )

@@ -101,6 +101,7 @@ pub fn evolution(
     mkdir(dir)?;
     let (from, until) = evolution_window(base);
     let mut runs = Vec::new();
+    let mut files = Vec::new();
     for dip in [Dip::Negative, Dip::Positive] {
         let outcomes: Vec<(bool, SimOutcome)> = [false, true]
             .into_par_iter()
@@ -115,62 +116,86 @@ pub fn evolution(
                 simulate(&cfg, progress).map(|o| (ff, o))
             })
             .collect::<Result<_, _>>()?;
-        let mut series = Vec::new();
-        let mut errors = Vec::new();
-        let mut reference_done = false;
+        let mut reference: Vec<(f64, f64)> = Vec::new();
+        // (name, colour, Vb points, error points, lost)
+        let mut traces = Vec::new();
         let colours = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40)];
-        let mut c = 0;
         for (ff, outcome) in &outcomes {
             for d in &outcome.dips {
                 // STC sits e_STC off the minimum by design: plot it corrected,
                 // as the image is.
                 let shift = f64::from(d.scan.operating_point.image.offset());
-                let pts: Vec<(f64, f64)> = d
-                    .scan
-                    .trace
-                    .iter()
-                    .filter(|p| p.t >= from)
-                    .map(|p| (p.t, p.vb as f64 - shift))
-                    .collect();
-                if !reference_done {
-                    let r: Vec<(f64, f64)> = d
-                        .scan
-                        .trace
-                        .iter()
-                        .filter(|p| p.t >= from)
-                        .map(|p| (p.t, p.reference as f64))
-                        .collect();
-                    series.push(
-                        Series::new("reference (spectrum minimum)", r)
-                            .with_style(SeriesStyle::dashed().with_color(0, 0, 0)),
-                    );
-                    reference_done = true;
+                let window = || d.scan.trace.iter().filter(|p| p.t >= from);
+                if reference.is_empty() {
+                    reference = window().map(|p| (p.t, p.reference as f64)).collect();
                 }
-                let name = format!("{}{}", label(d.law), if *ff { "+FF" } else { "" });
-                let (r, g, b) = colours[c % colours.len()];
-                c += 1;
-                let err: Vec<(f64, f64)> = d
-                    .scan
-                    .trace
-                    .iter()
-                    .filter(|p| p.t >= from)
+                let pts: Vec<(f64, f64)> = window().map(|p| (p.t, p.vb as f64 - shift)).collect();
+                let err: Vec<(f64, f64)> = window()
                     .map(|p| (p.t, (p.vb as f64 - shift - p.reference as f64) * 1e3))
                     .collect();
-                series.push(
-                    Series::new(name.clone(), pts)
-                        .with_style(SeriesStyle::line().with_color(r, g, b)),
-                );
-                errors.push(
-                    Series::new(name, err).with_style(SeriesStyle::line().with_color(r, g, b)),
-                );
+                let name = format!("{}{}", label(d.law), if *ff { "+FF" } else { "" });
+                let colour = colours[traces.len() % colours.len()];
+                traces.push((name, colour, pts, err, d.record.lost));
                 runs.push(d.record.clone());
             }
         }
+        // The y ranges follow the reference and the traces that kept their
+        // dip; a run that lost it is clipped to that range and says so.
+        let width = f64::from(base.plant.spectrum.width(dip));
+        let tracked = |pick: &dyn Fn(&(String, (u8, u8, u8), Vec<(f64, f64)>, Vec<(f64, f64)>, bool)) -> &Vec<(f64, f64)>,
+                       with_reference: bool,
+                       fallback: (f64, f64)| {
+            let mut r: Option<(f64, f64)> = None;
+            let mut take = |v: f64| {
+                if v.is_finite() {
+                    r = Some(r.map_or((v, v), |(lo, hi)| (lo.min(v), hi.max(v))));
+                }
+            };
+            if with_reference {
+                reference.iter().for_each(|p| take(p.1));
+            }
+            traces
+                .iter()
+                .filter(|t| !t.4)
+                .for_each(|t| pick(t).iter().for_each(|p| take(p.1)));
+            let (lo, hi) = r.unwrap_or(fallback);
+            let pad = ((hi - lo) * 0.1).max(1e-9);
+            (lo - pad, hi + pad)
+        };
+        let ref_range = reference
+            .iter()
+            .map(|p| p.1)
+            .fold(None, |a: Option<(f64, f64)>, v| Some(a.map_or((v, v), |(l, h)| (l.min(v), h.max(v)))))
+            .unwrap_or((-1.0, 1.0));
+        let vb_range = tracked(&|t| &t.2, true, (ref_range.0 - 3.0 * width, ref_range.1 + 3.0 * width));
+        let err_range = tracked(&|t| &t.3, false, (-3e3 * width, 3e3 * width));
+        let clip = |pts: &[(f64, f64)], (lo, hi): (f64, f64)| -> Vec<(f64, f64)> {
+            pts.iter().map(|&(t, v)| (t, if v.is_nan() { v } else { v.clamp(lo, hi) })).collect()
+        };
+        let mut series = vec![Series::new("reference (spectrum minimum)", reference.clone())
+            .with_style(SeriesStyle::dashed().with_color(0, 0, 0))];
+        let mut errors = Vec::new();
+        for (name, (r, g, b), pts, err, lost) in &traces {
+            let shown = if *lost {
+                format!("{name}: DIP LOST, clipped to the axis")
+            } else {
+                name.clone()
+            };
+            series.push(
+                Series::new(shown.clone(), clip(pts, vb_range))
+                    .with_style(SeriesStyle::line().with_color(*r, *g, *b)),
+            );
+            errors.push(
+                Series::new(shown, clip(err, err_range))
+                    .with_style(SeriesStyle::line().with_color(*r, *g, *b)),
+            );
+        }
         let label = if dip == Dip::Negative { "V⁻" } else { "V⁺" };
+        let sample = &base.sample.name;
         plot_lines(
             dir.join(format!("evolution_{}.png", dip.name())),
             &format!(
-                "{label}: Vb against the reference ({} per dip map)",
+                "{label}: Vb against the reference (sample {sample}, {} per dip map)",
                 hours(base.scan_time_s)
             ),
             "t (s)",
@@ -180,16 +205,22 @@ pub fn evolution(
         .map_err(io_err)?;
         plot_lines(
             dir.join(format!("evolution_{}_error.png", dip.name())),
-            &format!("{label}: Vb − reference"),
+            &format!(
+                "{label}: Vb − reference (sample {sample}, {} per dip map)",
+                hours(base.scan_time_s)
+            ),
             "t (s)",
             "error (mV)",
             &errors,
         )
         .map_err(io_err)?;
+        files.push(dir.join(format!("evolution_{}.png", dip.name())));
+        files.push(dir.join(format!("evolution_{}_error.png", dip.name())));
     }
     write_report(
         dir,
         &runs,
+        &files,
         serde_json::json!({ "experiment": "evolution", "window_s": [from, until] }),
     )?;
     Ok(runs)
@@ -209,9 +240,14 @@ pub fn images(
     let mut cfg = base.clone();
     cfg.feedforward = true;
     let outcome = simulate(&cfg, progress)?;
-    write_outcome(dir, &outcome, true)?;
+    let files = write_outcome(dir, &outcome, true)?;
     let runs = outcome.records();
-    write_report(dir, &runs, serde_json::json!({ "experiment": "images" }))?;
+    write_report(
+        dir,
+        &runs,
+        &files,
+        serde_json::json!({ "experiment": "images" }),
+    )?;
     Ok(runs)
 }
 
@@ -296,9 +332,25 @@ pub fn scan_time(
             .with_style(style),
         );
     }
+    // Runs that lost a dip: a black marker over their point.
+    let lost: Vec<&RunRecord> = runs
+        .iter()
+        .filter(|x| x.dip == "potential" && x.lost)
+        .collect();
+    if !lost.is_empty() {
+        let style = SeriesStyle::markers().with_color(0, 0, 0);
+        let at = |f: fn(&RunRecord) -> f64| -> Vec<(f64, f64)> {
+            lost.iter().map(|x| (x.scan_time_s / 3600.0, f(x))).collect()
+        };
+        mse.push(Series::new("dip lost", at(|x| x.mse_mv2)).with_style(style));
+        psnr.push(Series::new("dip lost", at(|x| x.psnr_db)).with_style(style));
+    }
     plot_sweep(
         dir.join("scan_time.png"),
-        "Φ* image quality over scan time per dip map",
+        &format!(
+            "Φ* image quality over scan time per dip map (sample {})",
+            base.sample.name
+        ),
         "T_scan (h)",
         &[
             Panel::new("MSE (mV²)", mse).log_y(),
@@ -309,6 +361,7 @@ pub fn scan_time(
     write_report(
         dir,
         &runs,
+        &[dir.join("scan_time.png")],
         serde_json::json!({ "experiment": "scan-time", "times_h": times_h }),
     )?;
     Ok(runs)

@@ -11,20 +11,32 @@ fn io_err(e: impl std::fmt::Display) -> SimError {
     SimError::Io(e.to_string())
 }
 
-/// Writes a map as `.npy`, `.gsf` and a PNG with colour bar.
+/// Writes a map as `.npy`, `.gsf` and a PNG with colour bar, titled
+/// `title` with the `subtitle` line under it (the `.gsf` gets both as its
+/// `Title`). Every file has the first scan line first: row 0 of the
+/// `.npy`, the first row of the `.gsf` (Gwyddion draws it at the top) and
+/// the top row of the PNG.
 pub fn write_map_files(
     dir: &Path,
     stem: &str,
     map: &Map2,
     title: &str,
+    subtitle: &str,
     colormap: Colormap,
 ) -> Result<Vec<PathBuf>, SimError> {
     let npy = dir.join(format!("{stem}.npy"));
     let gsf = dir.join(format!("{stem}.gsf"));
     let png = dir.join(format!("{stem}.png"));
     write_npy(&npy, map).map_err(io_err)?;
-    write_gsf(&gsf, map, &GsfMeta::titled(title)).map_err(io_err)?;
-    let plot = MapPlot::new(title, "mV", colormap).z_scale(1e3);
+    let gsf_title = if subtitle.is_empty() {
+        title.to_string()
+    } else {
+        format!("{title}; {subtitle}")
+    };
+    write_gsf(&gsf, map, &GsfMeta::titled(gsf_title)).map_err(io_err)?;
+    let plot = MapPlot::new(title, "mV", colormap)
+        .z_scale(1e3)
+        .subtitle(subtitle);
     render_map_with(map, &png, &plot).map_err(io_err)?;
     Ok(vec![npy, gsf, png])
 }
@@ -34,76 +46,150 @@ pub fn stem(dip: &str, law: &str, feedforward: bool) -> String {
     format!("{dip}_{law}{}", if feedforward { "_ff" } else { "" })
 }
 
-fn write_dip(dir: &Path, d: &DipResult, ff: bool) -> Result<(), SimError> {
+/// A scan time as a title shows it (`2 h`, `30 min`, `20 s`).
+fn scan_time(s: f64) -> String {
+    if s >= 3600.0 {
+        format!("{} h", round_to(s / 3600.0, 3))
+    } else if s >= 60.0 {
+        format!("{} min", round_to(s / 60.0, 3))
+    } else {
+        format!("{} s", round_to(s, 3))
+    }
+}
+
+fn round_to(v: f64, digits: i32) -> f64 {
+    let k = 10f64.powi(digits);
+    (v * k).round() / k
+}
+
+/// The subtitle of a run's figures: sample, scan time, PSNR against the
+/// spectrum minima, and whether a dip was lost.
+pub fn subtitle(r: &RunRecord, what: &str) -> String {
+    format!(
+        "sample {}, {}×{} px, {} per dip map; {what}: PSNR {:.2} dB vs spectrum minima{}",
+        r.sample,
+        r.pixels_per_line,
+        r.lines,
+        scan_time(r.scan_time_s),
+        r.psnr_db,
+        if r.lost { ", DIP LOST" } else { "" }
+    )
+}
+
+fn controller_label(law: &str, ff: bool) -> String {
+    format!("{}{}", label(law), if ff { "+FF" } else { "" })
+}
+
+fn write_dip(dir: &Path, d: &DipResult, ff: bool) -> Result<Vec<PathBuf>, SimError> {
     let s = stem(d.dip.name(), d.law, ff);
     let name = if d.dip.name() == "neg" {
         "V⁻"
     } else {
         "V⁺"
     };
-    let label = label(d.law);
-    write_map_files(
+    let label = controller_label(d.law, ff);
+    let sub = subtitle(&d.record, name);
+    let mut files = write_map_files(
         dir,
         &s,
         &d.map,
         &format!("{name} map, {label}"),
+        &sub,
         Colormap::Viridis,
     )?;
     let err = error_map(&d.map, &d.reference);
-    write_map_files(
+    files.extend(write_map_files(
         dir,
         &format!("{s}_error"),
         &err,
-        &format!("{name} error, {label}"),
+        &format!("{name} error (map − spectrum minima), {label}"),
+        &sub,
         Colormap::Diverging,
-    )?;
-    Ok(())
+    )?);
+    Ok(files)
 }
 
-fn write_potential(dir: &Path, p: &PotentialResult, ff: bool) -> Result<(), SimError> {
+fn write_potential(dir: &Path, p: &PotentialResult, ff: bool) -> Result<Vec<PathBuf>, SimError> {
     let s = stem("phi", p.law, ff);
-    let label = format!("{}{}", label(p.law), if ff { "+FF" } else { "" });
-    write_map_files(
+    let label = controller_label(p.law, ff);
+    let sub = subtitle(&p.record, "Φ*");
+    let mut files = write_map_files(
         dir,
         &s,
         &p.image,
         &format!("Φ*, {label}"),
+        &sub,
         Colormap::Viridis,
     )?;
-    write_map_files(
+    files.extend(write_map_files(
         dir,
         &format!("{s}_error"),
         &potential_error(p),
-        &format!("Φ* error, {label}"),
+        &format!("Φ* error (image − Φ* of the minima), {label}"),
+        &sub,
         Colormap::Diverging,
-    )?;
-    Ok(())
+    )?);
+    Ok(files)
 }
 
-/// Writes every figure and map of `outcome` into `dir`.
-pub fn write_outcome(dir: &Path, outcome: &SimOutcome, feedforward: bool) -> Result<(), SimError> {
+/// Writes every figure and map of `outcome` into `dir`; the files written.
+pub fn write_outcome(
+    dir: &Path,
+    outcome: &SimOutcome,
+    feedforward: bool,
+) -> Result<Vec<PathBuf>, SimError> {
     std::fs::create_dir_all(dir).map_err(|e| SimError::Io(format!("{}: {e}", dir.display())))?;
+    let mut files = Vec::new();
     for d in &outcome.dips {
-        write_dip(dir, d, feedforward)?;
+        files.extend(write_dip(dir, d, feedforward)?);
     }
     for p in &outcome.potentials {
-        write_potential(dir, p, feedforward)?;
+        files.extend(write_potential(dir, p, feedforward)?);
     }
-    Ok(())
+    Ok(files)
 }
 
-/// Writes `report.json` with the list `runs` (and anything in `extra`).
+/// The version of `report.json`'s layout (2: format, units, errors_against,
+/// files, `pixels_per_line`/`lines`, resolved controllers).
+pub const REPORT_VERSION: u32 = 2;
+
+/// Writes `report.json` into `dir`: its format and version, the units, what
+/// the errors are measured against, the `files` written (`report.json`
+/// itself last), the `runs` and anything in `extra`. Every `f32` is
+/// printed as its shortest decimal ([`crate::json`]).
 pub fn write_report(
     dir: &Path,
     runs: &[RunRecord],
+    files: &[PathBuf],
     extra: serde_json::Value,
 ) -> Result<PathBuf, SimError> {
-    let mut report = serde_json::json!({ "runs": runs });
-    if let (Some(obj), serde_json::Value::Object(more)) = (report.as_object_mut(), extra) {
+    let path = dir.join("report.json");
+    let mut listed: Vec<String> = files.iter().map(|f| f.display().to_string()).collect();
+    listed.push(path.display().to_string());
+    let mut report = serde_json::json!({
+        "format": "sqdm report",
+        "version": REPORT_VERSION,
+        "units": {
+            "*_v": "V", "*_mv2": "mV²", "*_v2": "V²", "*_db": "dB (10·log10(1 V² / MSE))",
+            "*_s": "s", "*_angstrom": "Å", "maps": "V (.npy f64, .gsf f32), first row = first scan line",
+            "params": "sqdm-core's units: V, Hz, s⁻¹ (rad/s), V/s, dip widths",
+        },
+        "errors_against": {
+            "mse, psnr, err_* of a dip map": "the minimum of the plant's spectrum next to the dip at each pixel (the truth a lab would measure; the background moves it ≈ −0.9 mV from the dip parameter V⁻)",
+            "... of a potential (Φ*)": "Φ* (eq. SQDM) of those minima",
+            "vs_input": "the input maps: the dip parameters, or the sample's Φ*",
+            "backward": "the backward passes' map against the minima",
+        },
+        "pixels": "pixels_per_line × lines per map; in error statistics `pixels` counts the pixels compared",
+        "files": listed,
+        "runs": crate::json::value(runs),
+    });
+    if let (Some(obj), serde_json::Value::Object(more)) =
+        (report.as_object_mut(), crate::json::value(&extra))
+    {
         obj.extend(more);
     }
-    let path = dir.join("report.json");
-    let text = serde_json::to_string_pretty(&report).map_err(io_err)?;
+    let text = crate::json::pretty(&report);
     std::fs::write(&path, text).map_err(|e| SimError::Io(format!("{}: {e}", path.display())))?;
     Ok(path)
 }

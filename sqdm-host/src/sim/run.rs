@@ -225,7 +225,9 @@ pub struct RunRecord {
     /// Scan time per dip map, s.
     pub scan_time_s: f64,
     /// Pixels per line.
-    pub pixels: usize,
+    pub pixels_per_line: usize,
+    /// Lines of the map.
+    pub lines: usize,
     /// MSE against the spectrum minima, V².
     pub mse_v2: f64,
     /// MSE, mV².
@@ -243,16 +245,22 @@ pub struct RunRecord {
     /// The same figures against the input maps (dip parameters / input Φ*).
     pub vs_input: ErrorStats,
     /// The figures of the backward map (dip maps only).
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub backward: Option<ErrorStats>,
     /// The law's parameters (dip maps only).
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub feedback: Option<FeedbackParams>,
     /// Where the law started and what its bias stands for (dip maps only).
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub operating_point: Option<OperatingPoint>,
     /// Longest run off the dip, samples (dip maps only).
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub longest_off_dip_samples: Option<usize>,
     /// Fraction of samples off the dip (beyond 3 dip widths; dip maps only).
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub off_dip_fraction: Option<f64>,
     /// Pixels touched by a dip-loss recovery (dip maps only).
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub recovered_pixels: Option<usize>,
 }
 
@@ -275,7 +283,8 @@ impl RunRecord {
             numeric: cfg.numeric,
             sample: cfg.sample.name.clone(),
             scan_time_s: cfg.scan_time_s,
-            pixels: cfg.pixels(),
+            pixels_per_line: cfg.pixels(),
+            lines: cfg.lines(),
             mse_v2: stats.mse_v2,
             mse_mv2: stats.mse_mv2,
             psnr_db: stats.psnr_db,

@@ -22,7 +22,7 @@
 //! are not copies of each other.
 
 use super::SimError;
-use crate::io::{read_csv, read_npy, Map2, MapError};
+use crate::io::{read_csv, read_gsf, read_npy, Map2, MapError};
 use sqdm_core::noise::Pcg32;
 use sqdm_core::PotentialReference;
 use std::path::Path;
@@ -56,25 +56,50 @@ impl Sample {
     }
 }
 
-/// Reads a map from `.csv` or `.npy` (by extension) for a scan of side
-/// `size_angstrom` along x; the y size follows from the pixel pitch.
-pub fn read_map(path: &Path, size_angstrom: f64) -> Result<Map2, SimError> {
+/// The map formats [`read_map_file`] reads, by extension.
+pub const MAP_FORMATS: &str = ".npy (f64/f32), .gsf (Gwyddion), .csv or .txt (comma or whitespace separated)";
+
+/// Reads a 2-D map by its extension: `.gsf` with its own size (`XReal`,
+/// `YReal`) unless `size_angstrom` is given, `.npy` and `.csv`/`.txt` (no
+/// size of their own) over `size_angstrom` (default 600 Å) along x, the y
+/// size following from the pixel pitch. Rows are lines in scan order (the
+/// first row is the first line scanned), as every file sqdm writes.
+/// Non-finite pixels are kept (see [`read_map`] for dip maps).
+pub fn read_map_file(path: &Path, size_angstrom: Option<f64>) -> Result<Map2, SimError> {
     let ext = path
         .extension()
         .and_then(|e| e.to_str())
         .map(str::to_ascii_lowercase)
         .unwrap_or_default();
-    let x_m = size_angstrom * 1e-10;
+    let x_m = size_angstrom.unwrap_or(600.0) * 1e-10;
     let map = match ext.as_str() {
-        "csv" => read_csv(path, x_m, x_m).map_err(|e| SimError::Io(e.to_string()))?,
+        "csv" | "txt" => read_csv(path, x_m, x_m).map_err(|e| SimError::Io(e.to_string()))?,
         "npy" => read_npy(path, x_m, x_m).map_err(|e| SimError::Io(e.to_string()))?,
+        "gsf" => {
+            let map = read_gsf(path)
+                .map_err(|e| SimError::Io(e.to_string()))?
+                .map;
+            if size_angstrom.is_none() {
+                return Ok(map);
+            }
+            map
+        }
         _ => {
             return Err(SimError::Io(format!(
-                "{}: unknown map format (use .csv or .npy)",
+                "{}: unknown map format (use {MAP_FORMATS})",
                 path.display()
             )))
         }
     };
+    let y_m = x_m * map.height() as f64 / map.width().max(1) as f64;
+    map.with_real_size(x_m, y_m)
+        .map_err(|e| SimError::Io(format!("{}: {e}", path.display())))
+}
+
+/// Reads a dip map (see [`read_map_file`]); a non-finite pixel is an
+/// error naming the file and the pixel.
+pub fn read_map(path: &Path, size_angstrom: Option<f64>) -> Result<Map2, SimError> {
+    let map = read_map_file(path, size_angstrom)?;
     if let Some(i) = map.data().iter().position(|v| !v.is_finite()) {
         let (x, y) = (i % map.width(), i / map.width());
         return Err(SimError::Io(format!(
@@ -84,13 +109,13 @@ pub fn read_map(path: &Path, size_angstrom: f64) -> Result<Map2, SimError> {
             map.data()[i]
         )));
     }
-    let y_m = x_m * map.height() as f64 / map.width() as f64;
-    map.with_real_size(x_m, y_m)
-        .map_err(|e| SimError::Io(format!("{}: {e}", path.display())))
+    Ok(map)
 }
 
-/// A user sample from two dip maps of the same shape.
-pub fn user_sample(vneg: &Path, vpos: &Path, size_angstrom: f64) -> Result<Sample, SimError> {
+/// A user sample from two dip maps of the same shape, V⁺ > V⁻ at every
+/// pixel (a swapped pair is refused naming the first pixel where it is
+/// not). `size_angstrom`: see [`read_map_file`].
+pub fn user_sample(vneg: &Path, vpos: &Path, size_angstrom: Option<f64>) -> Result<Sample, SimError> {
     let v_neg = read_map(vneg, size_angstrom)?;
     let v_pos = read_map(vpos, size_angstrom)?;
     if v_neg.shape() != v_pos.shape() {
@@ -102,6 +127,22 @@ pub fn user_sample(vneg: &Path, vpos: &Path, size_angstrom: f64) -> Result<Sampl
             vpos.display(),
             v_pos.width(),
             v_pos.height()
+        )));
+    }
+    if let Some(i) = v_neg
+        .data()
+        .iter()
+        .zip(v_pos.data())
+        .position(|(n, p)| p <= n)
+    {
+        let (x, y) = (i % v_neg.width(), i / v_neg.width());
+        return Err(SimError::Invalid(format!(
+            "pixel (x, y) = ({x}, {y}): V⁺ = {} V ({}) is not above V⁻ = {} V ({}): \
+             --vneg takes the negative dip's map, --vpos the positive one's (swapped?)",
+            v_pos.data()[i],
+            vpos.display(),
+            v_neg.data()[i],
+            vneg.display()
         )));
     }
     let name = vneg
