@@ -51,6 +51,12 @@ pub struct PassRecorder<const N: usize> {
     x_start: f32,
     pixels_per_angstrom: f32,
     pixels: u16,
+    /// The pixel of the last recorded x, and its column bin `[lo, hi)`:
+    /// while `(x − x_start) · pixels_per_angstrom` stays inside it,
+    /// [`pixel_of`] gives that pixel again (a pixel spans many samples).
+    column: u16,
+    column_lo: f32,
+    column_hi: f32,
     y_sum: f64,
     y_count: u32,
     sum: [f64; N],
@@ -72,6 +78,9 @@ impl<const N: usize> PassRecorder<N> {
         x_start: 0.0,
         pixels_per_angstrom: 1.0,
         pixels: 0,
+        column: 0,
+        column_lo: f32::INFINITY,
+        column_hi: f32::NEG_INFINITY,
         y_sum: 0.0,
         y_count: 0,
         sum: [0.0; N],
@@ -88,32 +97,51 @@ impl<const N: usize> PassRecorder<N> {
     /// way is dropped: call [`Self::finish`] first to keep it.
     pub fn begin(&mut self, pass: u32, direction: Direction, x_start: f32, x_end: f32, bins: u16) {
         let pixels = bins.min(u16::try_from(N).unwrap_or(u16::MAX));
+        // Only the pixels of a pass are ever recorded into, so the sums
+        // beyond the larger of the last and the new pass's pixels are
+        // zero already: clearing up to there clears all (a pass of few
+        // pixels in a large buffer does not clear the whole buffer).
+        let used = usize::from(pixels.max(self.pixels)).min(N);
         self.active = pixels > 0;
         self.pass = pass;
         self.direction = direction;
         self.x_start = x_start;
         self.pixels_per_angstrom = pixels_per_angstrom(pixels, x_end - x_start);
         self.pixels = pixels;
+        // An empty bin: the first sample computes its pixel.
+        self.column = 0;
+        self.column_lo = f32::INFINITY;
+        self.column_hi = f32::NEG_INFINITY;
         self.y_sum = 0.0;
         self.y_count = 0;
-        self.sum = [0.0; N];
-        self.count = [0; N];
+        if let (Some(sum), Some(count)) = (self.sum.get_mut(..used), self.count.get_mut(..used)) {
+            sum.fill(0.0);
+            count.fill(0);
+        }
     }
 
     /// Adds `value` at measured position (`x`, `y`) Å; non-finite x or
     /// values are not recorded.
     #[inline]
     pub fn record(&mut self, x: f32, y: f32, value: f32) {
-        if !(self.active && x.is_finite() && value.is_finite()) {
+        if !self.active {
             return;
         }
-        // The pixel of x, as the scan generator computes it.
-        let px = usize::from(pixel_of(
-            x,
-            self.x_start,
-            self.pixels_per_angstrom,
-            self.pixels,
-        ));
+        // The pixel of x, as the scan generator computes it: `pixel_of`,
+        // or the last pixel again while x stays inside its bin. The bins
+        // are finite (`set_column`), so a coordinate inside one comes from
+        // a finite x.
+        let c = (x - self.x_start) * self.pixels_per_angstrom;
+        if !(c >= self.column_lo && c < self.column_hi) {
+            if !x.is_finite() {
+                return;
+            }
+            self.set_column(x);
+        }
+        if !value.is_finite() {
+            return;
+        }
+        let px = usize::from(self.column);
         if let (Some(s), Some(c)) = (self.sum.get_mut(px), self.count.get_mut(px)) {
             *s += f64::from(value);
             *c += 1;
@@ -122,6 +150,23 @@ impl<const N: usize> PassRecorder<N> {
             self.y_sum += f64::from(y);
             self.y_count += 1;
         }
+    }
+
+    /// The pixel of `x` by [`pixel_of`], and its bin: `[px, px + 1)`,
+    /// reaching down to `f32::MIN` for the first pixel and up to `f32::MAX`
+    /// for the last, where `pixel_of` clamps (finite bounds: a coordinate
+    /// inside is finite; beyond them it is computed again).
+    #[cold]
+    fn set_column(&mut self, x: f32) {
+        let px = pixel_of(x, self.x_start, self.pixels_per_angstrom, self.pixels);
+        let last = self.pixels.saturating_sub(1);
+        self.column = px;
+        self.column_lo = if px == 0 { f32::MIN } else { f32::from(px) };
+        self.column_hi = if px >= last {
+            f32::MAX
+        } else {
+            f32::from(px) + 1.0
+        };
     }
 
     /// Ends the pass under way into `image`; returns whether there was one.
@@ -138,13 +183,20 @@ impl<const N: usize> PassRecorder<N> {
         } else {
             f32::NAN
         };
-        for ((v, s), c) in image.values.iter_mut().zip(&self.sum).zip(&self.count) {
+        // Beyond the pass's pixels nothing was recorded (no count: NaN).
+        let pixels = usize::from(self.pixels).min(N);
+        let (line, beyond) = image
+            .values
+            .split_at_mut_checked(pixels)
+            .unwrap_or((&mut [], &mut []));
+        for ((v, s), c) in line.iter_mut().zip(&self.sum).zip(&self.count) {
             *v = if *c > 0 {
                 (*s / f64::from(*c)) as f32
             } else {
                 f32::NAN
             };
         }
+        beyond.fill(f32::NAN);
         true
     }
 

@@ -129,7 +129,11 @@ impl<'de> serde::de::Visitor<'de> for LawValue {
         Ok(None)
     }
     fn visit_some<D: Deserializer<'de>>(self, d: D) -> Result<Self::Value, D::Error> {
-        FeedbackParams::deserialize(Variant { name: self.0, body: d }).map(Some)
+        FeedbackParams::deserialize(Variant {
+            name: self.0,
+            body: d,
+        })
+        .map(Some)
     }
 }
 
@@ -421,7 +425,11 @@ mod tests {
         let f = Path::new("p.json");
         // A misspelled key inside a law: its own line and column.
         let bad = text.replacen("\"dither_amplitude\"", "\"dither_amplitud\"", 1);
-        let line = bad.lines().position(|l| l.contains("dither_amplitud")).unwrap() + 1;
+        let line = bad
+            .lines()
+            .position(|l| l.contains("dither_amplitud"))
+            .unwrap()
+            + 1;
         let e = ParamSet::from_json(f, &bad).unwrap_err().to_string();
         assert!(e.starts_with(&format!("p.json:{line}:")), "{e}");
         assert!(e.contains("unknown field `dither_amplitud`"), "{e}");
@@ -440,7 +448,10 @@ mod tests {
     fn shortest_f32_decimals_are_written() {
         let text = serde_json::to_string(&ParamSet::paper()).unwrap();
         // Tab. III's a_d = 1 mV as 0.001, not 0.0010000000474974513.
-        assert!(text.contains(":0.001,") || text.contains(":0.001}"), "{text}");
+        assert!(
+            text.contains(":0.001,") || text.contains(":0.001}"),
+            "{text}"
+        );
         assert!(!text.contains("0000000"), "{text}");
     }
 

@@ -147,6 +147,12 @@ pub struct SimulateArgs {
     /// Sample period (e.g. 5ms, 50us), 10 µs … 1 s.
     #[arg(long, default_value = "5ms", value_parser = parse_duration)]
     ts: f64,
+    /// Δf noise as a density, Hz/√Hz (one-sided ASD): σ per sample =
+    /// asd·√(1/(2·Ts)), so a faster loop sees more noise per sample, as
+    /// from a real PLL [default: σ = 0.03 Hz per sample at every Ts, the
+    /// paper's; that is 3e-3 at 5 ms].
+    #[arg(long, value_name = "HZ_PER_SQRT_HZ", value_parser = crate::cli::parse_noise_asd)]
+    noise_asd: Option<f64>,
     /// Noise seed.
     #[arg(long, default_value_t = 1)]
     seed: u64,
@@ -211,14 +217,19 @@ pub fn simulate_cmd(a: SimulateArgs) -> Result<(), SimError> {
     let runs = outcome.records();
     let mut files = write_outcome(&a.out, &outcome, cfg.feedforward)?;
     files.push(a.out.join("report.json"));
-    let report = write_report(&a.out, &runs, &files, simulate_report(&cfg, elapsed))?;
+    let report = write_report(
+        &a.out,
+        &runs,
+        &files,
+        simulate_report(&cfg, a.noise_asd, elapsed),
+    )?;
     super::outln(&format!(
-        "sample {}, {}×{} px, {} per dip map, Ts = {} ms, laws {}, seed {}",
+        "sample {}, {}×{} px, {} per dip map, Ts = {}, laws {}, seed {}",
         cfg.sample.name,
         cfg.pixels(),
         cfg.lines(),
         format_duration(cfg.scan_time_s),
-        cfg.ts * 1e3,
+        format_duration(cfg.ts),
         cfg.laws.join(", "),
         cfg.seed
     ));
@@ -236,7 +247,7 @@ pub fn simulate_cmd(a: SimulateArgs) -> Result<(), SimError> {
 }
 
 /// What `report.json` of a simulation says beside its runs.
-fn simulate_report(cfg: &SimConfig, elapsed: f64) -> serde_json::Value {
+fn simulate_report(cfg: &SimConfig, noise_asd: Option<f64>, elapsed: f64) -> serde_json::Value {
     // The parameters every run used, resolved (a law the set does not give
     // runs at sqdm-core's default for the scan, stated here).
     let mut controllers = serde_json::Map::new();
@@ -263,6 +274,7 @@ fn simulate_report(cfg: &SimConfig, elapsed: f64) -> serde_json::Value {
         "params": crate::json::value(&cfg.params),
         "controllers": controllers,
         "plant": crate::json::value(&cfg.plant),
+        "noise_asd_hz_per_sqrt_hz": noise_asd,
         "controller_model": crate::json::value(&cfg.controller_model),
         "front_end": "ideal (no converter quantisation)",
         "elapsed_s": elapsed,
@@ -272,8 +284,6 @@ fn simulate_report(cfg: &SimConfig, elapsed: f64) -> serde_json::Value {
 /// Bounds of a simulation the machine can hold and run, stated in the
 /// errors that enforce them.
 pub mod bounds {
-    /// Sample period, s (sqdm-hal's scan generator: 10 µs … 1 s).
-    pub const TS: (f64, f64) = (1e-5, 1.0);
     /// Side of the scan, Å (sqdm-hal's scan generator).
     pub const SIZE_ANGSTROM: (f64, f64) = (1e-3, 1e7);
     /// Pixels per line: 2 … the feedforward's bins per line
@@ -298,8 +308,10 @@ fn invalid(text: String) -> SimError {
     SimError::Invalid(text)
 }
 
-/// Creates `dir` (the output folder of a run) or refuses it, before any
-/// work: an existing file, a folder that cannot be created or written.
+/// Refuses `dir` as the output folder of a run before any work (without
+/// creating it): an existing file, or a path whose nearest existing
+/// ancestor is a file or a read-only folder. [`create_out_dir`] makes it
+/// once every other check has passed.
 pub fn check_out_dir(flag: &str, dir: &Path) -> Result<(), SimError> {
     if dir.exists() && !dir.is_dir() {
         return Err(invalid(format!(
@@ -307,11 +319,51 @@ pub fn check_out_dir(flag: &str, dir: &Path) -> Result<(), SimError> {
             dir.display()
         )));
     }
-    std::fs::create_dir_all(dir)
-        .map_err(|e| invalid(format!("{flag} {}: cannot create the folder: {e}", dir.display())))?;
+    let mut at = Some(dir);
+    while let Some(p) = at {
+        let probe = if p.as_os_str().is_empty() {
+            Path::new(".")
+        } else {
+            p
+        };
+        if let Ok(meta) = std::fs::metadata(probe) {
+            if !meta.is_dir() {
+                return Err(invalid(format!(
+                    "{flag} {}: {} is a file, not a folder",
+                    dir.display(),
+                    probe.display()
+                )));
+            }
+            if meta.permissions().readonly() {
+                return Err(invalid(format!(
+                    "{flag} {}: {} is read-only",
+                    dir.display(),
+                    probe.display()
+                )));
+            }
+            return Ok(());
+        }
+        at = p.parent();
+    }
+    Ok(())
+}
+
+/// Creates the output folder `dir` (after [`check_out_dir`]) and checks
+/// that a file can be written into it.
+pub fn create_out_dir(flag: &str, dir: &Path) -> Result<(), SimError> {
+    std::fs::create_dir_all(dir).map_err(|e| {
+        invalid(format!(
+            "{flag} {}: cannot create the folder: {e}",
+            dir.display()
+        ))
+    })?;
     let probe = dir.join(format!(".sqdm-write-test-{}", std::process::id()));
-    std::fs::write(&probe, b"")
-        .map_err(|e| invalid(format!("{flag} {}: cannot write into the folder: {e}", dir.display())))?;
+    std::fs::write(&probe, b"").map_err(|e| {
+        invalid(format!(
+            "{flag} {}: cannot write into the folder: {e}",
+            dir.display()
+        ))
+    })?;
     let _ = std::fs::remove_file(&probe);
     Ok(())
 }
@@ -321,13 +373,7 @@ pub fn check_out_dir(flag: &str, dir: &Path) -> Result<(), SimError> {
 /// the options' terms) — before any work.
 pub fn simulate_config(a: &SimulateArgs) -> Result<SimConfig, SimError> {
     check_out_dir("--out", &a.out)?;
-    let (lo, hi) = bounds::TS;
-    if !(lo..=hi).contains(&a.ts) {
-        return Err(invalid(format!(
-            "--ts {}: the sample period must lie in 10 µs … 1 s",
-            flag_duration(a.ts)
-        )));
-    }
+    crate::cli::check_sample_period(a.ts, crate::cli::HOST_TS_RANGE).map_err(invalid)?;
     if let Some(size) = a.size_angstrom {
         let (lo, hi) = bounds::SIZE_ANGSTROM;
         if !(size.is_finite() && (lo..=hi).contains(&size)) {
@@ -358,7 +404,10 @@ pub fn simulate_config(a: &SimulateArgs) -> Result<SimConfig, SimError> {
             }
             let s = user_sample(n, p, a.size_angstrom)?;
             let (w, h) = s.v_neg.shape();
-            if !(plo..=phi).contains(&w) || !(bounds::LINES.0..=bounds::LINES.1).contains(&h) || w * h > bounds::MAP_PIXELS {
+            if !(plo..=phi).contains(&w)
+                || !(bounds::LINES.0..=bounds::LINES.1).contains(&h)
+                || w * h > bounds::MAP_PIXELS
+            {
                 return Err(invalid(format!(
                     "{}: {w}×{h} px: a map may have {plo} … {phi} pixels per line, up to {} lines \
                      and {} pixels in all",
@@ -376,14 +425,19 @@ pub fn simulate_config(a: &SimulateArgs) -> Result<SimConfig, SimError> {
                     "--pixels {pixels}: must lie in {plo} … {phi} (the feedforward holds {phi} bins per line)"
                 )));
             }
-            a.sample
-                .unwrap_or(BuiltIn::Island)
-                .build(pixels, a.size_angstrom.unwrap_or(600.0), &reference)?
+            a.sample.unwrap_or(BuiltIn::Island).build(
+                pixels,
+                a.size_angstrom.unwrap_or(600.0),
+                &reference,
+            )?
         }
     };
     let mut cfg = SimConfig::paper(sample);
     cfg.scan_time_s = a.scan_time;
     cfg.ts = a.ts;
+    if let Some(asd) = a.noise_asd {
+        cfg.plant.noise_sigma = sqdm_core::plant::noise_sigma_for_asd(asd as f32, a.ts as f32);
+    }
     cfg.seed = a.seed;
     cfg.numeric = a.numeric;
     cfg.interpolation = a.interpolation;
@@ -460,6 +514,7 @@ pub fn simulate_config(a: &SimulateArgs) -> Result<SimConfig, SimError> {
             rayon::current_num_threads()
         ));
     }
+    create_out_dir("--out", &a.out)?;
     Ok(cfg)
 }
 
@@ -476,7 +531,7 @@ fn check_timing(cfg: &SimConfig) -> Result<(), SimError> {
         cfg.pixels(),
         flag_duration(cfg.ts)
     );
-    if !(per_pass.round() >= least) {
+    if per_pass.is_nan() || per_pass.round() < least {
         return Err(invalid(format!(
             "--scan-time {}: {what} leave {:.0} sample(s) per pass, fewer than one per pixel: \
              give --scan-time ≥ {} or --ts ≤ {}",
@@ -540,7 +595,11 @@ fn check_run(
         "feedforward.window" if cfg.feedforward && (v as usize) > cfg.pixels() => format!(
             "{} {}: the feedforward's moving mean spans {v} pixels ({}): give at least {v} \
              pixels per line, a smaller feedforward_window, or --feedforward off",
-            if a.vneg.is_some() { "map width" } else { "--pixels" },
+            if a.vneg.is_some() {
+                "map width"
+            } else {
+                "--pixels"
+            },
             cfg.pixels(),
             given("feedforward_window")
         ),

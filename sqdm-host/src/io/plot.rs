@@ -483,7 +483,14 @@ fn draw_map(
             plotters::style::text_anchor::HPos::Center,
             plotters::style::text_anchor::VPos::Center,
         )),
-        (i32_of(w / 2), if opts.subtitle.is_empty() { i32_of(title_h / 2 + 2) } else { 24 }),
+        (
+            i32_of(w / 2),
+            if opts.subtitle.is_empty() {
+                i32_of(title_h / 2 + 2)
+            } else {
+                24
+            },
+        ),
     )?;
     if !opts.subtitle.is_empty() {
         root.draw_text(

@@ -142,52 +142,28 @@ pub fn evolution(
         // The y ranges follow the reference and the traces that kept their
         // dip; a run that lost it is clipped to that range and says so.
         let width = f64::from(base.plant.spectrum.width(dip));
-        let tracked = |pick: &dyn Fn(&(String, (u8, u8, u8), Vec<(f64, f64)>, Vec<(f64, f64)>, bool)) -> &Vec<(f64, f64)>,
-                       with_reference: bool,
-                       fallback: (f64, f64)| {
-            let mut r: Option<(f64, f64)> = None;
-            let mut take = |v: f64| {
-                if v.is_finite() {
-                    r = Some(r.map_or((v, v), |(lo, hi)| (lo.min(v), hi.max(v))));
-                }
-            };
-            if with_reference {
-                reference.iter().for_each(|p| take(p.1));
-            }
-            traces
-                .iter()
-                .filter(|t| !t.4)
-                .for_each(|t| pick(t).iter().for_each(|p| take(p.1)));
-            let (lo, hi) = r.unwrap_or(fallback);
-            let pad = ((hi - lo) * 0.1).max(1e-9);
-            (lo - pad, hi + pad)
-        };
-        let ref_range = reference
-            .iter()
-            .map(|p| p.1)
-            .fold(None, |a: Option<(f64, f64)>, v| Some(a.map_or((v, v), |(l, h)| (l.min(v), h.max(v)))))
-            .unwrap_or((-1.0, 1.0));
-        let vb_range = tracked(&|t| &t.2, true, (ref_range.0 - 3.0 * width, ref_range.1 + 3.0 * width));
-        let err_range = tracked(&|t| &t.3, false, (-3e3 * width, 3e3 * width));
-        let clip = |pts: &[(f64, f64)], (lo, hi): (f64, f64)| -> Vec<(f64, f64)> {
-            pts.iter().map(|&(t, v)| (t, if v.is_nan() { v } else { v.clamp(lo, hi) })).collect()
-        };
-        let mut series = vec![Series::new("reference (spectrum minimum)", reference.clone())
-            .with_style(SeriesStyle::dashed().with_color(0, 0, 0))];
+        let kept = || traces.iter().filter(|t| !t.4);
+        let ref_range = follow_range([reference.as_slice()], (-1.0, 1.0));
+        let vb_range = follow_range(
+            std::iter::once(reference.as_slice()).chain(kept().map(|t| t.2.as_slice())),
+            (ref_range.0 - 3.0 * width, ref_range.1 + 3.0 * width),
+        );
+        let err_range = follow_range(kept().map(|t| t.3.as_slice()), (-3e3 * width, 3e3 * width));
+        let mut series = vec![
+            Series::new("reference (spectrum minimum)", reference.clone())
+                .with_style(SeriesStyle::dashed().with_color(0, 0, 0)),
+        ];
         let mut errors = Vec::new();
         for (name, (r, g, b), pts, err, lost) in &traces {
-            let shown = if *lost {
-                format!("{name}: DIP LOST, clipped to the axis")
-            } else {
-                name.clone()
-            };
+            let (pts, clipped_vb) = clip_to(pts, vb_range);
+            let (err, clipped_err) = clip_to(err, err_range);
+            let shown = trace_label(name, *lost, clipped_vb || clipped_err);
             series.push(
-                Series::new(shown.clone(), clip(pts, vb_range))
+                Series::new(shown.clone(), pts)
                     .with_style(SeriesStyle::line().with_color(*r, *g, *b)),
             );
             errors.push(
-                Series::new(shown, clip(err, err_range))
-                    .with_style(SeriesStyle::line().with_color(*r, *g, *b)),
+                Series::new(shown, err).with_style(SeriesStyle::line().with_color(*r, *g, *b)),
             );
         }
         let label = if dip == Dip::Negative { "V⁻" } else { "V⁺" };
@@ -224,6 +200,51 @@ pub fn evolution(
         serde_json::json!({ "experiment": "evolution", "window_s": [from, until] }),
     )?;
     Ok(runs)
+}
+
+/// The y range of a plot that follows `traces` (finite values only), with
+/// 10 % margins; `fallback` when they hold no finite value.
+pub fn follow_range<'a>(
+    traces: impl IntoIterator<Item = &'a [(f64, f64)]>,
+    fallback: (f64, f64),
+) -> (f64, f64) {
+    let mut r: Option<(f64, f64)> = None;
+    for &(_, v) in traces.into_iter().flatten() {
+        if v.is_finite() {
+            r = Some(r.map_or((v, v), |(lo, hi)| (lo.min(v), hi.max(v))));
+        }
+    }
+    let (lo, hi) = r.unwrap_or(fallback);
+    let pad = ((hi - lo) * 0.1).max(1e-9);
+    (lo - pad, hi + pad)
+}
+
+/// `pts` clamped into `range` (NaN kept: a gap), and whether any was
+/// clamped.
+pub fn clip_to(pts: &[(f64, f64)], (lo, hi): (f64, f64)) -> (Vec<(f64, f64)>, bool) {
+    let mut clipped = false;
+    let out = pts
+        .iter()
+        .map(|&(t, v)| {
+            if v.is_nan() || (lo..=hi).contains(&v) {
+                (t, v)
+            } else {
+                clipped = true;
+                (t, v.clamp(lo, hi))
+            }
+        })
+        .collect();
+    (out, clipped)
+}
+
+/// The legend entry of a trace: a lost dip and a clipped trace say so.
+pub fn trace_label(name: &str, lost: bool, clipped: bool) -> String {
+    match (lost, clipped) {
+        (true, true) => format!("{name}: DIP LOST, clipped at the axis"),
+        (true, false) => format!("{name}: DIP LOST"),
+        (false, true) => format!("{name}: clipped at the axis"),
+        (false, false) => name.to_string(),
+    }
 }
 
 fn hours(s: f64) -> String {
@@ -340,7 +361,9 @@ pub fn scan_time(
     if !lost.is_empty() {
         let style = SeriesStyle::markers().with_color(0, 0, 0);
         let at = |f: fn(&RunRecord) -> f64| -> Vec<(f64, f64)> {
-            lost.iter().map(|x| (x.scan_time_s / 3600.0, f(x))).collect()
+            lost.iter()
+                .map(|x| (x.scan_time_s / 3600.0, f(x)))
+                .collect()
         };
         mse.push(Series::new("dip lost", at(|x| x.mse_mv2)).with_style(style));
         psnr.push(Series::new("dip lost", at(|x| x.psnr_db)).with_style(style));

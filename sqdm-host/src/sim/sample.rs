@@ -57,7 +57,8 @@ impl Sample {
 }
 
 /// The map formats [`read_map_file`] reads, by extension.
-pub const MAP_FORMATS: &str = ".npy (f64/f32), .gsf (Gwyddion), .csv or .txt (comma or whitespace separated)";
+pub const MAP_FORMATS: &str =
+    ".npy (f64/f32), .gsf (Gwyddion), .csv or .txt (comma or whitespace separated)";
 
 /// Reads a 2-D map by its extension: `.gsf` with its own size (`XReal`,
 /// `YReal`) unless `size_angstrom` is given, `.npy` and `.csv`/`.txt` (no
@@ -76,9 +77,7 @@ pub fn read_map_file(path: &Path, size_angstrom: Option<f64>) -> Result<Map2, Si
         "csv" | "txt" => read_csv(path, x_m, x_m).map_err(|e| SimError::Io(e.to_string()))?,
         "npy" => read_npy(path, x_m, x_m).map_err(|e| SimError::Io(e.to_string()))?,
         "gsf" => {
-            let map = read_gsf(path)
-                .map_err(|e| SimError::Io(e.to_string()))?
-                .map;
+            let map = read_gsf(path).map_err(|e| SimError::Io(e.to_string()))?.map;
             if size_angstrom.is_none() {
                 return Ok(map);
             }
@@ -115,7 +114,11 @@ pub fn read_map(path: &Path, size_angstrom: Option<f64>) -> Result<Map2, SimErro
 /// A user sample from two dip maps of the same shape, V⁺ > V⁻ at every
 /// pixel (a swapped pair is refused naming the first pixel where it is
 /// not). `size_angstrom`: see [`read_map_file`].
-pub fn user_sample(vneg: &Path, vpos: &Path, size_angstrom: Option<f64>) -> Result<Sample, SimError> {
+pub fn user_sample(
+    vneg: &Path,
+    vpos: &Path,
+    size_angstrom: Option<f64>,
+) -> Result<Sample, SimError> {
     let v_neg = read_map(vneg, size_angstrom)?;
     let v_pos = read_map(vpos, size_angstrom)?;
     if v_neg.shape() != v_pos.shape() {
