@@ -215,8 +215,7 @@ pub fn simulate_cmd(a: SimulateArgs) -> Result<(), SimError> {
     bar.finish_and_clear();
     let elapsed = started.elapsed().as_secs_f64();
     let runs = outcome.records();
-    let mut files = write_outcome(&a.out, &outcome, cfg.feedforward)?;
-    files.push(a.out.join("report.json"));
+    let files = write_outcome(&a.out, &outcome, cfg.feedforward)?;
     let report = write_report(
         &a.out,
         &runs,
@@ -264,7 +263,8 @@ fn simulate_report(cfg: &SimConfig, noise_asd: Option<f64>, elapsed: f64) -> ser
         "sample": cfg.sample.name,
         "pixels_per_line": cfg.pixels(),
         "lines": cfg.lines(),
-        "size_angstrom": cfg.size_angstrom(),
+        // Å from the map's metres, without the conversion's last-bit noise.
+        "size_angstrom": format!("{:.12e}", cfg.size_angstrom()).parse::<f64>().unwrap_or(f64::NAN),
         "scan_time_s": cfg.scan_time_s,
         "seed": cfg.seed,
         "ts_s": cfg.ts,
@@ -627,6 +627,10 @@ pub fn format_duration(s: f64) -> String {
     } else {
         (s * 1e6, "µs")
     };
+    if v.abs() >= 1e6 && v.is_finite() {
+        // 1e30 h, not thirty-one digits.
+        return format!("{v:.3e} {unit}").replace(".000e", "e");
+    }
     let v = if v.is_finite() && v != 0.0 {
         let k = 10f64.powi(3 - v.abs().log10().floor() as i32);
         (v * k).round() / k

@@ -721,3 +721,36 @@ pub fn headline(
     std::fs::write(dir.join("headline.json"), json).map_err(io_err)?;
     Ok((rows, text))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::{clip_to, follow_range, trace_label};
+
+    #[test]
+    fn the_y_range_follows_the_kept_traces_and_a_runaway_is_clipped_and_marked() {
+        let reference = [(0.0, -1.30), (1.0, -1.30)];
+        let kept = [(0.0, -1.31), (1.0, -1.29)];
+        let runaway = [(0.0, -1.30), (1.0, 7.5), (2.0, f64::NAN)];
+        // The runaway is left out of the range: -1.31 … -1.29 plus 10 %.
+        let (lo, hi) = follow_range([&reference[..], &kept[..]], (-9.0, 9.0));
+        assert!(
+            (lo + 1.312).abs() < 1e-12 && (hi + 1.288).abs() < 1e-12,
+            "{lo} {hi}"
+        );
+        let (pts, clipped) = clip_to(&runaway, (lo, hi));
+        assert!(clipped);
+        assert_eq!(pts[0], (0.0, -1.30));
+        assert_eq!(pts[1], (1.0, hi));
+        assert!(pts[2].1.is_nan(), "a gap stays a gap");
+        assert!(!clip_to(&kept, (lo, hi)).1);
+        assert_eq!(
+            trace_label("ESC", true, true),
+            "ESC: DIP LOST, clipped at the axis"
+        );
+        assert_eq!(trace_label("ESC", false, true), "ESC: clipped at the axis");
+        assert_eq!(trace_label("tracker", false, false), "tracker");
+        // Nothing finite: the fallback, padded.
+        let (lo, hi) = follow_range([&[(0.0, f64::NAN)][..]], (-1.0, 1.0));
+        assert!((lo + 1.2).abs() < 1e-12 && (hi - 1.2).abs() < 1e-12);
+    }
+}

@@ -154,8 +154,8 @@ pub fn write_outcome(
 pub const REPORT_VERSION: u32 = 2;
 
 /// Writes `report.json` into `dir`: its format and version, the units, what
-/// the errors are measured against, the `files` written (`report.json`
-/// itself last), the `runs` and anything in `extra`. Every `f32` is
+/// the errors are measured against, the `files` written (relative to `dir`,
+/// `report.json` itself last), the `runs` and anything in `extra`. Every `f32` is
 /// printed as its shortest decimal ([`crate::json`]).
 pub fn write_report(
     dir: &Path,
@@ -164,8 +164,10 @@ pub fn write_report(
     extra: serde_json::Value,
 ) -> Result<PathBuf, SimError> {
     let path = dir.join("report.json");
-    let mut listed: Vec<String> = files.iter().map(|f| f.display().to_string()).collect();
-    listed.push(path.display().to_string());
+    // Relative to the report's own folder, so the folder can be moved.
+    let name = |f: &PathBuf| f.strip_prefix(dir).unwrap_or(f).display().to_string();
+    let mut listed: Vec<String> = files.iter().map(name).collect();
+    listed.push(name(&path));
     let mut report = serde_json::json!({
         "format": "sqdm report",
         "version": REPORT_VERSION,

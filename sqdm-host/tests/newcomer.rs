@@ -1,0 +1,504 @@
+//! Issue 13, items 3–5 as a newcomer meets them: the tool's own files read
+//! back (sweep CSV with a header into `tune`, `.gsf` into `simulate`, `tune
+//! --json` into `--params`), bad input refused before any work with one
+//! line naming the flag, file:line:column or pixel, the value and the
+//! allowed range, a closed pipe ending quietly, and a `report.json` and
+//! figures that explain themselves.
+#![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
+
+use sqdm_host::io::{write_gsf, write_npy, GsfMeta, Map2};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+fn sqdm(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_sqdm"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn dir(name: &str) -> PathBuf {
+    let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
+        .join("newcomer")
+        .join(name);
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// Fails with exit `code` and exactly one line of stderr, `error: …`,
+/// containing every one of `needles`.
+fn fails_with(out: &Output, code: i32, needles: &[&str]) {
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(code), "{err}");
+    assert_eq!(err.lines().count(), 1, "one line: {err}");
+    assert!(err.starts_with("error: "), "{err}");
+    for n in needles {
+        assert!(err.contains(n), "{n:?} not in {err:?}");
+    }
+}
+
+fn succeeds(out: &Output) -> String {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn report(out: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap()
+}
+
+/// A small, quick simulation into `out` with extra `args` (the tracker
+/// unless they give `--controller`).
+fn small_run(out: &Path, args: &[&str]) -> Output {
+    let mut all = vec!["simulate", "--scan-time", "1min", "--out", s(out)];
+    if !args.contains(&"--controller") {
+        all.extend(["--controller", "tracker"]);
+    }
+    all.extend_from_slice(args);
+    sqdm(&all)
+}
+
+/// A map whose value at (x, y) is `f(x, y)`, `w`×`h` px over 600 Å.
+fn map(w: usize, h: usize, f: impl Fn(usize, usize) -> f64) -> Map2 {
+    let v = (0..h)
+        .flat_map(|y| (0..w).map(move |x| (x, y)))
+        .map(|(x, y)| f(x, y))
+        .collect();
+    Map2::new(w, h, v, 600e-10, 600e-10 * h as f64 / w as f64).unwrap()
+}
+
+#[test]
+fn a_sweep_csv_with_a_header_reads_back_into_tune() {
+    // `ctl sweep --csv` writes a `vb,delta_f` header; `tune --write-sweep`
+    // writes none. Both must give the same fit.
+    let d = dir("sweep");
+    std::fs::create_dir_all(&d).unwrap();
+    let plain = d.join("plain.csv");
+    succeeds(&sqdm(&["tune", "--synthetic", "--write-sweep", s(&plain)]));
+    let body = std::fs::read_to_string(&plain).unwrap();
+    assert!(body.starts_with('-'), "no header: {}", &body[..40]);
+    let headed = d.join("headed.csv");
+    std::fs::write(&headed, format!("vb,delta_f\n{body}")).unwrap();
+    let fit = |p: &Path| -> serde_json::Value {
+        let o = sqdm(&["tune", "--sweep", s(p), "--json"]);
+        serde_json::from_str::<serde_json::Value>(&succeeds(&o)).unwrap()["fit"].clone()
+    };
+    let (a, b) = (fit(&plain), fit(&headed));
+    assert_eq!(a["points"], b["points"]);
+    assert_eq!(a["v_neg"], b["v_neg"]);
+    // The synthetic sweep's dips (paper: V⁻ ≈ −1.3 V, V⁺ ≈ 0.56 V).
+    assert!((a["v_neg"].as_f64().unwrap() + 1.3).abs() < 0.01, "{a}");
+}
+
+#[test]
+fn gsf_maps_read_back_into_simulate_with_their_own_size() {
+    let d = dir("gsf");
+    std::fs::create_dir_all(&d).unwrap();
+    // A .gsf written here, 12×10 px over 300 Å: simulate takes its size.
+    let (w, h) = (12, 10);
+    let neg = map(w, h, |x, y| -1.3 + 0.001 * x as f64 + 0.0005 * y as f64);
+    let pos = map(w, h, |x, _| 0.56 - 0.001 * x as f64);
+    let (neg, pos) = (
+        neg.with_real_size(300e-10, 250e-10).unwrap(),
+        pos.with_real_size(300e-10, 250e-10).unwrap(),
+    );
+    write_gsf(d.join("n.gsf"), &neg, &GsfMeta::titled("V-")).unwrap();
+    write_gsf(d.join("p.gsf"), &pos, &GsfMeta::titled("V+")).unwrap();
+    let out = d.join("run1");
+    succeeds(&small_run(
+        &out,
+        &["--vneg", s(&d.join("n.gsf")), "--vpos", s(&d.join("p.gsf"))],
+    ));
+    let r = report(&out);
+    assert_eq!(r["pixels_per_line"], 12);
+    assert_eq!(r["lines"], 10);
+    assert!(
+        (r["size_angstrom"].as_f64().unwrap() - 300.0).abs() < 1e-6,
+        "{}",
+        r["size_angstrom"]
+    );
+    // The .gsf files that run wrote read back in turn.
+    let again = d.join("run2");
+    succeeds(&small_run(
+        &again,
+        &[
+            "--vneg",
+            s(&out.join("neg_tracker_ff.gsf")),
+            "--vpos",
+            s(&out.join("pos_tracker_ff.gsf")),
+        ],
+    ));
+    assert_eq!(report(&again)["pixels_per_line"], 12);
+}
+
+#[test]
+fn tune_json_output_reads_back_as_params() {
+    let d = dir("tune-json");
+    std::fs::create_dir_all(&d).unwrap();
+    let doc = succeeds(&sqdm(&["tune", "--synthetic", "--json"]));
+    let file = d.join("tune.json");
+    std::fs::write(&file, &doc).unwrap();
+    let out = d.join("run");
+    let o = small_run(&out, &["--pixels", "16", "--params", s(&file)]);
+    succeeds(&o);
+    // The run used the document's `params` as they are.
+    let doc: serde_json::Value = serde_json::from_str(&doc).unwrap();
+    assert_eq!(report(&out)["params"], doc["params"]);
+    // The ESC and STC sections are not used by a tracker run: a warning.
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("warning: ")
+            && err.contains("neg.esc")
+            && err.contains("pos.stc")
+            && err.contains("not used"),
+        "{err}"
+    );
+}
+
+#[test]
+fn unknown_keys_in_a_params_file_are_refused_at_their_position() {
+    let d = dir("unknown-key");
+    std::fs::create_dir_all(&d).unwrap();
+    let good = d.join("good.json");
+    succeeds(&sqdm(&["tune", "--synthetic", "--write-params", s(&good)]));
+    let text = std::fs::read_to_string(&good).unwrap().replacen(
+        "\"dither_amplitude\"",
+        "\"dither_amplitud\"",
+        1,
+    );
+    // Where the misspelled key is, found here from the text.
+    let (line, l) = text
+        .lines()
+        .enumerate()
+        .find(|(_, l)| l.contains("dither_amplitud\""))
+        .unwrap();
+    // serde_json points at the key's closing quote (1-based).
+    let column = l.find("\":").unwrap() + 1;
+    let bad = d.join("bad.json");
+    std::fs::write(&bad, &text).unwrap();
+    let out = d.join("run");
+    for controller in ["esc", "tracker"] {
+        let o = sqdm(&[
+            "simulate",
+            "--controller",
+            controller,
+            "--params",
+            s(&bad),
+            "--out",
+            s(&out),
+        ]);
+        fails_with(
+            &o,
+            1,
+            &[
+                &format!("{}:{}:{column}: ", s(&bad), line + 1),
+                "unknown field `dither_amplitud`",
+                "`dither_amplitude`",
+            ],
+        );
+    }
+    assert!(!out.exists(), "refused before any work");
+}
+
+#[test]
+fn a_wrong_law_section_is_refused_even_when_the_run_does_not_use_it() {
+    let d = dir("stc-section");
+    std::fs::create_dir_all(&d).unwrap();
+    let good = d.join("good.json");
+    succeeds(&sqdm(&["tune", "--synthetic", "--write-params", s(&good)]));
+    let mut p: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&good).unwrap()).unwrap();
+    // The STC on the negative dip's outer slope (reference on the wrong side).
+    p["neg"]["stc"]["reference"] = serde_json::json!({ "dip_widths": -1.0 });
+    let bad = d.join("bad.json");
+    std::fs::write(&bad, serde_json::to_string_pretty(&p).unwrap()).unwrap();
+    let out = d.join("run");
+    for controller in ["stc", "tracker"] {
+        fails_with(
+            &sqdm(&[
+                "simulate",
+                "--controller",
+                controller,
+                "--params",
+                s(&bad),
+                "--out",
+                s(&out),
+            ]),
+            1,
+            &[
+                "STC on the neg dip",
+                "stc.reference = -1",
+                "outer slope",
+                s(&bad),
+            ],
+        );
+    }
+    assert!(!out.exists());
+}
+
+#[test]
+fn scan_sizes_beyond_the_stated_bounds_are_refused_before_any_work() {
+    let d = dir("bounds");
+    let o = s(&d);
+    for (args, says) in [
+        (
+            vec!["--scan-time", "1e6h"],
+            vec![
+                "--scan-time 1e6h: ",
+                "at most 4.29e9",
+                "give --scan-time ≤ 5965h",
+            ],
+        ),
+        (
+            vec!["--scan-time", "1e30h"],
+            vec!["--scan-time 1e30h: ", "at most 4.29e9"],
+        ),
+        (
+            vec!["--pixels", "20", "--scan-time", "1s"],
+            vec!["--scan-time 1s: ", "fewer than one per pixel"],
+        ),
+        (
+            vec!["--pixels", "5000"],
+            vec!["--pixels 5000: must lie in 2 … 1024"],
+        ),
+        (
+            vec!["--pixels", "3"],
+            vec!["--pixels 3: ", "spans 5 pixels", "--feedforward off"],
+        ),
+        (
+            vec!["--size-angstrom", "1e9"],
+            vec!["--size-angstrom 1000000000: ", "must lie in 0.001 … 1e7 Å"],
+        ),
+    ] {
+        let mut all = vec!["simulate", "--out", o];
+        all.extend(args);
+        let started = Instant::now();
+        fails_with(&sqdm(&all), 1, &says);
+        assert!(started.elapsed() < Duration::from_secs(5));
+    }
+    assert!(!d.exists(), "nothing written");
+}
+
+#[test]
+fn an_output_path_that_is_a_file_is_refused_before_the_simulation() {
+    let d = dir("out-file");
+    std::fs::create_dir_all(&d).unwrap();
+    let file = d.join("afile");
+    std::fs::write(&file, b"keep me").unwrap();
+    // 500 h of 20 px would take minutes: the refusal comes at once.
+    let started = Instant::now();
+    fails_with(
+        &sqdm(&[
+            "simulate",
+            "--pixels",
+            "20",
+            "--scan-time",
+            "500h",
+            "--out",
+            s(&file),
+        ]),
+        1,
+        &[&format!("--out {}: exists and is not a folder", s(&file))],
+    );
+    assert!(started.elapsed() < Duration::from_secs(5));
+    assert_eq!(std::fs::read(&file).unwrap(), b"keep me");
+    // A folder below a file.
+    let below = file.join("sub");
+    fails_with(
+        &sqdm(&["simulate", "--out", s(&below)]),
+        1,
+        &[&format!("--out {}: ", s(&below)), "is a file, not a folder"],
+    );
+}
+
+#[test]
+fn bad_user_maps_are_refused_naming_the_pixel() {
+    let d = dir("maps");
+    std::fs::create_dir_all(&d).unwrap();
+    let neg = map(8, 8, |x, _| -1.3 + 0.001 * x as f64);
+    let pos = map(8, 8, |_, y| 0.56 + 0.001 * y as f64);
+    let mut holed = neg.data().to_vec();
+    holed[8 * 5 + 3] = f64::NAN; // (x, y) = (3, 5)
+    let holed = Map2::new(8, 8, holed, 600e-10, 600e-10).unwrap();
+    for (name, m) in [("neg", &neg), ("pos", &pos), ("holed", &holed)] {
+        write_npy(d.join(format!("{name}.npy")), m).unwrap();
+    }
+    let (n, p, h) = (d.join("neg.npy"), d.join("pos.npy"), d.join("holed.npy"));
+    let out = d.join("run");
+    // Swapped: V⁺ below V⁻ at the first pixel.
+    fails_with(
+        &small_run(&out, &["--vneg", s(&p), "--vpos", s(&n)]),
+        1,
+        &["pixel (x, y) = (0, 0)", "is not above V⁻", "swapped?"],
+    );
+    fails_with(
+        &small_run(&out, &["--vneg", s(&h), "--vpos", s(&p)]),
+        1,
+        &[
+            &format!("{}: pixel (x, y) = (3, 5) is NaN", s(&h)),
+            "must be finite",
+        ],
+    );
+    for flag in [["--pixels", "16"], ["--sample", "island"]] {
+        fails_with(
+            &small_run(&out, &["--vneg", s(&n), "--vpos", s(&p), flag[0], flag[1]]),
+            1,
+            &[&format!("{} applies to built-in samples", flag[0])],
+        );
+    }
+    assert!(!out.exists());
+    // The same maps the right way round run.
+    succeeds(&small_run(&out, &["--vneg", s(&n), "--vpos", s(&p)]));
+}
+
+#[test]
+fn a_reader_that_closes_the_pipe_first_ends_the_run_quietly() {
+    for (i, args) in [
+        vec!["demo"],
+        vec!["tune", "--synthetic"],
+        vec!["simulate", "--pixels", "16", "--scan-time", "1min"],
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let out = dir(&format!("pipe-{i}"));
+        let mut all = args.clone();
+        if all[0] == "simulate" {
+            all.extend(["--controller", "tracker", "--out", s(&out)]);
+        }
+        let mut child = Command::new(env!("CARGO_BIN_EXE_sqdm"))
+            .args(&all)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        // Close the read end before the tool writes anything (`| true`).
+        drop(child.stdout.take());
+        let o = child.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(0), "{args:?}: {err}");
+        assert!(
+            !err.contains("panicked") && !err.contains("Broken pipe"),
+            "{err}"
+        );
+        if all[0] == "simulate" {
+            // The work was done before the summary: the files are there.
+            assert!(out.join("report.json").exists());
+        }
+    }
+}
+
+#[test]
+fn report_json_explains_itself() {
+    let out = dir("report");
+    succeeds(&small_run(
+        &out,
+        &["--pixels", "16", "--controller", "esc,tracker"],
+    ));
+    let text = std::fs::read_to_string(out.join("report.json")).unwrap();
+    let r: serde_json::Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(r["format"], "sqdm report");
+    assert_eq!(r["version"], 2);
+    assert!(r["units"]["*_mv2"].is_string() && r["units"]["maps"].is_string());
+    assert!(r["errors_against"].as_object().unwrap().len() >= 3);
+    // Every file listed exists, is listed once, and every file in the
+    // folder is listed.
+    let files: Vec<&str> = r["files"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f.as_str().unwrap())
+        .collect();
+    let mut on_disk: Vec<String> = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    on_disk.sort();
+    let mut listed: Vec<String> = files.iter().map(|f| f.to_string()).collect();
+    listed.sort();
+    assert_eq!(listed, on_disk);
+    assert_eq!(files.last(), Some(&"report.json"));
+    // One meaning of pixels: per line and lines, at the top and in runs.
+    assert_eq!(
+        (r["pixels_per_line"].as_u64(), r["lines"].as_u64()),
+        (Some(16), Some(16))
+    );
+    for run in r["runs"].as_array().unwrap() {
+        assert!(run.get("pixels").is_none(), "{run}");
+        assert_eq!(run["pixels_per_line"], 16);
+        assert_eq!(run["lines"], 16);
+        if run["dip"] != "potential" {
+            // The tracker's parameters for tracker runs, not null.
+            let law = run["controller"].as_str().unwrap();
+            assert!(run["feedback"][law].is_object(), "{run}");
+        }
+    }
+    assert_eq!(
+        r["controllers"]["neg"]["tracker"]["feedback"]["tracker"]["bandwidth"],
+        20.0
+    );
+    // Tab. III's a_d = 1 mV is printed as 0.001 (shortest f32 decimal).
+    assert_eq!(
+        r["params"]["neg"]["esc"]["dither_amplitude"].to_string(),
+        "0.001"
+    );
+    assert!(!text.contains("0000000"), "f32 noise in report.json");
+}
+
+#[test]
+fn map_titles_name_sample_controller_scan_time_and_psnr() {
+    let out = dir("titles");
+    succeeds(&small_run(&out, &["--pixels", "16"]));
+    let r = report(&out);
+    let phi = r["runs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|x| x["dip"] == "potential")
+        .unwrap()
+        .clone();
+    // The .gsf carries the figure's title and subtitle as its Title.
+    let gsf = std::fs::read(out.join("phi_tracker_ff.gsf")).unwrap();
+    let header = String::from_utf8_lossy(&gsf[..gsf.iter().position(|&b| b == 0).unwrap()]);
+    let title = header
+        .lines()
+        .find_map(|l| l.strip_prefix("Title = "))
+        .unwrap();
+    let psnr = format!("PSNR {:.2} dB", phi["psnr_db"].as_f64().unwrap());
+    for needle in [
+        "Φ*",
+        "tracker+FF",
+        "sample island",
+        "16×16 px",
+        "1 min per dip map",
+        &psnr,
+    ] {
+        assert!(title.contains(needle), "{needle:?} not in {title:?}");
+    }
+}
+
+#[test]
+fn ctl_exit_codes_are_distinct_per_cause() {
+    // A command line that does not parse: 4 under ctl (2 is "the board
+    // refused" there, sqdm-host/docs/link.md), clap's 2 elsewhere.
+    let o = sqdm(&["ctl", "--port", "tcp://127.0.0.1:1", "--bogus", "status"]);
+    assert_eq!(o.status.code(), Some(4), "{o:?}");
+    assert!(String::from_utf8_lossy(&o.stderr).contains("'--bogus'"));
+    assert_eq!(sqdm(&["simulate", "--bogus"]).status.code(), Some(2));
+    // The link failed (nothing listens on port 1): 3, with the JSON.
+    let o = sqdm(&["ctl", "--port", "tcp://127.0.0.1:1", "status"]);
+    assert_eq!(o.status.code(), Some(3), "{o:?}");
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["error"]["kind"], "link");
+    fails_with(&o, 3, &["cannot open 127.0.0.1:1"]);
+    // Help is not an error.
+    assert_eq!(sqdm(&["ctl", "--help"]).status.code(), Some(0));
+}
