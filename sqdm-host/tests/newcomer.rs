@@ -502,3 +502,102 @@ fn ctl_exit_codes_are_distinct_per_cause() {
     // Help is not an error.
     assert_eq!(sqdm(&["ctl", "--help"]).status.code(), Some(0));
 }
+
+#[test]
+fn experiments_check_their_output_folder_and_scan_time_first() {
+    let d = dir("experiment");
+    std::fs::create_dir_all(&d).unwrap();
+    let file = d.join("afile");
+    std::fs::write(&file, b"").unwrap();
+    fails_with(
+        &sqdm(&["experiment", "images", "--out", s(&file)]),
+        1,
+        &[&format!("--out {}: exists and is not a folder", s(&file))],
+    );
+    let out = d.join("run");
+    fails_with(
+        &sqdm(&[
+            "experiment",
+            "images",
+            "--scan-time",
+            "1e6h",
+            "--out",
+            s(&out),
+        ]),
+        1,
+        &["--scan-time 1e6h: ", "at most 4.29e9"],
+    );
+    assert!(!out.exists());
+}
+
+#[test]
+fn a_long_run_is_announced_before_it_starts() {
+    // 1000 h of 20 px: ≈ 4e9 samples; the estimate comes first on stderr.
+    let out = dir("long");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_sqdm"))
+        .args([
+            "simulate",
+            "--pixels",
+            "20",
+            "--scan-time",
+            "1000h",
+            "--out",
+        ])
+        .arg(&out)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufRead::read_line(
+        &mut std::io::BufReader::new(child.stderr.take().unwrap()),
+        &mut line,
+    )
+    .unwrap();
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(
+        line.starts_with("note: 6 scans of 7.20e8 samples each: about "),
+        "{line}"
+    );
+}
+
+#[test]
+fn png_and_gsf_put_the_first_scan_line_at_the_top() {
+    // Rows 0 … 3 (the first lines scanned) high, rows 4 … 11 low.
+    let d = dir("orientation");
+    std::fs::create_dir_all(&d).unwrap();
+    let m = map(12, 12, |_, y| if y < 4 { 1.0 } else { 0.0 });
+    sqdm_host::sim::output::write_map_files(
+        &d,
+        "m",
+        &m,
+        "orientation",
+        "",
+        sqdm_host::io::Colormap::Viridis,
+    )
+    .unwrap();
+    // The .gsf holds row 0 first (Gwyddion draws it at the top).
+    let gsf = sqdm_host::io::read_gsf(d.join("m.gsf")).unwrap().map;
+    assert_eq!(gsf.data()[0], 1.0);
+    assert_eq!(gsf.data()[12 * 11], 0.0);
+    // The PNG: down the middle column, viridis' top colour (high) above
+    // its bottom colour (low), a third of the map's height against two.
+    let png = image::open(d.join("m.png")).unwrap().to_rgb8();
+    let x = png.width() / 2;
+    let near = |p: &image::Rgb<u8>, c: [i32; 3]| {
+        p.0.iter()
+            .zip(c)
+            .all(|(&a, b)| (i32::from(a) - b).abs() < 30)
+    };
+    let rows = |c: [i32; 3]| -> Vec<u32> {
+        (0..png.height())
+            .filter(|&y| near(png.get_pixel(x, y), c))
+            .collect()
+    };
+    let (high, low) = (rows([253, 231, 37]), rows([68, 1, 84]));
+    assert!(!high.is_empty() && !low.is_empty());
+    assert!(high.last() < low.first(), "high {high:?} low {low:?}");
+    let ratio = low.len() as f64 / high.len() as f64;
+    assert!((ratio - 2.0).abs() < 0.2, "{ratio}");
+}

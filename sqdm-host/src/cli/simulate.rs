@@ -46,9 +46,11 @@ pub struct ExperimentArgs {
 
 /// Runs `sqdm experiment`.
 pub fn experiment_cmd(a: ExperimentArgs) -> Result<(), SimError> {
-    if !(2..=1024).contains(&a.pixels) {
+    check_out_dir("--out", &a.out)?;
+    let (plo, phi) = bounds::PIXELS;
+    if !(plo..=phi).contains(&a.pixels) {
         return Err(SimError::Invalid(format!(
-            "--pixels {}: must lie in 2..=1024",
+            "--pixels {}: must lie in {plo} … {phi} (the feedforward holds {phi} bins per line)",
             a.pixels
         )));
     }
@@ -58,6 +60,10 @@ pub fn experiment_cmd(a: ExperimentArgs) -> Result<(), SimError> {
     let mut cfg = SimConfig::paper(sample);
     cfg.scan_time_s = a.scan_time;
     cfg.seed = a.seed;
+    if a.which != Experiment::ScanTime {
+        check_timing(&cfg)?;
+    }
+    create_out_dir("--out", &a.out)?;
     // The bar counts samples of the scans; its total is an estimate for `all`.
     let per_sim = cfg.total_samples();
     let sims = match a.which {
