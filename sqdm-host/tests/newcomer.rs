@@ -55,10 +55,13 @@ fn report(out: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap()
 }
 
-/// A small, quick simulation into `out` with extra `args` (the tracker
-/// unless they give `--controller`).
+/// A small, quick simulation into `out` with extra `args` (1 min of the
+/// tracker unless they give `--scan-time` or `--controller`).
 fn small_run(out: &Path, args: &[&str]) -> Output {
-    let mut all = vec!["simulate", "--scan-time", "1min", "--out", s(out)];
+    let mut all = vec!["simulate", "--out", s(out)];
+    if !args.contains(&"--scan-time") {
+        all.extend(["--scan-time", "1min"]);
+    }
     if !args.contains(&"--controller") {
         all.extend(["--controller", "tracker"]);
     }
@@ -600,4 +603,74 @@ fn png_and_gsf_put_the_first_scan_line_at_the_top() {
     assert!(high.last() < low.first(), "high {high:?} low {low:?}");
     let ratio = low.len() as f64 / high.len() as f64;
     assert!((ratio - 2.0).abs() < 0.2, "{ratio}");
+}
+
+#[test]
+fn potential_reads_what_simulate_and_recordings_write() {
+    let d = dir("potential");
+    let run = d.join("run");
+    succeeds(&small_run(&run, &["--pixels", "16", "--scan-time", "5min"]));
+    let phi = sqdm_host::io::read_npy(run.join("phi_tracker_ff.npy"), 1.0, 1.0).unwrap();
+    let potential = |neg: &Path, pos: &Path, stem: &str| -> Map2 {
+        let out = d.join(stem);
+        succeeds(&sqdm(&[
+            "potential",
+            "--vneg",
+            s(neg),
+            "--vpos",
+            s(pos),
+            "--out",
+            s(&out),
+        ]));
+        sqdm_host::io::read_npy(out.with_extension("npy"), 1.0, 1.0).unwrap()
+    };
+    // From the .npy maps: simulate's own Φ*, to the bit.
+    let n = run.join("neg_tracker_ff.npy");
+    let p = run.join("pos_tracker_ff.npy");
+    assert_eq!(potential(&n, &p, "from_npy").data(), phi.data());
+    // From the .gsf maps (f32): within f32 rounding of ~0.2 V.
+    let g = potential(
+        &run.join("neg_tracker_ff.gsf"),
+        &run.join("pos_tracker_ff.gsf"),
+        "from_gsf",
+    );
+    let worst = g
+        .data()
+        .iter()
+        .zip(phi.data())
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    assert!(worst < 1e-6, "{worst}");
+    // From numpy.savetxt's default layout ("%.18e", space separated).
+    let txt = |src: &Path, name: &str| -> PathBuf {
+        let m = sqdm_host::io::read_npy(src, 1.0, 1.0).unwrap();
+        let text: String = m
+            .data()
+            .chunks(m.width())
+            .map(|row| {
+                let cells: Vec<String> = row.iter().map(|v| format!("{v:.18e}")).collect();
+                cells.join(" ") + "\n"
+            })
+            .collect();
+        let path = d.join(name);
+        std::fs::write(&path, text).unwrap();
+        path
+    };
+    let t = potential(&txt(&n, "n.txt"), &txt(&p, "p.txt"), "from_txt");
+    assert_eq!(t.data(), phi.data());
+    // A recording's empty pixel (NaN) stays empty, the rest is computed.
+    let mut holed = sqdm_host::io::read_npy(&n, 600e-10, 600e-10)
+        .unwrap()
+        .data()
+        .to_vec();
+    holed[16 * 2 + 7] = f64::NAN;
+    let holed_path = d.join("holed.npy");
+    write_npy(
+        &holed_path,
+        &Map2::new(16, 16, holed, 600e-10, 600e-10).unwrap(),
+    )
+    .unwrap();
+    let h = potential(&holed_path, &p, "from_recording");
+    assert!(h.data()[16 * 2 + 7].is_nan());
+    assert_eq!(h.data()[0], phi.data()[0]);
 }
