@@ -357,6 +357,18 @@ fn bad_user_maps_are_refused_naming_the_pixel() {
             &[&format!("{} applies to built-in samples", flag[0])],
         );
     }
+    // Beyond the stated bounds: 1 100 pixels per line.
+    let (wide_n, wide_p) = (d.join("wide_n.npy"), d.join("wide_p.npy"));
+    write_npy(&wide_n, &map(1100, 2, |_, _| -1.3)).unwrap();
+    write_npy(&wide_p, &map(1100, 2, |_, _| 0.56)).unwrap();
+    fails_with(
+        &small_run(&out, &["--vneg", s(&wide_n), "--vpos", s(&wide_p)]),
+        1,
+        &[
+            &format!("{}: 1100×2 px: ", s(&wide_n)),
+            "2 … 1024 pixels per line",
+        ],
+    );
     assert!(!out.exists());
     // The same maps the right way round run.
     succeeds(&small_run(&out, &["--vneg", s(&n), "--vpos", s(&p)]));
