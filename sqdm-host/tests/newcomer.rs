@@ -686,3 +686,57 @@ fn potential_reads_what_simulate_and_recordings_write() {
     assert!(h.data()[16 * 2 + 7].is_nan());
     assert_eq!(h.data()[0], phi.data()[0]);
 }
+
+#[test]
+fn malformed_inputs_name_their_position_once() {
+    let d = dir("malformed");
+    std::fs::create_dir_all(&d).unwrap();
+    let out = d.join("run");
+    let syn = d.join("syn.json");
+    std::fs::write(&syn, "{\"neg\": {,}").unwrap();
+    let o = sqdm(&["simulate", "--params", s(&syn), "--out", s(&out)]);
+    fails_with(&o, 1, &[&format!("{}:1:10: key must be a string", s(&syn))]);
+    // The position once, as file:line:column, not again in serde's words.
+    assert!(!String::from_utf8_lossy(&o.stderr).contains(" at line "));
+    let csv = d.join("m.csv");
+    std::fs::write(&csv, "1,2\n3,x\n").unwrap();
+    fails_with(
+        &sqdm(&[
+            "simulate",
+            "--vneg",
+            s(&csv),
+            "--vpos",
+            s(&csv),
+            "--out",
+            s(&out),
+        ]),
+        1,
+        &[&format!("{}:2:2: \"x\" is not a number", s(&csv))],
+    );
+    let other = d.join("m.xyz");
+    std::fs::write(&other, "").unwrap();
+    fails_with(
+        &sqdm(&[
+            "simulate",
+            "--vneg",
+            s(&other),
+            "--vpos",
+            s(&other),
+            "--out",
+            s(&out),
+        ]),
+        1,
+        &[
+            &format!("{}: unknown map format (use .npy", s(&other)),
+            ".gsf",
+            ".txt",
+        ],
+    );
+    let missing = d.join("missing.json");
+    fails_with(
+        &sqdm(&["simulate", "--params", s(&missing), "--out", s(&out)]),
+        1,
+        &[&format!("{}: No such file", s(&missing))],
+    );
+    assert!(!out.exists());
+}
