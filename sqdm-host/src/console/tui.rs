@@ -11,7 +11,10 @@
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
-use ratatui::crossterm::event::{self, Event as TermEvent, KeyCode, KeyEventKind};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use ratatui::crossterm::event::{self, Event as TermEvent, KeyCode, KeyEventKind, KeyModifiers};
 use ratatui::layout::{Constraint, Layout, Rect};
 use ratatui::style::{Color, Modifier, Style};
 use ratatui::symbols::Marker;
@@ -488,25 +491,47 @@ fn bounds(values: impl Iterator<Item = f64>) -> (f64, f64) {
     (lo - pad, hi + pad)
 }
 
-/// Runs the console on `client` in the terminal until `q` (or Ctrl-C);
-/// the terminal is restored whatever happens.
+/// Whether a key press ends the console whatever it is doing: Ctrl-C or
+/// Ctrl-D (the terminal is in raw mode, so Ctrl-C arrives as a key, not
+/// as SIGINT).
+pub fn is_interrupt(code: KeyCode, modifiers: KeyModifiers) -> bool {
+    modifiers.contains(KeyModifiers::CONTROL) && matches!(code, KeyCode::Char('c' | 'd'))
+}
+
+/// Runs the console on `client` in the terminal until `q`, Ctrl-C, or
+/// SIGTERM/SIGHUP/SIGINT; the terminal is restored whatever happens (a
+/// panic too: ratatui's hook).
 pub fn run(client: Client, window: f64) -> Result<(), LinkError> {
     let mut console = Console::new(client, window)?;
+    // A signal only raises this flag; the loop sees it within one frame
+    // and leaves through the same restore as `q`.
+    let stop = Arc::new(AtomicBool::new(false));
+    for signal in [
+        signal_hook::consts::SIGTERM,
+        signal_hook::consts::SIGHUP,
+        signal_hook::consts::SIGINT,
+    ] {
+        signal_hook::flag::register(signal, Arc::clone(&stop))
+            .map_err(|e| LinkError::Invalid(format!("cannot watch signal {signal}: {e}")))?;
+    }
     let mut terminal = ratatui::init();
     let result = (|| -> Result<(), LinkError> {
-        loop {
+        while !stop.load(Ordering::Relaxed) {
             console.update(Duration::from_millis(30))?;
             terminal
                 .draw(|f| console.draw(f))
                 .map_err(|e| LinkError::Invalid(e.to_string()))?;
             while event::poll(Duration::ZERO).unwrap_or(false) {
                 if let Ok(TermEvent::Key(k)) = event::read() {
-                    if k.kind == KeyEventKind::Press && !console.key(k.code) {
+                    if k.kind == KeyEventKind::Press
+                        && (is_interrupt(k.code, k.modifiers) || !console.key(k.code))
+                    {
                         return Ok(());
                     }
                 }
             }
         }
+        Ok(())
     })();
     ratatui::restore();
     result
