@@ -79,6 +79,23 @@ impl<T: Real> FirstOrder<T> {
         })
     }
 
+    /// A section with corner `omega` (rad/s) discretised by backward Euler,
+    /// `b = ω·Ts/(1 + ω·Ts)`: its delay at low frequency is the continuous
+    /// pole's, 1/ω, at every Ts (the step-invariant `b` of [`Self::new`]
+    /// has (e^(ω·Ts) − 1)⁻¹·Ts, 0.58/ω at ω·Ts = 1), which is what a filter
+    /// inside a loop designed in continuous time needs. Stable for any ω:
+    /// a corner beyond Nyquist passes the input nearly unchanged.
+    pub fn backward_euler(field: &'static str, omega: f32, ts: f32) -> Result<Self, ParamError> {
+        ParamError::check("ts", ts, TS_RANGE.0, TS_RANGE.1)?;
+        ParamError::check(field, omega, 1e-6, f32::MAX)?;
+        let x = (omega as f64) * (ts as f64);
+        Ok(Self {
+            a: level(field, omega, (1.0 / (1.0 + x)) as f32)?,
+            b: coefficient(field, omega, (x / (1.0 + x)) as f32)?,
+            corner: Corner { omega, ts },
+        })
+    }
+
     /// The design this section was built from.
     pub fn corner(&self) -> Corner {
         self.corner
@@ -169,6 +186,32 @@ pub fn continuous_highpass(omega_c: f64, omega: f64) -> Complex {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn backward_euler_has_the_continuous_poles_delay() {
+        // ω·Ts = 1: b = 1/2, and a ramp x[n] = n lags by exactly 1/ω in
+        // steady state (the continuous first-order lag), where the
+        // step-invariant section lags by 0.58/ω.
+        let ts = 1e-3f32;
+        let f = FirstOrder::<f32>::backward_euler("test", 1000.0, ts).unwrap();
+        let mut y = 0.0f32;
+        assert_eq!(f.lowpass_current(&mut y, 1.0), 0.5);
+        let mut y = 0.0f32;
+        let mut out = 0.0;
+        for n in 1..=200 {
+            out = f.lowpass_current(&mut y, n as f32);
+        }
+        assert!(
+            (200.0 - out - 1.0).abs() < 1e-3,
+            "lag {} samples",
+            200.0 - out
+        );
+        // Stable beyond Nyquist (ω·Ts = 10): passes nearly unchanged.
+        let fast = FirstOrder::<f32>::backward_euler("test", 10_000.0, ts).unwrap();
+        let mut y = 0.0f32;
+        assert!((fast.lowpass_current(&mut y, 1.0) - 10.0 / 11.0).abs() < 1e-6);
+        assert!(FirstOrder::<f32>::backward_euler("test", -1.0, ts).is_err());
+    }
 
     #[test]
     fn step_responses_match_continuous_exactly() {

@@ -38,8 +38,8 @@
 //!    Two poles, not one, because the slew limit bounds a *rate*: white
 //!    noise of density A through one pole has a derivative of unbounded
 //!    variance (its per-sample step grows as 1/√Ts against a limit that
-//!    shrinks as Ts, which lost the dip at 100 µs under a constant noise
-//!    density), through two poles a derivative of RMS A·√(ω_r³/8): with
+//!    shrinks as Ts: at 100 µs under a constant noise density every pixel
+//!    of the negative dip was flagged recovering, Φ* 34.8 dB), through two poles a derivative of RMS A·√(ω_r³/8): with
 //!    A = 3 mHz/√Hz, λ = 20 s⁻¹ (ω_r = 400 s⁻¹) and Kp ≈ 0.07 V/Hz about
 //!    0.6 V/s, inside the 5 V/s limit at every sample rate.
 //!
@@ -91,20 +91,19 @@ pub const DETECT_TIME_S: f32 = 0.5e-3;
 /// 1.12, 14.8 and 24·λ) and cut the proportional path's noise above ω_r
 /// by 40 dB per decade. Measured on the island (`sqdm simulate
 /// --controller tracker`): against no roll-off, 2 h unchanged (76.0 dB),
-/// 15 min 60.1 against 60.7 dB; with 10·λ 15 min fell to 57.5 dB (the
-/// extra lag at the fast scan), with 40·λ the slew limit acted again at
-/// 50 µs under a constant noise density (56.2 against 59.2 dB, 50 px,
-/// 10 min). Above Nyquist (λ·Ts > π/20) the corner is beyond what the
-/// sampled loop can resolve and the discrete filter passes the error
-/// nearly unchanged, which is what a loop that slow needs.
+/// 15 min 60.1 against 60.7 dB. A lower corner lags more at fast scans, a
+/// higher one lets more noise into the bias' slew (∝ ω_r^1.5: 1.6 V/s at
+/// 40·λ against 0.6 V/s). Where ω_r lies beyond Nyquist (at Ts = 10 ms,
+/// ω_r·Ts = 4) the backward-Euler section passes the error nearly
+/// unchanged: there the sampling itself limits the bandwidth.
 pub const ROLLOFF_PER_BANDWIDTH: f32 = 20.0;
 
 /// The lowest roll-off corner, s⁻¹: 20·λ at the scheduled λ = 20 s⁻¹. A
 /// slower loop keeps it (its Kp, ∝ λ, passes proportionally less noise,
 /// so it needs no lower corner), because a corner near the PLL's pole
 /// costs a slow loop its margin at the sample's edges: with 20·λ, λ = 1
-/// lost the dip on the island at 2 h (Φ* 54.6 → 47.5 dB, 782 pixels
-/// recovered), λ = 3 fell 67.1 → 65.9 dB.
+/// ran off the negative dip on the island at 2 h (Φ* 54.6 → 47.5 dB, 782
+/// pixels recovered), λ = 3 fell 67.1 → 65.9 dB.
 pub const ROLLOFF_MIN_OMEGA: f32 = 400.0;
 
 /// The roll-off's corner for loop bandwidth λ (s⁻¹):
@@ -336,18 +335,9 @@ impl<T: Real> Tracker<T> {
             100.0,
         )?;
         let pll = FirstOrder::new("tracker.pll_omega", params.pll_omega, ts)?;
-        // Backward Euler, b_r = ω_r·Ts/(1 + ω_r·Ts): of the one-pole
-        // discretisations the one whose delay at low frequency, 1/ω_r, is
-        // the continuous pole's at every Ts (the step-invariant pole,
-        // b_r = 1 − e^(−ω_r·Ts), has (e^(ω_r·Ts) − 1)⁻¹·Ts: 0.58/ω_r at
-        // ω_r·Ts = 1, and the loop drifts from its design as Ts grows).
-        // As a FirstOrder with the corner whose step-invariant pole this is.
-        let rolloff_ts = f64::from(rolloff_omega(params.bandwidth)) * f64::from(ts);
-        let rolloff = FirstOrder::new(
-            "tracker.bandwidth",
-            (libm::log1p(rolloff_ts) / f64::from(ts)) as f32,
-            ts,
-        )?;
+        // Backward Euler: its delay is the continuous pole's at every Ts.
+        let rolloff =
+            FirstOrder::backward_euler("tracker.bandwidth", rolloff_omega(params.bandwidth), ts)?;
         let recover_after = if params.recover_after_s > 0.0 {
             ((params.recover_after_s / ts) as u32).max(1)
         } else {

@@ -585,3 +585,38 @@ pub fn run_potential(a: PotentialArgs) -> ExitCode {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Emulate {
+        #[command(flatten)]
+        args: EmulateArgs,
+    }
+
+    fn config(argv: &[&str]) -> EmulatorConfig {
+        let mut full = vec!["emulate"];
+        full.extend_from_slice(argv);
+        Emulate::try_parse_from(full)
+            .unwrap()
+            .args
+            .config()
+            .unwrap()
+    }
+
+    #[test]
+    fn the_emulated_plant_takes_the_period_and_the_noise_density() {
+        // 3 mHz/√Hz at 200 µs: σ = 3e-3·√(1/(2·200e-6)) = 0.15 Hz per
+        // sample, and the board's loop and the plant both at 200 µs.
+        let cfg = config(&["--ts", "200us", "--noise-asd", "3e-3"]);
+        assert!((f64::from(cfg.microscope.plant.noise_sigma) - 0.15).abs() < 1e-6);
+        assert!((cfg.microscope.ts - 200e-6).abs() < 1e-9);
+        assert!((cfg.params.controller.ts - 200e-6).abs() < 1e-9);
+        // Without it, the paper's σ per sample at any period.
+        let plain = config(&["--ts", "200us"]);
+        assert!((plain.microscope.plant.noise_sigma - 0.03).abs() < 1e-7);
+    }
+}
