@@ -15,6 +15,10 @@ pub enum Command<T> {
     Hold,
     /// Move the bias to this value, V, through the slew limit.
     MoveTo(T),
+    /// The law cannot find its dip: hold the bias and latch
+    /// [`Faults::DIP_LOST`](crate::Faults::DIP_LOST) (the loop stops
+    /// until it is resumed or relocked).
+    Lost,
 }
 
 /// The loop as a law sees it at a sample.

@@ -85,6 +85,13 @@ pub const ANCHOR_TIME_S: f32 = 1.0;
 /// step sample at 10 min 5.6 dB.
 pub const DETECT_TIME_S: f32 = 0.5e-3;
 
+/// Search steps of one dip-loss re-acquisition: the base, then ±1 … ±6
+/// dip widths around it. A dip not found in them has moved further than
+/// the loop can follow (a tip change, a jump of the sample's potential):
+/// the law reports [`Command::Lost`] and the loop holds until relocked
+/// (searching on would sweep the bias over the same range forever).
+pub const SEARCH_ATTEMPTS: u8 = 13;
+
 /// Corner of the error's low-pass in units of the loop bandwidth λ:
 /// `ω_r = 20·λ`, twice. The two poles cost the open loop `λ/s` at its
 /// crossover 2·atan(1/20) ≈ 6° of phase (closed-loop poles all real, at
@@ -270,7 +277,19 @@ impl<T: Real> TrackerState<T> {
     /// The bias was set from outside (procedure step 2, a kick): it is the
     /// recovery's anchor from now on.
     pub fn bias_set(&mut self, vb: T) {
+        self.restart_recovery();
         self.recovery.anchor = vb;
+    }
+
+    /// A new start (a relock, a resumed hold): no loss, no search under way.
+    fn restart_recovery(&mut self) {
+        let r = &mut self.recovery;
+        r.off_dip_samples = 0;
+        r.lost = false;
+        r.target = None;
+        r.search_base = None;
+        r.on_dip_samples = 0;
+        r.attempt = 0;
     }
 
     /// Whether the loop is off the dip or re-acquiring it (its bias is then
@@ -284,6 +303,7 @@ impl<T: Real> TrackerState<T> {
     /// follow the written bias, which is what the plant's PLL sees.
     pub fn reprime(&mut self) {
         self.error_valid = false;
+        self.restart_recovery();
     }
 }
 
@@ -522,7 +542,8 @@ impl<T: Real> Tracker<T> {
     /// recent on-dip bias, low-passed over [`ANCHOR_TIME_S`]), then ±1, ±2,
     /// … ±6 dip widths around it on later attempts, inner side first,
     /// through the loop's slew limit. The scan goes on; the samples
-    /// meanwhile are flagged recovering. Returns the command that replaces
+    /// meanwhile are flagged recovering. After [`SEARCH_ATTEMPTS`] steps
+    /// without the dip it returns [`Command::Lost`]. Returns the command that replaces
     /// the PI increment (hold, or move to a search target), or `None` to let
     /// the PI step through.
     fn supervise(
@@ -594,9 +615,12 @@ impl<T: Real> Tracker<T> {
                 b
             }
         };
-        // A widening search: 0, +1, −1, +2, −2, … ±6 dip widths, then again,
-        // each step first towards the inner side (`search_step`'s sign).
-        let attempt = r.attempt % 13;
+        // A widening search: 0, +1, −1, +2, −2, … ±6 dip widths, each step
+        // first towards the inner side (`search_step`'s sign); then give up.
+        if r.attempt >= SEARCH_ATTEMPTS {
+            return Some(Command::Lost);
+        }
+        let attempt = r.attempt;
         let mut offset = T::ZERO;
         for _ in 0..attempt.div_ceil(2) {
             offset = offset + self.search_step();
@@ -604,7 +628,7 @@ impl<T: Real> Tracker<T> {
         if attempt % 2 == 0 {
             offset = -offset;
         }
-        r.attempt = r.attempt.wrapping_add(1);
+        r.attempt = r.attempt.saturating_add(1);
         r.off_dip_samples = 0;
         let target = (base + offset).clamp_to(view.vb_min, view.vb_max);
         r.target = Some(target);

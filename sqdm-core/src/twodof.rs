@@ -98,6 +98,10 @@ impl Faults {
     pub const DELTA_F_OUT_OF_RANGE: u8 = 1 << 1;
     /// A position sample was NaN or infinite.
     pub const POSITION_NOT_FINITE: u8 = 1 << 2;
+    /// The law searched its whole re-acquisition range without finding
+    /// the dip (the tracker's recovery, [`crate::tracker::SEARCH_ATTEMPTS`]
+    /// steps): the loop holds the bias until a host relocks it.
+    pub const DIP_LOST: u8 = 1 << 3;
 
     /// Whether no fault is latched.
     pub fn is_clear(self) -> bool {
@@ -398,6 +402,7 @@ impl<T: Real> TwoDof<T> {
         let dvb = match law.command {
             Command::Add(dvb) => dvb,
             Command::Hold => T::ZERO,
+            Command::Lost => return self.hold(state, Faults::DIP_LOST),
             Command::MoveTo(target) => {
                 state.integrator.set(target - state.ff_value);
                 T::ZERO

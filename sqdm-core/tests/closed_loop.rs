@@ -330,6 +330,59 @@ fn tracker_recovers_a_dip_that_jumped_off_the_loop() {
     }
 }
 
+/// A jump further than the search reaches (±6 widths): the tracker
+/// searches once over its whole range, then reports the dip lost; the loop
+/// holds with `Faults::DIP_LOST` latched instead of sweeping the bias over
+/// the same range forever. A jump inside the range is found, no fault.
+#[test]
+fn tracker_gives_up_after_one_whole_search_and_the_loop_holds() {
+    let spectrum = Spectrum::paper();
+    let start = SpectrumParams::paper_positions();
+    let w = SpectrumParams::paper().w_neg;
+    for (widths, lost) in [(10.0f32, true), (-10.0, true), (3.0, false)] {
+        let mut jumped = start;
+        jumped.v_neg += widths * w;
+        let tp = TrackerParams::for_dip(Dip::Negative, 20.0);
+        let p = params(Dip::Negative, FeedbackParams::Tracker(tp), 5e-3);
+        let ctrl = TwoDof::<f32>::new(&p, &spectrum, start, N).unwrap();
+        let offset = match ctrl.feedback() {
+            Feedback::Tracker(t) => t.operating_offset(),
+            _ => unreachable!(),
+        };
+        let vb0 = start.v_neg + offset;
+        let mut st = TwoDofState::<f32, N>::new(vb0);
+        let mut plant = Plant::new(&plant_params(0.03), 5e-3, 3, vb0, start).unwrap();
+        // The whole search: 13 steps of recover_after_s plus the moves.
+        let searched = (f32::from(sqdm_core::tracker::SEARCH_ATTEMPTS) + 2.0)
+            * (tp.recover_after_s + 0.1);
+        let n_total = 400 + (searched / 5e-3) as usize;
+        let mut held_at = None;
+        let mut last = vb0;
+        for n in 0..n_total {
+            let dips = if n < 400 { start } else { jumped };
+            let o = ctrl.step(&mut st, plant.measure(), 300.0);
+            plant.apply(o.vb_mod, dips);
+            if o.status.has(Status::HOLDING) && held_at.is_none() {
+                held_at = Some((n, o.vb));
+            }
+            last = o.vb;
+        }
+        let faults = st.faults();
+        if lost {
+            let (n, vb) = held_at.expect("the loop should hold once the search is over");
+            assert!(faults.has(Faults::DIP_LOST), "{widths} widths: {faults:?}");
+            assert!(n > 400, "held before the jump");
+            // Held where the search ended, inside the search range.
+            assert!((vb - last).abs() < 1e-6);
+            assert!((vb - (start.v_neg + offset)).abs() <= 6.5 * w, "held at {vb}");
+        } else {
+            assert!(held_at.is_none(), "{widths} widths: held at {held_at:?}");
+            assert!(faults.is_clear());
+            assert!((last - (jumped.v_neg + offset)).abs() < 2e-3, "at {last}");
+        }
+    }
+}
+
 #[test]
 fn tracker_runs_the_same_in_fixed_point() {
     // One implementation, two number types: the tracker's loop on the noisy

@@ -254,6 +254,8 @@ pub struct PlantFrontEnd<M> {
     dips_pixel: (u16, u16),
     applied: f32,
     started: bool,
+    /// The scan holds the tip where it is ([`Self::set_paused`]).
+    paused: bool,
     samples: u64,
     injected: u8,
 }
@@ -292,6 +294,7 @@ impl<M: DipMap> PlantFrontEnd<M> {
             dips_pixel: (point.px, point.py),
             applied: vb0,
             started: false,
+            paused: false,
             samples: 0,
             injected: 0,
         })
@@ -322,6 +325,14 @@ impl<M: DipMap> PlantFrontEnd<M> {
         self.injected &= !injection.bit();
         self.special = self.injected != 0 || self.converters.is_some();
         armed
+    }
+
+    /// Pauses or resumes the scan: while paused the tip stays where it is
+    /// (the sample instants, the PLL and the noise go on). What an SPM
+    /// controller's scan does when its bias loop holds and the lock is
+    /// re-established before the scan goes on.
+    pub fn set_paused(&mut self, paused: bool) {
+        self.paused = paused;
     }
 
     /// The plant (spectrum, noise-free PLL output).
@@ -386,12 +397,14 @@ impl<M: DipMap> DeltaFInput for PlantFrontEnd<M> {
     fn read_delta_f(&mut self) -> Result<f32, ReadError<EmulatedBusError>> {
         if self.started {
             self.plant.apply(self.applied, self.dips);
-            self.scan.advance();
-            let point = self.scan.point_ref();
-            let pixel = (point.px, point.py);
-            if !(self.pixel_only && pixel == self.dips_pixel) {
-                self.dips = self.map.dips_at(point);
-                self.dips_pixel = pixel;
+            if !self.paused {
+                self.scan.advance();
+                let point = self.scan.point_ref();
+                let pixel = (point.px, point.py);
+                if !(self.pixel_only && pixel == self.dips_pixel) {
+                    self.dips = self.map.dips_at(point);
+                    self.dips_pixel = pixel;
+                }
             }
         }
         self.started = true;

@@ -24,6 +24,10 @@ pub struct PassImage<const N: usize> {
     pub pixels: u16,
     /// Pixel means (NaN: no sample in the pixel); the first `pixels` count.
     pub values: [f32; N],
+    /// Samples of the pass the loop did not measure: re-acquiring a lost
+    /// dip (the tracker's recovery) or not stepping (held, stopped). A pass
+    /// with any is marked affected in a recording.
+    pub interrupted: u32,
 }
 
 impl<const N: usize> PassImage<N> {
@@ -34,6 +38,7 @@ impl<const N: usize> PassImage<N> {
         y: f32::NAN,
         pixels: 0,
         values: [f32::NAN; N],
+        interrupted: 0,
     };
 
     /// The pixel means of the line, `pixels` of them.
@@ -61,6 +66,7 @@ pub struct PassRecorder<const N: usize> {
     y_count: u32,
     sum: [f64; N],
     count: [u32; N],
+    interrupted: u32,
 }
 
 impl<const N: usize> Default for PassRecorder<N> {
@@ -85,6 +91,7 @@ impl<const N: usize> PassRecorder<N> {
         y_count: 0,
         sum: [0.0; N],
         count: [0; N],
+        interrupted: 0,
     };
 
     /// Whether a pass is being recorded.
@@ -114,6 +121,7 @@ impl<const N: usize> PassRecorder<N> {
         self.column_hi = f32::NEG_INFINITY;
         self.y_sum = 0.0;
         self.y_count = 0;
+        self.interrupted = 0;
         if let (Some(sum), Some(count)) = (self.sum.get_mut(..used), self.count.get_mut(..used)) {
             sum.fill(0.0);
             count.fill(0);
@@ -152,6 +160,15 @@ impl<const N: usize> PassRecorder<N> {
         }
     }
 
+    /// Counts one sample of the pass the loop did not measure (see
+    /// [`PassImage::interrupted`]).
+    #[inline]
+    pub fn interrupt(&mut self) {
+        if self.active {
+            self.interrupted = self.interrupted.saturating_add(1);
+        }
+    }
+
     /// The pixel of `x` by [`pixel_of`], and its bin: `[px, px + 1)`,
     /// reaching down to `f32::MIN` for the first pixel and up to `f32::MAX`
     /// for the last, where `pixel_of` clamps (finite bounds: a coordinate
@@ -178,6 +195,7 @@ impl<const N: usize> PassRecorder<N> {
         image.pass = self.pass;
         image.direction = self.direction;
         image.pixels = self.pixels;
+        image.interrupted = self.interrupted;
         image.y = if self.y_count > 0 {
             (self.y_sum / f64::from(self.y_count)) as f32
         } else {

@@ -153,6 +153,16 @@ pub enum Request {
     },
     /// Start or resume the loop (clears latched faults) ([`Response::Mode`]).
     Start,
+    /// Relock (protocol version 4): not while running or sweeping, move
+    /// the loop's bias to `vb`, clear the latched faults (a lost dip) and
+    /// start the loop there, keeping the feedforward, the recorded lines
+    /// and the scan ([`Response::Mode`]). Sent after pushing the spectrum
+    /// model of a new sweep.
+    Resume {
+        /// Bias to resume at, V (inside the clamp); `None`: the law's
+        /// operating point on the model.
+        vb: Option<f32>,
+    },
     /// Stop: hold Vb (SafeHold, commanded), abort a sweep ([`Response::Mode`]).
     Stop,
     /// Switch the feedforward on or off, bumpless ([`Response::Ack`]).
@@ -202,7 +212,10 @@ impl Request {
     pub fn is_idempotent(&self) -> bool {
         !matches!(
             self,
-            Request::Arm { .. } | Request::Sweep(_) | Request::ResetCounters
+            Request::Arm { .. }
+                | Request::Resume { .. }
+                | Request::Sweep(_)
+                | Request::ResetCounters
         )
     }
 }
@@ -350,6 +363,20 @@ impl StateCode {
     pub const HOLD: u8 = 2;
     /// Sweeping (loop not running).
     pub const SWEEP: u8 = 3;
+    /// Running, re-acquiring a lost dip (the bias is no measurement).
+    /// Added in protocol version 4.
+    pub const RECOVERING: u8 = 4;
+
+    /// The code of a tick: [`Self::of`], and [`Self::RECOVERING`] for a
+    /// running loop whose law flagged the sample.
+    pub fn of_tick(mode: Mode, sweeping: bool, status: sqdm_core::Status) -> u8 {
+        let code = Self::of(mode, sweeping);
+        if code == Self::RUNNING && status.has(sqdm_core::Status::RECOVERING) {
+            Self::RECOVERING
+        } else {
+            code
+        }
+    }
 
     /// The code of a mode.
     pub fn of(mode: Mode, sweeping: bool) -> u8 {
@@ -476,6 +503,10 @@ pub struct LineChunk {
     pub y: f32,
     /// Pixels of the whole line.
     pub pixels: u16,
+    /// Samples of the pass the loop did not measure (re-acquiring a lost
+    /// dip, held, stopped): a pass with any is affected. Added in protocol
+    /// version 4.
+    pub interrupted: u32,
     /// Index of the first value.
     pub offset: u16,
     /// Pixel means, V (NaN for a pixel without a controlled sample).

@@ -19,8 +19,10 @@ use super::simulate::OnOff;
 use super::{choice, parse_duration};
 use crate::console::{potential, PotentialOptions};
 use crate::io::write_npy;
+use crate::link::record::record_supervised;
 use crate::link::{
-    names, open_port, record, Client, EmulatedBoard, EmulatorConfig, LinkError, Pace, RecordOptions,
+    lock, names, open_port, record, relock, Client, EmulatedBoard, EmulatorConfig, LinkError,
+    LockError, LockOptions, Pace, RecordOptions, RelockReport,
 };
 use crate::sim::sample::BuiltIn;
 
@@ -64,6 +66,52 @@ pub struct EmulateArgs {
     /// Stop after this long (default: run until killed).
     #[arg(long, value_parser = parse_duration)]
     pub duration: Option<f64>,
+    /// Inject a fault into the emulated microscope:
+    /// `dip-jump:LINE:WIDTHS` moves both dips by WIDTHS of their widths
+    /// from image line LINE (0-based) on (a tip change), e.g.
+    /// dip-jump:5:10.
+    #[arg(long, value_name = "FAULT", value_parser = parse_fault)]
+    pub fault: Option<Fault>,
+}
+
+/// A fault the emulated microscope can be told to make.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Fault {
+    /// The dips jump by `widths` of their widths from image line `line` on.
+    DipJump {
+        /// First image line with the jump (0-based).
+        line: u16,
+        /// Size of the jump, dip widths (signed).
+        widths: f32,
+    },
+}
+
+/// Parses `--fault`: `dip-jump:LINE:WIDTHS`.
+pub fn parse_fault(text: &str) -> Result<Fault, String> {
+    let usage = "use dip-jump:LINE:WIDTHS, e.g. dip-jump:5:10 (line 0-based, widths signed)";
+    let mut parts = text.split(':');
+    match parts.next() {
+        Some("dip-jump") => {}
+        Some(kind) => return Err(format!("{kind:?} is no fault I can inject; {usage}")),
+        None => return Err(usage.into()),
+    }
+    let (Some(line), Some(widths), None) = (parts.next(), parts.next(), parts.next()) else {
+        return Err(format!("{text:?}: {usage}"));
+    };
+    let line: u16 = line
+        .trim()
+        .parse()
+        .map_err(|_| format!("dip-jump line {line:?}: must be a line number 0 … 65535"))?;
+    let widths: f32 = widths
+        .trim()
+        .parse()
+        .map_err(|_| format!("dip-jump widths {widths:?}: must be a number of dip widths"))?;
+    if !(widths.is_finite() && widths != 0.0 && widths.abs() <= 1000.0) {
+        return Err(format!(
+            "dip-jump widths {widths}: must be a non-zero number of dip widths within ±1000"
+        ));
+    }
+    Ok(Fault::DipJump { line, widths })
 }
 
 impl EmulateArgs {
@@ -82,6 +130,16 @@ impl EmulateArgs {
         )
         .map_err(|e| e.to_string())?;
         cfg.microscope.seed = self.seed;
+        if let Some(Fault::DipJump { line, widths }) = self.fault {
+            if line >= self.pixels {
+                return Err(format!(
+                    "--fault dip-jump:{line}:{widths}: the scan has lines 0 … {} (--pixels {})",
+                    self.pixels - 1,
+                    self.pixels
+                ));
+            }
+            cfg = cfg.with_dip_jump(line, widths).map_err(|e| e.to_string())?;
+        }
         if let Some(asd) = self.noise_asd {
             cfg.microscope.plant.noise_sigma =
                 sqdm_core::plant::noise_sigma_for_asd(asd as f32, self.ts as f32);
@@ -296,6 +354,70 @@ pub enum CtlCommand {
     },
     /// Zero the board's counters.
     ResetCounters,
+    /// Set up and engage on one dip: measure the PLL with a bias step,
+    /// sweep wide and around the dip, fit, push the tracker and the fitted
+    /// model, arm at the operating point, start, feedforward on. Refuses
+    /// (exit 4, nothing pushed) a sweep with no dip, two candidates, a fit
+    /// that does not converge, a dip outside the safe range, a PLL that is
+    /// not first-order-like.
+    Lock {
+        /// Dip: neg or pos.
+        #[arg(long, value_parser = parse_dip)]
+        dip: Dip,
+        /// Where the dip is expected, V (default: the board's model, then
+        /// the wide sweep).
+        #[arg(long, allow_negative_numbers = true, value_parser = parse_volts)]
+        around: Option<f32>,
+        /// Half-width of the local sweep, V (default: 10 dip widths).
+        #[arg(long, value_parser = parse_span)]
+        span: Option<f32>,
+        /// Tracker loop bandwidth λ, s⁻¹ (default: sqdm-core's 20).
+        #[arg(long, value_parser = parse_bandwidth)]
+        bandwidth: Option<f32>,
+        /// Image lines after which the feedforward engages (0: off).
+        #[arg(long, default_value_t = 1)]
+        ff_after: u16,
+        /// Arm but do not start the loop.
+        #[arg(long)]
+        no_start: bool,
+        /// Then hold the lock: record LINES lines into DIR (as `record`),
+        /// relocking whenever the board reports the dip lost.
+        #[arg(long, requires = "record")]
+        hold: bool,
+        /// Output directory of `--hold`.
+        #[arg(long, value_name = "DIR", requires = "hold")]
+        record: Option<PathBuf>,
+        /// Image lines to record with `--hold`.
+        #[arg(long, default_value_t = 20, requires = "hold")]
+        lines: u32,
+        /// Give up `--hold` after this long.
+        #[arg(long, default_value = "1h", value_parser = parse_duration)]
+        limit: f64,
+    },
+}
+
+fn parse_volts(s: &str) -> Result<f32, String> {
+    match s.trim().parse::<f32>() {
+        Ok(v) if v.is_finite() && v.abs() <= 100.0 => Ok(v),
+        Ok(v) => Err(format!("{v}: a bias in volts within ±100 V")),
+        Err(_) => Err(format!("{s:?}: a bias in volts, e.g. -1.3")),
+    }
+}
+
+fn parse_span(s: &str) -> Result<f32, String> {
+    match s.trim().parse::<f32>() {
+        Ok(v) if v.is_finite() && v > 0.0 && v <= 20.0 => Ok(v),
+        Ok(v) => Err(format!("{v}: the half-width in volts must lie in (0, 20] V")),
+        Err(_) => Err(format!("{s:?}: a half-width in volts, e.g. 0.2")),
+    }
+}
+
+fn parse_bandwidth(s: &str) -> Result<f32, String> {
+    match s.trim().parse::<f32>() {
+        Ok(v) if v.is_finite() && (0.1..=1000.0).contains(&v) => Ok(v),
+        Ok(v) => Err(format!("{v}: the bandwidth must lie in 0.1 … 1000 s⁻¹")),
+        Err(_) => Err(format!("{s:?}: a rate in s⁻¹, e.g. 20")),
+    }
 }
 
 fn print_json(v: &serde_json::Value) {
@@ -323,6 +445,17 @@ pub fn error_json(e: &LinkError) -> (serde_json::Value, u8) {
 
 /// Runs `sqdm ctl`.
 pub fn run_ctl(a: CtlArgs) -> ExitCode {
+    if let CtlCommand::Lock { .. } = &a.command {
+        let (v, code) = match a.port.connect() {
+            Ok(mut c) => run_lock(&mut c, &a.command),
+            Err(e) => {
+                super::error(&e);
+                error_json(&e)
+            }
+        };
+        print_json(&v);
+        return ExitCode::from(code);
+    }
     let result = a.port.connect().and_then(|mut c| ctl(&mut c, &a.command));
     match result {
         Ok(v) => {
@@ -474,8 +607,160 @@ pub fn ctl(c: &mut Client, command: &CtlCommand) -> Result<serde_json::Value, Li
             c.reset_counters()?;
             json!({"ok": true})
         }
+        CtlCommand::Lock { .. } => {
+            let (v, code) = run_lock(c, command);
+            if code != 0 {
+                let message = v["refused"]["reason"]
+                    .as_str()
+                    .or(v["error"]["message"].as_str())
+                    .unwrap_or("lock failed")
+                    .to_string();
+                return Err(LinkError::Invalid(message));
+            }
+            v
+        }
     })
 }
+
+/// `sqdm ctl lock` on a connected client: the JSON and the exit code (0
+/// locked, 4 refused with nothing pushed, else as [`error_json`]).
+pub fn run_lock(c: &mut Client, command: &CtlCommand) -> (serde_json::Value, u8) {
+    let CtlCommand::Lock {
+        dip,
+        around,
+        span,
+        bandwidth,
+        ff_after,
+        no_start,
+        hold,
+        record: out,
+        lines,
+        limit,
+    } = command
+    else {
+        return (json!({"ok": false}), 1);
+    };
+    let opts = LockOptions {
+        dip: *dip,
+        around: *around,
+        span: *span,
+        bandwidth: *bandwidth,
+        ff_after_lines: *ff_after,
+        start: !*no_start,
+    };
+    let refused = |e: LockError| match e {
+        LockError::Refused { stage, reason } => {
+            super::error(&format!("lock refused at {stage}: {reason}"));
+            (
+                json!({"ok": false, "locked": false, "refused": {"stage": stage, "reason": reason}}),
+                4,
+            )
+        }
+        LockError::Link(e) => {
+            super::error(&e);
+            error_json(&e)
+        }
+    };
+    let report = match lock(c, &opts) {
+        Ok(r) => r,
+        Err(e) => return refused(e),
+    };
+    let mut v = to_json(&report);
+    if let Some(obj) = v.as_object_mut() {
+        obj.insert("ok".into(), json!(true));
+    }
+    let (Some(out), true) = (out, *hold) else {
+        return (v, 0);
+    };
+    // Hold the lock: record, and relock whenever the board reports the
+    // dip lost (its search over, the loop held, the scan paused).
+    let port = c.port().to_string();
+    let mut connect = || -> Result<Client, LinkError> {
+        let t = open_port(&port, 115_200)?;
+        let mut c = Client::new(t);
+        c.set_timeout(Duration::from_millis(300));
+        c.set_retries(3);
+        c.identify()?;
+        Ok(c)
+    };
+    let ropts = RecordOptions {
+        out: out.clone(),
+        lines: *lines,
+        decimation: 10,
+        limit: Duration::from_secs_f64(*limit),
+        start: false,
+    };
+    let mut params = report.params;
+    let mut last_good = report.operating_point;
+    let mut relocks: Vec<RelockReport> = Vec::new();
+    let mut failure: Option<LockError> = None;
+    let rec = record_supervised(c, &mut connect, &ropts, &mut |c, st| {
+        if st.mode.is_running() && !st.recovering && st.faults.is_clear() && st.vb.is_finite() {
+            last_good = st.vb;
+        }
+        if !st.faults.has(sqdm_core::Faults::DIP_LOST) {
+            return Ok(());
+        }
+        if relocks.len() >= MAX_RELOCKS {
+            return Err(LinkError::Invalid(format!(
+                "the dip was lost again after {MAX_RELOCKS} relocks; giving up"
+            )));
+        }
+        super::note(&format!(
+            "dip lost in pass {}: relocking around {last_good:.4} V",
+            st.passes.saturating_sub(1)
+        ));
+        match relock(c, &params, &report.pll, last_good) {
+            Ok((r, p)) => {
+                params = p;
+                last_good = r.resumed_at;
+                relocks.push(r);
+                Ok(())
+            }
+            Err(LockError::Link(e)) => Err(e),
+            Err(e) => {
+                let text = e.to_string();
+                failure = Some(e);
+                Err(LinkError::Invalid(text))
+            }
+        }
+    });
+    let rec = match rec {
+        Ok(r) => r,
+        Err(e) => {
+            let (mut j, code) = match failure {
+                Some(f) => refused(f),
+                None => {
+                    super::error(&e);
+                    error_json(&e)
+                }
+            };
+            if let Some(obj) = j.as_object_mut() {
+                obj.insert("lock".into(), v);
+                obj.insert("relocks".into(), to_json(&relocks));
+            }
+            return (j, code);
+        }
+    };
+    if let Some(obj) = v.as_object_mut() {
+        obj.insert("relocks".into(), to_json(&relocks));
+        obj.insert(
+            "recording".into(),
+            json!({
+                "passes": rec.passes,
+                "pixels": rec.forward.width(),
+                "lines": rec.forward.height(),
+                "affected_lines": rec.affected_lines,
+                "files": rec.files,
+                "reconnects": rec.reconnects,
+            }),
+        );
+    }
+    (v, 0)
+}
+
+/// Relocks `ctl lock --hold` makes before it gives up.
+pub const MAX_RELOCKS: usize = 10;
 
 /// Options of `sqdm console`.
 #[derive(Args, Debug, Clone)]
@@ -540,7 +825,8 @@ pub struct PotentialArgs {
     #[arg(long, default_value = "phi")]
     pub out: PathBuf,
     /// Score against the spectrum minima in DIR (`vneg.npy`, `vpos.npy`, as
-    /// `sqdm emulate --truth DIR` writes them): MSE and PSNR in the JSON.
+    /// `sqdm emulate --truth DIR` writes them): MSE and PSNR in the JSON. A
+    /// recording of the first N lines is scored against the first N lines.
     #[arg(long, value_name = "DIR")]
     pub truth: Option<PathBuf>,
     /// Reference dip position V0⁻, V (Tab. I: −1.3).

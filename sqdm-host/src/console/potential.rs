@@ -57,6 +57,19 @@ pub fn read_any(path: &Path, size_angstrom: f64) -> Result<Map2, String> {
     crate::sim::sample::read_map_file(path, size).map_err(|e| e.to_string())
 }
 
+/// The truth's first lines when `recorded` has fewer lines of the same
+/// width (a recording of the first N lines of the frame: `ctl record
+/// --lines N`); else the truth unchanged (the shape check then speaks).
+fn first_lines(truth: Map2, recorded: &Map2) -> Map2 {
+    let (w, h) = (recorded.width(), recorded.height());
+    if truth.width() != w || truth.height() <= h {
+        return truth;
+    }
+    let data = truth.data().get(..w * h).unwrap_or(&[]).to_vec();
+    let y = truth.y_real_m() * h as f64 / truth.height() as f64;
+    Map2::new(w, h, data, truth.x_real_m(), y).unwrap_or(truth)
+}
+
 fn same_shape(a: &Map2, pa: &Path, b: &Map2, pb: &Path) -> Result<(), String> {
     if a.shape() != b.shape() {
         return Err(format!(
@@ -87,8 +100,8 @@ pub fn potential(a: &PotentialOptions) -> Result<(Map2, PotentialOutcome), Strin
     let (mut phi_vs, mut vneg_vs, mut vpos_vs) = (None, None, None);
     if let Some(dir) = &a.truth {
         let (tn, tp) = (dir.join("vneg.npy"), dir.join("vpos.npy"));
-        let truth_neg = read_any(&tn, a.size_angstrom)?;
-        let truth_pos = read_any(&tp, a.size_angstrom)?;
+        let truth_neg = first_lines(read_any(&tn, a.size_angstrom)?, &vneg);
+        let truth_pos = first_lines(read_any(&tp, a.size_angstrom)?, &vpos);
         same_shape(&vneg, &a.vneg, &truth_neg, &tn)?;
         same_shape(&vpos, &a.vpos, &truth_pos, &tp)?;
         vneg_vs = Some(error_stats(&vneg, &truth_neg));

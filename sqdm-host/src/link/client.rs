@@ -51,6 +51,9 @@ pub struct Line {
     pub y: f32,
     /// Pixel means of Vb, V.
     pub values: Vec<f32>,
+    /// Samples of the pass the loop did not measure (re-acquiring, held,
+    /// stopped): the pass is affected if any.
+    pub interrupted: u32,
 }
 
 /// The transport of a closed client.
@@ -449,6 +452,13 @@ impl Client {
         self.mode_call(Request::Start)
     }
 
+    /// Relock: move the held or stopped loop to `vb` (`None`: the law's
+    /// operating point on the board's model), clear its faults and start
+    /// it, keeping the feedforward, the lines and the scan.
+    pub fn resume(&mut self, vb: Option<f32>) -> Result<Mode, LinkError> {
+        self.mode_call(Request::Resume { vb })
+    }
+
     /// Stop (hold) the loop.
     pub fn stop(&mut self) -> Result<Mode, LinkError> {
         self.mode_call(Request::Stop)
@@ -499,6 +509,17 @@ impl Client {
         sweep: SweepRequest,
         limit: Duration,
     ) -> Result<(SweepState, Vec<SweepPoint>), LinkError> {
+        self.sweep_with(sweep, limit, &mut |_, _| {})
+    }
+
+    /// [`Self::sweep`], telling `progress` (points done, points in all)
+    /// as the board measures.
+    pub fn sweep_with(
+        &mut self,
+        sweep: SweepRequest,
+        limit: Duration,
+        progress: &mut dyn FnMut(u16, u16),
+    ) -> Result<(SweepState, Vec<SweepPoint>), LinkError> {
         self.start_sweep(sweep)?;
         let started = Instant::now();
         loop {
@@ -507,7 +528,9 @@ impl Client {
             if done || started.elapsed() > limit {
                 break;
             }
-            if self.get_sweep(0)?.status.state != SweepState::Running {
+            let status = self.get_sweep(0)?.status;
+            progress(status.done, status.total);
+            if status.state != SweepState::Running {
                 break;
             }
         }
@@ -550,6 +573,7 @@ impl Client {
             pass: head.pass,
             direction: head.direction,
             y: head.y,
+            interrupted: head.interrupted,
             values,
         })
     }

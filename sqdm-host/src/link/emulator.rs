@@ -19,6 +19,9 @@
 //! dip tracked (`scan_seed`), the DAC and the PLL settled at the armed
 //! bias, exactly as the simulator starts a scan. When the frame's last
 //! sample has been read, the last pass is closed into the line store.
+//! While the loop does not run after the frame started (stopped, held on
+//! a fault, a relock's sweep) the scan pauses with the tip where it is,
+//! and goes on from there when the loop runs again.
 
 use std::net::{SocketAddr, TcpListener};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -165,6 +168,35 @@ impl EmulatorConfig {
                 .ok_or_else(|| LinkError::Invalid("no tracker".into()))?;
         s.vb0 = s.params.operating_point()?.bias;
         Ok(s)
+    }
+
+    /// Injects a jump of the dips (`sqdm emulate --fault
+    /// dip-jump:LINE:WIDTHS`, a tip change): from image line `line`
+    /// (0-based) on, each dip sits `widths` of its own width (the plant's
+    /// w∓) further, for the rest of the frame. The truth
+    /// ([`Self::truth`]) includes it: it is what the plant does.
+    pub fn with_dip_jump(mut self, line: u16, widths: f32) -> Result<Self, LinkError> {
+        let m = &mut self.microscope;
+        if line >= m.map.height() {
+            return Err(LinkError::Invalid(format!(
+                "dip-jump line {line}: the scan has lines 0..{}",
+                m.map.height()
+            )));
+        }
+        if !(widths.is_finite() && widths.abs() <= 1000.0 && widths != 0.0) {
+            return Err(LinkError::Invalid(format!(
+                "dip-jump widths {widths}: must be a non-zero number of dip widths within ±1000"
+            )));
+        }
+        let s = m.plant.spectrum;
+        m.map = m.map.with_jump(
+            line,
+            sqdm_core::DipPositions {
+                v_neg: widths * s.w_neg,
+                v_pos: widths * s.w_pos,
+            },
+        );
+        Ok(self)
     }
 
     /// The bias the configured law settles at on the first pixel.
@@ -625,6 +657,11 @@ fn tick_thread(s: &Shared, cfg: &EmulatorConfig, mut front: Front) {
                 front = f;
                 scanning_started = true;
             }
+        }
+        if let Front::Scanning(f) = &mut front {
+            // The scan waits while the loop does not run (stopped, held, a
+            // relock's sweep), as a scan controller pauses with its loop.
+            f.set_paused(!core.sample_loop().mode().is_running());
         }
         if let Ok(mut pending) = s.injections.try_lock() {
             for i in pending.drain(..) {

@@ -9,6 +9,7 @@
 pub mod client;
 pub mod emulator;
 pub mod error;
+pub mod lock;
 pub mod names;
 pub mod pil;
 pub mod record;
@@ -17,5 +18,6 @@ pub mod transport;
 pub use client::{Client, ClientStats, Line};
 pub use emulator::{EmulatedBoard, EmulatorConfig, Pace, TimingSnapshot};
 pub use error::LinkError;
+pub use lock::{lock, relock, LockError, LockOptions, LockReport, RelockReport};
 pub use record::{record, RecordOptions, Recording};
 pub use transport::{open_port, pipe, PipeTransport, SerialTransport, TcpTransport, Transport};

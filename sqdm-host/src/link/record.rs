@@ -8,7 +8,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use sqdm_hal::protocol::{BoardParams, TelemetrySample, WireError};
+use sqdm_hal::protocol::{BoardParams, BoardStatus, TelemetrySample, WireError};
 
 use super::client::{Client, Line};
 use super::error::LinkError;
@@ -55,6 +55,12 @@ pub struct Recording {
     pub image: Map2,
     /// What the image was made from (written as `{dip}_basis.json`).
     pub basis: ImageBasis,
+    /// Image lines (0-based) with a pass the loop did not wholly measure
+    /// (re-acquiring a lost dip, held, relocked): written as
+    /// `{dip}_affected.json`.
+    pub affected_lines: Vec<u32>,
+    /// Samples not measured, per affected pass.
+    pub interrupted: BTreeMap<u32, u32>,
     /// Files written.
     pub files: Vec<PathBuf>,
 }
@@ -70,6 +76,27 @@ pub fn record(
     client: &mut Client,
     reconnect: &mut dyn FnMut() -> Result<Client, LinkError>,
     opts: &RecordOptions,
+) -> Result<Recording, LinkError> {
+    record_supervised(client, reconnect, opts, &mut |_, status| {
+        if status.faults.has(sqdm_core::Faults::DIP_LOST) {
+            return Err(LinkError::Invalid(format!(
+                "the board lost the dip in pass {} and holds (its search found nothing); \
+                 relock with sqdm ctl lock --hold, which records and relocks",
+                status.passes.saturating_sub(1)
+            )));
+        }
+        Ok(())
+    })
+}
+
+/// [`record`] with `supervise` called on every status the recorder
+/// reads (e.g. to relock a board that lost its dip); its error ends the
+/// recording.
+pub fn record_supervised(
+    client: &mut Client,
+    reconnect: &mut dyn FnMut() -> Result<Client, LinkError>,
+    opts: &RecordOptions,
+    supervise: &mut dyn FnMut(&mut Client, &BoardStatus) -> Result<(), LinkError>,
 ) -> Result<Recording, LinkError> {
     let started = Instant::now();
     let mut reconnects = 0;
@@ -107,6 +134,15 @@ pub fn record(
     let mut telemetry = Vec::new();
     let mut dropped = 0;
     while (lines.len() as u32) < wanted {
+        if next >= wanted {
+            // Every wanted pass is behind the board's oldest: the missing
+            // ones were overwritten before they could be fetched.
+            return Err(LinkError::Invalid(format!(
+                "{} of the {wanted} passes were overwritten on the board before they could be \
+                 fetched: start the scan from the recorder (record --start, or lock --hold)",
+                wanted - lines.len() as u32,
+            )));
+        }
         if started.elapsed() > opts.limit {
             return Err(LinkError::Invalid(format!(
                 "recording timed out after {:.0} s with {} of {wanted} passes",
@@ -116,6 +152,7 @@ pub fn record(
         }
         let step = (|| -> Result<(), LinkError> {
             let status = client.status()?;
+            supervise(client, &status)?;
             next = next.max(status.lines.oldest);
             while next < status.lines.completed && next < wanted {
                 match client.get_line(next) {
@@ -167,6 +204,13 @@ pub fn record(
         model: params.model,
     };
     let (image, _) = dip_image(&maps, None, &basis, ImageSource::Bias)?;
+    let interrupted: BTreeMap<u32, u32> = lines
+        .iter()
+        .filter(|(_, l)| l.interrupted > 0)
+        .map(|(p, l)| (*p, l.interrupted))
+        .collect();
+    let mut affected_lines: Vec<u32> = interrupted.keys().map(|p| p / 2).collect();
+    affected_lines.dedup();
     let mut rec = Recording {
         forward: maps.forward,
         backward: maps.backward,
@@ -178,6 +222,8 @@ pub fn record(
         reconnects,
         dip: params.controller.dip.name().to_string(),
         params,
+        affected_lines,
+        interrupted,
         files: Vec::new(),
     };
     rec.files = write_recording(&opts.out, &rec)?;
@@ -204,7 +250,8 @@ pub fn maps(
 
 /// Writes `{dip}_forward/backward.{npy,gsf}` (the per-pass maps),
 /// `{dip}.{npy,gsf}` (the dip image), `{dip}_basis.json` (the law, its
-/// operating point and model) and `telemetry.csv`.
+/// operating point and model), `{dip}_affected.json` (the lines the loop
+/// did not wholly measure) and `telemetry.csv`.
 pub fn write_recording(dir: &Path, rec: &Recording) -> Result<Vec<PathBuf>, LinkError> {
     std::fs::create_dir_all(dir).map_err(|e| invalid(format!("{}: {e}", dir.display())))?;
     let mut files = Vec::new();
@@ -233,6 +280,15 @@ pub fn write_recording(dir: &Path, rec: &Recording) -> Result<Vec<PathBuf>, Link
     let text = serde_json::to_string_pretty(&rec.basis).map_err(invalid)?;
     std::fs::write(&basis, text).map_err(|e| invalid(format!("{}: {e}", basis.display())))?;
     files.push(basis);
+    let affected = dir.join(format!("{}_affected.json", rec.dip));
+    let text = serde_json::to_string_pretty(&serde_json::json!({
+        "affected_lines": rec.affected_lines,
+        "interrupted_samples_per_pass": rec.interrupted,
+    }))
+    .map_err(invalid)?;
+    std::fs::write(&affected, text)
+        .map_err(|e| invalid(format!("{}: {e}", affected.display())))?;
+    files.push(affected);
     let csv = dir.join("telemetry.csv");
     let mut f = std::io::BufWriter::new(
         std::fs::File::create(&csv).map_err(|e| invalid(format!("{}: {e}", csv.display())))?,

@@ -77,7 +77,23 @@ impl DipGrid {
         })
     }
 
-    /// The same grid, looked up with `interpolation`.
+    /// The grid with every pixel from row `from_row` on shifted by `by`
+    /// (a jump of the dips, e.g. a tip change: the fault `sqdm emulate
+    /// --fault dip-jump` injects).
+    pub fn with_jump(&self, from_row: u16, by: DipPositions) -> Self {
+        let mut dips: Vec<DipPositions> = self.dips.as_ref().clone();
+        let start = usize::from(from_row) * usize::from(self.width);
+        for d in dips.iter_mut().skip(start) {
+            d.v_neg += by.v_neg;
+            d.v_pos += by.v_pos;
+        }
+        Self {
+            dips: Arc::new(dips),
+            ..self.clone()
+        }
+    }
+
+    /// The grid with its interpolation set.
     pub fn with_interpolation(mut self, interpolation: Interpolation) -> Self {
         self.interpolation = interpolation;
         self

@@ -29,9 +29,11 @@
 
 pub mod derive;
 pub mod fit;
+pub mod pll;
 
 pub use derive::{derive_params, DeriveError, DeriveOptions, Derived, DipTuning};
 pub use fit::{fit_spectrum, FitError, FitModel, FitOptions, SpectrumFit, PARAM_NAMES};
+pub use pll::{fit_step, PllFit, PllFitError, StepRecord};
 
 use crate::io::csv::{CsvError, CsvPos};
 use crate::io::spectrum::{read_spectrum, SpectrumData, SpectrumError, SpectrumOptions};

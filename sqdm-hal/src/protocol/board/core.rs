@@ -90,7 +90,7 @@ impl<T: Real, const N: usize, const L: usize> Core<T, N, L> {
             wrote: fe.written().is_some(),
             vb_mod: self.dac_v,
             vb: report.vb,
-            state: StateCode::of(report.mode, self.sweeping()),
+            state: StateCode::of_tick(report.mode, self.sweeping(), report.status),
             faults: report.faults.0,
             passes: report.passes,
         };
@@ -145,6 +145,12 @@ impl<T: Real, const N: usize, const L: usize> Core<T, N, L> {
             if !report.status.has(Status::HOLDING) {
                 self.lines.record(report.x, report.y, report.vb);
             }
+            if report.status.0 & (Status::RECOVERING | Status::HOLDING) != 0 {
+                self.lines.interrupt();
+            }
+        } else {
+            // Held or stopped while a pass runs: the pass is interrupted.
+            self.lines.interrupt();
         }
 
         if self.decimation > 0 {
@@ -159,7 +165,11 @@ impl<T: Real, const N: usize, const L: usize> Core<T, N, L> {
                     x: report.x,
                     y: report.y,
                     error: report.error,
-                    state: StateCode::of(report.mode, self.sweep.state == SweepState::Running),
+                    state: StateCode::of_tick(
+                        report.mode,
+                        self.sweep.state == SweepState::Running,
+                        report.status,
+                    ),
                     faults: report.faults.0,
                 };
                 if self.telemetry.push_back(sample).is_err() {

@@ -300,6 +300,29 @@ impl<T: Real, const N: usize, const L: usize> Handler<T, N, L> {
                 c.sample_loop.resume();
                 Ok(Response::Mode(c.sample_loop.mode()))
             })?,
+            Request::Resume { .. } if self.model_required => {
+                return Err(WireError::ModelRequired)
+            }
+            Request::Resume { vb } => {
+                let limits = self.params.controller.limits;
+                let vb = match vb {
+                    Some(vb) => vb,
+                    None => self.params.operating_point()?.bias,
+                };
+                ParamError::check("vb", vb, limits.vb_min, limits.vb_max)?;
+                core.with(|c| {
+                    if c.sample_loop.mode().is_running() {
+                        return Err(WireError::NotWhileRunning);
+                    }
+                    if c.sweeping() {
+                        return Err(WireError::SweepRunning);
+                    }
+                    c.sample_loop.set_bias(vb);
+                    c.sample_loop.resume();
+                    c.pending_bias = None;
+                    Ok(Response::Mode(c.sample_loop.mode()))
+                })?
+            }
             Request::Stop => core.with(|c| {
                 c.abort_sweep();
                 Response::Mode(c.sample_loop.hold())
@@ -396,6 +419,7 @@ impl<T: Real, const N: usize, const L: usize> Handler<T, N, L> {
                     direction: line.direction,
                     y: line.y,
                     pixels: line.pixels,
+                    interrupted: line.interrupted,
                     offset,
                     values,
                 }))

@@ -50,6 +50,11 @@ impl<const N: usize, const L: usize> LineStore<N, L> {
         self.recording.record(x, y, vb);
     }
 
+    /// A sample of the pass under way the loop did not measure.
+    pub(super) fn interrupt(&mut self) {
+        self.recording.interrupt();
+    }
+
     /// Closes the pass being recorded (if any) into the ring.
     pub(super) fn finish(&mut self) {
         let Some(pass) = self.recording.pass() else {

@@ -1,0 +1,692 @@
+//! `sqdm ctl lock`: the procedure's set-up (Sec. V-B, steps 1, 2 and 5) as
+//! one action on a board, and the relock after a lost dip.
+//!
+//! ```text
+//! 1. measure the PLL   arm off the dips; record a bias step at the board's
+//!                      rate (two Sweeps of one bias each); fit a first-order
+//!                      lag with dead time (tune::pll): ω_PLL, delay, noise
+//! 2. wide sweep        both dips and the background parabola (tune's fit,
+//!                      its PLL-lag model from the measured ω_PLL)
+//! 3. local sweep       ±span around the dip found (tune's fit, this dip only)
+//! 4. check             a dip, one candidate, converged, inside the clamp
+//! 5. engage            push the tracker (its PLL zero at the measured ω_PLL)
+//!                      and the fitted model; arm at the operating point;
+//!                      start; the feedforward on (it engages by itself after
+//!                      the first line(s))
+//! ```
+//!
+//! Every check comes before anything is pushed: a refusal leaves the
+//! board's parameters as they were (and the board armed at the bias it
+//! held before, so a step or a sweep leaves no trace but the time).
+//! A relock ([`relock`]) repeats 3–5 around the last good bias without
+//! re-arming: the model is pushed, and `Resume` starts the loop where the
+//! scan paused, keeping the feedforward and the lines.
+
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+use sqdm_core::{
+    Dip, DipPositions, FeedbackParams, Spectrum, SpectrumModel, SpectrumParams, TrackerParams,
+};
+use sqdm_hal::protocol::{BoardParams, SweepRequest, SweepState};
+
+use super::client::Client;
+use super::error::LinkError;
+use crate::tune::fit::{A1, A2, A3, D_NEG, D_POS, V_NEG, V_POS, W_NEG, W_POS};
+use crate::tune::{fit_spectrum, fit_step, FitOptions, PllFit, SpectrumFit, StepRecord};
+
+/// Options of [`lock`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LockOptions {
+    /// The dip to lock on.
+    pub dip: Dip,
+    /// Where the dip is expected, V (default: the board's model).
+    pub around: Option<f32>,
+    /// Half-width of the local sweep, V (default: 10 widths of the dip).
+    pub span: Option<f32>,
+    /// Loop bandwidth λ of the tracker, s⁻¹ (default: sqdm-core's).
+    pub bandwidth: Option<f32>,
+    /// Image lines after which the feedforward engages (0: off).
+    pub ff_after_lines: u16,
+    /// Start the loop after arming.
+    pub start: bool,
+}
+
+/// Why a lock did not happen.
+#[derive(Debug, thiserror::Error)]
+pub enum LockError {
+    /// The link failed or the board refused a request.
+    #[error(transparent)]
+    Link(#[from] LinkError),
+    /// A check failed; nothing was pushed.
+    #[error("lock refused at {stage}: {reason}")]
+    Refused {
+        /// The step that failed (`pll step`, `wide sweep`, `local sweep`, `check`).
+        stage: &'static str,
+        /// What was wrong, in the user's terms.
+        reason: String,
+    },
+}
+
+fn refuse(stage: &'static str, reason: impl Into<String>) -> LockError {
+    LockError::Refused {
+        stage,
+        reason: reason.into(),
+    }
+}
+
+/// One sweep the lock made.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct SweepMade {
+    /// What it was for.
+    pub purpose: &'static str,
+    /// First bias, V.
+    pub from: f32,
+    /// Last bias, V.
+    pub to: f32,
+    /// Points.
+    pub points: u16,
+    /// Samples settled per point.
+    pub settle: u16,
+    /// Samples averaged per point.
+    pub average: u16,
+    /// Board time it took, s (points · (settle + average) · Ts).
+    pub board_seconds: f64,
+}
+
+/// The fitted dip the lock engaged on.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct DipFit {
+    /// The spectrum minimum next to the dip (Δf′ = 0), V.
+    pub v_min: f64,
+    /// Its standard error, V.
+    pub v_min_stderr: Option<f64>,
+    /// The dip parameter V∓ of the model, V.
+    pub position: f64,
+    /// Its standard error, V.
+    pub position_stderr: Option<f64>,
+    /// Width w∓, V.
+    pub width: f64,
+    /// Its standard error, V.
+    pub width_stderr: Option<f64>,
+    /// Depth d∓, Hz.
+    pub depth: f64,
+    /// χ²/dof of the local fit with the measured noise.
+    pub chi2_reduced: f64,
+    /// Whether the solver converged.
+    pub converged: bool,
+}
+
+/// What [`lock`] did.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct LockReport {
+    /// The loop was engaged.
+    pub locked: bool,
+    /// The dip.
+    pub dip: Dip,
+    /// The local fit of the dip.
+    pub fit: DipFit,
+    /// The measured PLL.
+    pub pll: PllFit,
+    /// The bias the board was armed at, V.
+    pub operating_point: f32,
+    /// The tracker's loop bandwidth λ, s⁻¹.
+    pub bandwidth: f32,
+    /// The loop was started.
+    pub started: bool,
+    /// Image lines after which the feedforward engages (0: off).
+    pub ff_after_lines: u16,
+    /// The sweeps made.
+    pub sweeps: Vec<SweepMade>,
+    /// Wall time of the whole lock, s.
+    pub seconds: f64,
+    /// The parameters pushed.
+    #[serde(skip)]
+    pub params: BoardParams,
+}
+
+/// Runs one sweep to its end; refuses an aborted one.
+fn sweep(
+    c: &mut Client,
+    purpose: &'static str,
+    req: SweepRequest,
+    ts: f64,
+    made: &mut Vec<SweepMade>,
+) -> Result<Vec<(f64, f64)>, LockError> {
+    let board_seconds = f64::from(req.points) * f64::from(req.settle + req.average) * ts;
+    let bar = crate::progress::progress_bar(u64::from(req.points), purpose);
+    let limit = Duration::from_secs_f64(board_seconds * 3.0 + 10.0);
+    let (state, points) = c.sweep_with(req, limit, &mut |done, _| {
+        bar.set_position(u64::from(done));
+    })?;
+    bar.finish_and_clear();
+    made.push(SweepMade {
+        purpose,
+        from: req.from,
+        to: req.to,
+        points: req.points,
+        settle: req.settle,
+        average: req.average,
+        board_seconds,
+    });
+    if state != SweepState::Done || points.len() < usize::from(req.points) {
+        return Err(refuse(
+            "sweep",
+            format!(
+                "the {purpose} ended {state:?} after {} of {} points (a bias write failed, or it \
+                 timed out after {:.0} s)",
+                points.len(),
+                req.points,
+                limit.as_secs_f64()
+            ),
+        ));
+    }
+    Ok(points
+        .iter()
+        .map(|p| (f64::from(p.vb), f64::from(p.delta_f)))
+        .collect())
+}
+
+fn samples(seconds: f64, ts: f64) -> u16 {
+    (seconds / ts).ceil().clamp(1.0, 10_000.0) as u16
+}
+
+/// Where the dips are expected: the board's model, the chosen dip moved to
+/// `around` (the other by the same shift: both move with the potential).
+fn expected(p: &BoardParams, dip: Dip, around: Option<f32>) -> DipPositions {
+    let mut d = p.model.dips;
+    if let Some(a) = around {
+        let shift = a - d.get(dip);
+        d.v_neg += shift;
+        d.v_pos += shift;
+    }
+    d
+}
+
+/// Step 1: a bias step on the background, off both dips, recorded at the
+/// board's rate and fitted by a first-order lag with dead time. Leaves the
+/// board armed at the step's lower bias.
+pub fn measure_pll(
+    c: &mut Client,
+    p: &BoardParams,
+    dips: DipPositions,
+    made: &mut Vec<SweepMade>,
+) -> Result<(PllFit, (f32, f32)), LockError> {
+    let ts = f64::from(p.controller.ts);
+    let limits = p.controller.limits;
+    let s = p.model.spectrum;
+    let lo = (dips.v_neg + 10.0 * s.w_neg).max(limits.vb_min);
+    let hi = (dips.v_pos - 10.0 * s.w_pos).min(limits.vb_max);
+    if !(hi - lo >= 0.2) {
+        return Err(refuse(
+            "pll step",
+            format!(
+                "no room for a bias step off the dips inside the safe range: between {lo:.3} and \
+                 {hi:.3} V (10 widths from each dip, inside limits.vb_min/vb_max)"
+            ),
+        ));
+    }
+    // The pair a third of the room apart with the largest background
+    // change (a step across the parabola's vertex shows nothing).
+    let spectrum = Spectrum::new(s).map_err(|e| refuse("pll step", e.to_string()))?;
+    let third = (hi - lo) / 3.0;
+    let (v_lo, v_hi) = (0..=16)
+        .map(|k| lo + (hi - lo - third) * k as f32 / 16.0)
+        .map(|a| (a, a + third))
+        .max_by(|a, b| {
+            let d = |(x, y): (f32, f32)| (spectrum.background(y) - spectrum.background(x)).abs();
+            d(*a).total_cmp(&d(*b))
+        })
+        .unwrap_or((lo, hi));
+    // 256 points over ≈ 1.3 s first; longer if the response has not
+    // settled, finer if it rose within a few points.
+    let mut average = samples(1.28 / 256.0, ts).max(1);
+    let points = 256u16;
+    let mut last_error = String::new();
+    for _ in 0..5 {
+        c.arm(Some(v_lo))?;
+        let at = |v: f32| SweepRequest {
+            from: v,
+            to: v,
+            points,
+            settle: 0,
+            average,
+        };
+        let settle = sweep(c, "pll settle", at(v_lo), ts, made)?;
+        let step = sweep(c, "pll step", at(v_hi), ts, made)?;
+        let record = StepRecord {
+            ts,
+            average: u32::from(average),
+            baseline: settle.iter().skip(192).map(|p| p.1).collect(),
+            response: step.iter().map(|p| p.1).collect(),
+        };
+        match fit_step(&record) {
+            Ok(fit) => return Ok((fit, (v_lo, v_hi))),
+            Err(e) => {
+                last_error = e.to_string();
+                let text = last_error.to_lowercase();
+                if text.contains("settled") && average < 2_500 {
+                    average = average.saturating_mul(4);
+                } else if text.contains("too fast") && average > 1 {
+                    average = (average / 8).max(1);
+                } else {
+                    break;
+                }
+            }
+        }
+    }
+    Err(refuse(
+        "pll step",
+        format!("step {v_lo:.3} → {v_hi:.3} V: {last_error}"),
+    ))
+}
+
+/// The sweep settings for a PLL of bandwidth `omega`: settle `k` time
+/// constants, average one.
+fn dwell(omega: f64, ts: f64, k: f64) -> (u16, u16) {
+    let tau = 1.0 / omega;
+    (samples(k * tau, ts), samples(tau, ts))
+}
+
+/// The fit's carry-over from one point to the next: the PLL's memory of
+/// the previous bias, averaged over the window read.
+fn carry_over(omega: f64, ts: f64, settle: u16, average: u16) -> f64 {
+    let t0 = f64::from(settle) * ts;
+    let ta = f64::from(average) * ts;
+    let r = (-omega * t0).exp() * (-(-omega * ta).exp_m1()) / (omega * ta);
+    if r.is_finite() {
+        r.clamp(0.0, 0.99)
+    } else {
+        0.0
+    }
+}
+
+/// Steps 3–4: a local sweep of `span` V either side of `centre`, fitted
+/// with this dip only; refuses no dip, two candidates, a fit that did not
+/// converge or one at the sweep's edge. Returns the fit.
+pub fn locate(
+    c: &mut Client,
+    p: &BoardParams,
+    dip: Dip,
+    centre: f32,
+    span: f32,
+    pll: &PllFit,
+    made: &mut Vec<SweepMade>,
+) -> Result<SpectrumFit, LockError> {
+    let ts = f64::from(p.controller.ts);
+    let limits = p.controller.limits;
+    let from = (centre - span).max(limits.vb_min);
+    let to = (centre + span).min(limits.vb_max);
+    if !(to - from > 0.0) || !centre.is_finite() {
+        return Err(refuse(
+            "local sweep",
+            format!(
+                "the dip expected at {centre:.3} V lies outside the safe range {} … {} V \
+                 (limits.vb_min, limits.vb_max)",
+                limits.vb_min, limits.vb_max
+            ),
+        ));
+    }
+    let (settle, average) = dwell(pll.omega, ts, 5.0);
+    let req = SweepRequest {
+        from,
+        to,
+        points: 101,
+        settle,
+        average,
+    };
+    let points = sweep(c, "local sweep", req, ts, made)?;
+    let opts = FitOptions {
+        lag: carry_over(pll.omega, ts, settle, average),
+        only: Some(dip),
+        noise_sigma: Some(pll.noise_sigma_per_sample_hz / f64::from(average).sqrt()),
+        ..FitOptions::default()
+    };
+    let fit = fit_spectrum(&points, &opts).map_err(|e| {
+        refuse(
+            "local sweep",
+            format!("{from:.3} … {to:.3} V: {e}"),
+        )
+    })?;
+    if !fit.converged {
+        return Err(refuse(
+            "local sweep",
+            format!(
+                "the fit did not converge in {} iterations (χ²/dof {:.1})",
+                fit.iterations, fit.chi2_reduced
+            ),
+        ));
+    }
+    let (Some(vmin), Some(width)) = (fit.vmin(dip), fit.width(dip)) else {
+        return Err(refuse(
+            "local sweep",
+            format!("no {} dip in {from:.3} … {to:.3} V", dip.name()),
+        ));
+    };
+    if vmin - f64::from(from) < 2.0 * width || f64::from(to) - vmin < 2.0 * width {
+        return Err(refuse(
+            "local sweep",
+            format!(
+                "the dip found at {vmin:.4} V lies at the edge of the sweep {from:.3} … {to:.3} V: \
+                 sweep around it (--around {vmin:.3})"
+            ),
+        ));
+    }
+    if let Some(e) = fit.vmin_stderr(dip) {
+        if !(e < 0.25 * width) {
+            return Err(refuse(
+                "local sweep",
+                format!("the dip at {vmin:.4} V is uncertain by ±{e:.4} V (width {width:.4} V)"),
+            ));
+        }
+    }
+    // A second candidate: the residual, smoothed over three points, dips
+    // as deep as a third of the fitted dip somewhere else.
+    let depth = fit
+        .get(match dip {
+            Dip::Negative => D_NEG,
+            Dip::Positive => D_POS,
+        })
+        .unwrap_or(0.0)
+        .abs();
+    let model = fit.predicted(&points.iter().map(|p| p.0).collect::<Vec<_>>());
+    let residual: Vec<f64> = points.iter().zip(&model).map(|(p, m)| p.1 - m).collect();
+    let floor = 6.0 * fit.sigma / 3f64.sqrt();
+    for (i, w) in residual.windows(3).enumerate() {
+        let r = (w[0] + w[1] + w[2]) / 3.0;
+        let v = points[i + 1].0;
+        if r < -(floor.max(depth / 3.0)) && (v - vmin).abs() > 2.0 * width {
+            return Err(refuse(
+                "local sweep",
+                format!(
+                    "two candidates: besides the dip at {vmin:.4} V the sweep dips by {:.3} Hz at \
+                     {v:.4} V; sweep a narrower range around the one to track (--around, --span)",
+                    -r
+                ),
+            ));
+        }
+    }
+    Ok(fit)
+}
+
+/// The model to push: the local fit, its other dip taken from the wide
+/// fit when that found one.
+fn model_of(local: &SpectrumFit, wide: Option<&SpectrumFit>, dip: Dip) -> SpectrumModel {
+    let mut spectrum = local.spectrum_params();
+    let mut dips = local.dip_positions();
+    let other = match dip {
+        Dip::Negative => Dip::Positive,
+        Dip::Positive => Dip::Negative,
+    };
+    if let Some(w) = wide.filter(|w| w.model.has(other)) {
+        let ws: SpectrumParams = w.spectrum_params();
+        match other {
+            Dip::Negative => {
+                spectrum.d_neg = ws.d_neg;
+                spectrum.w_neg = ws.w_neg;
+                dips.v_neg = w.values[V_NEG] as f32;
+            }
+            Dip::Positive => {
+                spectrum.d_pos = ws.d_pos;
+                spectrum.w_pos = ws.w_pos;
+                spectrum.a1 = w.values[A1] as f32;
+                spectrum.a2 = w.values[A2] as f32;
+                spectrum.a3 = w.values[A3] as f32;
+                dips.v_pos = w.values[V_POS] as f32;
+            }
+        }
+    }
+    SpectrumModel { spectrum, dips }
+}
+
+fn dip_fit(fit: &SpectrumFit, dip: Dip) -> DipFit {
+    let (v, w, d) = match dip {
+        Dip::Negative => (V_NEG, W_NEG, D_NEG),
+        Dip::Positive => (V_POS, W_POS, D_POS),
+    };
+    DipFit {
+        v_min: fit.vmin(dip).unwrap_or(f64::NAN),
+        v_min_stderr: fit.vmin_stderr(dip),
+        position: fit.values[v],
+        position_stderr: fit.stderr[v],
+        width: fit.values[w],
+        width_stderr: fit.stderr[w],
+        depth: fit.values[d],
+        chi2_reduced: fit.chi2_reduced,
+        converged: fit.converged,
+    }
+}
+
+/// The board parameters of the tracker on the fitted model.
+fn tracked(
+    p: &BoardParams,
+    dip: Dip,
+    model: SpectrumModel,
+    pll: &PllFit,
+    bandwidth: f32,
+    ff_after_lines: u16,
+) -> Result<(BoardParams, f32), LockError> {
+    let tracker = TrackerParams {
+        pll_omega: pll.omega as f32,
+        ..TrackerParams::for_dip(dip, bandwidth)
+    };
+    let mut params = *p;
+    params.controller.dip = dip;
+    params.controller.feedback = FeedbackParams::Tracker(tracker);
+    params.controller.feedforward.engage_after_passes = ff_after_lines.saturating_mul(2);
+    params.model = model;
+    let op = params
+        .operating_point()
+        .map_err(|e| refuse("check", format!("the fitted model is not usable: {e}")))?;
+    let l = p.controller.limits;
+    if !(op.bias >= l.vb_min && op.bias <= l.vb_max) {
+        return Err(refuse(
+            "check",
+            format!(
+                "the operating point {:.4} V lies outside the safe range {} … {} V \
+                 (limits.vb_min, limits.vb_max)",
+                op.bias, l.vb_min, l.vb_max
+            ),
+        ));
+    }
+    Ok((params, op.bias))
+}
+
+/// Locks the board on `o.dip` (see the module docs). The loop must not be
+/// running. On a refusal the board is re-armed at the bias it held.
+pub fn lock(c: &mut Client, o: &LockOptions) -> Result<LockReport, LockError> {
+    let started = Instant::now();
+    let p = c.get_params()?;
+    let status = c.status()?;
+    if status.mode.is_running() {
+        return Err(refuse(
+            "start",
+            "the loop is running: stop it first (sqdm ctl stop)",
+        ));
+    }
+    let bandwidth = o
+        .bandwidth
+        .unwrap_or(sqdm_core::law::DEFAULT_TRACKER_BANDWIDTH);
+    if !(bandwidth.is_finite() && bandwidth > 0.0) {
+        return Err(refuse(
+            "start",
+            format!("--bandwidth {bandwidth}: must be a positive rate in s⁻¹"),
+        ));
+    }
+    let before = status.vb;
+    let result = lock_inner(c, o, &p, bandwidth, started);
+    if matches!(result, Err(LockError::Refused { .. })) && before.is_finite() {
+        // Back to where the board was (the step and the sweeps moved it).
+        let _ = c.arm(Some(before));
+    }
+    result
+}
+
+fn lock_inner(
+    c: &mut Client,
+    o: &LockOptions,
+    p: &BoardParams,
+    bandwidth: f32,
+    started: Instant,
+) -> Result<LockReport, LockError> {
+    let ts = f64::from(p.controller.ts);
+    let limits = p.controller.limits;
+    let guess = expected(p, o.dip, o.around);
+    let mut sweeps = Vec::new();
+    let (pll, _) = measure_pll(c, p, guess, &mut sweeps)?;
+
+    // The wide sweep: both dips and the background, 0.5 V beyond each dip.
+    let s = p.model.spectrum;
+    let from = (guess.v_neg - 0.5 - 5.0 * s.w_neg).max(limits.vb_min);
+    let to = (guess.v_pos + 0.5 + 5.0 * s.w_pos).min(limits.vb_max);
+    let (settle, average) = dwell(pll.omega, ts, 3.0);
+    let req = SweepRequest {
+        from,
+        to,
+        points: 128,
+        settle,
+        average,
+    };
+    let wide_points = sweep(c, "wide sweep", req, ts, &mut sweeps)?;
+    let wide = fit_spectrum(
+        &wide_points,
+        &FitOptions {
+            lag: carry_over(pll.omega, ts, settle, average),
+            noise_sigma: Some(pll.noise_sigma_per_sample_hz / f64::from(average).sqrt()),
+            ..FitOptions::default()
+        },
+    )
+    .ok()
+    .filter(|f| f.converged);
+    let centre = o.around.map(f64::from).unwrap_or_else(|| {
+        wide.as_ref()
+            .and_then(|w| w.vmin(o.dip))
+            .unwrap_or(f64::from(guess.get(o.dip)))
+    }) as f32;
+    let width = wide
+        .as_ref()
+        .and_then(|w| w.width(o.dip))
+        .map(|w| w as f32)
+        .unwrap_or(match o.dip {
+            Dip::Negative => s.w_neg,
+            Dip::Positive => s.w_pos,
+        });
+    let span = o.span.unwrap_or(10.0 * width);
+    let local = locate(c, p, o.dip, centre, span, &pll, &mut sweeps)?;
+    let model = model_of(&local, wide.as_ref(), o.dip);
+    let (params, op) = tracked(p, o.dip, model, &pll, bandwidth, o.ff_after_lines)?;
+
+    c.set_params(params)?;
+    c.arm(None)?;
+    if o.start {
+        c.start()?;
+    }
+    c.set_feedforward(o.ff_after_lines > 0)?;
+    Ok(LockReport {
+        locked: true,
+        dip: o.dip,
+        fit: dip_fit(&local, o.dip),
+        pll,
+        operating_point: op,
+        bandwidth,
+        started: o.start,
+        ff_after_lines: o.ff_after_lines,
+        sweeps,
+        seconds: started.elapsed().as_secs_f64(),
+        params,
+    })
+}
+
+/// What a [`relock`] did.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct RelockReport {
+    /// The bias the search started from (the last good one), V.
+    pub around: f32,
+    /// The new fit of the dip.
+    pub fit: DipFit,
+    /// The bias the loop resumed at, V.
+    pub resumed_at: f32,
+    /// The sweeps made.
+    pub sweeps: Vec<SweepMade>,
+    /// Wall time, s.
+    pub seconds: f64,
+}
+
+/// Relocks a loop that lost its dip, without re-arming: a local sweep
+/// around `around` (the last good bias: the dip's minimum there), wider
+/// if the dip is not in it, the new model pushed with the PLL measured at
+/// the lock, and `Resume` at the new operating point. The feedforward, the
+/// recorded lines and the scan position are kept.
+pub fn relock(
+    c: &mut Client,
+    params: &BoardParams,
+    pll: &PllFit,
+    around: f32,
+) -> Result<(RelockReport, BoardParams), LockError> {
+    let started = Instant::now();
+    let dip = params.controller.dip;
+    let mode = c.stop()?;
+    let _ = mode;
+    let width = match dip {
+        Dip::Negative => params.model.spectrum.w_neg,
+        Dip::Positive => params.model.spectrum.w_pos,
+    };
+    let mut sweeps = Vec::new();
+    let mut last = None;
+    let mut fit = None;
+    for widths in [10.0f32, 30.0] {
+        match locate(c, params, dip, around, widths * width, pll, &mut sweeps) {
+            Ok(f) => {
+                fit = Some(f);
+                break;
+            }
+            Err(e @ LockError::Link(_)) => return Err(e),
+            Err(e) => last = Some(e),
+        }
+    }
+    let Some(fit) = fit else {
+        return Err(last.unwrap_or_else(|| refuse("relock", "no dip found")));
+    };
+    let model = model_of(&fit, None, dip);
+    let ff_lines = params.controller.feedforward.engage_after_passes / 2;
+    let bandwidth = match params.controller.feedback {
+        FeedbackParams::Tracker(t) => t.bandwidth,
+        _ => sqdm_core::law::DEFAULT_TRACKER_BANDWIDTH,
+    };
+    // Keep the model's other dip: only the tracked one moved.
+    let mut merged = params.model;
+    merged.spectrum = SpectrumParams {
+        c1: model.spectrum.c1,
+        c2: model.spectrum.c2,
+        c3: model.spectrum.c3,
+        ..merged.spectrum
+    };
+    match dip {
+        Dip::Negative => {
+            merged.spectrum.d_neg = model.spectrum.d_neg;
+            merged.spectrum.w_neg = model.spectrum.w_neg;
+            merged.dips.v_neg = model.dips.v_neg;
+        }
+        Dip::Positive => {
+            merged.spectrum.d_pos = model.spectrum.d_pos;
+            merged.spectrum.w_pos = model.spectrum.w_pos;
+            merged.spectrum.a1 = model.spectrum.a1;
+            merged.spectrum.a2 = model.spectrum.a2;
+            merged.spectrum.a3 = model.spectrum.a3;
+            merged.dips.v_pos = model.dips.v_pos;
+        }
+    }
+    let (new_params, op) = tracked(params, dip, merged, pll, bandwidth, ff_lines)?;
+    c.set_params(new_params)?;
+    c.resume(Some(op))?;
+    Ok((
+        RelockReport {
+            around,
+            fit: dip_fit(&fit, dip),
+            resumed_at: op,
+            sweeps,
+            seconds: started.elapsed().as_secs_f64(),
+        },
+        new_params,
+    ))
+}
