@@ -353,8 +353,8 @@ fn tracker_gives_up_after_one_whole_search_and_the_loop_holds() {
         let mut st = TwoDofState::<f32, N>::new(vb0);
         let mut plant = Plant::new(&plant_params(0.03), 5e-3, 3, vb0, start).unwrap();
         // The whole search: 13 steps of recover_after_s plus the moves.
-        let searched = (f32::from(sqdm_core::tracker::SEARCH_ATTEMPTS) + 2.0)
-            * (tp.recover_after_s + 0.1);
+        let searched =
+            (f32::from(sqdm_core::tracker::SEARCH_ATTEMPTS) + 2.0) * (tp.recover_after_s + 0.1);
         let n_total = 400 + (searched / 5e-3) as usize;
         let mut held_at = None;
         let mut last = vb0;
@@ -374,7 +374,10 @@ fn tracker_gives_up_after_one_whole_search_and_the_loop_holds() {
             assert!(n > 400, "held before the jump");
             // Held where the search ended, inside the search range.
             assert!((vb - last).abs() < 1e-6);
-            assert!((vb - (start.v_neg + offset)).abs() <= 6.5 * w, "held at {vb}");
+            assert!(
+                (vb - (start.v_neg + offset)).abs() <= 6.5 * w,
+                "held at {vb}"
+            );
         } else {
             assert!(held_at.is_none(), "{widths} widths: held at {held_at:?}");
             assert!(faults.is_clear());

@@ -851,6 +851,7 @@ mod tests {
             direction: Direction::Backward,
             y: 1.0,
             pixels: u16::MAX,
+            interrupted: u32::MAX,
             offset: u16::MAX,
             values,
         });

@@ -407,7 +407,9 @@ fn parse_volts(s: &str) -> Result<f32, String> {
 fn parse_span(s: &str) -> Result<f32, String> {
     match s.trim().parse::<f32>() {
         Ok(v) if v.is_finite() && v > 0.0 && v <= 20.0 => Ok(v),
-        Ok(v) => Err(format!("{v}: the half-width in volts must lie in (0, 20] V")),
+        Ok(v) => Err(format!(
+            "{v}: the half-width in volts must lie in (0, 20] V"
+        )),
         Err(_) => Err(format!("{s:?}: a half-width in volts, e.g. 0.2")),
     }
 }

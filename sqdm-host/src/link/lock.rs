@@ -22,6 +22,9 @@
 //! re-arming: the model is pushed, and `Resume` starts the loop where the
 //! scan paused, keeping the feedforward and the lines.
 
+// `!(x >= y)` is deliberate: it is true for NaN, which is to be refused.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use std::time::{Duration, Instant};
 
 use serde::Serialize;
@@ -317,7 +320,7 @@ pub fn locate(
     let limits = p.controller.limits;
     let from = (centre - span).max(limits.vb_min);
     let to = (centre + span).min(limits.vb_max);
-    if !(to - from > 0.0) || !centre.is_finite() {
+    if !(centre >= limits.vb_min && centre <= limits.vb_max && to - from > 0.0) {
         return Err(refuse(
             "local sweep",
             format!(
@@ -342,12 +345,8 @@ pub fn locate(
         noise_sigma: Some(pll.noise_sigma_per_sample_hz / f64::from(average).sqrt()),
         ..FitOptions::default()
     };
-    let fit = fit_spectrum(&points, &opts).map_err(|e| {
-        refuse(
-            "local sweep",
-            format!("{from:.3} … {to:.3} V: {e}"),
-        )
-    })?;
+    let fit = fit_spectrum(&points, &opts)
+        .map_err(|e| refuse("local sweep", format!("{from:.3} … {to:.3} V: {e}")))?;
     if !fit.converged {
         return Err(refuse(
             "local sweep",
@@ -380,8 +379,10 @@ pub fn locate(
             ));
         }
     }
-    // A second candidate: the residual, smoothed over three points, dips
-    // as deep as a third of the fitted dip somewhere else.
+    // A second candidate: the residual (one point beyond 8 σ, or three
+    // smoothed beyond 6 σ, and a tenth of the fitted dip) dips more than
+    // three widths away. (A sweep over both dips fits the deeper one whatever
+    // the dip asked for; this is what refuses it.)
     let depth = fit
         .get(match dip {
             Dip::Negative => D_NEG,
@@ -391,11 +392,20 @@ pub fn locate(
         .abs();
     let model = fit.predicted(&points.iter().map(|p| p.0).collect::<Vec<_>>());
     let residual: Vec<f64> = points.iter().zip(&model).map(|(p, m)| p.1 - m).collect();
-    let floor = 6.0 * fit.sigma / 3f64.sqrt();
-    for (i, w) in residual.windows(3).enumerate() {
-        let r = (w[0] + w[1] + w[2]) / 3.0;
-        let v = points[i + 1].0;
-        if r < -(floor.max(depth / 3.0)) && (v - vmin).abs() > 2.0 * width {
+    let floor = 0.1 * depth;
+    let smoothed = residual.windows(3).map(|w| (w[0] + w[1] + w[2]) / 3.0);
+    let candidates = residual
+        .iter()
+        .map(|r| (*r, 8.0 * fit.sigma))
+        .zip(points.iter())
+        .chain(
+            smoothed
+                .map(|r| (r, 6.0 * fit.sigma / 3f64.sqrt()))
+                .zip(points.iter().skip(1)),
+        );
+    for ((r, noise), (v, _)) in candidates {
+        let v = *v;
+        if r < -floor.max(noise) && (v - vmin).abs() > 3.0 * width {
             return Err(refuse(
                 "local sweep",
                 format!(

@@ -286,8 +286,7 @@ pub fn write_recording(dir: &Path, rec: &Recording) -> Result<Vec<PathBuf>, Link
         "interrupted_samples_per_pass": rec.interrupted,
     }))
     .map_err(invalid)?;
-    std::fs::write(&affected, text)
-        .map_err(|e| invalid(format!("{}: {e}", affected.display())))?;
+    std::fs::write(&affected, text).map_err(|e| invalid(format!("{}: {e}", affected.display())))?;
     files.push(affected);
     let csv = dir.join("telemetry.csv");
     let mut f = std::io::BufWriter::new(

@@ -300,9 +300,7 @@ impl<T: Real, const N: usize, const L: usize> Handler<T, N, L> {
                 c.sample_loop.resume();
                 Ok(Response::Mode(c.sample_loop.mode()))
             })?,
-            Request::Resume { .. } if self.model_required => {
-                return Err(WireError::ModelRequired)
-            }
+            Request::Resume { .. } if self.model_required => return Err(WireError::ModelRequired),
             Request::Resume { vb } => {
                 let limits = self.params.controller.limits;
                 let vb = match vb {

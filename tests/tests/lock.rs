@@ -1,0 +1,248 @@
+//! `sqdm ctl lock` against the emulated board, through the CLI's own code
+//! path (`run_lock`: the JSON and exit code `sqdm ctl lock` prints): the
+//! lock from 10 dip widths away on both dips, the measured PLL, a scan
+//! scored against the truth, the refusals that push nothing, and the
+//! relock after a dip jump larger than the tracker's search.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::float_cmp)]
+
+use std::path::{Path, PathBuf};
+
+use sqdm_core::{Dip, SpectrumParams};
+use sqdm_host::cli::board::{run_lock, CtlCommand};
+use sqdm_host::console::{potential, PotentialOptions};
+use sqdm_host::io::write_npy;
+use sqdm_host::link::{Client, EmulatedBoard, EmulatorConfig, Pace};
+use sqdm_host::sim::sample::BuiltIn;
+
+fn dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("sqdm-lock-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn lock_cmd(dip: Dip, hold: Option<(&Path, u32)>) -> CtlCommand {
+    CtlCommand::Lock {
+        dip,
+        around: None,
+        span: None,
+        bandwidth: None,
+        ff_after: 1,
+        no_start: false,
+        hold: hold.is_some(),
+        record: hold.map(|(d, _)| d.to_path_buf()),
+        lines: hold.map_or(20, |(_, n)| n),
+        limit: 600.0,
+    }
+}
+
+fn board(cfg: EmulatorConfig) -> (EmulatedBoard, Client) {
+    let mut b = EmulatedBoard::start(cfg).unwrap();
+    let pipe = b.connect_in_process();
+    let c = Client::connect(Box::new(pipe)).unwrap();
+    (b, c)
+}
+
+/// The must-show: started 10 widths away, each dip locks within 1 mV of
+/// the plant's spectrum minimum at the first pixel with ω_PLL within 5 %;
+/// 20 lines of each at 200 px and 18 s per pass score Φ* ≥ 65 dB.
+#[test]
+fn lock_finds_both_dips_from_ten_widths_away_and_the_scan_scores_65_db() {
+    let cfg = EmulatorConfig::small(BuiltIn::Island, 200, 18.0, Pace::Fast).unwrap();
+    let (truth_neg, truth_pos) = cfg.truth().unwrap();
+    let omega = f64::from(cfg.microscope.plant.pll_omega);
+    let w = SpectrumParams::paper();
+    let (b, mut c) = board(cfg);
+    let out = dir("both");
+    for (dip, truth, width) in [
+        (Dip::Negative, &truth_neg, w.w_neg),
+        (Dip::Positive, &truth_pos, w.w_pos),
+    ] {
+        let first = truth.get(0, 0).unwrap();
+        // Ten widths off the dip, outwards.
+        c.stop().unwrap();
+        c.arm(Some(first as f32 - 10.0 * width * dip.inner_sign() as f32))
+            .unwrap();
+        let (v, code) = run_lock(&mut c, &lock_cmd(dip, Some((&out, 20))));
+        assert_eq!(code, 0, "{v:#}");
+        assert_eq!(v["locked"], true);
+        let found = v["fit"]["v_min"].as_f64().unwrap();
+        assert!(
+            (found - first).abs() < 1e-3,
+            "{dip:?}: fitted {found} V, the plant's minimum {first} V"
+        );
+        let measured = v["pll"]["omega"].as_f64().unwrap();
+        assert!(
+            (measured / omega - 1.0).abs() < 0.05,
+            "{dip:?}: ω_PLL {measured} against {omega}"
+        );
+        assert_eq!(v["recording"]["lines"], 20);
+        assert_eq!(v["relocks"].as_array().unwrap().len(), 0, "{v:#}");
+    }
+    drop(b);
+    let truth = out.join("truth");
+    std::fs::create_dir_all(&truth).unwrap();
+    write_npy(truth.join("vneg.npy"), &truth_neg).unwrap();
+    write_npy(truth.join("vpos.npy"), &truth_pos).unwrap();
+    let (_, outcome) = potential(&PotentialOptions {
+        vneg: out.join("neg.npy"),
+        vpos: out.join("pos.npy"),
+        out: out.join("phi"),
+        reference: sqdm_core::PotentialReference::paper(),
+        size_angstrom: 600.0,
+        truth: Some(truth),
+    })
+    .unwrap();
+    let psnr = outcome.phi_vs_truth.unwrap().psnr_db;
+    assert_eq!(outcome.lines, 20);
+    assert!(psnr >= 65.0, "Φ* {psnr:.2} dB");
+}
+
+/// What a lock refuses, it refuses before pushing anything: the board's
+/// parameters are unchanged and its bias is back where it was.
+#[test]
+fn refusals_push_nothing_and_say_why() {
+    let cfg = EmulatorConfig::small(BuiltIn::Flat, 20, 1.0, Pace::Fast).unwrap();
+    let (_b, mut c) = board(cfg);
+    type Change = Box<dyn Fn(&mut CtlCommand)>;
+    let cases: [(&str, Change, &str); 3] = [
+        (
+            "no dip",
+            Box::new(|cmd| {
+                if let CtlCommand::Lock { around, span, .. } = cmd {
+                    *around = Some(0.5);
+                    *span = Some(0.1);
+                }
+            }),
+            "no dip",
+        ),
+        (
+            "both dips in the sweep",
+            Box::new(|cmd| {
+                if let CtlCommand::Lock { around, span, .. } = cmd {
+                    *around = Some(1.5);
+                    *span = Some(3.5);
+                }
+            }),
+            "two candidates",
+        ),
+        ("outside the clamp", Box::new(|_| {}), "safe range"),
+    ];
+    for (what, change, needle) in cases {
+        c.stop().unwrap();
+        if what == "outside the clamp" {
+            c.arm(Some(0.0)).unwrap();
+            let mut p = c.get_params().unwrap();
+            p.controller.limits.vb_min = -1.0;
+            c.set_params(p).unwrap();
+        }
+        let before = c.get_params().unwrap();
+        let vb = c.status().unwrap().vb;
+        let mut cmd = lock_cmd(Dip::Negative, None);
+        change(&mut cmd);
+        let (v, code) = run_lock(&mut c, &cmd);
+        assert_eq!(code, 4, "{what}: {v:#}");
+        assert_eq!(v["locked"], false);
+        let reason = v["refused"]["reason"].as_str().unwrap();
+        assert!(reason.contains(needle), "{what}: {reason}");
+        assert_eq!(
+            c.get_params().unwrap(),
+            before,
+            "{what}: parameters changed"
+        );
+        assert_eq!(c.status().unwrap().vb, vb, "{what}: bias not restored");
+    }
+    // A running loop is not locked over.
+    let mut p = c.get_params().unwrap();
+    p.controller.limits.vb_min = -10.0;
+    c.set_params(p).unwrap();
+    c.arm(None).unwrap();
+    c.start().unwrap();
+    let (v, code) = run_lock(&mut c, &lock_cmd(Dip::Negative, None));
+    assert_eq!(code, 4);
+    assert!(v["refused"]["reason"]
+        .as_str()
+        .unwrap()
+        .contains("stop it first"));
+}
+
+/// A jump of 10 widths (the search reaches 6): the board reports the dip
+/// lost and holds, the scan pauses, `lock --hold` relocks around the last
+/// good bias and resumes; the recording completes and marks the line.
+#[test]
+fn a_dip_jump_beyond_the_search_is_relocked_and_the_line_marked() {
+    let cfg = EmulatorConfig::small(BuiltIn::Flat, 40, 4.0, Pace::Fast)
+        .unwrap()
+        .with_dip_jump(5, 10.0)
+        .unwrap();
+    let (truth_neg, _) = cfg.truth().unwrap();
+    let (b, mut c) = board(cfg);
+    let out = dir("relock");
+    let (v, code) = run_lock(&mut c, &lock_cmd(Dip::Negative, Some((&out, 10))));
+    assert_eq!(code, 0, "{v:#}");
+    let relocks = v["relocks"].as_array().unwrap();
+    assert_eq!(relocks.len(), 1, "{v:#}");
+    // The relock found the dip where it jumped to.
+    let jumped = truth_neg.get(20, 5).unwrap();
+    let found = relocks[0]["fit"]["v_min"].as_f64().unwrap();
+    assert!(
+        (found - jumped).abs() < 2e-3,
+        "relocked at {found}, dip at {jumped}"
+    );
+    assert_eq!(v["recording"]["lines"], 10);
+    let affected: Vec<u64> = v["recording"]["affected_lines"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|l| l.as_u64().unwrap())
+        .collect();
+    assert_eq!(affected, vec![5], "{v:#}");
+    let file: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("neg_affected.json")).unwrap())
+            .unwrap();
+    assert_eq!(file["affected_lines"], serde_json::json!([5]));
+    // The lines after the relock are measured on the jumped dip.
+    let image = sqdm_host::console::potential::read_any(&out.join("neg.npy"), 600.0).unwrap();
+    let row = 8;
+    let err: f64 = (0..40)
+        .map(|x| (image.get(x, row).unwrap() - truth_neg.get(x, row).unwrap()).abs())
+        .fold(0.0, f64::max);
+    assert!(err < 5e-3, "line {row}: error {err} V");
+    drop(b);
+}
+
+/// Without `--hold`, a recording of a board that lost its dip ends with an
+/// error naming the way out, not a timeout.
+#[test]
+fn a_plain_recording_of_a_lost_dip_says_to_relock() {
+    let cfg = EmulatorConfig::small(BuiltIn::Flat, 40, 4.0, Pace::Fast)
+        .unwrap()
+        .with_dip_jump(2, 10.0)
+        .unwrap();
+    let (_b, mut c) = board(cfg);
+    let mut cmd = lock_cmd(Dip::Negative, None);
+    if let CtlCommand::Lock { no_start, .. } = &mut cmd {
+        *no_start = true;
+    }
+    let (v, code) = run_lock(&mut c, &cmd);
+    assert_eq!(code, 0, "{v:#}");
+    let out = dir("plain");
+    let (v, code) = {
+        let cmd = CtlCommand::Record {
+            out: out.clone(),
+            lines: 10,
+            telemetry: 0,
+            start: true,
+            limit: 120.0,
+        };
+        match sqdm_host::cli::board::ctl(&mut c, &cmd) {
+            Ok(v) => (v, 0),
+            Err(e) => (serde_json::json!({"error": e.to_string()}), 1),
+        }
+    };
+    assert_eq!(code, 1, "{v:#}");
+    assert!(
+        v["error"].as_str().unwrap().contains("lock --hold"),
+        "{v:#}"
+    );
+}
