@@ -15,9 +15,9 @@ pub enum Command<T> {
     Hold,
     /// Move the bias to this value, V, through the slew limit.
     MoveTo(T),
-    /// The law cannot find its dip: hold the bias and latch
-    /// [`Faults::DIP_LOST`](crate::Faults::DIP_LOST) (the loop stops
-    /// until it is resumed or relocked).
+    /// The law cannot find its dip and is to stop: hold the bias and
+    /// latch [`Faults::DIP_LOST`](crate::Faults::DIP_LOST) (until resumed
+    /// or relocked).
     Lost,
 }
 

@@ -174,6 +174,9 @@ pub struct LawStep<T> {
     /// The sample is a re-acquisition, not a measurement (the feedforward
     /// does not learn from it).
     pub recovering: bool,
+    /// The law has searched its whole re-acquisition range without finding
+    /// the dip and searches on (a host may relock).
+    pub lost: bool,
 }
 
 /// What the loop's image bias Vb stands for (see [`OperatingPoint`]).
@@ -321,6 +324,7 @@ impl<T: Real> Feedback<T> {
                     error: s.gradient,
                     estimate: None,
                     recovering: false,
+                    lost: false,
                 }
             }
             (Feedback::Stc(stc), _) => {
@@ -331,6 +335,7 @@ impl<T: Real> Feedback<T> {
                     error: s.error,
                     estimate: None,
                     recovering: false,
+                    lost: false,
                 }
             }
             (Feedback::Tracker(t), FeedbackState::Tracker(s)) => {
@@ -341,6 +346,7 @@ impl<T: Real> Feedback<T> {
                     error: step.error,
                     estimate: Some(step.estimate),
                     recovering,
+                    lost: s.search_exhausted(),
                 }
             }
             // `owns` made the state the law's own just above.
@@ -350,6 +356,7 @@ impl<T: Real> Feedback<T> {
                 error: T::ZERO,
                 estimate: None,
                 recovering: false,
+                lost: false,
             },
         }
     }

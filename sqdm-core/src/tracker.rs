@@ -88,8 +88,10 @@ pub const DETECT_TIME_S: f32 = 0.5e-3;
 /// Search steps of one dip-loss re-acquisition: the base, then ±1 … ±6
 /// dip widths around it. A dip not found in them has moved further than
 /// the loop can follow (a tip change, a jump of the sample's potential):
-/// the law reports [`Command::Lost`] and the loop holds until relocked
-/// (searching on would sweep the bias over the same range forever).
+/// the tracker flags it ([`TrackerState::search_exhausted`], the loop's
+/// `Status::DIP_LOST`) and searches on: the scan may bring the dip back
+/// into range (an island edge between coarse pixels does), and a host may
+/// relock.
 pub const SEARCH_ATTEMPTS: u8 = 13;
 
 /// Corner of the error's low-pass in units of the loop bandwidth λ:
@@ -142,6 +144,14 @@ pub struct TrackerParams {
     /// (0: never). It must exceed the PLL's settling (≈ 3/ω_PLL), or a
     /// search step is judged before the PLL shows where it landed.
     pub recover_after_s: f32,
+    /// After a whole re-acquisition search in vain ([`SEARCH_ATTEMPTS`]
+    /// steps): `true` holds the bias and latches `Faults::DIP_LOST`, for a
+    /// host that relocks (`sqdm ctl lock --hold` sets it; the scan pauses
+    /// with the loop); `false`, the default, searches on, flagging
+    /// `Status::DIP_LOST` (with nobody to relock, the scan may bring the
+    /// dip back: an island edge between coarse pixels does).
+    #[cfg_attr(feature = "serde", serde(default))]
+    pub hold_when_lost: bool,
 }
 
 impl TrackerParams {
@@ -158,6 +168,7 @@ impl TrackerParams {
             remove_background: true,
             off_dip_fraction: 0.1,
             recover_after_s: 0.3,
+            hold_when_lost: false,
         }
     }
 }
@@ -248,6 +259,8 @@ struct Recovery<T> {
     on_dip_samples: u32,
     /// Search steps taken in the current search.
     attempt: u8,
+    /// The current search has tried every step once.
+    exhausted: bool,
 }
 
 impl<T: Real> TrackerState<T> {
@@ -270,6 +283,7 @@ impl<T: Real> TrackerState<T> {
                 anchor: vb,
                 on_dip_samples: 0,
                 attempt: 0,
+                exhausted: false,
             },
         }
     }
@@ -290,6 +304,13 @@ impl<T: Real> TrackerState<T> {
         r.search_base = None;
         r.on_dip_samples = 0;
         r.attempt = 0;
+        r.exhausted = false;
+    }
+
+    /// The current re-acquisition has tried all [`SEARCH_ATTEMPTS`] steps
+    /// without finding the dip (it searches on).
+    pub fn search_exhausted(&self) -> bool {
+        self.recovery.exhausted
     }
 
     /// Whether the loop is off the dip or re-acquiring it (its bias is then
@@ -543,7 +564,7 @@ impl<T: Real> Tracker<T> {
     /// … ±6 dip widths around it on later attempts, inner side first,
     /// through the loop's slew limit. The scan goes on; the samples
     /// meanwhile are flagged recovering. After [`SEARCH_ATTEMPTS`] steps
-    /// without the dip it returns [`Command::Lost`]. Returns the command that replaces
+    /// without the dip it flags the search exhausted and searches on. Returns the command that replaces
     /// the PI increment (hold, or move to a search target), or `None` to let
     /// the PI step through.
     fn supervise(
@@ -596,6 +617,7 @@ impl<T: Real> Tracker<T> {
             // the loop has stayed on the dip for four detection periods.
             if r.on_dip_samples > self.settled_after {
                 r.attempt = 0;
+                r.exhausted = false;
                 r.search_base = None;
             }
             return None;
@@ -615,12 +637,16 @@ impl<T: Real> Tracker<T> {
                 b
             }
         };
-        // A widening search: 0, +1, −1, +2, −2, … ±6 dip widths, each step
-        // first towards the inner side (`search_step`'s sign); then give up.
+        // A widening search: 0, +1, −1, +2, −2, … ±6 dip widths, then again
+        // (flagged exhausted), each step first towards the inner side
+        // (`search_step`'s sign).
         if r.attempt >= SEARCH_ATTEMPTS {
-            return Some(Command::Lost);
+            r.exhausted = true;
+            if self.params.hold_when_lost {
+                return Some(Command::Lost);
+            }
         }
-        let attempt = r.attempt;
+        let attempt = r.attempt % SEARCH_ATTEMPTS;
         let mut offset = T::ZERO;
         for _ in 0..attempt.div_ceil(2) {
             offset = offset + self.search_step();
@@ -628,7 +654,7 @@ impl<T: Real> Tracker<T> {
         if attempt % 2 == 0 {
             offset = -offset;
         }
-        r.attempt = r.attempt.saturating_add(1);
+        r.attempt = (r.attempt % SEARCH_ATTEMPTS).wrapping_add(1);
         r.off_dip_samples = 0;
         let target = (base + offset).clamp_to(view.vb_min, view.vb_max);
         r.target = Some(target);

@@ -98,9 +98,9 @@ impl Faults {
     pub const DELTA_F_OUT_OF_RANGE: u8 = 1 << 1;
     /// A position sample was NaN or infinite.
     pub const POSITION_NOT_FINITE: u8 = 1 << 2;
-    /// The law searched its whole re-acquisition range without finding
-    /// the dip (the tracker's recovery, [`crate::tracker::SEARCH_ATTEMPTS`]
-    /// steps): the loop holds the bias until a host relocks it.
+    /// The law searched its whole re-acquisition range in vain and was set
+    /// to stop then (`TrackerParams::hold_when_lost`): the loop holds
+    /// until a host relocks it.
     pub const DIP_LOST: u8 = 1 << 3;
 
     /// Whether no fault is latched.
@@ -132,6 +132,10 @@ impl Status {
     /// The loop had left the dip and is re-acquiring it (the tracker's
     /// recovery); the sample's bias is not a measurement.
     pub const RECOVERING: u8 = 1 << 4;
+    /// The law searched its whole re-acquisition range without finding the
+    /// dip (the tracker's recovery, [`crate::tracker::SEARCH_ATTEMPTS`]
+    /// steps) and searches on: a host may relock.
+    pub const DIP_LOST: u8 = 1 << 5;
 
     /// Whether `bit` is set.
     pub fn has(self, bit: u8) -> bool {
@@ -457,6 +461,9 @@ impl<T: Real> TwoDof<T> {
         };
         state.vb = vb;
         state.vb_mod = vb_mod;
+        if law.lost {
+            status |= Status::DIP_LOST;
+        }
         if law.recovering {
             status |= Status::RECOVERING;
         } else {

@@ -330,19 +330,29 @@ fn tracker_recovers_a_dip_that_jumped_off_the_loop() {
     }
 }
 
-/// A jump further than the search reaches (±6 widths): the tracker
-/// searches once over its whole range, then reports the dip lost; the loop
-/// holds with `Faults::DIP_LOST` latched instead of sweeping the bias over
-/// the same range forever. A jump inside the range is found, no fault.
+/// A jump further than the search reaches (±6 widths): after one whole
+/// search the tracker flags the dip lost (`Status::DIP_LOST`, for a host
+/// to relock) and searches on, the loop never holding; with
+/// `hold_when_lost` it holds and latches `Faults::DIP_LOST` instead. A
+/// jump inside the range is found, never flagged.
 #[test]
-fn tracker_gives_up_after_one_whole_search_and_the_loop_holds() {
+fn tracker_flags_the_dip_lost_after_one_whole_search_and_searches_on() {
     let spectrum = Spectrum::paper();
     let start = SpectrumParams::paper_positions();
     let w = SpectrumParams::paper().w_neg;
-    for (widths, lost) in [(10.0f32, true), (-10.0, true), (3.0, false)] {
+    for (widths, lost, hold) in [
+        (10.0f32, true, false),
+        (-10.0, true, false),
+        (3.0, false, false),
+        (10.0, true, true),
+        (3.0, false, true),
+    ] {
         let mut jumped = start;
         jumped.v_neg += widths * w;
-        let tp = TrackerParams::for_dip(Dip::Negative, 20.0);
+        let tp = TrackerParams {
+            hold_when_lost: hold,
+            ..TrackerParams::for_dip(Dip::Negative, 20.0)
+        };
         let p = params(Dip::Negative, FeedbackParams::Tracker(tp), 5e-3);
         let ctrl = TwoDof::<f32>::new(&p, &spectrum, start, N).unwrap();
         let offset = match ctrl.feedback() {
@@ -352,35 +362,47 @@ fn tracker_gives_up_after_one_whole_search_and_the_loop_holds() {
         let vb0 = start.v_neg + offset;
         let mut st = TwoDofState::<f32, N>::new(vb0);
         let mut plant = Plant::new(&plant_params(0.03), 5e-3, 3, vb0, start).unwrap();
-        // The whole search: 13 steps of recover_after_s plus the moves.
-        let searched =
-            (f32::from(sqdm_core::tracker::SEARCH_ATTEMPTS) + 2.0) * (tp.recover_after_s + 0.1);
+        // Two whole searches: 13 steps of recover_after_s plus the moves.
+        let searched = 2.0
+            * (f32::from(sqdm_core::tracker::SEARCH_ATTEMPTS) + 2.0)
+            * (tp.recover_after_s + 0.1);
         let n_total = 400 + (searched / 5e-3) as usize;
-        let mut held_at = None;
+        let mut first_lost = None;
+        let mut held = 0;
         let mut last = vb0;
         for n in 0..n_total {
             let dips = if n < 400 { start } else { jumped };
             let o = ctrl.step(&mut st, plant.measure(), 300.0);
             plant.apply(o.vb_mod, dips);
-            if o.status.has(Status::HOLDING) && held_at.is_none() {
-                held_at = Some((n, o.vb));
+            if o.status.has(Status::DIP_LOST) && first_lost.is_none() {
+                first_lost = Some(n);
             }
+            held += o.status.has(Status::HOLDING) as usize;
             last = o.vb;
         }
-        let faults = st.faults();
+        if hold && lost {
+            // Set to stop: it holds from the end of the search on, the
+            // fault latched until a host resumes it.
+            assert!(held > 0, "{widths} widths: never held");
+            assert!(st.faults().has(Faults::DIP_LOST), "{:?}", st.faults());
+            continue;
+        }
+        assert_eq!(held, 0, "{widths} widths: the loop held");
+        assert!(st.faults().is_clear());
         if lost {
-            let (n, vb) = held_at.expect("the loop should hold once the search is over");
-            assert!(faults.has(Faults::DIP_LOST), "{widths} widths: {faults:?}");
-            assert!(n > 400, "held before the jump");
-            // Held where the search ended, inside the search range.
-            assert!((vb - last).abs() < 1e-6);
+            let n = first_lost.expect("the whole search should flag the dip lost");
+            // Not before the search had time to try every step.
+            let t = (n - 400) as f32 * 5e-3;
+            let least = f32::from(sqdm_core::tracker::SEARCH_ATTEMPTS) * tp.recover_after_s;
             assert!(
-                (vb - (start.v_neg + offset)).abs() <= 6.5 * w,
-                "held at {vb}"
+                t >= least,
+                "flagged after {t} s, the search takes ≥ {least} s"
             );
         } else {
-            assert!(held_at.is_none(), "{widths} widths: held at {held_at:?}");
-            assert!(faults.is_clear());
+            assert!(
+                first_lost.is_none(),
+                "{widths} widths: flagged at {first_lost:?}"
+            );
             assert!((last - (jumped.v_neg + offset)).abs() < 2e-3, "at {last}");
         }
     }

@@ -105,3 +105,24 @@ fn console_drives_the_board_and_shows_its_answers() {
     assert!(screen(&console, &mut term).contains("HOLD (Commanded)"));
     assert!(!console.key(KeyCode::Char('q')));
 }
+
+/// `l` locks on the board's dip through the one lock sequence (`sqdm ctl
+/// lock`'s): the status line says where, the parameter list shows the
+/// measured ω_PLL in the tracker's PLL zero.
+#[test]
+fn the_lock_key_runs_the_lock_sequence() {
+    let cfg = EmulatorConfig::small(BuiltIn::Flat, 20, 1.0, Pace::Fast).unwrap();
+    let mut board = EmulatedBoard::start(cfg).unwrap();
+    let pipe = board.connect_in_process();
+    let mut console = Console::new(Client::connect(Box::new(pipe)).unwrap(), 10.0).unwrap();
+    let mut term = Terminal::new(TestBackend::new(150, 46)).unwrap();
+    run_for(&mut console, Duration::from_millis(100));
+    console.key(KeyCode::Char('l'));
+    run_for(&mut console, Duration::from_millis(200));
+    let text = screen(&console, &mut term);
+    assert!(text.contains("locked on neg: dip at -1.3"), "{text}");
+    assert!(
+        text.contains("RUNNING") || text.contains("RECOVERING"),
+        "{text}"
+    );
+}

@@ -116,9 +116,11 @@ fn every_request_round_trips_over_a_pty() {
     for w in samples.windows(2) {
         assert_eq!(w[1].tick - w[0].tick, 4, "decimation");
     }
+    // Running (1), or running and re-acquiring the dip (4: the 0.25 s
+    // passes are fast for the tracker).
     assert!(samples
         .iter()
-        .all(|s| s.state == 1 && (-10.0..=10.0).contains(&s.vb)));
+        .all(|s| matches!(s.state, 1 | 4) && (-10.0..=10.0).contains(&s.vb)));
 
     // Status: running, feedforward on, the link counted our requests.
     let st = c.status().unwrap();

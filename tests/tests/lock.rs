@@ -141,7 +141,7 @@ fn refusals_push_nothing_and_say_why() {
         let mut cmd = lock_cmd(Dip::Negative, None);
         change(&mut cmd);
         let (v, code) = run_lock(&mut c, &cmd);
-        assert_eq!(code, 4, "{what}: {v:#}");
+        assert_eq!(code, 5, "{what}: {v:#}");
         assert_eq!(v["locked"], false);
         let reason = v["refused"]["reason"].as_str().unwrap();
         assert!(reason.contains(needle), "{what}: {reason}");
@@ -159,7 +159,7 @@ fn refusals_push_nothing_and_say_why() {
     c.arm(None).unwrap();
     c.start().unwrap();
     let (v, code) = run_lock(&mut c, &lock_cmd(Dip::Negative, None));
-    assert_eq!(code, 4);
+    assert_eq!(code, 5);
     assert!(v["refused"]["reason"]
         .as_str()
         .unwrap()
@@ -196,11 +196,26 @@ fn a_dip_jump_beyond_the_search_is_relocked_and_the_line_marked() {
         .iter()
         .map(|l| l.as_u64().unwrap())
         .collect();
-    assert_eq!(affected, vec![5], "{v:#}");
+    // The jump's line, and the next if the search ran into it.
+    assert!(
+        affected.first() == Some(&5) && affected.iter().all(|l| *l <= 6),
+        "{v:#}"
+    );
+    // The board was told to hold when its search is over.
+    assert_eq!(
+        c.get_params().unwrap().controller.feedback,
+        sqdm_core::FeedbackParams::Tracker(sqdm_core::TrackerParams {
+            hold_when_lost: true,
+            ..match c.get_params().unwrap().controller.feedback {
+                sqdm_core::FeedbackParams::Tracker(t) => t,
+                other => panic!("{other:?}"),
+            }
+        })
+    );
     let file: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("neg_affected.json")).unwrap())
             .unwrap();
-    assert_eq!(file["affected_lines"], serde_json::json!([5]));
+    assert_eq!(file["affected_lines"], v["recording"]["affected_lines"]);
     // The lines after the relock are measured on the jumped dip.
     let image = sqdm_host::console::potential::read_any(&out.join("neg.npy"), 600.0).unwrap();
     let row = 8;
@@ -211,10 +226,11 @@ fn a_dip_jump_beyond_the_search_is_relocked_and_the_line_marked() {
     drop(b);
 }
 
-/// Without `--hold`, a recording of a board that lost its dip ends with an
-/// error naming the way out, not a timeout.
+/// Without `--hold`, the board searches on (the scan goes on: an island
+/// edge between coarse pixels comes back into range this way) and the
+/// recording completes with every line after the jump marked affected.
 #[test]
-fn a_plain_recording_of_a_lost_dip_says_to_relock() {
+fn a_plain_recording_of_a_lost_dip_marks_the_lines() {
     let cfg = EmulatorConfig::small(BuiltIn::Flat, 40, 4.0, Pace::Fast)
         .unwrap()
         .with_dip_jump(2, 10.0)
@@ -227,22 +243,19 @@ fn a_plain_recording_of_a_lost_dip_says_to_relock() {
     let (v, code) = run_lock(&mut c, &cmd);
     assert_eq!(code, 0, "{v:#}");
     let out = dir("plain");
-    let (v, code) = {
-        let cmd = CtlCommand::Record {
-            out: out.clone(),
-            lines: 10,
-            telemetry: 0,
-            start: true,
-            limit: 120.0,
-        };
-        match sqdm_host::cli::board::ctl(&mut c, &cmd) {
-            Ok(v) => (v, 0),
-            Err(e) => (serde_json::json!({"error": e.to_string()}), 1),
-        }
+    let cmd = CtlCommand::Record {
+        out: out.clone(),
+        lines: 10,
+        telemetry: 0,
+        start: true,
+        limit: 120.0,
     };
-    assert_eq!(code, 1, "{v:#}");
-    assert!(
-        v["error"].as_str().unwrap().contains("lock --hold"),
-        "{v:#}"
-    );
+    let v = sqdm_host::cli::board::ctl(&mut c, &cmd).unwrap();
+    let affected: Vec<u64> = v["affected_lines"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|l| l.as_u64().unwrap())
+        .collect();
+    assert_eq!(affected, (2..10).collect::<Vec<u64>>(), "{v:#}");
 }

@@ -366,12 +366,19 @@ impl StateCode {
     /// Running, re-acquiring a lost dip (the bias is no measurement).
     /// Added in protocol version 4.
     pub const RECOVERING: u8 = 4;
+    /// Running, the re-acquisition's whole range searched in vain
+    /// (`BoardStatus::dip_lost`). Added in protocol version 4.
+    pub const DIP_LOST: u8 = 5;
 
-    /// The code of a tick: [`Self::of`], and [`Self::RECOVERING`] for a
-    /// running loop whose law flagged the sample.
+    /// The code of a tick: [`Self::of`], and [`Self::RECOVERING`] or
+    /// [`Self::DIP_LOST`] for a running loop whose law flagged the sample.
     pub fn of_tick(mode: Mode, sweeping: bool, status: sqdm_core::Status) -> u8 {
         let code = Self::of(mode, sweeping);
-        if code == Self::RUNNING && status.has(sqdm_core::Status::RECOVERING) {
+        if code != Self::RUNNING {
+            code
+        } else if status.has(sqdm_core::Status::DIP_LOST) {
+            Self::DIP_LOST
+        } else if status.has(sqdm_core::Status::RECOVERING) {
             Self::RECOVERING
         } else {
             code
@@ -472,6 +479,10 @@ pub struct BoardStatus {
     /// The law is re-acquiring a lost dip (the tracker's recovery; its
     /// bias is then no measurement).
     pub recovering: bool,
+    /// The re-acquisition has searched its whole range without finding
+    /// the dip (it searches on): a host relocks (`sqdm ctl lock --hold`).
+    /// Added in protocol version 4.
+    pub dip_lost: bool,
     /// Scan passes detected since arm.
     pub passes: u32,
     /// Loop counters.
@@ -912,6 +923,7 @@ mod tests {
             feedforward: true,
             model_required: true,
             recovering: true,
+            dip_lost: true,
             passes: u32::MAX,
             counters,
             link,

@@ -603,11 +603,12 @@ fn a_board_that_needs_a_model_refuses_to_arm_until_one_is_pushed() {
 #[test]
 fn older_hosts_get_the_typed_version_mismatch() {
     // A version-1 frame (the protocol before the tracker went on the
-    // wire) and a version-2 frame (before `BoardStatus::tick_cycles_max`):
+    // wire), a version-2 frame (before `BoardStatus::tick_cycles_max`) and
+    // a version-3 frame (before `Resume` and `LineChunk::interrupted`):
     // their payloads would be misread, so the board answers with the
     // typed error and changes nothing.
     let mut b = TestBoard::new();
-    for (seq, version) in [(9u16, 1u8), (10, 2)] {
+    for (seq, version) in [(9u16, 1u8), (10, 2), (11, 3)] {
         let mut w = [0u8; MAX_WIRE];
         let n = encode_message(
             Header {
@@ -628,12 +629,13 @@ fn older_hosts_get_the_typed_version_mismatch() {
         assert_eq!(
             r,
             Response::Error(WireError::VersionMismatch {
-                board: 3,
+                board: PROTOCOL_VERSION,
                 host: version
             })
         );
     }
-    assert_eq!(b.handler.link_counters().version_mismatch, 2);
+    assert_eq!(PROTOCOL_VERSION, 4);
+    assert_eq!(b.handler.link_counters().version_mismatch, 3);
 }
 
 #[test]

@@ -357,7 +357,7 @@ pub enum CtlCommand {
     /// Set up and engage on one dip: measure the PLL with a bias step,
     /// sweep wide and around the dip, fit, push the tracker and the fitted
     /// model, arm at the operating point, start, feedforward on. Refuses
-    /// (exit 4, nothing pushed) a sweep with no dip, two candidates, a fit
+    /// (exit 5, nothing pushed) a sweep with no dip, two candidates, a fit
     /// that does not converge, a dip outside the safe range, a PLL that is
     /// not first-order-like.
     Lock {
@@ -369,13 +369,13 @@ pub enum CtlCommand {
         #[arg(long, allow_negative_numbers = true, value_parser = parse_volts)]
         around: Option<f32>,
         /// Half-width of the local sweep, V (default: 10 dip widths).
-        #[arg(long, value_parser = parse_span)]
+        #[arg(long, allow_negative_numbers = true, value_parser = parse_span)]
         span: Option<f32>,
         /// Tracker loop bandwidth λ, s⁻¹ (default: sqdm-core's 20).
-        #[arg(long, value_parser = parse_bandwidth)]
+        #[arg(long, allow_negative_numbers = true, value_parser = parse_bandwidth)]
         bandwidth: Option<f32>,
         /// Image lines after which the feedforward engages (0: off).
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, default_value_t = 1, allow_negative_numbers = true)]
         ff_after: u16,
         /// Arm but do not start the loop.
         #[arg(long)]
@@ -603,6 +603,7 @@ pub fn ctl(c: &mut Client, command: &CtlCommand) -> Result<serde_json::Value, Li
                 "reconnects": rec.reconnects,
                 "files": rec.files,
                 "image_range_v": rec.image.finite_range(),
+                "affected_lines": rec.affected_lines,
             })
         }
         CtlCommand::ResetCounters => {
@@ -625,7 +626,7 @@ pub fn ctl(c: &mut Client, command: &CtlCommand) -> Result<serde_json::Value, Li
 }
 
 /// `sqdm ctl lock` on a connected client: the JSON and the exit code (0
-/// locked, 4 refused with nothing pushed, else as [`error_json`]).
+/// locked, 5 refused with nothing pushed, else as [`error_json`]).
 pub fn run_lock(c: &mut Client, command: &CtlCommand) -> (serde_json::Value, u8) {
     let CtlCommand::Lock {
         dip,
@@ -649,13 +650,15 @@ pub fn run_lock(c: &mut Client, command: &CtlCommand) -> (serde_json::Value, u8)
         bandwidth: *bandwidth,
         ff_after_lines: *ff_after,
         start: !*no_start,
+        // Held, the board waits for this process to relock it.
+        hold_when_lost: *hold,
     };
     let refused = |e: LockError| match e {
         LockError::Refused { stage, reason } => {
             super::error(&format!("lock refused at {stage}: {reason}"));
             (
                 json!({"ok": false, "locked": false, "refused": {"stage": stage, "reason": reason}}),
-                4,
+                5,
             )
         }
         LockError::Link(e) => {
@@ -700,7 +703,7 @@ pub fn run_lock(c: &mut Client, command: &CtlCommand) -> (serde_json::Value, u8)
         if st.mode.is_running() && !st.recovering && st.faults.is_clear() && st.vb.is_finite() {
             last_good = st.vb;
         }
-        if !st.faults.has(sqdm_core::Faults::DIP_LOST) {
+        if !(st.dip_lost || st.faults.has(sqdm_core::Faults::DIP_LOST)) {
             return Ok(());
         }
         if relocks.len() >= MAX_RELOCKS {

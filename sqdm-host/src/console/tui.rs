@@ -219,6 +219,7 @@ impl Console {
                 });
                 self.report("sweep", r);
             }
+            KeyCode::Char('l') => self.lock(),
             KeyCode::Char('r') => {
                 let r = self.client.reset_counters();
                 self.report("reset counters", r);
@@ -235,6 +236,45 @@ impl Console {
             _ => {}
         }
         true
+    }
+
+    /// `l`: `sqdm ctl lock` on the dip the board tracks (the loop is
+    /// stopped first), through the same [`crate::link::lock`]; the console
+    /// waits for it.
+    fn lock(&mut self) {
+        let dip = self.params.controller.dip;
+        if let Err(e) = self.client.stop() {
+            self.say(format!("lock: {e}"), true);
+            return;
+        }
+        let opts = crate::link::LockOptions {
+            dip,
+            around: None,
+            span: None,
+            bandwidth: None,
+            ff_after_lines: 1,
+            start: true,
+            hold_when_lost: false,
+        };
+        match crate::link::lock(&mut self.client, &opts) {
+            Ok(r) => {
+                self.params = r.params;
+                self.names = names::names(&r.params);
+                self.selected = self.selected.min(self.names.len().saturating_sub(1));
+                self.say(
+                    format!(
+                        "locked on {}: dip at {:.4} V, ω_PLL {:.2} s⁻¹, armed at {:.4} V, {:.0} s",
+                        dip.name(),
+                        r.fit.v_min,
+                        r.pll.omega,
+                        r.operating_point,
+                        r.seconds
+                    ),
+                    false,
+                );
+            }
+            Err(e) => self.say(e.to_string(), true),
+        }
     }
 
     fn apply_edit(&mut self, value: &str) {
@@ -471,7 +511,7 @@ impl Console {
         };
         Paragraph::new(vec![
             Line::styled(format!(" {}", self.message.0), style),
-            Line::raw(" s start  x stop  f feedforward  a arm  w sweep  r reset counters  ↑↓/Enter edit  q quit"),
+            Line::raw(" s start  x stop  f feedforward  a arm  w sweep  l lock  r reset counters  ↑↓/Enter edit  q quit"),
         ])
         .block(Block::new())
     }

@@ -520,17 +520,17 @@ impl Client {
         limit: Duration,
         progress: &mut dyn FnMut(u16, u16),
     ) -> Result<(SweepState, Vec<SweepPoint>), LinkError> {
+        // A previous sweep's late events say nothing about this one: the
+        // board's own sweep status decides when it is over.
+        self.events
+            .retain(|e| !matches!(e, Event::Sweep(_) | Event::SweepEnd(_)));
         self.start_sweep(sweep)?;
         let started = Instant::now();
         loop {
             self.poll(Duration::from_millis(20))?;
-            let done = self.events.iter().any(|e| matches!(e, Event::SweepEnd(_)));
-            if done || started.elapsed() > limit {
-                break;
-            }
             let status = self.get_sweep(0)?.status;
             progress(status.done, status.total);
-            if status.state != SweepState::Running {
+            if status.state != SweepState::Running || started.elapsed() > limit {
                 break;
             }
         }

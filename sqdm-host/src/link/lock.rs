@@ -9,6 +9,8 @@
 //!                      its PLL-lag model from the measured ω_PLL)
 //! 3. local sweep       ±span around the dip found (tune's fit, this dip only)
 //! 4. check             a dip, one candidate, converged, inside the clamp
+//!                      advise: the loop's predicted step response and
+//!                      noise on the fitted plant (link::advise)
 //! 5. engage            push the tracker (its PLL zero at the measured ω_PLL)
 //!                      and the fitted model; arm at the operating point;
 //!                      start; the feedforward on (it engages by itself after
@@ -53,6 +55,9 @@ pub struct LockOptions {
     pub ff_after_lines: u16,
     /// Start the loop after arming.
     pub start: bool,
+    /// The tracker holds when its search for a lost dip is over
+    /// (`TrackerParams::hold_when_lost`): for a host that relocks.
+    pub hold_when_lost: bool,
 }
 
 /// Why a lock did not happen.
@@ -141,6 +146,9 @@ pub struct LockReport {
     pub ff_after_lines: u16,
     /// The sweeps made.
     pub sweeps: Vec<SweepMade>,
+    /// What the pushed parameters were predicted to do before engaging
+    /// ([`super::advise`]; `None` if the prediction failed).
+    pub advice: Option<super::advise::Advice>,
     /// Wall time of the whole lock, s.
     pub seconds: f64,
     /// The parameters pushed.
@@ -475,9 +483,11 @@ fn tracked(
     pll: &PllFit,
     bandwidth: f32,
     ff_after_lines: u16,
+    hold_when_lost: bool,
 ) -> Result<(BoardParams, f32), LockError> {
     let tracker = TrackerParams {
         pll_omega: pll.omega as f32,
+        hold_when_lost,
         ..TrackerParams::for_dip(dip, bandwidth)
     };
     let mut params = *p;
@@ -584,7 +594,23 @@ fn lock_inner(
     let span = o.span.unwrap_or(10.0 * width);
     let local = locate(c, p, o.dip, centre, span, &pll, &mut sweeps)?;
     let model = model_of(&local, wide.as_ref(), o.dip);
-    let (params, op) = tracked(p, o.dip, model, &pll, bandwidth, o.ff_after_lines)?;
+    let (params, op) = tracked(
+        p,
+        o.dip,
+        model,
+        &pll,
+        bandwidth,
+        o.ff_after_lines,
+        o.hold_when_lost,
+    )?;
+    let advice = super::advise::advise(
+        &params.controller,
+        &params.model,
+        pll.omega as f32,
+        pll.noise_sigma_per_sample_hz as f32,
+        None,
+    )
+    .ok();
 
     c.set_params(params)?;
     c.arm(None)?;
@@ -602,6 +628,7 @@ fn lock_inner(
         started: o.start,
         ff_after_lines: o.ff_after_lines,
         sweeps,
+        advice,
         seconds: started.elapsed().as_secs_f64(),
         params,
     })
@@ -659,9 +686,9 @@ pub fn relock(
     };
     let model = model_of(&fit, None, dip);
     let ff_lines = params.controller.feedforward.engage_after_passes / 2;
-    let bandwidth = match params.controller.feedback {
-        FeedbackParams::Tracker(t) => t.bandwidth,
-        _ => sqdm_core::law::DEFAULT_TRACKER_BANDWIDTH,
+    let (bandwidth, hold_when_lost) = match params.controller.feedback {
+        FeedbackParams::Tracker(t) => (t.bandwidth, t.hold_when_lost),
+        _ => (sqdm_core::law::DEFAULT_TRACKER_BANDWIDTH, false),
     };
     // Keep the model's other dip: only the tracked one moved.
     let mut merged = params.model;
@@ -686,7 +713,15 @@ pub fn relock(
             merged.dips.v_pos = model.dips.v_pos;
         }
     }
-    let (new_params, op) = tracked(params, dip, merged, pll, bandwidth, ff_lines)?;
+    let (new_params, op) = tracked(
+        params,
+        dip,
+        merged,
+        pll,
+        bandwidth,
+        ff_lines,
+        hold_when_lost,
+    )?;
     c.set_params(new_params)?;
     c.resume(Some(op))?;
     Ok((

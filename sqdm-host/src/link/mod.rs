@@ -6,6 +6,7 @@
 //! The wire protocol itself is [`sqdm_hal::protocol`], shared with the
 //! firmware.
 
+pub mod advise;
 pub mod client;
 pub mod emulator;
 pub mod error;

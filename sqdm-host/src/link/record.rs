@@ -77,13 +77,22 @@ pub fn record(
     reconnect: &mut dyn FnMut() -> Result<Client, LinkError>,
     opts: &RecordOptions,
 ) -> Result<Recording, LinkError> {
+    let mut told = false;
     record_supervised(client, reconnect, opts, &mut |_, status| {
         if status.faults.has(sqdm_core::Faults::DIP_LOST) {
             return Err(LinkError::Invalid(format!(
-                "the board lost the dip in pass {} and holds (its search found nothing); \
-                 relock with sqdm ctl lock --hold, which records and relocks",
+                "the board lost the dip in pass {} and holds (tracker.hold_when_lost): relock \
+                 with sqdm ctl lock --hold, which records and relocks",
                 status.passes.saturating_sub(1)
             )));
+        }
+        if status.dip_lost && !told {
+            told = true;
+            crate::cli::note(&format!(
+                "the board's search for the lost dip found nothing in pass {} (it searches on; \
+                 the pass is marked affected): sqdm ctl lock --hold records and relocks",
+                status.passes.saturating_sub(1)
+            ));
         }
         Ok(())
     })

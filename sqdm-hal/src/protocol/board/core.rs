@@ -34,6 +34,8 @@ pub struct Core<T, const N: usize, const L: usize> {
     pub(super) last_pil: Option<PilBias>,
     /// The last step was a re-acquisition (the tracker's recovery).
     pub(super) recovering: bool,
+    /// The last step's re-acquisition had searched its whole range.
+    pub(super) dip_lost: bool,
     /// Longest tick in core cycles, from the board's own measurement
     /// ([`Core::record_tick_cycles`]); `None` while it reports none.
     pub(super) tick_cycles_max: Option<u32>,
@@ -57,6 +59,7 @@ impl<T: Real, const N: usize, const L: usize> Core<T, N, L> {
             arms: 0,
             last_pil: None,
             recovering: false,
+            dip_lost: false,
             tick_cycles_max: None,
         }
     }
@@ -142,6 +145,7 @@ impl<T: Real, const N: usize, const L: usize> Core<T, N, L> {
         }
         if report.events.has(Events::STEPPED) {
             self.recovering = report.status.has(Status::RECOVERING);
+            self.dip_lost = report.status.has(Status::DIP_LOST);
             if !report.status.has(Status::HOLDING) {
                 self.lines.record(report.x, report.y, report.vb);
             }
@@ -309,6 +313,7 @@ impl<T: Real, const N: usize, const L: usize> Core<T, N, L> {
             feedforward: l.state().feedforward_enabled(),
             model_required,
             recovering: self.recovering,
+            dip_lost: self.dip_lost,
             passes: l.detector().pass_count(),
             counters: *l.counters(),
             link,
