@@ -58,6 +58,22 @@ fn bad_lock_flags_are_refused_before_the_port_is_opened() {
         (&["--dip", "neg", "--record", "d"], &["--hold"]),
         (&["--dip", "neg", "--hold"], &["--record"]),
         (&["--dip", "neg", "--limit", "soon"], &["--limit"]),
+        (
+            &["--dip", "neg", "--pass-time", "0s"],
+            &["--pass-time", "positive duration"],
+        ),
+        (
+            &["--dip", "neg", "--pass-time", "10us"],
+            &["--pass-time", "1 ms … 1 h"],
+        ),
+        (
+            &["--dip", "neg", "--pass-time", "2h"],
+            &["--pass-time", "1 ms … 1 h"],
+        ),
+        (
+            &["--dip", "neg", "--pass-time", "soon"],
+            &["--pass-time", "unit"],
+        ),
         (&[], &["--dip"]),
     ] {
         let mut full = vec!["ctl", "--port", port, "lock"];

@@ -125,4 +125,30 @@ fn the_lock_key_runs_the_lock_sequence() {
         text.contains("RUNNING") || text.contains("RECOVERING"),
         "{text}"
     );
+    // The advisor's prediction, where the sweep was.
+    assert!(text.contains("predicted response to a dip step"), "{text}");
+}
+
+/// A dip that jumped beyond the search: the header says so, and `l` then
+/// relocks (the relock of `ctl lock --hold`), keeping the scan.
+#[test]
+fn the_lock_key_relocks_a_lost_dip() {
+    let cfg = EmulatorConfig::small(BuiltIn::Flat, 20, 1.0, Pace::Fast)
+        .unwrap()
+        .with_dip_jump(3, 10.0)
+        .unwrap();
+    let mut board = EmulatedBoard::start(cfg).unwrap();
+    let pipe = board.connect_in_process();
+    let mut console = Console::new(Client::connect(Box::new(pipe)).unwrap(), 10.0).unwrap();
+    let mut term = Terminal::new(TestBackend::new(150, 46)).unwrap();
+    console.key(KeyCode::Char('l'));
+    let t = Instant::now();
+    while !screen(&console, &mut term).contains("DIP LOST (l relocks)") {
+        assert!(t.elapsed() < Duration::from_secs(20), "never lost");
+        console.update(Duration::from_millis(20)).unwrap();
+    }
+    console.key(KeyCode::Char('l'));
+    run_for(&mut console, Duration::from_millis(100));
+    let text = screen(&console, &mut term);
+    assert!(text.contains("relocked on neg: dip at -1.08"), "{text}");
 }

@@ -28,6 +28,7 @@ fn lock_cmd(dip: Dip, hold: Option<(&Path, u32)>) -> CtlCommand {
         span: None,
         bandwidth: None,
         ff_after: 1,
+        pass_time: Some(18.0),
         no_start: false,
         hold: hold.is_some(),
         record: hold.map(|(d, _)| d.to_path_buf()),
@@ -54,6 +55,7 @@ fn lock_finds_both_dips_from_ten_widths_away_and_the_scan_scores_65_db() {
     let w = SpectrumParams::paper();
     let (b, mut c) = board(cfg);
     let out = dir("both");
+    let mut predicted = Vec::new();
     for (dip, truth, width) in [
         (Dip::Negative, &truth_neg, w.w_neg),
         (Dip::Positive, &truth_pos, w.w_pos),
@@ -78,6 +80,14 @@ fn lock_finds_both_dips_from_ten_widths_away_and_the_scan_scores_65_db() {
         );
         assert_eq!(v["recording"]["lines"], 20);
         assert_eq!(v["relocks"].as_array().unwrap().len(), 0, "{v:#}");
+        // The advisor: the tracker's slowest pole is 1.12·λ (λ = 20 s⁻¹);
+        // its pixel noise is checked against the recorded image below.
+        let a = &v["advice"];
+        let bw = a["bandwidth_s"].as_f64().unwrap();
+        assert!((bw / 22.4 - 1.0).abs() < 0.25, "predicted bandwidth {bw}");
+        let pixel = a["pixel_noise_rms_v"].as_f64().unwrap();
+        assert!(pixel < a["noise_rms_v"].as_f64().unwrap(), "{a:#}");
+        predicted.push(pixel);
     }
     drop(b);
     let truth = out.join("truth");
@@ -93,9 +103,24 @@ fn lock_finds_both_dips_from_ten_widths_away_and_the_scan_scores_65_db() {
         truth: Some(truth),
     })
     .unwrap();
-    let psnr = outcome.phi_vs_truth.unwrap().psnr_db;
+    let psnr = outcome.phi_vs_truth.as_ref().unwrap().psnr_db;
     assert_eq!(outcome.lines, 20);
     assert!(psnr >= 65.0, "Φ* {psnr:.2} dB");
+    // The advisor's noise-limited pixel error, against what the scan gave:
+    // the image is the mean of both passes (÷√2); within a factor 2 (the
+    // sample's own structure and the first line before the feedforward
+    // engages add to the measured error).
+    for (stats, p) in [&outcome.vneg_vs_truth, &outcome.vpos_vs_truth]
+        .into_iter()
+        .zip(&predicted)
+    {
+        let measured = stats.as_ref().unwrap().mse_mv2.sqrt() * 1e-3;
+        let expected = p / 2f64.sqrt();
+        assert!(
+            (0.5..2.0).contains(&(measured / expected)),
+            "image error {measured:e} V, the advisor predicted {expected:e} V"
+        );
+    }
 }
 
 /// What a lock refuses, it refuses before pushing anything: the board's

@@ -377,6 +377,10 @@ pub enum CtlCommand {
         /// Image lines after which the feedforward engages (0: off).
         #[arg(long, default_value_t = 1, allow_negative_numbers = true)]
         ff_after: u16,
+        /// The scan's time per pass (e.g. 18s): the advisor then predicts
+        /// the noise-limited error of an image pixel (1 ms … 1 h).
+        #[arg(long, value_parser = parse_pass_time)]
+        pass_time: Option<f64>,
         /// Arm but do not start the loop.
         #[arg(long)]
         no_start: bool,
@@ -401,6 +405,15 @@ fn parse_volts(s: &str) -> Result<f32, String> {
         Ok(v) if v.is_finite() && v.abs() <= 100.0 => Ok(v),
         Ok(v) => Err(format!("{v}: a bias in volts within ±100 V")),
         Err(_) => Err(format!("{s:?}: a bias in volts, e.g. -1.3")),
+    }
+}
+
+fn parse_pass_time(s: &str) -> Result<f64, String> {
+    let t = parse_duration(s)?;
+    if (1e-3..=3600.0).contains(&t) {
+        Ok(t)
+    } else {
+        Err(format!("{s}: the time per pass must lie in 1 ms … 1 h"))
     }
 }
 
@@ -634,6 +647,7 @@ pub fn run_lock(c: &mut Client, command: &CtlCommand) -> (serde_json::Value, u8)
         span,
         bandwidth,
         ff_after,
+        pass_time,
         no_start,
         hold,
         record: out,
@@ -652,6 +666,7 @@ pub fn run_lock(c: &mut Client, command: &CtlCommand) -> (serde_json::Value, u8)
         start: !*no_start,
         // Held, the board waits for this process to relock it.
         hold_when_lost: *hold,
+        pass_time: *pass_time,
     };
     let refused = |e: LockError| match e {
         LockError::Refused { stage, reason } => {

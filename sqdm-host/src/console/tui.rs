@@ -51,6 +51,11 @@ pub struct Console {
     /// (t, Vb, Δf, error).
     samples: VecDeque<Point>,
     sweep: Vec<(f64, f64)>,
+    /// The last lock's measured PLL (a relock reuses it).
+    pll: Option<crate::tune::PllFit>,
+    /// The last lock's advice, shown where the sweep is until the next
+    /// sweep.
+    advice: Option<crate::link::advise::Advice>,
     window: f64,
     last_status: Instant,
     rate: f64,
@@ -77,6 +82,8 @@ impl Console {
             status: None,
             samples: VecDeque::new(),
             sweep: Vec::new(),
+            pll: None,
+            advice: None,
             window,
             last_status: now - Duration::from_secs(1),
             rate: 0.0,
@@ -210,6 +217,7 @@ impl Console {
             KeyCode::Char('w') => {
                 let vb = self.status.as_ref().map(|s| s.vb).unwrap_or(0.0);
                 self.sweep.clear();
+                self.advice = None;
                 let r = self.client.start_sweep(SweepRequest {
                     from: vb - SWEEP_SPAN,
                     to: vb + SWEEP_SPAN,
@@ -239,10 +247,33 @@ impl Console {
     }
 
     /// `l`: `sqdm ctl lock` on the dip the board tracks (the loop is
-    /// stopped first), through the same [`crate::link::lock`]; the console
-    /// waits for it.
+    /// stopped first), through the same [`crate::link::lock`]; when the
+    /// board reports the dip lost after a lock, the relock of `ctl lock
+    /// --hold` ([`crate::link::relock`]) instead. The console waits for it.
     fn lock(&mut self) {
         let dip = self.params.controller.dip;
+        let lost = self
+            .status
+            .as_ref()
+            .is_some_and(|s| s.dip_lost || s.faults.has(sqdm_core::Faults::DIP_LOST));
+        if let (true, Some(pll), Some(vb)) = (lost, self.pll, self.status.as_ref().map(|s| s.vb)) {
+            match crate::link::relock(&mut self.client, &self.params, &pll, vb) {
+                Ok((r, p)) => {
+                    self.params = p;
+                    self.say(
+                        format!(
+                            "relocked on {}: dip at {:.4} V, resumed at {:.4} V",
+                            dip.name(),
+                            r.fit.v_min,
+                            r.resumed_at
+                        ),
+                        false,
+                    );
+                }
+                Err(e) => self.say(format!("relock: {e}"), true),
+            }
+            return;
+        }
         if let Err(e) = self.client.stop() {
             self.say(format!("lock: {e}"), true);
             return;
@@ -255,10 +286,14 @@ impl Console {
             ff_after_lines: 1,
             start: true,
             hold_when_lost: false,
+            pass_time: None,
         };
         match crate::link::lock(&mut self.client, &opts) {
             Ok(r) => {
                 self.params = r.params;
+                self.pll = Some(r.pll);
+                self.advice = r.advice.clone();
+                self.sweep.clear();
                 self.names = names::names(&r.params);
                 self.selected = self.selected.min(self.names.len().saturating_sub(1));
                 self.say(
@@ -383,7 +418,13 @@ impl Console {
                 if s.feedforward { "on" } else { "off" },
                 self.params.controller.dip.name(),
                 self.params.controller.law(),
-                if s.recovering { " RECOVERING" } else { "" },
+                if s.dip_lost || s.faults.has(sqdm_core::Faults::DIP_LOST) {
+                    " DIP LOST (l relocks)"
+                } else if s.recovering {
+                    " RECOVERING"
+                } else {
+                    ""
+                },
                 s.passes,
                 s.lines.completed,
             )));
@@ -452,7 +493,40 @@ impl Console {
         frame.render_widget(chart, area);
     }
 
+    /// The advisor's predicted step response of the last lock.
+    fn advice_plot(&self, frame: &mut Frame, area: Rect, a: &crate::link::advise::Advice) {
+        let (x0, x1) = bounds(a.step_response.iter().map(|p| p.0));
+        let (y0, y1) = bounds(a.step_response.iter().map(|p| p.1).chain([0.0, 1.0]));
+        let data = [Dataset::default()
+            .marker(Marker::Braille)
+            .graph_type(GraphType::Line)
+            .style(Style::default().fg(Color::Yellow))
+            .data(&a.step_response)];
+        let title = format!(
+            " predicted response to a dip step: rise {:.0} ms, {:.1} s⁻¹, noise {:.0} µV RMS ",
+            a.rise_time_s * 1e3,
+            a.bandwidth_s,
+            a.noise_rms_v * 1e6
+        );
+        let chart = Chart::new(data.to_vec())
+            .block(Block::bordered().title(title))
+            .x_axis(
+                Axis::default()
+                    .bounds([x0, x1])
+                    .labels([format!("{x0:.2} s"), format!("{x1:.2} s")]),
+            )
+            .y_axis(
+                Axis::default()
+                    .bounds([y0, y1])
+                    .labels([format!("{y0:.1}"), format!("{y1:.1}")]),
+            );
+        frame.render_widget(chart, area);
+    }
+
     fn sweep_plot(&self, frame: &mut Frame, area: Rect) {
+        if let Some(a) = &self.advice {
+            return self.advice_plot(frame, area, a);
+        }
         let (x0, x1) = bounds(self.sweep.iter().map(|p| p.0));
         let (y0, y1) = bounds(self.sweep.iter().map(|p| p.1));
         let data = [Dataset::default()
@@ -584,6 +658,8 @@ pub fn state_name(code: u8) -> &'static str {
         StateCode::RUNNING => "running",
         StateCode::HOLD => "hold",
         StateCode::SWEEP => "sweep",
+        StateCode::RECOVERING => "recovering",
+        StateCode::DIP_LOST => "dip lost",
         _ => "?",
     }
 }

@@ -58,6 +58,9 @@ pub struct LockOptions {
     /// The tracker holds when its search for a lost dip is over
     /// (`TrackerParams::hold_when_lost`): for a host that relocks.
     pub hold_when_lost: bool,
+    /// The scan's time per pass, s, if known: the advisor then predicts
+    /// the noise-limited error of an image pixel.
+    pub pass_time: Option<f64>,
 }
 
 /// Why a lock did not happen.
@@ -608,7 +611,8 @@ fn lock_inner(
         &params.model,
         pll.omega as f32,
         pll.noise_sigma_per_sample_hz as f32,
-        None,
+        o.pass_time
+            .map(|t| t / f64::from(params.controller.feedforward.bins.max(1))),
     )
     .ok();
 
