@@ -663,7 +663,9 @@ pub fn run_lock(c: &mut Client, command: &CtlCommand) -> (serde_json::Value, u8)
         span: *span,
         bandwidth: *bandwidth,
         ff_after_lines: *ff_after,
-        start: !*no_start,
+        // With --hold the recorder starts the loop, so no pass runs before
+        // it listens (at --pace fast the board outruns a late recorder).
+        start: !*no_start && !*hold,
         // Held, the board waits for this process to relock it.
         hold_when_lost: *hold,
         pass_time: *pass_time,
@@ -708,7 +710,7 @@ pub fn run_lock(c: &mut Client, command: &CtlCommand) -> (serde_json::Value, u8)
         lines: *lines,
         decimation: 10,
         limit: Duration::from_secs_f64(*limit),
-        start: false,
+        start: !*no_start,
     };
     let mut params = report.params;
     let mut last_good = report.operating_point;
@@ -763,6 +765,7 @@ pub fn run_lock(c: &mut Client, command: &CtlCommand) -> (serde_json::Value, u8)
         }
     };
     if let Some(obj) = v.as_object_mut() {
+        obj.insert("started".into(), json!(!*no_start));
         obj.insert("relocks".into(), to_json(&relocks));
         obj.insert(
             "recording".into(),
