@@ -29,6 +29,7 @@ fn lock_cmd(dip: Dip, hold: Option<(&Path, u32)>) -> CtlCommand {
         bandwidth: None,
         ff_after: 1,
         pass_time: Some(18.0),
+        reuse_model: false,
         no_start: false,
         hold: hold.is_some(),
         record: hold.map(|(d, _)| d.to_path_buf()),
@@ -284,4 +285,49 @@ fn a_plain_recording_of_a_lost_dip_marks_the_lines() {
         .map(|l| l.as_u64().unwrap())
         .collect();
     assert_eq!(affected, (2..10).collect::<Vec<u64>>(), "{v:#}");
+}
+
+/// `--reuse-model`: a second lock keeps the first lock's fit instead of
+/// a wide sweep while a local sweep confirms it, and refuses it (nothing
+/// pushed) once the background has moved.
+#[test]
+fn a_valid_last_fit_saves_the_wide_sweep_and_a_stale_one_is_refused() {
+    let cfg = EmulatorConfig::small(BuiltIn::Flat, 20, 1.0, Pace::Fast).unwrap();
+    let (truth_neg, _) = cfg.truth().unwrap();
+    let (_b, mut c) = board(cfg);
+    let (v, code) = run_lock(&mut c, &lock_cmd(Dip::Negative, None));
+    assert_eq!(code, 0, "{v:#}");
+    let reuse = || {
+        let mut cmd = lock_cmd(Dip::Negative, None);
+        if let CtlCommand::Lock { reuse_model, .. } = &mut cmd {
+            *reuse_model = true;
+        }
+        cmd
+    };
+    c.stop().unwrap();
+    let (v, code) = run_lock(&mut c, &reuse());
+    assert_eq!(code, 0, "{v:#}");
+    let purposes: Vec<&str> = v["sweeps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["purpose"].as_str().unwrap())
+        .collect();
+    assert!(!purposes.contains(&"wide sweep"), "{purposes:?}");
+    assert!(purposes.contains(&"local sweep"), "{purposes:?}");
+    let found = v["fit"]["v_min"].as_f64().unwrap();
+    assert!((found - truth_neg.get(0, 0).unwrap()).abs() < 1e-3);
+    // The board's model made stale: 0.5 Hz more background.
+    c.stop().unwrap();
+    let mut p = c.get_params().unwrap();
+    p.model.spectrum.c3 += 0.5;
+    c.set_params(p).unwrap();
+    let before = c.get_params().unwrap();
+    let (v, code) = run_lock(&mut c, &reuse());
+    assert_eq!(code, 5, "{v:#}");
+    assert!(v["refused"]["reason"]
+        .as_str()
+        .unwrap()
+        .contains("no longer fits"));
+    assert_eq!(c.get_params().unwrap(), before);
 }

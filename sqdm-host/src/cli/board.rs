@@ -381,6 +381,11 @@ pub enum CtlCommand {
         /// the noise-limited error of an image pixel (1 ms … 1 h).
         #[arg(long, value_parser = parse_pass_time)]
         pass_time: Option<f64>,
+        /// Skip the wide sweep: keep the board's model (the last lock's
+        /// fit) for the background and the other dip if the local sweep
+        /// shows it still valid, else refuse.
+        #[arg(long)]
+        reuse_model: bool,
         /// Arm but do not start the loop.
         #[arg(long)]
         no_start: bool,
@@ -648,6 +653,7 @@ pub fn run_lock(c: &mut Client, command: &CtlCommand) -> (serde_json::Value, u8)
         bandwidth,
         ff_after,
         pass_time,
+        reuse_model,
         no_start,
         hold,
         record: out,
@@ -669,6 +675,7 @@ pub fn run_lock(c: &mut Client, command: &CtlCommand) -> (serde_json::Value, u8)
         // Held, the board waits for this process to relock it.
         hold_when_lost: *hold,
         pass_time: *pass_time,
+        reuse_model: *reuse_model,
     };
     let refused = |e: LockError| match e {
         LockError::Refused { stage, reason } => {

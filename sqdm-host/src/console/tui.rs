@@ -287,6 +287,7 @@ impl Console {
             start: true,
             hold_when_lost: false,
             pass_time: None,
+            reuse_model: false,
         };
         match crate::link::lock(&mut self.client, &opts) {
             Ok(r) => {

@@ -61,6 +61,10 @@ pub struct LockOptions {
     /// The scan's time per pass, s, if known: the advisor then predicts
     /// the noise-limited error of an image pixel.
     pub pass_time: Option<f64>,
+    /// Skip the wide sweep: keep the board's model (the last lock's fit)
+    /// for the background and the other dip, if the local sweep shows it
+    /// still valid (else refused).
+    pub reuse_model: bool,
 }
 
 /// Why a lock did not happen.
@@ -460,6 +464,62 @@ fn model_of(local: &SpectrumFit, wide: Option<&SpectrumFit>, dip: Dip) -> Spectr
     SpectrumModel { spectrum, dips }
 }
 
+/// `base` with the background and `dip`'s parameters of `local` (a local
+/// fit of that dip): the other dip stays as `base` has it.
+fn with_dip_of(base: SpectrumModel, local: &SpectrumModel, dip: Dip) -> SpectrumModel {
+    let mut merged = base;
+    merged.spectrum = SpectrumParams {
+        c1: local.spectrum.c1,
+        c2: local.spectrum.c2,
+        c3: local.spectrum.c3,
+        ..merged.spectrum
+    };
+    match dip {
+        Dip::Negative => {
+            merged.spectrum.d_neg = local.spectrum.d_neg;
+            merged.spectrum.w_neg = local.spectrum.w_neg;
+            merged.dips.v_neg = local.dips.v_neg;
+        }
+        Dip::Positive => {
+            merged.spectrum.d_pos = local.spectrum.d_pos;
+            merged.spectrum.w_pos = local.spectrum.w_pos;
+            merged.spectrum.a1 = local.spectrum.a1;
+            merged.spectrum.a2 = local.spectrum.a2;
+            merged.spectrum.a3 = local.spectrum.a3;
+            merged.dips.v_pos = local.dips.v_pos;
+        }
+    }
+    merged
+}
+
+/// Whether the board's model still describes the spectrum a local sweep
+/// measured: its background within 5 σ of a point (or 2 % of the dip's
+/// depth) of the local fit's over the sweep. `Err` says by how much not.
+fn still_valid(board: &SpectrumModel, local: &SpectrumFit, dip: Dip) -> Result<(), String> {
+    let b = Spectrum::new(board.spectrum).map_err(|e| e.to_string())?;
+    let l = Spectrum::new(local.spectrum_params()).map_err(|e| e.to_string())?;
+    let (lo, hi) = local.vb_range;
+    let depth = local
+        .get(match dip {
+            Dip::Negative => D_NEG,
+            Dip::Positive => D_POS,
+        })
+        .unwrap_or(0.0)
+        .abs();
+    let allowed = (5.0 * local.sigma).max(0.02 * depth);
+    let worst = (0..=20)
+        .map(|k| lo + (hi - lo) * f64::from(k) / 20.0)
+        .map(|v| f64::from((b.background(v as f32) - l.background(v as f32)).abs()))
+        .fold(0.0, f64::max);
+    if worst > allowed {
+        return Err(format!(
+            "the board's model no longer fits: its background differs by {worst:.3} Hz from this \
+             sweep's (allowed {allowed:.3} Hz); lock without --reuse-model"
+        ));
+    }
+    Ok(())
+}
+
 fn dip_fit(fit: &SpectrumFit, dip: Dip) -> DipFit {
     let (v, w, d) = match dip {
         Dip::Negative => (V_NEG, W_NEG, D_NEG),
@@ -558,8 +618,22 @@ fn lock_inner(
     let mut sweeps = Vec::new();
     let (pll, _) = measure_pll(c, p, guess, &mut sweeps)?;
 
-    // The wide sweep: both dips and the background, 0.5 V beyond each dip.
     let s = p.model.spectrum;
+    if o.reuse_model {
+        // The last fit instead of the wide sweep, if the local sweep
+        // confirms it.
+        let centre = o.around.unwrap_or(guess.get(o.dip));
+        let width = match o.dip {
+            Dip::Negative => s.w_neg,
+            Dip::Positive => s.w_pos,
+        };
+        let span = o.span.unwrap_or(10.0 * width);
+        let local = locate(c, p, o.dip, centre, span, &pll, &mut sweeps)?;
+        still_valid(&p.model, &local, o.dip).map_err(|e| refuse("check", e))?;
+        let model = with_dip_of(p.model, &model_of(&local, None, o.dip), o.dip);
+        return engage(c, o, p, local, model, pll, bandwidth, sweeps, started);
+    }
+    // The wide sweep: both dips and the background, 0.5 V beyond each dip.
     let from = (guess.v_neg - 0.5 - 5.0 * s.w_neg).max(limits.vb_min);
     let to = (guess.v_pos + 0.5 + 5.0 * s.w_pos).min(limits.vb_max);
     let (settle, average) = dwell(pll.omega, ts, 3.0);
@@ -597,6 +671,22 @@ fn lock_inner(
     let span = o.span.unwrap_or(10.0 * width);
     let local = locate(c, p, o.dip, centre, span, &pll, &mut sweeps)?;
     let model = model_of(&local, wide.as_ref(), o.dip);
+    engage(c, o, p, local, model, pll, bandwidth, sweeps, started)
+}
+
+/// Checks the parameters of `model`, advises, pushes, arms, starts.
+#[allow(clippy::too_many_arguments)]
+fn engage(
+    c: &mut Client,
+    o: &LockOptions,
+    p: &BoardParams,
+    local: SpectrumFit,
+    model: SpectrumModel,
+    pll: PllFit,
+    bandwidth: f32,
+    sweeps: Vec<SweepMade>,
+    started: Instant,
+) -> Result<LockReport, LockError> {
     let (params, op) = tracked(
         p,
         o.dip,
@@ -695,28 +785,7 @@ pub fn relock(
         _ => (sqdm_core::law::DEFAULT_TRACKER_BANDWIDTH, false),
     };
     // Keep the model's other dip: only the tracked one moved.
-    let mut merged = params.model;
-    merged.spectrum = SpectrumParams {
-        c1: model.spectrum.c1,
-        c2: model.spectrum.c2,
-        c3: model.spectrum.c3,
-        ..merged.spectrum
-    };
-    match dip {
-        Dip::Negative => {
-            merged.spectrum.d_neg = model.spectrum.d_neg;
-            merged.spectrum.w_neg = model.spectrum.w_neg;
-            merged.dips.v_neg = model.dips.v_neg;
-        }
-        Dip::Positive => {
-            merged.spectrum.d_pos = model.spectrum.d_pos;
-            merged.spectrum.w_pos = model.spectrum.w_pos;
-            merged.spectrum.a1 = model.spectrum.a1;
-            merged.spectrum.a2 = model.spectrum.a2;
-            merged.spectrum.a3 = model.spectrum.a3;
-            merged.dips.v_pos = model.dips.v_pos;
-        }
-    }
+    let merged = with_dip_of(params.model, &model, dip);
     let (new_params, op) = tracked(
         params,
         dip,

@@ -216,10 +216,7 @@ pub enum FitError {
         df: f64,
     },
     /// No dip stands out of the noise.
-    #[error(
-        "no dip found: the deepest minimum below the quadratic background is {significance:.1} σ \
-         (needs {MIN_SIGNIFICANCE} σ; σ = {sigma:.3e} Hz). Does the sweep cover a dip?"
-    )]
+    #[error("{}", no_dip_text(*significance, *sigma))]
     NoDip {
         /// Significance of the deepest candidate, in σ of the smoothed residual.
         significance: f64,
@@ -232,6 +229,25 @@ pub enum FitError {
     /// The solver could not produce a finite fit.
     #[error("the fit failed: {0}")]
     Solver(String),
+}
+
+/// The text of [`FitError::NoDip`]: too shallow, or deep enough but not
+/// dip-shaped (fewer than 3 points below half its depth, or no half-depth
+/// edge on either side: a spike, or the sweep's end).
+fn no_dip_text(significance: f64, sigma: f64) -> String {
+    if significance >= MIN_SIGNIFICANCE {
+        format!(
+            "no dip found: the deepest minimum below the quadratic background ({significance:.1} σ, \
+             σ = {sigma:.3e} Hz) is no dip: fewer than 3 points below half its depth, or no \
+             half-depth edge on either side (a spike, or the sweep's end). Does the sweep cover a \
+             dip?"
+        )
+    } else {
+        format!(
+            "no dip found: the deepest minimum below the quadratic background is {significance:.1} \
+             σ (needs {MIN_SIGNIFICANCE} σ; σ = {sigma:.3e} Hz). Does the sweep cover a dip?"
+        )
+    }
 }
 
 /// A fitted spectrum with uncertainties.
