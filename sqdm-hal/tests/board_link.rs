@@ -21,7 +21,7 @@ use sqdm_hal::frontend::{BiasRange, LineDetector};
 use sqdm_hal::protocol::{
     board, encode_frame, encode_message, serve, BoardParams, Capabilities, Channel, Core, Event,
     FrameDecoder, Handler, Header, Identity, Request, Response, RxRing, WireError, MAGIC, MAX_WIRE,
-    PROTOCOL_VERSION, SWEEP_CAPACITY, TELEMETRY_RING,
+    PROTOCOL_VERSION,
 };
 use sqdm_hal::sample_loop::{LoopConfig, Mode, NoDeadline};
 
@@ -52,19 +52,13 @@ enum Frame {
 }
 
 fn identity() -> Identity {
-    Identity {
-        magic: MAGIC,
-        protocol: PROTOCOL_VERSION,
-        firmware: heapless::String::try_from("sqdm-board").unwrap(),
-        version: [0, 1, 0],
-        board: heapless::String::try_from("host test").unwrap(),
-        capabilities: Capabilities::SWEEP | Capabilities::TELEMETRY | Capabilities::LINES,
-        bins: N as u16,
-        lines: L as u16,
-        telemetry: TELEMETRY_RING as u16,
-        sweep_points: SWEEP_CAPACITY as u16,
-        numeric: heapless::String::try_from("f32").unwrap(),
-    }
+    Identity::of_board::<N, L>(
+        "sqdm-board",
+        [0, 1, 0],
+        "host test",
+        Capabilities::SWEEP | Capabilities::TELEMETRY | Capabilities::LINES,
+        "f32",
+    )
 }
 
 fn power_up() -> BoardParams {

@@ -89,10 +89,7 @@ use sqdm_hal::drivers::ads8688::{
 use sqdm_hal::frontend::{
     AxisCalibration, BiasRange, DeltaFCalibration, FrontEnd, LineDetector, PositionCalibration,
 };
-use sqdm_hal::protocol::{
-    board, serve, BoardParams, Capabilities, Core, Identity, Lock, RxRing, MAGIC, PROTOCOL_VERSION,
-    SWEEP_CAPACITY, TELEMETRY_RING,
-};
+use sqdm_hal::protocol::{board, serve, BoardParams, Capabilities, Core, Identity, Lock, RxRing};
 use sqdm_hal::sample_loop::{LoopConfig, TickReport};
 
 /// Core clock, Hz.
@@ -367,19 +364,13 @@ fn main() -> ! {
     let Ok(detector) = LineDetector::new(config::LINE_HYSTERESIS_ANGSTROM) else {
         halt("line detector")
     };
-    let identity = Identity {
-        magic: MAGIC,
-        protocol: PROTOCOL_VERSION,
-        firmware: heapless::String::try_from("sqdm-board").unwrap_or_default(),
-        version: [0, 2, 0],
-        board: heapless::String::try_from("stm32f407").unwrap_or_default(),
-        capabilities: Capabilities::SWEEP | Capabilities::TELEMETRY | Capabilities::LINES,
-        bins: FF_BINS as u16,
-        lines: BOARD_LINES as u16,
-        telemetry: TELEMETRY_RING as u16,
-        sweep_points: SWEEP_CAPACITY as u16,
-        numeric: heapless::String::try_from("f32").unwrap_or_default(),
-    };
+    let identity = Identity::of_board::<FF_BINS, BOARD_LINES>(
+        "sqdm-board",
+        [0, 2, 0],
+        "stm32f407",
+        Capabilities::SWEEP | Capabilities::TELEMETRY | Capabilities::LINES,
+        "f32",
+    );
     // Idle at VB_POWER_UP; the handler refuses Arm/Start until a SetParams
     // pushes a model.
     let Ok((core, handler)) = board::<f32, FF_BINS, BOARD_LINES>(

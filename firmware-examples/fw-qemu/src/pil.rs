@@ -33,10 +33,7 @@ use fw_common::mps2::{self, Uart};
 use sqdm_core::Real;
 use sqdm_hal::drivers::ad5791::Ad5791Config;
 use sqdm_hal::frontend::{BiasRange, LineDetector};
-use sqdm_hal::protocol::{
-    board, serve, BoardParams, Capabilities, Core, Handler, Identity, MAGIC, PROTOCOL_VERSION,
-    SWEEP_CAPACITY, TELEMETRY_RING,
-};
+use sqdm_hal::protocol::{board, serve, BoardParams, Capabilities, Core, Handler, Identity};
 use sqdm_hal::sample_loop::LoopConfig;
 
 use crate::fail;
@@ -58,34 +55,15 @@ unsafe impl InterruptNumber for Uart0Rx {
     }
 }
 
-fn text<const C: usize>(s: &str) -> heapless::String<C> {
-    let mut h = heapless::String::new();
-    for c in s.chars() {
-        if h.push(c).is_err() {
-            break;
-        }
-    }
-    h
-}
-
 /// What the PIL board says it is ([`Capabilities::PIL`] set).
 pub fn identity(board_name: &str, numeric: &str) -> Identity {
-    Identity {
-        magic: MAGIC,
-        protocol: PROTOCOL_VERSION,
-        firmware: text("sqdm-pil"),
-        version: [0, 1, 0],
-        board: text(board_name),
-        capabilities: Capabilities::SWEEP
-            | Capabilities::TELEMETRY
-            | Capabilities::LINES
-            | Capabilities::PIL,
-        bins: PIL_BINS as u16,
-        lines: PIL_LINES as u16,
-        telemetry: TELEMETRY_RING as u16,
-        sweep_points: SWEEP_CAPACITY as u16,
-        numeric: text(numeric),
-    }
+    Identity::of_board::<PIL_BINS, PIL_LINES>(
+        "sqdm-pil",
+        [0, 1, 0],
+        board_name,
+        Capabilities::SWEEP | Capabilities::TELEMETRY | Capabilities::LINES | Capabilities::PIL,
+        numeric,
+    )
 }
 
 /// The parameters at power-up (the host sets its own before it arms):

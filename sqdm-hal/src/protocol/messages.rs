@@ -299,6 +299,44 @@ pub struct Identity {
     pub numeric: String<8>,
 }
 
+impl Identity {
+    /// The identity of a board serving a core of `N` feedforward bins and
+    /// `L` kept lines ([`board`](super::board)): this crate's magic,
+    /// protocol version, telemetry ring and sweep capacity, and the given
+    /// names (cut to their fields' capacity: 16, 24 and 8 bytes).
+    pub fn of_board<const N: usize, const L: usize>(
+        firmware: &str,
+        version: [u16; 3],
+        board: &str,
+        capabilities: u32,
+        numeric: &str,
+    ) -> Self {
+        fn text<const C: usize>(s: &str) -> String<C> {
+            let mut h = String::new();
+            for c in s.chars() {
+                if h.push(c).is_err() {
+                    break;
+                }
+            }
+            h
+        }
+        let count = |n: usize| u16::try_from(n).unwrap_or(u16::MAX);
+        Self {
+            magic: super::MAGIC,
+            protocol: super::PROTOCOL_VERSION,
+            firmware: text(firmware),
+            version,
+            board: text(board),
+            capabilities,
+            bins: count(N),
+            lines: count(L),
+            telemetry: count(super::TELEMETRY_RING),
+            sweep_points: count(super::SWEEP_CAPACITY),
+            numeric: text(numeric),
+        }
+    }
+}
+
 /// Capability bits of [`Identity::capabilities`].
 pub struct Capabilities;
 

@@ -169,19 +169,13 @@ struct TestBoard {
 }
 
 pub(crate) fn identity() -> Identity {
-    Identity {
-        magic: MAGIC,
-        protocol: PROTOCOL_VERSION,
-        firmware: heapless::String::try_from("sqdm-test").unwrap(),
-        version: [0, 1, 0],
-        board: heapless::String::try_from("unit test").unwrap(),
-        capabilities: Capabilities::SWEEP | Capabilities::TELEMETRY | Capabilities::LINES,
-        bins: N as u16,
-        lines: L as u16,
-        telemetry: TELEMETRY_RING as u16,
-        sweep_points: SWEEP_CAPACITY as u16,
-        numeric: heapless::String::try_from("f32").unwrap(),
-    }
+    Identity::of_board::<N, L>(
+        "sqdm-test",
+        [0, 1, 0],
+        "unit test",
+        Capabilities::SWEEP | Capabilities::TELEMETRY | Capabilities::LINES,
+        "f32",
+    )
 }
 
 fn stc(p: &BoardParams) -> StcParams {

@@ -37,8 +37,7 @@ use sqdm_hal::frontend::{
     BiasError, BiasOutput, BiasRange, DeltaFInput, LineDetector, Position, PositionInput, ReadError,
 };
 use sqdm_hal::protocol::{
-    board, BoardParams, Capabilities, Core, Handler, Identity, Lock, WireError, MAGIC,
-    PROTOCOL_VERSION, SWEEP_CAPACITY, TELEMETRY_RING,
+    board, BoardParams, Capabilities, Core, Handler, Identity, Lock, WireError,
 };
 use sqdm_hal::sample_loop::{LoopConfig, NoDeadline, OverrunPolicy};
 
@@ -227,31 +226,16 @@ pub fn identity() -> Identity {
     for (v, part) in version.iter_mut().zip(env!("CARGO_PKG_VERSION").split('.')) {
         *v = part.parse().unwrap_or(0);
     }
-    fn text<const C: usize>(s: &str) -> heapless::String<C> {
-        let mut h = heapless::String::new();
-        for c in s.chars() {
-            if h.push(c).is_err() {
-                break;
-            }
-        }
-        h
-    }
-    Identity {
-        magic: MAGIC,
-        protocol: PROTOCOL_VERSION,
-        firmware: text("sqdm-emulator"),
+    Identity::of_board::<BINS, LINES>(
+        "sqdm-emulator",
         version,
-        board: text("host emulation"),
-        capabilities: Capabilities::SWEEP
+        "host emulation",
+        Capabilities::SWEEP
             | Capabilities::TELEMETRY
             | Capabilities::LINES
             | Capabilities::EMULATED,
-        bins: BINS as u16,
-        lines: LINES as u16,
-        telemetry: TELEMETRY_RING as u16,
-        sweep_points: SWEEP_CAPACITY as u16,
-        numeric: text("f32"),
-    }
+        "f32",
+    )
 }
 
 // ---- front end ------------------------------------------------------------
