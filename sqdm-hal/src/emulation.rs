@@ -37,6 +37,14 @@
 //! glue does) and back; a bias is rounded to a DAC code, and the plant sees
 //! that code's voltage.
 //!
+//! # Drift
+//!
+//! A front end made with [`PlantFrontEnd::drifting`] moves the sample
+//! under the tip at a constant velocity ([`Drift`]): the dips at sample n
+//! are the map's at the tip's position minus v·(t0 + n·Ts), clamped to the
+//! raster. Without drift (or with a still one) nothing of this runs: the
+//! per-sample path is the one above.
+//!
 //! [`SampleLoop`]: crate::sample_loop::SampleLoop
 //! [`AnalogFrontEnd`]: crate::frontend::AnalogFrontEnd
 
@@ -123,6 +131,102 @@ impl<const W: usize, const H: usize> DipMap for PeriodicMap<W, H> {
 
     fn pixel_only(&self) -> bool {
         true
+    }
+}
+
+// ---- drift ------------------------------------------------------------------
+
+/// A constant drift of the sample under the tip: at time `t` after the
+/// drift's clock started the tip at (x, y) sees what the map has at
+/// (x − vx·t, y − vy·t). Beyond the map's edge the edge is seen (the
+/// shifted position is clamped to the raster, so to the edge pixel).
+///
+/// The clock is the front end's sample clock, `t = t0 + n·Ts` at sample n
+/// (paused samples count: the sample drifts while the scan waits), `t0`
+/// the time the sample had already drifted when the front end was made:
+/// a scan of V⁺ after one of V⁻ starts where that one's time ended.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct Drift {
+    /// Velocity along x (the fast axis), Å/s.
+    pub vx: f32,
+    /// Velocity along y (the slow axis), Å/s.
+    pub vy: f32,
+    /// Time already drifted at the front end's first sample, s.
+    pub t0: f64,
+}
+
+impl Drift {
+    /// No drift.
+    pub const NONE: Self = Self {
+        vx: 0.0,
+        vy: 0.0,
+        t0: 0.0,
+    };
+
+    /// A drift of `vx`, `vy` Å/min (as the command line takes it), its
+    /// clock at 0.
+    pub fn per_minute(vx: f32, vy: f32) -> Self {
+        Self {
+            vx: vx / 60.0,
+            vy: vy / 60.0,
+            t0: 0.0,
+        }
+    }
+
+    /// The same velocity, its clock at `t0` s at the front end's first
+    /// sample.
+    pub const fn starting_at(self, t0: f64) -> Self {
+        Self { t0, ..self }
+    }
+
+    /// No velocity: the sample stays put (a front end then does no drift
+    /// work at all).
+    pub fn is_still(&self) -> bool {
+        self.vx == 0.0 && self.vy == 0.0
+    }
+
+    /// How far the sample has moved `t` s after the front end's first
+    /// sample, Å: v·(t0 + t).
+    pub fn displacement(&self, t: f64) -> (f32, f32) {
+        let t = self.t0 + t;
+        (
+            (f64::from(self.vx) * t) as f32,
+            (f64::from(self.vy) * t) as f32,
+        )
+    }
+
+    /// The point of the map under the tip at `point`, `t` s after the front
+    /// end's first sample, on the raster `scan`: the position moved by
+    /// −[`Self::displacement`], clamped to the raster (0 … L along x, 0 …
+    /// lines·pitch along y), its pixel [`pixel_of`](crate::scan::pixel_of)
+    /// that position (the rest of the point unchanged).
+    pub fn shifted(&self, point: &ScanPoint, t: f64, scan: &ScanParams) -> ScanPoint {
+        let (dx, dy) = self.displacement(t);
+        let pitch = scan.pitch();
+        let height = pitch * f32::from(scan.lines);
+        let x = (point.x - dx).clamp(0.0, scan.length);
+        let y = (point.y - dy).clamp(0.0, height);
+        let ppa = crate::scan::pixels_per_angstrom(scan.pixels, scan.length);
+        ScanPoint {
+            x,
+            y,
+            px: crate::scan::pixel_of(x, 0.0, ppa, scan.pixels),
+            py: crate::scan::pixel_of(y, 0.0, ppa, scan.lines),
+            ..*point
+        }
+    }
+
+    /// The dips `map` has under the tip at `point`, `t` s after the front
+    /// end's first sample (see [`Self::shifted`]).
+    pub fn dips_at<M: DipMap>(
+        &self,
+        map: &M,
+        point: &ScanPoint,
+        t: f64,
+        scan: &ScanParams,
+    ) -> DipPositions {
+        map.dips_at(&self.shifted(point, t, scan))
     }
 }
 
@@ -258,6 +362,11 @@ pub struct PlantFrontEnd<M> {
     paused: bool,
     samples: u64,
     injected: u8,
+    /// The sample's drift (its clock at sample 0).
+    drift: Drift,
+    /// `!drift.is_still()`: then `pixel_only` is false and every lookup
+    /// goes through [`Self::drifted_dips`].
+    drifting: bool,
 }
 
 impl<M: DipMap> PlantFrontEnd<M> {
@@ -272,6 +381,21 @@ impl<M: DipMap> PlantFrontEnd<M> {
         map: M,
         window: BiasRange,
     ) -> Result<Self, ParamError> {
+        Self::drifting(plant, seed, vb0, scan, map, window, Drift::NONE)
+    }
+
+    /// [`Self::new`] over a sample that drifts by `drift` (the dips at
+    /// the first sample, where the PLL settles, already drifted by
+    /// `drift.t0`). A still drift is exactly [`Self::new`].
+    pub fn drifting(
+        plant: &PlantParams,
+        seed: u64,
+        vb0: f32,
+        scan: ScanGenerator,
+        map: M,
+        window: BiasRange,
+        drift: Drift,
+    ) -> Result<Self, ParamError> {
         if !window.contains(vb0) {
             return Err(ParamError::range(
                 "vb0",
@@ -280,12 +404,17 @@ impl<M: DipMap> PlantFrontEnd<M> {
                 window.max_v(),
             ));
         }
+        let drifting = !drift.is_still();
         let point = scan.point();
-        let dips = map.dips_at(&point);
+        let dips = if drifting {
+            drift.dips_at(&map, &point, 0.0, scan.params())
+        } else {
+            map.dips_at(&point)
+        };
         Ok(Self {
             plant: Plant::new(plant, scan.ts(), seed, vb0, dips)?,
             scan,
-            pixel_only: map.pixel_only(),
+            pixel_only: map.pixel_only() && !drifting,
             map,
             window,
             converters: None,
@@ -297,6 +426,8 @@ impl<M: DipMap> PlantFrontEnd<M> {
             paused: false,
             samples: 0,
             injected: 0,
+            drift,
+            drifting,
         })
     }
 
@@ -386,6 +517,21 @@ impl<M: DipMap> PlantFrontEnd<M> {
     pub fn samples(&self) -> u64 {
         self.samples
     }
+
+    /// The sample's drift.
+    pub fn drift(&self) -> &Drift {
+        &self.drift
+    }
+
+    /// The dips under the tip at sample `self.samples` on a drifting
+    /// sample (out of line: the still sample's path stays as it was).
+    #[cold]
+    #[inline(never)]
+    fn drifted_dips(&self) -> DipPositions {
+        let t = self.samples as f64 * f64::from(self.scan.ts());
+        self.drift
+            .dips_at(&self.map, self.scan.point_ref(), t, self.scan.params())
+    }
 }
 
 impl<M: DipMap> DeltaFInput for PlantFrontEnd<M> {
@@ -402,9 +548,16 @@ impl<M: DipMap> DeltaFInput for PlantFrontEnd<M> {
                 let point = self.scan.point_ref();
                 let pixel = (point.px, point.py);
                 if !(self.pixel_only && pixel == self.dips_pixel) {
-                    self.dips = self.map.dips_at(point);
+                    self.dips = if self.drifting {
+                        self.drifted_dips()
+                    } else {
+                        self.map.dips_at(point)
+                    };
                     self.dips_pixel = pixel;
                 }
+            } else if self.drifting {
+                // The tip waits, the sample drifts on.
+                self.dips = self.drifted_dips();
             }
         }
         self.started = true;
@@ -620,6 +773,64 @@ mod tests {
             (f64::from(y1) - expected).abs() < 1e-5,
             "{y1} vs {expected}"
         );
+    }
+
+    /// A map that is a plane in x and y, looked up at every sample.
+    struct Plane;
+
+    impl DipMap for Plane {
+        fn dips_at(&self, point: &ScanPoint) -> DipPositions {
+            DipPositions {
+                v_neg: -1.3 + 1e-3 * point.x,
+                v_pos: 4.3 + 2e-3 * point.y,
+            }
+        }
+    }
+
+    #[test]
+    fn drift_moves_the_dips_by_exactly_v_t() {
+        let params = PlantParams {
+            noise_sigma: 0.0,
+            ..PlantParams::paper()
+        };
+        // 10 px over 100 Å, 4 lines, 0.5 s per pass (100 samples).
+        let s = scan(10, 4, 0.5);
+        // 6 Å/s along x, −3 Å/s along y, 2 s drifted before the first sample.
+        let drift = Drift::per_minute(360.0, -180.0).starting_at(2.0);
+        let mut fe = PlantFrontEnd::drifting(&params, 1, -1.3, s, Plane, window(), drift).unwrap();
+        // The first read is sample instant 0; every further one moves on.
+        fe.read_delta_f().unwrap();
+        for n in 0..600u32 {
+            if n > 0 {
+                fe.read_delta_f().unwrap();
+            }
+            let p = fe.point();
+            let t = 2.0 + f64::from(n) * f64::from(TS);
+            // Independently: the plane at (x − vx·t, y − vy·t), clamped to
+            // the raster 0 … 100 Å × 0 … 40 Å.
+            let x = (f64::from(p.x) - 6.0 * t).clamp(0.0, 100.0);
+            let y = (f64::from(p.y) + 3.0 * t).clamp(0.0, 40.0);
+            let d = fe.dips();
+            assert!((f64::from(d.v_neg) - (-1.3 + 1e-3 * x)).abs() < 1e-5, "{n}");
+            assert!((f64::from(d.v_pos) - (4.3 + 2e-3 * y)).abs() < 1e-5, "{n}");
+        }
+        // A pixel map moves by whole pixels: after 5 s at 6 Å/s the tip over
+        // column 8 sees column 5 (30 Å = 3 px), rows clamp at the first.
+        let drift = Drift::per_minute(360.0, 0.0).starting_at(5.0);
+        let fe = PlantFrontEnd::drifting(&params, 1, -1.29, s, moving, window(), drift).unwrap();
+        let p = fe.point();
+        let shifted = drift.shifted(&p, 0.0, s.params());
+        assert_eq!(shifted.x, (p.x - 30.0).max(0.0));
+        let mut at = p;
+        at.x = 85.0;
+        at.px = 8;
+        assert_eq!(drift.shifted(&at, 0.0, s.params()).px, 5);
+        assert_eq!(drift.dips_at(&moving, &at, 0.0, s.params()), moving(5, 0));
+        // Far beyond the edge: the edge pixel.
+        assert_eq!(drift.dips_at(&moving, &at, 1e4, s.params()), moving(0, 0));
+        // A still drift is no drift.
+        assert!(Drift::NONE.is_still());
+        assert_eq!(Drift::NONE.shifted(&at, 1e4, s.params()), at);
     }
 
     #[test]

@@ -301,7 +301,7 @@ pub struct Identity {
 
 impl Identity {
     /// The identity of a board serving a core of `N` feedforward bins and
-    /// `L` kept lines ([`board`](super::board)): this crate's magic,
+    /// `L` kept lines ([`board()`](super::board())): this crate's magic,
     /// protocol version, telemetry ring and sweep capacity, and the given
     /// names (cut to their fields' capacity: 16, 24 and 8 bytes).
     pub fn of_board<const N: usize, const L: usize>(

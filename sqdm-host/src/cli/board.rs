@@ -17,7 +17,7 @@ use sqdm_hal::protocol::SweepRequest;
 
 use super::simulate::OnOff;
 use super::{choice, parse_duration};
-use crate::console::{potential, PotentialOptions};
+use crate::console::{potential_with, PotentialOptions};
 use crate::io::write_npy;
 use crate::link::record::record_supervised;
 use crate::link::{
@@ -72,6 +72,12 @@ pub struct EmulateArgs {
     /// dip-jump:5:10.
     #[arg(long, value_name = "FAULT", value_parser = parse_fault)]
     pub fault: Option<Fault>,
+    /// The sample drifts under the tip at VX,VY Å/min (|v| ≤ 1000 per
+    /// axis), on the board's emulated clock since it started: a V⁺ frame
+    /// recorded after a V⁻ one sees the sample drifted on by the time
+    /// between their starts (`--truth` is the sample at the start).
+    #[arg(long, value_name = "VX,VY", value_parser = crate::cli::parse_drift, allow_hyphen_values = true)]
+    pub drift: Option<sqdm_hal::emulation::Drift>,
 }
 
 /// A fault the emulated microscope can be told to make.
@@ -139,6 +145,9 @@ impl EmulateArgs {
                 ));
             }
             cfg = cfg.with_dip_jump(line, widths).map_err(|e| e.to_string())?;
+        }
+        if let Some(drift) = self.drift {
+            cfg.microscope.drift = drift;
         }
         if let Some(asd) = self.noise_asd {
             cfg.microscope.plant.noise_sigma =
@@ -868,6 +877,13 @@ pub struct PotentialArgs {
     /// Side of the scan along x, Å (CSV and NPY carry no size).
     #[arg(long, default_value_t = 600.0)]
     pub size_angstrom: f64,
+    /// Register V⁺ onto V⁻ before combining them (sequential scans of a
+    /// drifting sample): the shift by the peak of their cross-correlation
+    /// (within ±¼ of the map, sub-pixel), V⁺ moved back bilinearly, pixels
+    /// moved in from outside NaN and left out of the scores; the shift is
+    /// in the JSON's `registration` (px and Å).
+    #[arg(long)]
+    pub register: bool,
 }
 
 impl PotentialArgs {
@@ -886,7 +902,7 @@ impl PotentialArgs {
 
 /// Runs `sqdm potential`.
 pub fn run_potential(a: PotentialArgs) -> ExitCode {
-    match a.options().and_then(|o| potential(&o)) {
+    match a.options().and_then(|o| potential_with(&o, a.register)) {
         Ok((_, outcome)) => {
             let mut v = to_json(&outcome);
             if let Some(obj) = v.as_object_mut() {

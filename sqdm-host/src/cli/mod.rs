@@ -186,6 +186,31 @@ pub fn parse_duration(text: &str) -> Result<f64, String> {
     Ok(seconds)
 }
 
+/// Largest drift speed per axis `--drift` takes, Å/min (a scan of 600 Å
+/// in 2 h moves 5 Å/min; thermal drift of a cold SPM is ≲ 1 Å/min).
+pub const DRIFT_MAX_ANGSTROM_PER_MIN: f64 = 1000.0;
+
+/// Parses `--drift VX,VY`: the sample's drift velocity under the tip,
+/// Å/min, two finite numbers each within ±[`DRIFT_MAX_ANGSTROM_PER_MIN`];
+/// the drift as the front end takes it (Å/s).
+pub fn parse_drift(text: &str) -> Result<sqdm_hal::emulation::Drift, String> {
+    let max = DRIFT_MAX_ANGSTROM_PER_MIN;
+    let usage = format!("expected two numbers VX,VY in Å/min, each within ±{max}, e.g. 0.5,0.2");
+    let parts: Vec<&str> = text.split(',').map(str::trim).collect();
+    let [x, y] = parts.as_slice() else {
+        return Err(usage);
+    };
+    let num = |s: &str| {
+        s.parse::<f64>()
+            .ok()
+            .filter(|v| v.is_finite() && v.abs() <= max)
+    };
+    match (num(x), num(y)) {
+        (Some(vx), Some(vy)) => Ok(sqdm_hal::emulation::Drift::per_minute(vx as f32, vy as f32)),
+        _ => Err(usage),
+    }
+}
+
 /// Largest `--noise-asd`, Hz/√Hz: 0.1 gives σ = 1 Hz per sample at 5 ms
 /// and 10 Hz at 50 µs, already far beyond a working PLL.
 pub const NOISE_ASD_MAX: f64 = 0.1;

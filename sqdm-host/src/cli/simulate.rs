@@ -172,6 +172,13 @@ pub struct SimulateArgs {
     /// speed is ∝ 1 − a·(1 − 6p(1−p)) over the pass phase p.
     #[arg(long, default_value_t = 0.0)]
     speed_variation: f64,
+    /// The sample drifts under the tip at VX,VY Å/min (|v| ≤ 1000 per
+    /// axis): V⁻ is scanned first, V⁺ right after it, so the V⁺ map is of
+    /// a sample moved on by v·T_map (`sqdm potential --register` aligns
+    /// them). The maps are scored against the sample as each scan saw it
+    /// at the middle of each line, Φ* against the V⁻ scan's.
+    #[arg(long, value_name = "VX,VY", value_parser = crate::cli::parse_drift, allow_hyphen_values = true)]
+    drift: Option<sqdm_hal::emulation::Drift>,
     /// What the tracker images: the bias, or its model-based dip estimate.
     #[arg(long, default_value = "bias", value_parser = choice::<ImageSource>(&ImageSource::NAMES))]
     image: ImageSource,
@@ -221,7 +228,10 @@ pub fn simulate_cmd(a: SimulateArgs) -> Result<(), SimError> {
     bar.finish_and_clear();
     let elapsed = started.elapsed().as_secs_f64();
     let runs = outcome.records();
-    let files = write_outcome(&a.out, &outcome, cfg.feedforward)?;
+    let mut files = write_outcome(&a.out, &outcome, cfg.feedforward)?;
+    if !cfg.drift.is_still() {
+        files.extend(write_truth(&a.out, &cfg)?);
+    }
     let report = write_report(
         &a.out,
         &runs,
@@ -239,6 +249,22 @@ pub fn simulate_cmd(a: SimulateArgs) -> Result<(), SimError> {
         cfg.seed
     ));
     super::out(&table(&runs));
+    if !cfg.drift.is_still() {
+        let t_map = cfg.microscope()?.drift_start(Dip::Positive)?;
+        let (dx, dy) = cfg.drift.displacement(t_map);
+        let pitch = cfg.size_angstrom() / cfg.pixels() as f64;
+        super::outln(&format!(
+            "drift {:.4},{:.4} Å/min: the V⁺ scan sees the sample moved by ({:.2}, {:.2}) Å = \
+             ({:.3}, {:.3}) px from the V⁻ scan; maps scored against the sample as each scan saw \
+             it, Φ* against the V⁻ scan's (truth/vneg.npy, truth/vpos.npy)",
+            f64::from(cfg.drift.vx) * 60.0,
+            f64::from(cfg.drift.vy) * 60.0,
+            dx,
+            dy,
+            f64::from(dx) / pitch,
+            f64::from(dy) / pitch,
+        ));
+    }
     super::outln(&format!(
         "{:.1} s; figures, maps (.npy, .gsf) and {} in {}",
         elapsed,
@@ -249,6 +275,23 @@ pub fn simulate_cmd(a: SimulateArgs) -> Result<(), SimError> {
         a.out.display()
     ));
     Ok(())
+}
+
+/// Writes `DIR/truth/vneg.npy` and `vpos.npy` (a drifting run's): the
+/// spectrum minima of both dips where the V⁻ scan saw the sample, as `sqdm
+/// potential --truth` reads them.
+fn write_truth(dir: &Path, cfg: &SimConfig) -> Result<Vec<PathBuf>, SimError> {
+    let truth = dir.join("truth");
+    std::fs::create_dir_all(&truth)
+        .map_err(|e| SimError::Io(format!("{}: {e}", truth.display())))?;
+    let mut files = Vec::new();
+    for (dip, name) in [(Dip::Negative, "vneg.npy"), (Dip::Positive, "vpos.npy")] {
+        let map = crate::sim::run::truth_from(cfg, dip, 0.0)?;
+        let path = truth.join(name);
+        crate::io::write_npy(&path, &map).map_err(|e| SimError::Io(e.to_string()))?;
+        files.push(path);
+    }
+    Ok(files)
 }
 
 /// What `report.json` of a simulation says beside its runs.
@@ -283,6 +326,7 @@ fn simulate_report(cfg: &SimConfig, noise_asd: Option<f64>, elapsed: f64) -> ser
         "noise_asd_hz_per_sqrt_hz": noise_asd,
         "controller_model": crate::json::value(&cfg.controller_model),
         "front_end": "ideal (no converter quantisation)",
+        "drift_angstrom_per_min": [f64::from(cfg.drift.vx) * 60.0, f64::from(cfg.drift.vy) * 60.0],
         "elapsed_s": elapsed,
     }))
 }
@@ -449,6 +493,7 @@ pub fn simulate_config(a: &SimulateArgs) -> Result<SimConfig, SimError> {
     cfg.interpolation = a.interpolation;
     cfg.speed_variation = a.speed_variation;
     cfg.image_source = a.image;
+    cfg.drift = a.drift.unwrap_or(sqdm_hal::emulation::Drift::NONE);
     cfg.feedforward = a.feedforward == OnOff::On;
     cfg.laws = a.controller.0.clone();
     cfg.dips = match a.dip {

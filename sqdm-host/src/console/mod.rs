@@ -10,5 +10,5 @@
 pub mod potential;
 pub mod tui;
 
-pub use potential::{potential, PotentialOptions, PotentialOutcome};
+pub use potential::{potential, potential_with, PotentialOptions, PotentialOutcome};
 pub use tui::Console;

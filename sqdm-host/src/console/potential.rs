@@ -8,6 +8,7 @@ use sqdm_core::PotentialReference;
 
 use crate::io::{write_gsf, write_npy, GsfMeta, Map2};
 use crate::sim::metrics::{error_stats, ErrorStats};
+use crate::sim::register::{register, shifted, Registration};
 
 /// What `sqdm potential` combines.
 #[derive(Clone, Debug)]
@@ -42,8 +43,13 @@ pub struct PotentialOutcome {
     pub phi_vs_truth: Option<ErrorStats>,
     /// V⁻ against the truth (with `--truth`).
     pub vneg_vs_truth: Option<ErrorStats>,
-    /// V⁺ against the truth (with `--truth`).
+    /// V⁺ against the truth (with `--truth`; registered with `--register`).
     pub vpos_vs_truth: Option<ErrorStats>,
+    /// The shift of the V⁺ map's features from the V⁻ map's, by which V⁺
+    /// was moved back before combining (with `--register`); the pixels
+    /// moved in from outside are NaN and left out of the figures.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub registration: Option<Registration>,
 }
 
 /// Reads a map: `.gsf` with its own size, `.npy`/`.csv`/`.txt` over
@@ -88,10 +94,33 @@ fn same_shape(a: &Map2, pa: &Path, b: &Map2, pb: &Path) -> Result<(), String> {
 /// Φ* of two dip images (eq. SQDM), written as `.npy`, `.gsf` and `.png`,
 /// and its figures against the truth.
 pub fn potential(a: &PotentialOptions) -> Result<(Map2, PotentialOutcome), String> {
+    potential_with(a, false)
+}
+
+/// [`potential`], with `register`: V⁺ registered onto V⁻ before they are
+/// combined (sequential scans of a drifting sample; see
+/// [`crate::sim::register`]).
+pub fn potential_with(
+    a: &PotentialOptions,
+    register_maps: bool,
+) -> Result<(Map2, PotentialOutcome), String> {
     let reference = a.reference;
     let vneg = read_any(&a.vneg, a.size_angstrom)?;
     let vpos = read_any(&a.vpos, a.size_angstrom)?;
     same_shape(&vneg, &a.vneg, &vpos, &a.vpos)?;
+    let (vpos, registration) = if register_maps {
+        let pitch = vneg.x_real_m() * 1e10 / vneg.width().max(1) as f64;
+        let r = register(&vneg, &vpos, pitch).map_err(|e| {
+            format!(
+                "--register {} onto {}: {e}",
+                a.vpos.display(),
+                a.vneg.display()
+            )
+        })?;
+        (shifted(&vpos, r.dx_px, r.dy_px), Some(r))
+    } else {
+        (vpos, None)
+    };
     let phi_of = |n: &Map2, p: &Map2| {
         n.zip_with(p, |n, p| reference.phi_star(n, p))
             .map_err(|e| e.to_string())
@@ -114,10 +143,16 @@ pub fn potential(a: &PotentialOptions) -> Result<(Map2, PotentialOutcome), Strin
         std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
     }
     write_npy(with("npy"), &phi).map_err(|e| e.to_string())?;
-    write_gsf(with("gsf"), &phi, &GsfMeta::titled("Phi* (recorded)")).map_err(|e| e.to_string())?;
+    let what = if registration.is_some() {
+        "(recorded, registered)"
+    } else {
+        "(recorded)"
+    };
+    write_gsf(with("gsf"), &phi, &GsfMeta::titled(format!("Phi* {what}")))
+        .map_err(|e| e.to_string())?;
     let title = match &phi_vs {
-        Some(s) => format!("Φ* (recorded), PSNR {:.2} dB", s.psnr_db),
-        None => "Φ* (recorded)".to_string(),
+        Some(s) => format!("Φ* {what}, PSNR {:.2} dB", s.psnr_db),
+        None => format!("Φ* {what}"),
     };
     let plot = crate::io::MapPlot::new(&title, "mV", crate::io::Colormap::Viridis).z_scale(1e3);
     crate::io::render_map_with(&phi, with("png"), &plot).map_err(|e| e.to_string())?;
@@ -129,6 +164,7 @@ pub fn potential(a: &PotentialOptions) -> Result<(Map2, PotentialOutcome), Strin
         phi_vs_truth: phi_vs,
         vneg_vs_truth: vneg_vs,
         vpos_vs_truth: vpos_vs,
+        registration,
     };
     Ok((phi, outcome))
 }

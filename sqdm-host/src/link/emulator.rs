@@ -205,7 +205,9 @@ impl EmulatorConfig {
 
     /// The spectrum minima next to each dip at every pixel, on the plant's
     /// (true) spectrum: what the board's images are judged against
-    /// (`vneg.npy`, `vpos.npy` of `sqdm emulate --truth`).
+    /// (`vneg.npy`, `vpos.npy` of `sqdm emulate --truth`). Of the sample
+    /// as it is when the board starts: a drifting sample moves away from it
+    /// (the drift's clock is the board's emulated time since its start).
     pub fn truth(&self) -> Result<(Map2, Map2), LinkError> {
         let m = &self.microscope;
         let spectrum = sqdm_core::Spectrum::new(m.plant.spectrum)?;
@@ -317,7 +319,10 @@ impl BiasOutput for Front {
     }
 }
 
-fn parked(cfg: &EmulatorConfig, ts: f32, vb: f32) -> Result<Front, LinkError> {
+/// The parked tip at emulated time `clock` s (since the board started):
+/// over the scan's first sample, the dips there as the drift has moved
+/// them by then (held while parked).
+fn parked(cfg: &EmulatorConfig, ts: f32, vb: f32, clock: f64) -> Result<Front, LinkError> {
     let m = &cfg.microscope;
     // A one-pixel "scan" that would take 2³⁰ samples: the tip stays put.
     let scan = ScanGenerator::new(
@@ -325,7 +330,14 @@ fn parked(cfg: &EmulatorConfig, ts: f32, vb: f32) -> Result<Front, LinkError> {
         ts,
     )?;
     let first = ScanGenerator::new(m.scan, ts)?.point();
-    let here = ConstantMap(m.map.pixel(0, 0));
+    let here = ConstantMap(if m.drift.is_still() {
+        m.map.pixel(0, 0)
+    } else {
+        let first = ScanGenerator::new(m.scan, ts)?.point();
+        m.drift
+            .starting_at(clock)
+            .dips_at(&m.map, &first, 0.0, &m.scan)
+    });
     Ok(Front::Parked(Box::new(Parked {
         fe: PlantFrontEnd::new(
             &m.plant,
@@ -343,11 +355,19 @@ fn parked(cfg: &EmulatorConfig, ts: f32, vb: f32) -> Result<Front, LinkError> {
 }
 
 /// The scanning front end of `dip`: the microscope at the scan's first
-/// sample, with the dip's noise stream.
-fn scanning(cfg: &EmulatorConfig, ts: f32, dip: Dip, vb: f32) -> Result<Front, LinkError> {
+/// sample, with the dip's noise stream; the sample drifted for `clock` s,
+/// the emulated time since the board started (so a V⁺ frame started after
+/// a V⁻ one sees the sample drifted on by the time between their starts).
+fn scanning(
+    cfg: &EmulatorConfig,
+    ts: f32,
+    dip: Dip,
+    vb: f32,
+    clock: f64,
+) -> Result<Front, LinkError> {
     let mut m = cfg.microscope.clone();
     m.ts = ts;
-    Ok(Front::Scanning(Box::new(m.front_end(dip, vb)?)))
+    Ok(Front::Scanning(Box::new(m.front_end_at(dip, vb, clock)?)))
 }
 
 // ---- statistics -------------------------------------------------------------
@@ -460,7 +480,7 @@ impl EmulatedBoard {
         let (core, handler) =
             board::<f32, BINS, LINES>(config.params, loop_config, config.vb0, identity())
                 .map_err(|e: WireError| LinkError::Invalid(e.to_string()))?;
-        let front = parked(&config, config.params.controller.ts, config.vb0)?;
+        let front = parked(&config, config.params.controller.ts, config.vb0, 0.0)?;
         let shared = Arc::new(Shared {
             core: Mutex::new(core),
             handler: Mutex::new(handler),
@@ -616,6 +636,9 @@ fn tick_thread(s: &Shared, cfg: &EmulatorConfig, mut front: Front) {
     let mut scanning_started = false;
     let mut next = Instant::now();
     let mut n: u64 = 0;
+    // Emulated time since the start, s: the drift's clock (a sum of the
+    // sample periods ticked, so a Ts change keeps it right).
+    let mut clock = 0.0f64;
     while !s.stop.load(Ordering::Relaxed) {
         let want = Instant::now();
         let mut core = lock(&s.core);
@@ -624,7 +647,7 @@ fn tick_thread(s: &Shared, cfg: &EmulatorConfig, mut front: Front) {
         if core.arms() != arms_seen || core.ts() != ts {
             arms_seen = core.arms();
             ts = core.ts();
-            if let Ok(f) = parked(cfg, ts, front.applied()) {
+            if let Ok(f) = parked(cfg, ts, front.applied(), clock) {
                 front = f;
             }
             scanning_started = false;
@@ -637,7 +660,7 @@ fn tick_thread(s: &Shared, cfg: &EmulatorConfig, mut front: Front) {
             // and the start: the run must not depend on that race).
             let dip = core.sample_loop().controller().params().dip;
             let vb = core.sample_loop().vb();
-            if let Ok(f) = scanning(cfg, ts, dip, vb) {
+            if let Ok(f) = scanning(cfg, ts, dip, vb, clock) {
                 front = f;
                 scanning_started = true;
             }
@@ -653,6 +676,7 @@ fn tick_thread(s: &Shared, cfg: &EmulatorConfig, mut front: Front) {
             }
         }
         core.tick(&mut front, &mut NoDeadline);
+        clock += f64::from(ts);
         if front.finished() && !s.frame_done.load(Ordering::Relaxed) {
             core.end_pass();
             s.frame_done.store(true, Ordering::Relaxed);

@@ -8,6 +8,7 @@
 //! * [`image`]: per-pass maps to the image of a dip (one rule for every tool);
 //! * [`run`]: whole simulations (both dips, any law, Φ* images);
 //! * [`metrics`]: MSE, PSNR, error extremes;
+//! * [`register`]: the shift between two maps scanned one after the other;
 //! * [`output`]: PNG figures, `.npy`/`.gsf` maps and `report.json`.
 
 pub mod experiments;
@@ -15,6 +16,7 @@ pub mod image;
 pub mod map;
 pub mod metrics;
 pub mod output;
+pub mod register;
 pub mod run;
 pub mod sample;
 pub mod scan;

@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use sqdm_core::{
     Dip, FeedbackParams, OperatingPoint, PlantParams, PotentialReference, Spectrum, SpectrumModel,
 };
-use sqdm_hal::emulation::ScanParams;
+use sqdm_hal::emulation::{Drift, ScanParams};
 use sqdm_hal::frontend::DEFAULT_HYSTERESIS_ANGSTROM;
 
 /// Numeric type the loop runs on.
@@ -83,6 +83,9 @@ pub struct SimConfig {
     /// the fit of a sweep at the first pixel); `None`: the plant's own with
     /// the map's first pixel.
     pub controller_model: Option<SpectrumModel>,
+    /// The sample's drift under the tip (velocity; V⁻ is scanned first,
+    /// V⁺ right after it: [`Microscope::drift_start`]).
+    pub drift: Drift,
 }
 
 impl SimConfig {
@@ -106,6 +109,7 @@ impl SimConfig {
             trace: None,
             image_source: ImageSource::Bias,
             controller_model: None,
+            drift: Drift::NONE,
         }
     }
 
@@ -165,7 +169,8 @@ impl SimConfig {
 
     /// The scan of `dip` with law `law`.
     pub fn setup(&self, dip: Dip, law: &str) -> Result<ScanSetup, SimError> {
-        let scan = self.scan()?;
+        let microscope = self.microscope()?;
+        let scan = microscope.scan;
         let controller = self
             .params
             .controller(
@@ -177,6 +182,18 @@ impl SimConfig {
                 self.speed() as f32,
             )
             .map_err(|e| SimError::Invalid(e.to_string()))?;
+        Ok(ScanSetup {
+            microscope,
+            controller,
+            model: self.model(),
+            feedforward: self.feedforward,
+            hysteresis: DEFAULT_HYSTERESIS_ANGSTROM,
+        })
+    }
+
+    /// The emulated microscope every scan of `self` runs on.
+    pub fn microscope(&self) -> Result<Microscope, SimError> {
+        let scan = self.scan()?;
         let map = DipGrid::new(
             scan.pixels,
             scan.lines,
@@ -185,20 +202,15 @@ impl SimConfig {
         )?
         .with_interpolation(self.interpolation);
         let limits = self.params.limits;
-        Ok(ScanSetup {
-            microscope: Microscope {
-                scan,
-                ts: self.ts as f32,
-                map,
-                plant: self.plant,
-                seed: self.seed,
-                window: (limits.vb_min, limits.vb_max),
-                converters: None,
-            },
-            controller,
-            model: self.model(),
-            feedforward: self.feedforward,
-            hysteresis: DEFAULT_HYSTERESIS_ANGSTROM,
+        Ok(Microscope {
+            scan,
+            ts: self.ts as f32,
+            map,
+            plant: self.plant,
+            seed: self.seed,
+            window: (limits.vb_min, limits.vb_max),
+            converters: None,
+            drift: self.drift,
         })
     }
 
@@ -356,10 +368,27 @@ impl SimOutcome {
 }
 
 /// The spectrum minima of `dip` at every pixel of `cfg`'s sample on the
-/// plant's (true) spectrum, as a map.
+/// plant's (true) spectrum, as a map: of the sample as the scan of `dip`
+/// sees it (with drift: moved by the drift at each line's middle, the V⁺
+/// scan after the V⁻ one, [`Microscope::seen_dips`]).
 pub fn truth(cfg: &SimConfig, dip: Dip) -> Result<Map2, SimError> {
+    if cfg.drift.is_still() {
+        return truth_from(cfg, dip, 0.0);
+    }
+    truth_from(cfg, dip, cfg.microscope()?.drift_start(dip)?)
+}
+
+/// [`truth`] of `dip` on the sample as a scan whose drift clock starts at
+/// `t0` s sees it: `t0 = 0` is the V⁻ scan's frame, the one a registered
+/// Φ* is in.
+pub fn truth_from(cfg: &SimConfig, dip: Dip, t0: f64) -> Result<Map2, SimError> {
     let spectrum = Spectrum::new(cfg.plant.spectrum)?;
-    let reference = minima(&spectrum, dip, &cfg.sample.dip_positions())?;
+    let dips = if cfg.drift.is_still() {
+        cfg.sample.dip_positions()
+    } else {
+        cfg.microscope()?.seen_dips_from(t0)?
+    };
+    let reference = minima(&spectrum, dip, &dips)?;
     let (w, h) = cfg.sample.v_neg.shape();
     Map2::new(
         w,
@@ -437,7 +466,14 @@ fn potential(
             .map_err(|e| SimError::Invalid(e.to_string()))
     };
     let image = phi(&neg.map, &pos.map)?;
-    let reference = phi(&neg.reference, &pos.reference)?;
+    // The truth of the pixel-by-pixel combination: both dips of the sample
+    // where the V⁻ scan saw it (with drift the V⁺ map is of a sample moved
+    // on by v·T_map, and the image shows the misregistration).
+    let reference = if cfg.drift.is_still() {
+        phi(&neg.reference, &pos.reference)?
+    } else {
+        phi(&neg.reference, &truth_from(cfg, Dip::Positive, 0.0)?)?
+    };
     let input = match &cfg.sample.phi {
         Some(p) => p.clone(),
         None => phi(&cfg.sample.v_neg, &cfg.sample.v_pos)?,

@@ -27,7 +27,7 @@
 use serde::Serialize;
 use sqdm_core::{ControllerParams, Dip, OperatingPoint, PlantParams, Real, SpectrumModel, Status};
 use sqdm_hal::drivers::ad5791::Ad5791Config;
-use sqdm_hal::emulation::{scan_seed, Converters, PlantFrontEnd, ScanGenerator, ScanParams};
+use sqdm_hal::emulation::{scan_seed, Converters, Drift, PlantFrontEnd, ScanGenerator, ScanParams};
 use sqdm_hal::frontend::{BiasRange, LineDetector};
 use sqdm_hal::recorder::{PassImage, PassRecorder};
 use sqdm_hal::sample_loop::{Events, LoopConfig, NoDeadline, SampleLoop};
@@ -58,6 +58,9 @@ pub struct Microscope {
     pub window: (f32, f32),
     /// Converter model (`None`: an ideal front end).
     pub converters: Option<Converters>,
+    /// The sample's drift under the tip (its velocity; the clock's start
+    /// is each scan's, see [`Self::drift_start`]). [`Drift::NONE`]: none.
+    pub drift: Drift,
 }
 
 impl Microscope {
@@ -97,15 +100,28 @@ impl Microscope {
     }
 
     /// The microscope at the scan's first sample, the DAC at `vb0` and the
-    /// PLL settled there, drawing the noise stream of `dip`.
+    /// PLL settled there, drawing the noise stream of `dip`; a drifting
+    /// sample has drifted for [`Self::drift_start`] of `dip` by then.
     pub fn front_end(&self, dip: Dip, vb0: f32) -> Result<PlantFrontEnd<DipGrid>, SimError> {
-        let fe = PlantFrontEnd::new(
+        self.front_end_at(dip, vb0, self.drift_start(dip)?)
+    }
+
+    /// [`Self::front_end`] with the drift's clock at `t0` s at the first
+    /// sample (the emulated board: its own clock since it started).
+    pub fn front_end_at(
+        &self,
+        dip: Dip,
+        vb0: f32,
+        t0: f64,
+    ) -> Result<PlantFrontEnd<DipGrid>, SimError> {
+        let fe = PlantFrontEnd::drifting(
             &self.plant,
             scan_seed(self.seed, dip),
             vb0,
             self.generator()?,
             self.map.clone(),
             self.bias_window()?,
+            self.drift.starting_at(t0),
         )?;
         match self.converters {
             None => Ok(fe),
@@ -113,6 +129,52 @@ impl Microscope {
                 .with_converters(c)
                 .map_err(|e| SimError::Invalid(format!("converters: {e:?}"))),
         }
+    }
+
+    /// The sequential protocol's drift clock at the first sample of the
+    /// scan of `dip`, s: V⁻ is scanned first, from 0; V⁺ right after it,
+    /// from the V⁻ frame's duration (its samples × Ts: the V⁺ scan starts
+    /// where the V⁻ scan's time ended).
+    pub fn drift_start(&self, dip: Dip) -> Result<f64, SimError> {
+        Ok(match dip {
+            Dip::Negative => 0.0,
+            Dip::Positive => self.samples()? as f64 * f64::from(self.ts),
+        })
+    }
+
+    /// The dips of the map as the scan of `dip` sees them at each pixel
+    /// (row-major): with drift, the map at the pixel centre moved back by
+    /// the drift at the middle of the pixel's line (the mean time of its
+    /// forward and backward samples); without, the map itself.
+    pub fn seen_dips(&self, dip: Dip) -> Result<Vec<sqdm_core::DipPositions>, SimError> {
+        self.seen_dips_from(self.drift_start(dip)?)
+    }
+
+    /// [`Self::seen_dips`] with the drift's clock at `t0` s at the scan's
+    /// first sample.
+    pub fn seen_dips_from(&self, t0: f64) -> Result<Vec<sqdm_core::DipPositions>, SimError> {
+        if self.drift.is_still() {
+            return Ok(self.map.dips().to_vec());
+        }
+        let g = self.generator()?;
+        let pass_s = f64::from(g.samples_per_pass()) * f64::from(self.ts);
+        let drift = self.drift.starting_at(t0);
+        let pitch = self.scan.pitch();
+        let mut point = g.point();
+        let mut out = Vec::with_capacity(self.map.dips().len());
+        for py in 0..self.scan.lines {
+            // Forward pass 2·py, backward 2·py + 1: their samples over a
+            // position average to the line's middle, (2·py + 1)·T_pass.
+            let t = (2.0 * f64::from(py) + 1.0) * pass_s;
+            for px in 0..self.scan.pixels {
+                point.px = px;
+                point.py = py;
+                point.x = (f32::from(px) + 0.5) * pitch;
+                point.y = (f32::from(py) + 0.5) * pitch;
+                out.push(drift.dips_at(&self.map, &point, t, &self.scan));
+            }
+        }
+        Ok(out)
     }
 
     /// Samples of the whole frame.
@@ -157,6 +219,7 @@ impl ScanSetup {
                 seed,
                 window: (-10.0, 10.0),
                 converters: None,
+                drift: Drift::NONE,
             },
             controller,
             model: SpectrumModel {
