@@ -34,7 +34,12 @@ fn fails_with(out: &Output, code: i32, needles: &[&str]) {
 
 #[test]
 fn bad_noise_densities_are_refused_by_every_command_that_has_the_flag() {
-    for command in [&["simulate"][..], &["emulate"], &["tune", "--synthetic"]] {
+    for command in [
+        &["simulate"][..],
+        &["emulate"],
+        &["tune", "--synthetic"],
+        &["pil"],
+    ] {
         for (value, says) in [
             ("abc", "expected a number of Hz/√Hz"),
             ("", "expected a number of Hz/√Hz"),
@@ -98,6 +103,11 @@ fn sample_periods_out_of_range_are_refused_in_the_users_units() {
         (
             vec!["emulate", "--ts", "10us"],
             "--ts 10 µs: must lie in 50 µs … 10 ms",
+        ),
+        // Before QEMU is looked for (an ELF that does not exist).
+        (
+            vec!["pil", "--ts", "20ms", "--elf", "/nonexistent"],
+            "--ts 20 ms: must lie in 50 µs … 10 ms",
         ),
     ] {
         fails_with(&sqdm(&args), 1, &[says]);

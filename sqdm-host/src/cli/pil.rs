@@ -61,9 +61,17 @@ pub struct PilArgs {
     /// Side of the scan, Å.
     #[arg(long, default_value_t = 600.0)]
     pub length: f32,
-    /// Samples per pixel and pass (Ts = 5 ms).
+    /// Samples per pixel and pass.
     #[arg(long, default_value_t = 10)]
     pub dwell: u32,
+    /// Sample period of the board's loop and of the plant (e.g. 5ms,
+    /// 200us), 50 µs … 10 ms.
+    #[arg(long, default_value = "5ms", value_parser = super::parse_duration)]
+    pub ts: f64,
+    /// Δf noise as a density, Hz/√Hz: σ per sample = asd·√(1/(2·Ts))
+    /// [default: σ = 0.03 Hz per sample, the paper's].
+    #[arg(long, value_name = "HZ_PER_SQRT_HZ", value_parser = super::parse_noise_asd)]
+    pub noise_asd: Option<f64>,
     /// Noise seed.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -102,6 +110,8 @@ pub fn run_pil_cmd(a: PilArgs) -> ExitCode {
         dip: a.dip,
         numeric: a.numeric,
         progress: true,
+        ts: a.ts,
+        noise_asd: a.noise_asd,
     };
     let report = match run_pil(&o) {
         Ok(r) => r,

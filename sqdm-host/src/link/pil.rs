@@ -50,7 +50,7 @@ pub const BINS: usize = 64;
 /// The PIL firmware's safe bias window and clamp, V
 /// (`fw_common::config::BIAS_LIMITS_V`).
 pub const WINDOW_V: (f32, f32) = (-5.0, 5.0);
-/// Sample period, s (the paper's).
+/// Sample period by default, s (the paper's).
 pub const TS: f32 = 5e-3;
 
 /// The PIL firmware for `numeric`: the M4F image (`f32`) or the ARMv6-M
@@ -112,6 +112,12 @@ pub struct PilOptions {
     pub numeric: Numeric,
     /// Draw a progress bar.
     pub progress: bool,
+    /// Sample period of the scan (the board's loop and the plant), s:
+    /// 50 µs … 10 ms.
+    pub ts: f64,
+    /// Δf noise as a density, Hz/√Hz (σ per sample = asd·√(1/(2·Ts)));
+    /// `None`: the paper's σ = 0.03 Hz per sample.
+    pub noise_asd: Option<f64>,
 }
 
 impl Default for PilOptions {
@@ -130,6 +136,8 @@ impl Default for PilOptions {
             dip: Dip::Negative,
             numeric: Numeric::F32,
             progress: true,
+            ts: f64::from(TS),
+            noise_asd: None,
         }
     }
 }
@@ -224,6 +232,15 @@ impl Setup {
                 o.pixels
             )));
         }
+        crate::cli::check_sample_period(o.ts, crate::cli::BOARD_TS_RANGE)
+            .map_err(PilError::Invalid)?;
+        if let Some(asd) = o.noise_asd {
+            if !(asd.is_finite() && (0.0..=0.1).contains(&asd)) {
+                return Err(PilError::Invalid(format!(
+                    "--noise-asd {asd}: must lie in [0, 0.1] Hz/√Hz"
+                )));
+            }
+        }
         if !(1..=10_000).contains(&o.dwell) {
             return Err(PilError::Invalid(format!(
                 "--dwell {}: must lie in 1..=10000 samples per pixel",
@@ -242,9 +259,12 @@ impl Setup {
             &sqdm_core::PotentialReference::paper(),
         )?;
         let mut cfg = SimConfig::paper(sample);
-        let pass_time = f64::from(o.dwell) * f64::from(o.pixels) * f64::from(TS);
+        let pass_time = f64::from(o.dwell) * f64::from(o.pixels) * o.ts;
         cfg.scan_time_s = 2.0 * f64::from(o.pixels) * pass_time;
-        cfg.ts = f64::from(TS);
+        cfg.ts = o.ts;
+        if let Some(asd) = o.noise_asd {
+            cfg.plant.noise_sigma = sqdm_core::plant::noise_sigma_for_asd(asd as f32, o.ts as f32);
+        }
         cfg.seed = o.seed;
         cfg.numeric = o.numeric;
         cfg.dips = vec![o.dip];
