@@ -3,7 +3,8 @@
 //! `ctl` prints one JSON document on stdout and exits 0 on success, 2 when
 //! the board refused (its typed error is in the JSON), 3 when the link
 //! failed, 1 for anything else (a usage error: an unknown parameter name, a
-//! parameter of a law that is not running).
+//! parameter of a law that is not running), 4 when the command line does
+//! not parse, 5 when `lock` refused (nothing pushed).
 
 use std::io::Write;
 use std::path::PathBuf;
