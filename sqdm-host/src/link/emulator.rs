@@ -459,6 +459,8 @@ struct Shared {
     timing: Timing,
     injections: Mutex<Vec<Injection>>,
     frame_done: AtomicBool,
+    /// The emulated time (the drift's clock) at the last frame's start, µs.
+    frame_start_us: AtomicU64,
     clients: AtomicU64,
 }
 
@@ -488,6 +490,7 @@ impl EmulatedBoard {
             timing: Timing::default(),
             injections: Mutex::new(Vec::new()),
             frame_done: AtomicBool::new(false),
+            frame_start_us: AtomicU64::new(0),
             clients: AtomicU64::new(0),
         });
         let s = shared.clone();
@@ -591,6 +594,12 @@ impl EmulatedBoard {
         lock(&self.shared.injections).push(injection);
     }
 
+    /// The board's emulated time since it started (the drift's clock) at
+    /// the start of the last raster frame, s.
+    pub fn frame_started_at(&self) -> f64 {
+        self.shared.frame_start_us.load(Ordering::Relaxed) as f64 * 1e-6
+    }
+
     /// Whether the raster frame since the last arm is complete.
     pub fn frame_done(&self) -> bool {
         self.shared.frame_done.load(Ordering::Relaxed)
@@ -663,6 +672,8 @@ fn tick_thread(s: &Shared, cfg: &EmulatorConfig, mut front: Front) {
             if let Ok(f) = scanning(cfg, ts, dip, vb, clock) {
                 front = f;
                 scanning_started = true;
+                s.frame_start_us
+                    .store((clock * 1e6) as u64, Ordering::Relaxed);
             }
         }
         if let Front::Scanning(f) = &mut front {
