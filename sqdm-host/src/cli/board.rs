@@ -608,16 +608,7 @@ pub fn ctl(c: &mut Client, command: &CtlCommand) -> Result<serde_json::Value, Li
                 limit: Duration::from_secs_f64(*limit),
                 start: *start,
             };
-            let port = c.port().to_string();
-            let (timeout, retries) = (Duration::from_millis(300), 3);
-            let mut connect = || -> Result<Client, LinkError> {
-                let t = open_port(&port, 115_200)?;
-                let mut c = Client::new(t);
-                c.set_timeout(timeout);
-                c.set_retries(retries);
-                c.identify()?;
-                Ok(c)
-            };
+            let mut connect = reconnector(c.port());
             let rec = record(c, &mut connect, &opts)?;
             json!({
                 "ok": true,
@@ -651,6 +642,18 @@ pub fn ctl(c: &mut Client, command: &CtlCommand) -> Result<serde_json::Value, Li
             v
         }
     })
+}
+
+/// How a recording reconnects to `port` after a link failure: the
+/// default link settings (`PortArgs::connect`).
+fn reconnector(port: &str) -> impl FnMut() -> Result<Client, LinkError> {
+    let args = PortArgs {
+        port: port.to_string(),
+        baud: 115_200,
+        timeout_ms: 300,
+        retries: 3,
+    };
+    move || args.connect()
 }
 
 /// `sqdm ctl lock` on a connected client: the JSON and the exit code (0
@@ -713,15 +716,7 @@ pub fn run_lock(c: &mut Client, command: &CtlCommand) -> (serde_json::Value, u8)
     };
     // Hold the lock: record, and relock whenever the board reports the
     // dip lost (its search over, the loop held, the scan paused).
-    let port = c.port().to_string();
-    let mut connect = || -> Result<Client, LinkError> {
-        let t = open_port(&port, 115_200)?;
-        let mut c = Client::new(t);
-        c.set_timeout(Duration::from_millis(300));
-        c.set_retries(3);
-        c.identify()?;
-        Ok(c)
-    };
+    let mut connect = reconnector(c.port());
     let ropts = RecordOptions {
         out: out.clone(),
         lines: *lines,

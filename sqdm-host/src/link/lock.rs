@@ -38,7 +38,9 @@ use sqdm_hal::protocol::{BoardParams, SweepRequest, SweepState};
 use super::client::Client;
 use super::error::LinkError;
 use crate::tune::fit::{A1, A2, A3, D_NEG, D_POS, V_NEG, V_POS, W_NEG, W_POS};
-use crate::tune::{fit_spectrum, fit_step, FitOptions, PllFit, SpectrumFit, StepRecord};
+use crate::tune::{
+    fit_spectrum, fit_step, FitOptions, PllFit, PllFitError, SpectrumFit, StepRecord,
+};
 
 /// Options of [`lock`].
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -282,13 +284,14 @@ pub fn measure_pll(
             Ok(fit) => return Ok((fit, (v_lo, v_hi))),
             Err(e) => {
                 last_error = e.to_string();
-                let text = last_error.to_lowercase();
-                if text.contains("settled") && average < 2_500 {
-                    average = average.saturating_mul(4);
-                } else if text.contains("too fast") && average > 1 {
-                    average = (average / 8).max(1);
-                } else {
-                    break;
+                match e {
+                    PllFitError::NotSettled { .. } if average < 2_500 => {
+                        average = average.saturating_mul(4);
+                    }
+                    PllFitError::TooFast { .. } if average > 1 => {
+                        average = (average / 8).max(1);
+                    }
+                    _ => break,
                 }
             }
         }
@@ -398,13 +401,7 @@ pub fn locate(
     // smoothed beyond 6 σ, and a tenth of the fitted dip) dips more than
     // three widths away. (A sweep over both dips fits the deeper one whatever
     // the dip asked for; this is what refuses it.)
-    let depth = fit
-        .get(match dip {
-            Dip::Negative => D_NEG,
-            Dip::Positive => D_POS,
-        })
-        .unwrap_or(0.0)
-        .abs();
+    let depth = fit.depth(dip).unwrap_or(0.0).abs();
     let model = fit.predicted(&points.iter().map(|p| p.0).collect::<Vec<_>>());
     let residual: Vec<f64> = points.iter().zip(&model).map(|(p, m)| p.1 - m).collect();
     let floor = 0.1 * depth;
@@ -499,13 +496,7 @@ fn still_valid(board: &SpectrumModel, local: &SpectrumFit, dip: Dip) -> Result<(
     let b = Spectrum::new(board.spectrum).map_err(|e| e.to_string())?;
     let l = Spectrum::new(local.spectrum_params()).map_err(|e| e.to_string())?;
     let (lo, hi) = local.vb_range;
-    let depth = local
-        .get(match dip {
-            Dip::Negative => D_NEG,
-            Dip::Positive => D_POS,
-        })
-        .unwrap_or(0.0)
-        .abs();
+    let depth = local.depth(dip).unwrap_or(0.0).abs();
     let allowed = (5.0 * local.sigma).max(0.02 * depth);
     let worst = (0..=20)
         .map(|k| lo + (hi - lo) * f64::from(k) / 20.0)
@@ -623,10 +614,7 @@ fn lock_inner(
         // The last fit instead of the wide sweep, if the local sweep
         // confirms it.
         let centre = o.around.unwrap_or(guess.get(o.dip));
-        let width = match o.dip {
-            Dip::Negative => s.w_neg,
-            Dip::Positive => s.w_pos,
-        };
+        let width = s.width(o.dip);
         let span = o.span.unwrap_or(10.0 * width);
         let local = locate(c, p, o.dip, centre, span, &pll, &mut sweeps)?;
         still_valid(&p.model, &local, o.dip).map_err(|e| refuse("check", e))?;
@@ -664,10 +652,7 @@ fn lock_inner(
         .as_ref()
         .and_then(|w| w.width(o.dip))
         .map(|w| w as f32)
-        .unwrap_or(match o.dip {
-            Dip::Negative => s.w_neg,
-            Dip::Positive => s.w_pos,
-        });
+        .unwrap_or(s.width(o.dip));
     let span = o.span.unwrap_or(10.0 * width);
     let local = locate(c, p, o.dip, centre, span, &pll, &mut sweeps)?;
     let model = model_of(&local, wide.as_ref(), o.dip);
@@ -756,12 +741,8 @@ pub fn relock(
 ) -> Result<(RelockReport, BoardParams), LockError> {
     let started = Instant::now();
     let dip = params.controller.dip;
-    let mode = c.stop()?;
-    let _ = mode;
-    let width = match dip {
-        Dip::Negative => params.model.spectrum.w_neg,
-        Dip::Positive => params.model.spectrum.w_pos,
-    };
+    c.stop()?;
+    let width = params.model.spectrum.width(dip);
     let mut sweeps = Vec::new();
     let mut last = None;
     let mut fit = None;

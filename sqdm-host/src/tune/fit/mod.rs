@@ -340,6 +340,14 @@ impl SpectrumFit {
         }
     }
 
+    /// The fitted depth of `dip` (Hz, negative), if fitted.
+    pub fn depth(&self, dip: Dip) -> Option<f64> {
+        self.get(match dip {
+            Dip::Negative => D_NEG,
+            Dip::Positive => D_POS,
+        })
+    }
+
     /// The fitted width of `dip`, if fitted.
     pub fn width(&self, dip: Dip) -> Option<f64> {
         self.get(match dip {
