@@ -34,4 +34,8 @@ pub struct LoopView<T> {
     pub vb_min: T,
     /// The output clamp, V.
     pub vb_max: T,
+    /// How fast the feedforward's line changes here, V per sample
+    /// ([`Feedforward::rate_at`](crate::Feedforward::rate_at); zero without
+    /// a feedforward in use, or for a law that does not ask for it).
+    pub predicted_rate: T,
 }

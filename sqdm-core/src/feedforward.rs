@@ -26,9 +26,11 @@
 //!
 //! # Cost
 //!
-//! `record` and `predict` are O(1) per sample. The smoothing runs once per
-//! pass, in [`Feedforward::begin_pass`]: O(bins) additions and `bins`
-//! divisions (a sliding window sum), bounded and allocation-free.
+//! `record`, `predict` and `rate_at` are O(1) per sample. The smoothing
+//! runs once per pass, in [`Feedforward::begin_pass`]: O(bins) additions
+//! and `bins` divisions (a sliding window sum), and the line's rate of
+//! change for an adaptive loop bandwidth (O(bins·span), span ≤
+//! [`MAX_RATE_LOOKAHEAD_BINS`]), bounded and allocation-free.
 
 use crate::error::ParamError;
 use crate::num::{coefficient, level, Accumulator, Real};
@@ -121,13 +123,23 @@ pub struct Feedforward<T> {
     half_window: usize,
     source: FeedforwardSource,
     engage_after: u32,
+    /// How far ahead [`Self::rate_at`] looks, in samples (0: the bin's own
+    /// rate only).
+    lookahead_samples: u32,
     params: FeedforwardParams,
 }
+
+/// The farthest [`Feedforward::rate_at`] looks to either side, bins: bounds
+/// the pass turn's cost at O(bins).
+pub const MAX_RATE_LOOKAHEAD_BINS: usize = 16;
 
 #[derive(Clone, Copy, Debug)]
 struct Line<T, const N: usize> {
     value: [T; N],
     valid: [bool; N],
+    /// How fast the line's bias changes around each bin, V per sample at
+    /// the pass's own scan speed (see [`Feedforward::rate_at`]).
+    rate: [T; N],
     present: bool,
 }
 
@@ -136,6 +148,7 @@ impl<T: Real, const N: usize> Line<T, N> {
         Self {
             value: [T::ZERO; N],
             valid: [false; N],
+            rate: [T::ZERO; N],
             present: false,
         }
     }
@@ -157,6 +170,9 @@ pub struct FeedforwardState<T, const N: usize> {
     /// `begin_pass`): the sums beyond are zero, so clearing them is
     /// clearing all.
     recorded_bins: usize,
+    /// Samples recorded in the pass being recorded (saturating): with the
+    /// bins they visited, the pass's scan speed in bins per sample.
+    pass_samples: u32,
     /// Counts the changes of what a prediction reads (`generation` and
     /// `recording`, both changed only by `begin_pass` and `clear`): the
     /// key of a [`PredictCache`], one comparison.
@@ -181,6 +197,7 @@ impl<T: Real, const N: usize> FeedforwardState<T, N> {
             generation: 0,
             completed: 0,
             recorded_bins: 0,
+            pass_samples: 0,
             epoch: 0,
             // An empty span: the first sample finds its bin.
             record_bin: 0,
@@ -300,8 +317,17 @@ impl<T: Real> Feedforward<T> {
             half_window: (params.window / 2) as usize,
             source: params.source,
             engage_after: u32::from(params.engage_after_passes),
+            lookahead_samples: 0,
             params: *params,
         })
+    }
+
+    /// The same feedforward, with [`Self::rate_at`] looking `samples`
+    /// samples ahead (and behind): the loop that reads the rate sets it to
+    /// the time it needs to respond.
+    pub fn with_rate_lookahead(mut self, samples: u32) -> Self {
+        self.lookahead_samples = samples;
+        self
     }
 
     /// The parameters this configuration was built from.
@@ -342,6 +368,7 @@ impl<T: Real> Feedforward<T> {
             *count = 0;
         }
         state.recorded_bins = self.bins;
+        state.pass_samples = 0;
         state.recording = Some(direction);
         state.epoch = state.epoch.wrapping_add(1);
     }
@@ -354,8 +381,10 @@ impl<T: Real> Feedforward<T> {
             count,
             forward,
             backward,
+            pass_samples,
             ..
         } = state;
+        let visited = count.iter().take(bins).filter(|&&c| c > 0).count();
         let line = match done {
             Direction::Forward => forward,
             Direction::Backward => backward,
@@ -386,10 +415,97 @@ impl<T: Real> Feedforward<T> {
             *valid = n > 0;
             *value = acc.value().div_count(n);
         }
+        self.finish_rate(line, bins, visited, *pass_samples);
         line.present = true;
         state.last = Some(done);
         state.generation = state.generation.wrapping_add(1);
         state.completed = state.completed.saturating_add(1);
+    }
+
+    /// The line's rate of change per sample around each bin: the steepest
+    /// secant over the lookahead's span (converted from samples to bins at
+    /// the pass's speed, at least 1, at most [`MAX_RATE_LOOKAHEAD_BINS`])
+    /// that lies within that span of the bin, times the pass's bins per
+    /// sample. O(bins·span), once per pass.
+    fn finish_rate<const N: usize>(
+        &self,
+        line: &mut Line<T, N>,
+        bins: usize,
+        visited: usize,
+        samples: u32,
+    ) {
+        let Line {
+            value, valid, rate, ..
+        } = line;
+        if samples == 0 || visited < 2 {
+            rate.iter_mut().for_each(|r| *r = T::ZERO);
+            return;
+        }
+        let reach = (u64::from(self.lookahead_samples) * visited as u64)
+            .div_ceil(u64::from(samples))
+            .min(MAX_RATE_LOOKAHEAD_BINS as u64) as usize;
+        // Secants over `span` bins, not neighbouring steps: a bin's mean
+        // carries the noise of its few samples (at 15 min per map about two
+        // per bin), which neighbouring differences read as a fast dip.
+        let span = reach.max(1);
+        let secant = |j: usize| -> Option<T> {
+            match (
+                valid.get(j),
+                valid.get(j + span),
+                value.get(j),
+                value.get(j + span),
+            ) {
+                (Some(true), Some(true), Some(&a), Some(&b)) if j + span < bins => {
+                    Some((b - a).abs_val().div_count(span as u32))
+                }
+                _ => None,
+            }
+        };
+        for (i, r) in rate.iter_mut().enumerate().take(bins) {
+            let mut m = T::ZERO;
+            for j in i.saturating_sub(span)..=i {
+                if let Some(d) = secant(j) {
+                    if d > m {
+                        m = d;
+                    }
+                }
+            }
+            // Bins per sample × V per bin: V per sample.
+            *r = (m * T::from_index(visited as i32)).div_count(samples);
+        }
+    }
+
+    /// How fast the bias of the line predictions come from changes around
+    /// measured position `x`, V per sample (≥ 0): its steepest secant
+    /// within the lookahead ([`Self::with_rate_lookahead`]), at the speed
+    /// that line was scanned. Zero where no earlier pass is known. O(1).
+    #[inline]
+    pub fn rate_at<const N: usize>(&self, state: &FeedforwardState<T, N>, x: T) -> T {
+        let u = self.bin_coordinate(x);
+        let i = if u <= T::ZERO {
+            0
+        } else {
+            (u.to_index() as usize).min(self.bins.min(N).saturating_sub(1))
+        };
+        let of = |d: Direction| {
+            let line = state.line(d);
+            match line.rate.get(i) {
+                Some(&r) if line.present => r,
+                _ => T::ZERO,
+            }
+        };
+        match self.source {
+            FeedforwardSource::PreviousPass => state.last.map_or(T::ZERO, of),
+            FeedforwardSource::SameDirection => of(state.recording.unwrap_or(Direction::Forward)),
+            FeedforwardSource::BothPasses => {
+                let (f, b) = (of(Direction::Forward), of(Direction::Backward));
+                if f > b {
+                    f
+                } else {
+                    b
+                }
+            }
+        }
     }
 
     /// Records the bias `vb` (without dither) at measured position `x`.
@@ -417,6 +533,7 @@ impl<T: Real> Feedforward<T> {
             state.record_hi = T::from_index(i as i32 + 1);
             i
         };
+        state.pass_samples = state.pass_samples.saturating_add(1);
         if let (Some(sum), Some(count)) = (state.sum.get_mut(i), state.count.get_mut(i)) {
             if *count < u16::MAX {
                 sum.add(vb);
@@ -627,6 +744,77 @@ mod tests {
             };
             f.record(s, x, profile(x));
         }
+    }
+
+    /// One forward pass of `profile` at constant speed, `per_bin` samples
+    /// in each of the 60 bins, then the turn (which keeps it).
+    fn uniform_pass(
+        f: &Feedforward<f32>,
+        s: &mut FeedforwardState<f32, N>,
+        per_bin: u32,
+        profile: impl Fn(f32) -> f32,
+    ) {
+        f.begin_pass(s, Direction::Forward);
+        let samples = 60 * per_bin;
+        for n in 0..samples {
+            let x = 600.0 * (n as f32 + 0.5) / samples as f32;
+            f.record(s, x, profile(x));
+        }
+        f.begin_pass(s, Direction::Backward);
+    }
+
+    #[test]
+    fn the_rate_is_the_lines_slope_at_its_scan_speed() {
+        // A ramp of 1 mV/Å over 10 Å bins, 4 samples per bin: 10 mV per
+        // bin, 2.5 mV per sample, wherever the tip is and however far
+        // ahead the rate looks (a ramp's secants are all its slope).
+        for lookahead in [0, 4, 40, 10_000] {
+            let f = ff(1, FeedforwardSource::PreviousPass).with_rate_lookahead(lookahead);
+            let mut s = FeedforwardState::<f32, N>::new();
+            assert_eq!(f.rate_at(&s, 300.0), 0.0, "nothing recorded yet");
+            uniform_pass(&f, &mut s, 4, |x| 1e-3 * x);
+            for x in [5.0, 155.0, 300.0, 595.0] {
+                let r = f.rate_at(&s, x);
+                assert!(
+                    (r - 2.5e-3).abs() < 1e-7,
+                    "lookahead {lookahead}, x {x}: {r}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn the_rate_of_a_step_reaches_as_far_as_the_lookahead() {
+        // A 60 mV step between bins 29 and 30, 5 samples per bin. Looking
+        // 0 samples ahead: only the two bins beside the step see it, at
+        // 60 mV / 5 samples. Looking 10 samples (2 bins) ahead: the secants
+        // span 2 bins (30 mV per bin) and every bin centre within 2 bins
+        // of the step (at 29.5 + ½ in bin units) sees it: bins 28 … 31.
+        let step = |x: f32| if x < 300.0 { 0.0 } else { 0.06 };
+        let bin = |i: usize| 10.0 * i as f32 + 5.0;
+        let f = ff(1, FeedforwardSource::PreviousPass);
+        let mut s = FeedforwardState::<f32, N>::new();
+        uniform_pass(&f, &mut s, 5, step);
+        for i in 0..60 {
+            let r = f.rate_at(&s, bin(i));
+            let expect = if i == 29 || i == 30 { 0.06 / 5.0 } else { 0.0 };
+            assert!((r - expect).abs() < 1e-7, "bin {i}: {r}");
+        }
+        let f = f.with_rate_lookahead(10);
+        let mut s = FeedforwardState::<f32, N>::new();
+        uniform_pass(&f, &mut s, 5, step);
+        for i in 0..60 {
+            let r = f.rate_at(&s, bin(i));
+            let expect = if (28..=31).contains(&i) {
+                0.03 / 5.0
+            } else {
+                0.0
+            };
+            assert!((r - expect).abs() < 1e-7, "bin {i}: {r}");
+        }
+        // Outside the line: the nearest bin's rate, never a panic.
+        assert_eq!(f.rate_at(&s, -1e6), f.rate_at(&s, 5.0));
+        assert_eq!(f.rate_at(&s, 1e6), f.rate_at(&s, 595.0));
     }
 
     #[test]

@@ -70,32 +70,18 @@ impl FeedbackParams {
         }
     }
 
-    /// The default parameters of the law called `name` for `dip`: Tab. III
-    /// for `esc` and `stc`, the tracker at its steepest point with
-    /// λ = [`DEFAULT_TRACKER_BANDWIDTH`]. `None` for an unknown name.
-    pub fn default_for(name: &str, dip: Dip) -> Option<Self> {
+    /// The default parameters of the law called `name` for `dip` at sample
+    /// period `ts` (s): Tab. III for `esc` and `stc` (one setting for every
+    /// scan speed), the tracker at its steepest point with its adaptive
+    /// bandwidth ([`TrackerParams::adaptive`]: one setting for every
+    /// sample and speed). `None` for an unknown name.
+    pub fn default_for(name: &str, dip: Dip, ts: f32) -> Option<Self> {
         Some(match name {
             "esc" => FeedbackParams::Esc(EscParams::paper(dip)),
             "stc" => FeedbackParams::Stc(StcParams::paper(dip)),
-            "tracker" => {
-                FeedbackParams::Tracker(TrackerParams::for_dip(dip, DEFAULT_TRACKER_BANDWIDTH))
-            }
+            "tracker" => FeedbackParams::Tracker(TrackerParams::adaptive(dip, ts)),
             _ => return None,
         })
-    }
-
-    /// [`Self::default_for`] for a scan at `speed` Å/s along the fast axis:
-    /// the tracker's bandwidth follows
-    /// [`bandwidth_for_speed`](crate::tracker::bandwidth_for_speed); the
-    /// paper's laws have one setting for every speed.
-    pub fn default_for_scan(name: &str, dip: Dip, speed: f32) -> Option<Self> {
-        match Self::default_for(name, dip)? {
-            FeedbackParams::Tracker(t) => Some(FeedbackParams::Tracker(TrackerParams {
-                bandwidth: crate::tracker::bandwidth_for_speed(speed),
-                ..t
-            })),
-            other => Some(other),
-        }
     }
 
     /// Whether `other` is the same law (whatever its parameters).
@@ -103,10 +89,6 @@ impl FeedbackParams {
         core::mem::discriminant(self) == core::mem::discriminant(other)
     }
 }
-
-/// The tracker's closed-loop bandwidth when nothing else is known, s⁻¹
-/// (what [`crate::tracker::bandwidth_for_speed`] gives from 33 Å/s up).
-pub const DEFAULT_TRACKER_BANDWIDTH: f32 = 20.0;
 
 /// The feedback law in the loop's numeric type (built and validated from
 /// [`FeedbackParams`] by [`Feedback::new`]).
@@ -298,6 +280,16 @@ impl<T: Real> Feedback<T> {
                 | (Feedback::Stc(_), FeedbackState::Stc)
                 | (Feedback::Tracker(_), FeedbackState::Tracker(_))
         )
+    }
+
+    /// How far ahead, in samples, the law wants the feedforward's rate
+    /// ([`LoopView::predicted_rate`]) to look; `None`: it does not read it
+    /// (the loop then does not compute it).
+    pub fn rate_lookahead_samples(&self) -> Option<u32> {
+        match self {
+            Feedback::Tracker(t) => t.rate_lookahead_samples(),
+            Feedback::Esc(_) | Feedback::Stc(_) => None,
+        }
     }
 
     /// One sample of the law: `delta_f` measured now, the loop as `view`

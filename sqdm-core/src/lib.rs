@@ -46,5 +46,5 @@ pub use plant::{Plant, PlantParams};
 pub use potential::PotentialReference;
 pub use spectrum::{Dip, DipPositions, Spectrum, SpectrumModel, SpectrumParams};
 pub use stc::{Stc, StcParams, StcReference};
-pub use tracker::{Tracker, TrackerParams, TrackerState};
+pub use tracker::{AdaptiveBandwidth, Tracker, TrackerParams, TrackerState};
 pub use twodof::{ControllerParams, Faults, LimitParams, Output, Status, TwoDof, TwoDofState};

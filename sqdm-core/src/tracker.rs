@@ -152,6 +152,67 @@ pub struct TrackerParams {
     /// dip back: an island edge between coarse pixels does).
     #[cfg_attr(feature = "serde", serde(default))]
     pub hold_when_lost: bool,
+    /// Adaptive bandwidth (see [`AdaptiveBandwidth`]); `None`: the loop
+    /// runs at `bandwidth` always.
+    #[cfg_attr(feature = "serde", serde(default))]
+    pub adaptive: Option<AdaptiveBandwidth>,
+}
+
+/// A loop bandwidth that follows what the scan needs, between
+/// `bandwidth_min` and the tracker's `bandwidth` (its maximum here).
+///
+/// One bandwidth is a compromise: every unit of it lets Δf noise into the
+/// bias, and every unit less lets the loop lag further behind a moving
+/// dip (v/λ). On a smooth sample 10 s⁻¹ is best, at an edge 28 (measured
+/// with the simulator; see README). So the loop gain is scaled per sample
+/// by the larger of two demands, each in `bandwidth_min … bandwidth`:
+///
+/// * **Predicted** (ahead of an edge): where the feedforward's line (the
+///   previous pass) changes at r V/s within `lookahead_s` of the tip's
+///   position ([`crate::Feedforward::rate_at`]), the loop needs
+///   λ = r / (lag_widths·w) to stay within `lag_widths` dip widths of it.
+/// * **Measured** (what the prediction missed): the filtered error,
+///   low-passed at the maximum bandwidth and read as the distance from the
+///   operating point, raises the bandwidth linearly from `bandwidth_min`
+///   to the maximum at `full_at_widths` dip widths.
+///
+/// The gain multiplies the PI's increment, so a change of bandwidth is
+/// bumpless; the PI's zero and the roll-off stay where they are. Per
+/// sample it costs one low-pass, three multiplications and two compares.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(deny_unknown_fields))]
+pub struct AdaptiveBandwidth {
+    /// The lowest bandwidth, s⁻¹ (where the loop keeps up).
+    pub bandwidth_min: f32,
+    /// The lag the loop may have behind the dip the feedforward predicts,
+    /// in dip widths: a dip predicted to move at r V/s gets
+    /// λ = r / (lag_widths·w) (within `bandwidth_min … bandwidth`).
+    pub lag_widths: f32,
+    /// How far ahead along the line the predicted rate is read, s.
+    pub lookahead_s: f32,
+    /// The tracking error, in dip widths, at which the bandwidth reaches
+    /// the tracker's `bandwidth` (what the prediction missed; 0: off).
+    pub full_at_widths: f32,
+}
+
+/// The adaptive tracker's maximum bandwidth, s⁻¹: what the 60 mV step
+/// sample needs at 2 h per map (71.4 dB; 68.7 at a fixed 20 s⁻¹).
+pub const ADAPTIVE_BANDWIDTH_MAX: f32 = 28.0;
+
+impl AdaptiveBandwidth {
+    /// The default: 10 s⁻¹ where the loop keeps up (the island's best
+    /// fixed bandwidth at 2 h), a lag of 0.05 widths (1.1 mV on the
+    /// negative dip) allowed behind a predicted move, read 0.2 s ahead,
+    /// the full bandwidth at a tracking error of 0.1 widths. One setting
+    /// for every sample and scan speed (README: "A bandwidth that adapts").
+    pub const DEFAULT: Self = Self {
+        bandwidth_min: 10.0,
+        lag_widths: 0.05,
+        lookahead_s: 0.2,
+        full_at_widths: 0.1,
+    };
 }
 
 impl TrackerParams {
@@ -169,28 +230,29 @@ impl TrackerParams {
             off_dip_fraction: 0.1,
             recover_after_s: 0.3,
             hold_when_lost: false,
+            adaptive: None,
         }
     }
-}
 
-/// Gain scheduling with scan speed: the closed-loop bandwidth λ (s⁻¹) for
-/// a fast-axis speed in Å/s.
-///
-/// The tracking lag is speed/λ, but every unit of bandwidth lets more Δf
-/// noise into Vb. Measured with the simulator (paper plant, σ = 0.03 Hz,
-/// Ts = 5 ms, 3 Å pixels; `sqdm simulate --method sqdm --params FILE` with
-/// the tracker bandwidth set): at 33 Å/s (2 h per map) λ = 10–14 s⁻¹ is best
-/// on the smooth island but the 60 mV step needs 20; at 133 and 267 Å/s
-/// (30 and 15 min) 20 is best and 28 already loses to noise and the
-/// one-sample delay. So λ = 20 s⁻¹ from 33 Å/s up, and slower scans get
-/// `λ = 20·(v / 33.3 Å/s)^¼` (less noise where the lag allows), within
-/// 5…20 s⁻¹. Evaluated when a loop is built, not per sample.
-pub fn bandwidth_for_speed(speed_angstrom_per_s: f32) -> f32 {
-    if !(speed_angstrom_per_s.is_finite() && speed_angstrom_per_s > 0.0) {
-        return 20.0;
+    /// sqdm's default tracker for `dip` at sample period `ts`: the
+    /// steepest point, the [`AdaptiveBandwidth::DEFAULT`] between 10 s⁻¹
+    /// and [`ADAPTIVE_BANDWIDTH_MAX`], both capped at what the sampling
+    /// allows (0.2/Ts: 20 s⁻¹ at 10 ms).
+    pub fn adaptive(dip: Dip, ts: f32) -> Self {
+        let cap = if ts > 0.0 {
+            0.2 / ts
+        } else {
+            ADAPTIVE_BANDWIDTH_MAX
+        };
+        let max = ADAPTIVE_BANDWIDTH_MAX.min(cap);
+        Self {
+            adaptive: Some(AdaptiveBandwidth {
+                bandwidth_min: AdaptiveBandwidth::DEFAULT.bandwidth_min.min(max),
+                ..AdaptiveBandwidth::DEFAULT
+            }),
+            ..Self::for_dip(dip, max)
+        }
     }
-    let ratio = speed_angstrom_per_s / 33.3;
-    (20.0 * libm::sqrtf(libm::sqrtf(ratio))).clamp(5.0, 20.0)
 }
 
 /// Tracker configuration in the loop's numeric type.
@@ -222,7 +284,25 @@ pub struct Tracker<T> {
     detect_after: u32,
     /// Per-sample gain of the anchor's low-pass, Ts / [`ANCHOR_TIME_S`].
     anchor_gain: T,
+    adapt: Option<Adapt<T>>,
     params: TrackerParams,
+}
+
+/// [`AdaptiveBandwidth`] in the loop's numeric type.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Adapt<T> {
+    /// `bandwidth_min / bandwidth`.
+    gain_min: T,
+    /// 1.
+    gain_max: T,
+    /// Gain per Hz of low-passed error: `(1 − gain_min) / (S·w·full_at_widths)`.
+    gain_per_error: T,
+    /// Gain per V/sample of predicted rate: `1 / (Ts·lag_widths·w·λ)`.
+    gain_per_rate: T,
+    /// [`AdaptiveBandwidth::lookahead_s`] in samples.
+    lookahead_samples: u32,
+    /// The error's low-pass at the maximum bandwidth.
+    lowpass: FirstOrder<T>,
 }
 
 /// Tracker running state: the PI and background model, and the dip-loss
@@ -237,6 +317,8 @@ pub struct TrackerState<T> {
     filtered_error: T,
     /// ê at the previous sample, Hz.
     previous_error: T,
+    /// ê low-passed for the adaptive bandwidth, Hz.
+    lag_error: T,
     error_valid: bool,
     primed: bool,
     recovery: Recovery<T>,
@@ -273,6 +355,7 @@ impl<T: Real> TrackerState<T> {
             half_filtered_error: T::ZERO,
             filtered_error: T::ZERO,
             previous_error: T::ZERO,
+            lag_error: T::ZERO,
             error_valid: false,
             primed: false,
             recovery: Recovery {
@@ -411,7 +494,55 @@ impl<T: Real> Tracker<T> {
             (0.0, 0.0, 0.0)
         };
         let depth = p.depth(dip).abs();
+        let adapt = match params.adaptive {
+            None => None,
+            Some(a) => {
+                ParamError::check(
+                    "tracker.adaptive.bandwidth_min",
+                    a.bandwidth_min,
+                    1e-3,
+                    params.bandwidth,
+                )?;
+                ParamError::check(
+                    "tracker.adaptive.full_at_widths",
+                    a.full_at_widths,
+                    0.0,
+                    1.0,
+                )?;
+                ParamError::check("tracker.adaptive.lag_widths", a.lag_widths, 1e-4, 1.0)?;
+                ParamError::check("tracker.adaptive.lookahead_s", a.lookahead_s, 0.0, 10.0)?;
+                let gain_min = a.bandwidth_min / params.bandwidth;
+                let per = if a.full_at_widths > 0.0 {
+                    (1.0 - gain_min) as f64 / (slope.abs() * w * a.full_at_widths as f64)
+                } else {
+                    0.0
+                };
+                let per_rate =
+                    1.0 / (ts as f64 * a.lag_widths as f64 * w * params.bandwidth as f64);
+                Some(Adapt {
+                    gain_min: coefficient(
+                        "tracker.adaptive.bandwidth_min",
+                        a.bandwidth_min,
+                        gain_min,
+                    )?,
+                    gain_max: coefficient("tracker.adaptive.bandwidth_min", a.bandwidth_min, 1.0)?,
+                    gain_per_error: coefficient(
+                        "tracker.adaptive.full_at_widths",
+                        a.full_at_widths,
+                        per as f32,
+                    )?,
+                    gain_per_rate: coefficient(
+                        "tracker.adaptive.lag_widths",
+                        a.lag_widths,
+                        per_rate as f32,
+                    )?,
+                    lookahead_samples: libm::roundf(a.lookahead_s / ts) as u32,
+                    lowpass: FirstOrder::backward_euler("tracker.bandwidth", params.bandwidth, ts)?,
+                })
+            }
+        };
         Ok(Self {
+            adapt,
             c1: coefficient("spectrum.c1", c1, c1)?,
             c2: coefficient("spectrum.c2", c2, c2)?,
             c3: level("spectrum.c3", c3, c3)?,
@@ -488,6 +619,20 @@ impl<T: Real> Tracker<T> {
     /// held during the last period (what the PLL is responding to).
     #[inline]
     pub fn step(&self, state: &mut TrackerState<T>, delta_f: T, vb_written: T) -> TrackerStep<T> {
+        self.step_at_rate(state, delta_f, vb_written, T::ZERO)
+    }
+
+    /// [`Self::step`] with the feedforward's predicted rate of the dip, V
+    /// per sample ([`LoopView::predicted_rate`]), for the adaptive
+    /// bandwidth.
+    #[inline]
+    pub fn step_at_rate(
+        &self,
+        state: &mut TrackerState<T>,
+        delta_f: T,
+        vb_written: T,
+        predicted_rate: T,
+    ) -> TrackerStep<T> {
         let b = self.background(vb_written);
         if !state.primed {
             state.background = b;
@@ -506,6 +651,7 @@ impl<T: Real> Tracker<T> {
             state.half_filtered_error = error;
             state.filtered_error = error;
             state.previous_error = error;
+            state.lag_error = T::ZERO;
             state.error_valid = true;
         }
         let half_filtered = self
@@ -514,15 +660,33 @@ impl<T: Real> Tracker<T> {
         let filtered = self
             .rolloff
             .lowpass_current(&mut state.filtered_error, half_filtered);
-        let dvb = self.pi_gain * filtered - self.proportional_gain * state.previous_error;
+        let mut dvb = self.pi_gain * filtered - self.proportional_gain * state.previous_error;
+        if let Some(a) = &self.adapt {
+            let lag = a.lowpass.lowpass_current(&mut state.lag_error, filtered);
+            let from_error = a.gain_min + a.gain_per_error * lag.abs_val();
+            let from_rate = a.gain_per_rate * predicted_rate;
+            let gain = if from_rate > from_error {
+                from_rate
+            } else {
+                from_error
+            };
+            dvb = gain.clamp_to(a.gain_min, a.gain_max) * dvb;
+        }
         state.previous_error = filtered;
+        let off_dip = (delta_f - b_seen).abs_val() < self.off_dip_level;
         TrackerStep {
             dvb,
             error,
-            off_dip: (delta_f - b_seen).abs_val() < self.off_dip_level,
+            off_dip,
             // e = y_ref − y ≈ −S·(PLL(Vb) − V∓ − offset)  ⇒  V∓ ≈ PLL(Vb) − offset + e/S
             estimate: vb_seen - self.offset_t + error * self.inverse_slope,
         }
+    }
+
+    /// How far ahead the adaptive bandwidth reads the feedforward's rate,
+    /// samples; `None` without the adaptive bandwidth.
+    pub fn rate_lookahead_samples(&self) -> Option<u32> {
+        self.adapt.map(|a| a.lookahead_samples)
     }
 
     /// Whether the dip-loss recovery is on (`recover_after_s > 0`).
@@ -543,7 +707,7 @@ impl<T: Real> Tracker<T> {
         view: &LoopView<T>,
         predict: impl FnOnce() -> Option<T>,
     ) -> (Command<T>, TrackerStep<T>, bool) {
-        let s = self.step(state, delta_f, view.vb_written);
+        let s = self.step_at_rate(state, delta_f, view.vb_written, view.predicted_rate);
         // A predicted branch, not a data dependency: the loop's next
         // sample waits for `dvb`.
         let command = if self.recover_after > 0 {
@@ -714,17 +878,23 @@ mod tests {
         // with K = λ, whose step response decays at its slowest pole,
         // the root of s·(1 + s/ω_r)² + λ in (−2λ, −λ) (found by bisection
         // here; 1.12·λ for ω_r = 20·λ).
+        let lambda = 8.0f32;
+        // e(t) ≈ e0·exp(−λt): measured between 0.1 s and 0.2 s.
+        let r1 = decay_rate(&TrackerParams::for_dip(Dip::Negative, lambda), 0.0);
+        let slowest = slowest_pole(lambda as f64, rolloff_omega(lambda) as f64);
+        assert!(
+            (r1 / slowest - 1.0).abs() < 0.05,
+            "rate {r1}, slowest pole {slowest}"
+        );
+    }
+
+    /// The decay rate of a 1 mV offset under a tracker whose step sees a
+    /// constant predicted rate `rate` (V per sample), noise-free plant,
+    /// between 0.1 and 0.2 s.
+    fn decay_rate(p: &TrackerParams, rate: f32) -> f64 {
         let spectrum = Spectrum::paper();
         let dips = SpectrumParams::paper_positions();
-        let lambda = 8.0f32;
-        let t = Tracker::<f32>::new(
-            &TrackerParams::for_dip(Dip::Negative, lambda),
-            &spectrum,
-            Dip::Negative,
-            dips,
-            5e-3,
-        )
-        .unwrap();
+        let t = Tracker::<f32>::new(p, &spectrum, Dip::Negative, dips, 5e-3).unwrap();
         let plant_p = PlantParams {
             noise_sigma: 0.0,
             ..PlantParams::paper()
@@ -737,14 +907,15 @@ mod tests {
         let mut errs = [0.0f64; 200];
         for e in errs.iter_mut() {
             let df = plant.measure();
-            vb += t.step(&mut st, df, vb).dvb;
+            vb += t.step_at_rate(&mut st, df, vb, rate).dvb;
             plant.apply(vb, dips);
             *e = (vb - target) as f64;
         }
-        // e(t) ≈ e0·exp(−λt): after 0.1 s and 0.2 s.
-        let r1 = (errs[39] / errs[19]).ln() / -0.1;
-        let lambda = lambda as f64;
-        let omega_r = rolloff_omega(lambda as f32) as f64;
+        (errs[39] / errs[19]).ln() / -0.1
+    }
+
+    /// The slowest root of s·(1 + s/ω_r)² + λ (bisection).
+    fn slowest_pole(lambda: f64, omega_r: f64) -> f64 {
         let characteristic = |s: f64| s * (1.0 + s / omega_r).powi(2) + lambda;
         let (mut lo, mut hi) = (-2.0 * lambda, -lambda);
         for _ in 0..60 {
@@ -755,21 +926,166 @@ mod tests {
                 lo = mid;
             }
         }
-        let slowest = -0.5 * (lo + hi);
-        assert!(
-            (r1 / slowest - 1.0).abs() < 0.05,
-            "rate {r1}, slowest pole {slowest}"
-        );
+        -0.5 * (lo + hi)
     }
 
     #[test]
-    fn bandwidth_schedule_is_monotonic_and_bounded() {
-        assert_eq!(bandwidth_for_speed(33.3), 20.0);
-        assert_eq!(bandwidth_for_speed(300.0), 20.0);
-        let slow = bandwidth_for_speed(33.3 / 16.0);
-        assert!((slow - 10.0).abs() < 1e-4, "{slow}");
-        assert_eq!(bandwidth_for_speed(0.001), 5.0);
-        assert_eq!(bandwidth_for_speed(f32::NAN), 20.0);
+    fn the_adaptive_bandwidth_runs_between_its_bounds() {
+        // Only the predicted rate (the error's share off): with no rate the
+        // loop is the first-order loop at bandwidth_min, with a rate far
+        // above lag_widths·w·λ·Ts it is the one at the maximum, both
+        // with the roll-off of the maximum.
+        let mut p = TrackerParams::adaptive(Dip::Negative, 5e-3);
+        let a = AdaptiveBandwidth {
+            full_at_widths: 0.0,
+            ..AdaptiveBandwidth::DEFAULT
+        };
+        p.adaptive = Some(a);
+        let omega_r = rolloff_omega(p.bandwidth) as f64;
+        let slow = decay_rate(&p, 0.0);
+        let expect_slow = slowest_pole(a.bandwidth_min as f64, omega_r);
+        assert!(
+            (slow / expect_slow - 1.0).abs() < 0.05,
+            "{slow} vs {expect_slow}"
+        );
+        // Saturated, the gain is exactly 1: the fixed loop at the maximum.
+        // (At λ·Ts = 0.14 the sampled loop with its one-sample delay is
+        // slower than the continuous pole, 17.6 against 31 s⁻¹.)
+        let fast = decay_rate(&p, 1.0);
+        let fixed = decay_rate(&TrackerParams::for_dip(Dip::Negative, p.bandwidth), 0.0);
+        assert_eq!(fast, fixed);
+        assert!(fast > 1.5 * slow, "{fast} vs {slow}");
+        // In between: a rate that asks for λ = r/(lag·w) = 15 s⁻¹ runs
+        // between the two, and as the fixed loop at 15 with the maximum's
+        // roll-off (the analytic pole, λ·Ts = 0.075).
+        let w = SpectrumParams::paper().w_neg;
+        let r = 15.0 * a.lag_widths * w * 5e-3;
+        let mid = decay_rate(&p, r);
+        assert!(slow < mid && mid < fast, "{slow} {mid} {fast}");
+        let expect_mid = slowest_pole(15.0, omega_r);
+        assert!(
+            (mid / expect_mid - 1.0).abs() < 0.1,
+            "{mid} vs {expect_mid}"
+        );
+        // Without the adaptive bandwidth the rate is ignored.
+        p.adaptive = None;
+        assert_eq!(decay_rate(&p, 0.0), decay_rate(&p, 1.0));
+    }
+
+    #[test]
+    fn the_error_raises_the_adaptive_bandwidth() {
+        // No predicted rate: a large offset (2 mV, 0.09 widths, near
+        // full_at_widths = 0.1) decays faster than λ_min allows.
+        let p = TrackerParams::adaptive(Dip::Negative, 5e-3);
+        let omega_r = rolloff_omega(p.bandwidth) as f64;
+        let rate = decay_rate(&p, 0.0);
+        let floor = slowest_pole(10.0, omega_r);
+        assert!(rate > 1.2 * floor, "{rate} vs λ_min's {floor}");
+        assert!(rate < 1.05 * slowest_pole(p.bandwidth as f64, omega_r));
+    }
+
+    #[test]
+    fn adaptive_parameters_out_of_range_are_named() {
+        let build = |a: AdaptiveBandwidth| {
+            let p = TrackerParams {
+                adaptive: Some(a),
+                ..TrackerParams::adaptive(Dip::Negative, 5e-3)
+            };
+            Tracker::<f32>::new(
+                &p,
+                &Spectrum::paper(),
+                Dip::Negative,
+                SpectrumParams::paper_positions(),
+                5e-3,
+            )
+            .map(|_| ())
+            .map_err(|e| e.field)
+        };
+        let d = AdaptiveBandwidth::DEFAULT;
+        assert_eq!(build(d), Ok(()));
+        for (a, field) in [
+            (
+                AdaptiveBandwidth {
+                    bandwidth_min: 40.0,
+                    ..d
+                },
+                "tracker.adaptive.bandwidth_min",
+            ),
+            (
+                AdaptiveBandwidth {
+                    bandwidth_min: f32::NAN,
+                    ..d
+                },
+                "tracker.adaptive.bandwidth_min",
+            ),
+            (
+                AdaptiveBandwidth {
+                    bandwidth_min: 0.0,
+                    ..d
+                },
+                "tracker.adaptive.bandwidth_min",
+            ),
+            (
+                AdaptiveBandwidth {
+                    lag_widths: 0.0,
+                    ..d
+                },
+                "tracker.adaptive.lag_widths",
+            ),
+            (
+                AdaptiveBandwidth {
+                    lag_widths: -1.0,
+                    ..d
+                },
+                "tracker.adaptive.lag_widths",
+            ),
+            (
+                AdaptiveBandwidth {
+                    lookahead_s: -0.1,
+                    ..d
+                },
+                "tracker.adaptive.lookahead_s",
+            ),
+            (
+                AdaptiveBandwidth {
+                    lookahead_s: f32::INFINITY,
+                    ..d
+                },
+                "tracker.adaptive.lookahead_s",
+            ),
+            (
+                AdaptiveBandwidth {
+                    full_at_widths: 2.0,
+                    ..d
+                },
+                "tracker.adaptive.full_at_widths",
+            ),
+        ] {
+            assert_eq!(build(a), Err(field), "{a:?}");
+        }
+    }
+
+    #[test]
+    fn the_default_fits_the_sample_period() {
+        let p = TrackerParams::adaptive(Dip::Negative, 5e-3);
+        assert_eq!(p.bandwidth, ADAPTIVE_BANDWIDTH_MAX);
+        // At 10 ms the sampling allows 20 s⁻¹: the default is built.
+        let slow = TrackerParams::adaptive(Dip::Negative, 10e-3);
+        assert!((slow.bandwidth - 20.0).abs() < 1e-3, "{}", slow.bandwidth);
+        // At 0.1 s it allows 2: the minimum follows the maximum down.
+        let slowest = TrackerParams::adaptive(Dip::Negative, 0.1);
+        assert_eq!(slowest.adaptive.unwrap().bandwidth_min, slowest.bandwidth);
+        for ts in [5e-3, 10e-3, 0.1] {
+            let p = TrackerParams::adaptive(Dip::Negative, ts);
+            assert!(Tracker::<f32>::new(
+                &p,
+                &Spectrum::paper(),
+                Dip::Negative,
+                SpectrumParams::paper_positions(),
+                ts
+            )
+            .is_ok());
+        }
     }
 
     #[test]

@@ -172,6 +172,8 @@ pub struct TwoDof<T> {
     max_step: T,
     delta_f_limit: T,
     operating_point: OperatingPoint,
+    /// The law reads the feedforward's rate ([`LoopView::predicted_rate`]).
+    reads_rate: bool,
     params: ControllerParams,
 }
 
@@ -265,7 +267,9 @@ impl<T: Real> TwoDof<T> {
             crate::filter::TS_RANGE.1,
         )?;
         let feedback = Feedback::new(&params.feedback, spectrum, params.dip, dips, ts)?;
-        let feedforward = Feedforward::new(&params.feedforward, capacity)?;
+        let feedforward = Feedforward::new(&params.feedforward, capacity)?
+            .with_rate_lookahead(feedback.rate_lookahead_samples().unwrap_or(0));
+        let reads_rate = feedback.rate_lookahead_samples().is_some();
         let l = &params.limits;
         ParamError::check("limits.vb_min", l.vb_min, -100.0, 100.0)?;
         ParamError::check("limits.vb_max", l.vb_max, l.vb_min + 1e-3, 100.0)?;
@@ -279,6 +283,7 @@ impl<T: Real> TwoDof<T> {
             max_step: coefficient("limits.slew_rate", l.slew_rate, l.slew_rate * ts)?,
             delta_f_limit: level("limits.delta_f_limit", l.delta_f_limit, l.delta_f_limit)?,
             operating_point: feedback.operating_point(spectrum, params.dip, dips)?,
+            reads_rate,
             params: *params,
         })
     }
@@ -392,12 +397,18 @@ impl<T: Real> TwoDof<T> {
             return self.hold(state, 0);
         }
 
+        let ff_on = state.ff_enabled && self.feedforward.engaged(&state.feedforward);
         let view = LoopView {
             vb: state.vb,
             vb_written: state.vb_mod,
             max_step: self.max_step,
             vb_min: self.vb_min,
             vb_max: self.vb_max,
+            predicted_rate: if ff_on && self.reads_rate {
+                self.feedforward.rate_at(&state.feedforward, x)
+            } else {
+                T::ZERO
+            },
         };
         let (feedforward, ff_state) = (&self.feedforward, &state.feedforward);
         let law = self.feedback.step(&mut state.feedback, delta_f, &view, || {
@@ -416,7 +427,7 @@ impl<T: Real> TwoDof<T> {
 
         // Feedforward with bumpless transfer on every change of source.
         let mut status = 0u8;
-        let prediction = if state.ff_enabled && self.feedforward.engaged(&state.feedforward) {
+        let prediction = if ff_on {
             self.feedforward
                 .predict_cached(&state.feedforward, &mut state.ff_cache, x)
         } else {

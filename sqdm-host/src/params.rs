@@ -5,9 +5,9 @@
 //!
 //! The laws are sqdm-core's [`FeedbackParams`]; a set holds, per dip, the
 //! parameters of the laws given explicitly ([`LawSet`], a JSON object keyed
-//! by law name). A law that is not given takes sqdm-core's default for the
-//! scan ([`FeedbackParams::default_for_scan`]: Tab. III for ESC and STC,
-//! the tracker's bandwidth scheduled by scan speed).
+//! by law name). A law that is not given takes sqdm-core's default at the
+//! scan's sample period ([`FeedbackParams::default_for`]: Tab. III for ESC
+//! and STC, the tracker with its adaptive bandwidth).
 
 use std::path::Path;
 
@@ -79,12 +79,12 @@ impl LawSet {
         self.0.iter()
     }
 
-    /// The parameters law `name` runs with on `dip` in a scan at `speed`
-    /// Å/s: the ones given, else sqdm-core's default for the scan.
-    pub fn resolve(&self, name: &str, dip: Dip, speed: f32) -> Result<FeedbackParams, ParamsError> {
+    /// The parameters law `name` runs with on `dip` at sample period `ts`
+    /// (s): the ones given, else sqdm-core's default.
+    pub fn resolve(&self, name: &str, dip: Dip, ts: f32) -> Result<FeedbackParams, ParamsError> {
         match self.get(name) {
             Some(p) => Ok(*p),
-            None => FeedbackParams::default_for_scan(name, dip, speed)
+            None => FeedbackParams::default_for(name, dip, ts)
                 .ok_or_else(|| ParamsError::UnknownLaw(name.to_string())),
         }
     }
@@ -312,7 +312,7 @@ impl ParamSet {
     }
 
     /// The whole controller of law `law` on `dip` for a scan of `pixels`
-    /// pixels over `length` Å at `speed` Å/s, sampled every `ts` s.
+    /// pixels over `length` Å, sampled every `ts` s.
     pub fn controller(
         &self,
         dip: Dip,
@@ -320,12 +320,11 @@ impl ParamSet {
         ts: f32,
         length: f32,
         pixels: u16,
-        speed: f32,
     ) -> Result<ControllerParams, ParamsError> {
         Ok(ControllerParams {
             ts,
             dip,
-            feedback: self.dip(dip).resolve(law, dip, speed)?,
+            feedback: self.dip(dip).resolve(law, dip, ts)?,
             feedforward: self.feedforward(length, pixels),
             limits: self.limits,
         })
@@ -400,13 +399,13 @@ mod tests {
         let back: ParamSet = serde_json::from_str(&text).unwrap();
         assert_eq!(back, p);
         // The tracker is not given: sqdm-core's default for the scan.
-        let t = p.neg.resolve("tracker", Dip::Negative, 33.3).unwrap();
+        let t = p.neg.resolve("tracker", Dip::Negative, 5e-3).unwrap();
         assert_eq!(
-            Some(t),
-            FeedbackParams::default_for_scan("tracker", Dip::Negative, 33.3)
+            t,
+            FeedbackParams::Tracker(sqdm_core::TrackerParams::adaptive(Dip::Negative, 5e-3))
         );
         assert!(matches!(
-            p.neg.resolve("pid", Dip::Negative, 33.3),
+            p.neg.resolve("pid", Dip::Negative, 5e-3),
             Err(ParamsError::UnknownLaw(_))
         ));
         // Earlier files wrote `"tracker": null` for the default.

@@ -458,7 +458,11 @@ fn report_json_explains_itself() {
     }
     assert_eq!(
         r["controllers"]["neg"]["tracker"]["feedback"]["tracker"]["bandwidth"],
-        20.0
+        28.0
+    );
+    assert_eq!(
+        r["controllers"]["neg"]["tracker"]["feedback"]["tracker"]["adaptive"]["bandwidth_min"],
+        10.0
     );
     // Tab. III's a_d = 1 mV is printed as 0.001 (shortest f32 decimal).
     assert_eq!(

@@ -7,13 +7,12 @@
 //! `sqdm_core::`, `sqdm_hal::` and `super::geometry` paths here, no `crate::`.
 //!
 //! The law is sqdm's **tracker** (`FeedbackParams::default_for("tracker",
-//! DIP)`: background removal, a PI whose zero cancels the PLL pole,
-//! bandwidth λ = 20 s⁻¹, dip-loss recovery), and the loop starts at
+//! DIP, TS)`: background removal, a PI whose zero cancels the PLL pole,
+//! the adaptive bandwidth of 10 … 28 s⁻¹, dip-loss recovery), and the loop starts at
 //! `ControllerParams::operating_point`, the one start-bias function of
 //! sqdm-core (never a `match` on the law here).
 
 use super::geometry::{LINES, LINE_ANGSTROM, MAP_COLUMNS, SAMPLES_PER_PASS};
-use sqdm_core::law::DEFAULT_TRACKER_BANDWIDTH;
 use sqdm_core::{
     ControllerParams, Dip, DipPositions, FeedbackParams, FeedforwardParams, LimitParams,
     OperatingPoint, ParamError, PlantParams, SpectrumModel, TrackerParams,
@@ -71,13 +70,13 @@ pub const OUTER_SLOPE_OFFSET_WIDTHS: f32 = -0.7;
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Variant {
     /// The tracker for the negative dip at its defaults
-    /// (`FeedbackParams::default_for("tracker", DIP)`: steepest point,
-    /// λ = 20 s⁻¹, ω_PLL = 10 s⁻¹), feedforward one bin per map cell from
+    /// (`FeedbackParams::default_for("tracker", DIP, TS)`: steepest point,
+    /// adaptive λ = 10 … 28 s⁻¹, ω_PLL = 10 s⁻¹), feedforward one bin per map cell from
     /// the previous pass, engaging after the first line.
     Nominal,
     /// The tracker told that the PLL bandwidth is ω_PLL = 0.25 s⁻¹
     /// ([`BROKEN_PLL_OMEGA`], the plant's is 10 s⁻¹), closed-loop bandwidth
-    /// λ = 20 s⁻¹ as nominal: accepted by `TwoDof::new` (ω_PLL only has to
+    /// the nominal bandwidth: accepted by `TwoDof::new` (ω_PLL only has to
     /// lie below Nyquist), but unstable.
     ///
     /// No closed-loop bandwidth λ alone can do this: with the PI zero on
@@ -123,11 +122,11 @@ pub const fn spectrum_model(first: DipPositions) -> SpectrumModel {
 
 /// The nominal tracker's parameters (the defaults of sqdm-core).
 fn nominal_tracker() -> TrackerParams {
-    match FeedbackParams::default_for("tracker", DIP) {
+    match FeedbackParams::default_for("tracker", DIP, TS) {
         Some(FeedbackParams::Tracker(t)) => t,
         // "tracker" is one of FeedbackParams::NAMES; this arm only keeps
         // the function total.
-        _ => TrackerParams::for_dip(DIP, DEFAULT_TRACKER_BANDWIDTH),
+        _ => TrackerParams::adaptive(DIP, TS),
     }
 }
 

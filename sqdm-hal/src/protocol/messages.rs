@@ -48,13 +48,16 @@ pub struct BoardParams {
 }
 
 impl BoardParams {
+    /// The default sample period, s: the paper's 5 ms.
+    pub const TS: f32 = 5e-3;
+
     /// `feedback` on `dip`, Ts = 5 ms, one feedforward bin per pixel of a
     /// `pixels`-wide line of `length` Å (window 5), default limits, the
     /// paper's Tab. I as the model.
     pub fn new(dip: Dip, feedback: FeedbackParams, length: f32, pixels: u16) -> Self {
         Self {
             controller: ControllerParams {
-                ts: 5e-3,
+                ts: Self::TS,
                 dip,
                 feedback,
                 feedforward: FeedforwardParams::per_pixel(length, pixels, 5),
@@ -67,10 +70,7 @@ impl BoardParams {
     /// The default board set-up: the `sqdm` tracker on `dip` (see
     /// [`BoardParams::new`]).
     pub fn tracker(dip: Dip, length: f32, pixels: u16) -> Self {
-        let feedback =
-            FeedbackParams::default_for("tracker", dip).unwrap_or(FeedbackParams::Tracker(
-                sqdm_core::TrackerParams::for_dip(dip, sqdm_core::law::DEFAULT_TRACKER_BANDWIDTH),
-            ));
+        let feedback = FeedbackParams::Tracker(sqdm_core::TrackerParams::adaptive(dip, Self::TS));
         Self::new(dip, feedback, length, pixels)
     }
 
@@ -982,7 +982,7 @@ mod tests {
         // Every law's parameters, with the model, in a GetParams answer and a
         // SetParams request.
         for name in FeedbackParams::NAMES {
-            let feedback = FeedbackParams::default_for(name, Dip::Positive).unwrap();
+            let feedback = FeedbackParams::default_for(name, Dip::Positive, 5e-3).unwrap();
             let p = BoardParams::new(Dip::Positive, feedback, f32::MAX, u16::MAX);
             assert!(
                 postcard::to_slice(&Response::Params(p), &mut buf).is_ok(),

@@ -598,11 +598,12 @@ fn a_board_that_needs_a_model_refuses_to_arm_until_one_is_pushed() {
 fn older_hosts_get_the_typed_version_mismatch() {
     // A version-1 frame (the protocol before the tracker went on the
     // wire), a version-2 frame (before `BoardStatus::tick_cycles_max`) and
-    // a version-3 frame (before `Resume` and `LineChunk::interrupted`):
+    // a version-3 frame (before `Resume` and `LineChunk::interrupted`) and
+    // a version-4 frame (before the tracker's `adaptive` bandwidth):
     // their payloads would be misread, so the board answers with the
     // typed error and changes nothing.
     let mut b = TestBoard::new();
-    for (seq, version) in [(9u16, 1u8), (10, 2), (11, 3)] {
+    for (seq, version) in [(9u16, 1u8), (10, 2), (11, 3), (12, 4)] {
         let mut w = [0u8; MAX_WIRE];
         let n = encode_message(
             Header {
@@ -628,8 +629,8 @@ fn older_hosts_get_the_typed_version_mismatch() {
             })
         );
     }
-    assert_eq!(PROTOCOL_VERSION, 4);
-    assert_eq!(b.handler.link_counters().version_mismatch, 3);
+    assert_eq!(PROTOCOL_VERSION, 5);
+    assert_eq!(b.handler.link_counters().version_mismatch, 4);
 }
 
 #[test]

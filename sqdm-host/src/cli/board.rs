@@ -550,7 +550,7 @@ pub fn ctl(c: &mut Client, command: &CtlCommand) -> Result<serde_json::Value, Li
             let mut p = c.get_params()?;
             let name = law.unwrap_or(p.controller.law());
             p.controller.dip = *dip;
-            p.controller.feedback = FeedbackParams::default_for(name, *dip)
+            p.controller.feedback = FeedbackParams::default_for(name, *dip, p.controller.ts)
                 .ok_or_else(|| LinkError::Invalid(format!("no law {name}")))?;
             let applied = c.set_params(p)?;
             json!({"ok": true, "applied": applied, "params": names::as_json(&p)?})

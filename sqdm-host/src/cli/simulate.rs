@@ -639,7 +639,7 @@ fn check_run(
             if cfg.params.dip(dip).get(law).is_some() {
                 given("as given")
             } else {
-                "sqdm-core's default for this scan speed".to_string()
+                "sqdm-core's default".to_string()
             },
             flag_duration(f64::from(0.2 / v))
         ),
@@ -708,7 +708,7 @@ pub fn demo() -> Result<(), SimError> {
     for dip in [Dip::Negative, Dip::Positive] {
         let w = spectrum.params().width(dip) as f64;
         for name in FeedbackParams::NAMES {
-            let feedback = FeedbackParams::default_for(name, dip)
+            let feedback = FeedbackParams::default_for(name, dip, ts)
                 .ok_or_else(|| SimError::Invalid(format!("no law {name}")))?;
             let controller = ControllerParams {
                 ts,

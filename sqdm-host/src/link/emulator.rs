@@ -160,10 +160,10 @@ impl EmulatorConfig {
         cfg.scan_time_s = 2.0 * f64::from(pixels) * f64::from(pass_time);
         cfg.params = ParamSet::paper();
         cfg.ts = ts;
-        // The board is told no scan speed: the tracker's default bandwidth.
+        // The board's own default tracker.
         let mut s = Self::from_sim(&cfg, Dip::Negative, "tracker", pace)?;
         s.params.controller.feedback =
-            sqdm_core::FeedbackParams::default_for("tracker", Dip::Negative)
+            sqdm_core::FeedbackParams::default_for("tracker", Dip::Negative, ts as f32)
                 .ok_or_else(|| LinkError::Invalid("no tracker".into()))?;
         s.vb0 = s.params.operating_point()?.bias;
         Ok(s)

@@ -147,8 +147,11 @@ pub struct LockReport {
     pub pll: PllFit,
     /// The bias the board was armed at, V.
     pub operating_point: f32,
-    /// The tracker's loop bandwidth λ, s⁻¹.
+    /// The tracker's loop bandwidth λ, s⁻¹ (with `adaptive`, its maximum).
     pub bandwidth: f32,
+    /// The tracker's adaptive bandwidth, if on (the default; a fixed
+    /// `--bandwidth` turns it off).
+    pub adaptive: Option<sqdm_core::AdaptiveBandwidth>,
     /// The loop was started.
     pub started: bool,
     /// Image lines after which the feedforward engages (0: off).
@@ -535,14 +538,14 @@ fn tracked(
     dip: Dip,
     model: SpectrumModel,
     pll: &PllFit,
-    bandwidth: f32,
+    tracker: TrackerParams,
     ff_after_lines: u16,
     hold_when_lost: bool,
 ) -> Result<(BoardParams, f32), LockError> {
     let tracker = TrackerParams {
         pll_omega: pll.omega as f32,
         hold_when_lost,
-        ..TrackerParams::for_dip(dip, bandwidth)
+        ..tracker
     };
     let mut params = *p;
     params.controller.dip = dip;
@@ -578,17 +581,21 @@ pub fn lock(c: &mut Client, o: &LockOptions) -> Result<LockReport, LockError> {
             "the loop is running: stop it first (sqdm ctl stop)",
         ));
     }
-    let bandwidth = o
-        .bandwidth
-        .unwrap_or(sqdm_core::law::DEFAULT_TRACKER_BANDWIDTH);
-    if !(bandwidth.is_finite() && bandwidth > 0.0) {
-        return Err(refuse(
-            "start",
-            format!("--bandwidth {bandwidth}: must be a positive rate in s⁻¹"),
-        ));
-    }
+    // The default is the adaptive bandwidth; a given one is fixed.
+    let tracker = match o.bandwidth {
+        None => TrackerParams::adaptive(o.dip, p.controller.ts),
+        Some(bandwidth) if bandwidth.is_finite() && bandwidth > 0.0 => {
+            TrackerParams::for_dip(o.dip, bandwidth)
+        }
+        Some(bandwidth) => {
+            return Err(refuse(
+                "start",
+                format!("--bandwidth {bandwidth}: must be a positive rate in s⁻¹"),
+            ))
+        }
+    };
     let before = status.vb;
-    let result = lock_inner(c, o, &p, bandwidth, started);
+    let result = lock_inner(c, o, &p, tracker, started);
     if matches!(result, Err(LockError::Refused { .. })) && before.is_finite() {
         // Back to where the board was (the step and the sweeps moved it).
         let _ = c.arm(Some(before));
@@ -600,7 +607,7 @@ fn lock_inner(
     c: &mut Client,
     o: &LockOptions,
     p: &BoardParams,
-    bandwidth: f32,
+    tracker: TrackerParams,
     started: Instant,
 ) -> Result<LockReport, LockError> {
     let ts = f64::from(p.controller.ts);
@@ -619,7 +626,7 @@ fn lock_inner(
         let local = locate(c, p, o.dip, centre, span, &pll, &mut sweeps)?;
         still_valid(&p.model, &local, o.dip).map_err(|e| refuse("check", e))?;
         let model = with_dip_of(p.model, &model_of(&local, None, o.dip), o.dip);
-        return engage(c, o, p, local, model, pll, bandwidth, sweeps, started);
+        return engage(c, o, p, local, model, pll, tracker, sweeps, started);
     }
     // The wide sweep: both dips and the background, 0.5 V beyond each dip.
     let from = (guess.v_neg - 0.5 - 5.0 * s.w_neg).max(limits.vb_min);
@@ -656,7 +663,7 @@ fn lock_inner(
     let span = o.span.unwrap_or(10.0 * width);
     let local = locate(c, p, o.dip, centre, span, &pll, &mut sweeps)?;
     let model = model_of(&local, wide.as_ref(), o.dip);
-    engage(c, o, p, local, model, pll, bandwidth, sweeps, started)
+    engage(c, o, p, local, model, pll, tracker, sweeps, started)
 }
 
 /// Checks the parameters of `model`, advises, pushes, arms, starts.
@@ -668,7 +675,7 @@ fn engage(
     local: SpectrumFit,
     model: SpectrumModel,
     pll: PllFit,
-    bandwidth: f32,
+    tracker: TrackerParams,
     sweeps: Vec<SweepMade>,
     started: Instant,
 ) -> Result<LockReport, LockError> {
@@ -677,7 +684,7 @@ fn engage(
         o.dip,
         model,
         &pll,
-        bandwidth,
+        tracker,
         o.ff_after_lines,
         o.hold_when_lost,
     )?;
@@ -703,7 +710,8 @@ fn engage(
         fit: dip_fit(&local, o.dip),
         pll,
         operating_point: op,
-        bandwidth,
+        bandwidth: tracker.bandwidth,
+        adaptive: tracker.adaptive,
         started: o.start,
         ff_after_lines: o.ff_after_lines,
         sweeps,
@@ -761,21 +769,14 @@ pub fn relock(
     };
     let model = model_of(&fit, None, dip);
     let ff_lines = params.controller.feedforward.engage_after_passes / 2;
-    let (bandwidth, hold_when_lost) = match params.controller.feedback {
-        FeedbackParams::Tracker(t) => (t.bandwidth, t.hold_when_lost),
-        _ => (sqdm_core::law::DEFAULT_TRACKER_BANDWIDTH, false),
+    // The tracker as it ran (another law: the default tracker).
+    let (tracker, hold_when_lost) = match params.controller.feedback {
+        FeedbackParams::Tracker(t) => (t, t.hold_when_lost),
+        _ => (TrackerParams::adaptive(dip, params.controller.ts), false),
     };
     // Keep the model's other dip: only the tracked one moved.
     let merged = with_dip_of(params.model, &model, dip);
-    let (new_params, op) = tracked(
-        params,
-        dip,
-        merged,
-        pll,
-        bandwidth,
-        ff_lines,
-        hold_when_lost,
-    )?;
+    let (new_params, op) = tracked(params, dip, merged, pll, tracker, ff_lines, hold_when_lost)?;
     c.set_params(new_params)?;
     c.resume(Some(op))?;
     Ok((

@@ -89,8 +89,8 @@ fn parse_value(text: &str) -> Value {
     serde_json::from_str(text).unwrap_or_else(|_| Value::String(text.to_string()))
 }
 
-fn default_law(name: &str, dip: Dip) -> Result<FeedbackParams, LinkError> {
-    FeedbackParams::default_for(name, dip).ok_or_else(|| {
+fn default_law(name: &str, dip: Dip, ts: f32) -> Result<FeedbackParams, LinkError> {
+    FeedbackParams::default_for(name, dip, ts).ok_or_else(|| {
         LinkError::Invalid(format!(
             "law {name:?}: no such feedback law (use {})",
             FeedbackParams::NAMES.join(", ")
@@ -106,14 +106,14 @@ pub fn set(p: &BoardParams, name: &str, value: &str) -> Result<BoardParams, Link
     let dip = p.controller.dip;
     match name {
         "law" => {
-            p.controller.feedback = default_law(value.trim_matches('"'), dip)?;
+            p.controller.feedback = default_law(value.trim_matches('"'), dip, p.controller.ts)?;
             return Ok(p);
         }
         "dip" => {
             let new: Dip = serde_json::from_value(parse_value(value))
                 .map_err(|_| LinkError::Invalid(format!("dip = {value}: use neg or pos")))?;
             p.controller.dip = new;
-            p.controller.feedback = default_law(p.controller.law(), new)?;
+            p.controller.feedback = default_law(p.controller.law(), new, p.controller.ts)?;
             return Ok(p);
         }
         _ => {}
@@ -210,7 +210,7 @@ mod tests {
         assert_eq!(p.controller.dip, Dip::Positive);
         assert_eq!(
             p.controller.feedback,
-            FeedbackParams::default_for("tracker", Dip::Positive).unwrap()
+            FeedbackParams::default_for("tracker", Dip::Positive, p.controller.ts).unwrap()
         );
         let e = set(&board(), "law", "pid").unwrap_err().to_string();
         assert!(e.contains("esc, stc, tracker"), "{e}");

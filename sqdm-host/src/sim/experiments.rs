@@ -20,7 +20,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 use sqdm_core::{
     ControllerParams, Dip, DipPositions, EscParams, FeedbackParams, FeedforwardParams, LimitParams,
-    PlantParams, Spectrum,
+    PlantParams, Spectrum, TrackerParams,
 };
 use std::path::Path;
 
@@ -38,9 +38,10 @@ pub enum Experiment {
     ScanTime,
     /// Dip depth and width influence (Figs. influenceDipDepth/Width).
     DipShape,
-    /// The `sqdm` tracker against the paper's ESC and STC: every sample at
-    /// 2 h, the island at 30 and 15 min, and the noise floor on a flat
-    /// sample.
+    /// The `sqdm` tracker against the paper's ESC and STC and against
+    /// itself at a fixed bandwidth: every sample at 2 h, the island at 30
+    /// and 15 min, the step at 10 min, and the noise floor on a flat
+    /// sample at 2 h and 15 min.
     Headline,
     /// All of the above.
     All,
@@ -486,7 +487,11 @@ pub fn shape_run(
 /// slope at t = 10 s.
 pub fn dip_shape(base: &SimConfig, dir: &Path, factors: &[f64]) -> Result<Vec<ShapeRun>, SimError> {
     mkdir(dir)?;
-    let mut esc = match base.params.neg.resolve("esc", Dip::Negative, 33.3) {
+    let mut esc = match base
+        .params
+        .neg
+        .resolve("esc", Dip::Negative, base.ts as f32)
+    {
         Ok(FeedbackParams::Esc(e)) => e,
         _ => crate::params::paper_esc(Dip::Negative),
     };
@@ -626,14 +631,23 @@ pub struct HeadlineRow {
     pub scan_time_s: f64,
     /// Φ* records of the paper method (ESC+FF, STC+FF).
     pub paper: Vec<RunRecord>,
-    /// Φ* record of the sqdm method (tracker, FF).
+    /// Φ* record of the sqdm method (tracker with its adaptive bandwidth,
+    /// FF).
     pub sqdm: RunRecord,
+    /// Φ* record of the tracker at the fixed bandwidth it had before the
+    /// adaptive one ([`FIXED_BANDWIDTH`], FF).
+    pub sqdm_fixed: RunRecord,
     /// Pixels touched by a dip-loss recovery (both dips of the sqdm run).
     pub sqdm_recovered_pixels: usize,
 }
 
+/// The fixed tracker bandwidth the headline compares the adaptive one
+/// with, s⁻¹: the default before it (and, at every scan speed from 2 h per
+/// map up, the old speed schedule's).
+pub const FIXED_BANDWIDTH: f32 = 20.0;
+
 /// The `sqdm` tracker against the paper's ESC and STC on the built-in
-/// samples.
+/// samples, and against itself at a fixed bandwidth.
 pub fn headline(
     base: &SimConfig,
     dir: &Path,
@@ -649,7 +663,9 @@ pub fn headline(
         (BuiltIn::Step, 7200.0),
         (BuiltIn::Island, 1800.0),
         (BuiltIn::Island, 900.0),
+        (BuiltIn::Step, 600.0),
         (BuiltIn::Flat, 7200.0),
+        (BuiltIn::Flat, 900.0),
     ];
     let rows: Vec<HeadlineRow> = cases
         .par_iter()
@@ -663,20 +679,36 @@ pub fn headline(
             paper.trace = None;
             let mut sq = paper.clone();
             sq.laws = vec!["tracker"];
+            let mut fixed = sq.clone();
+            for dip in [Dip::Negative, Dip::Positive] {
+                fixed
+                    .params
+                    .dip_mut(dip)
+                    .set(FeedbackParams::Tracker(TrackerParams::for_dip(
+                        dip,
+                        FIXED_BANDWIDTH,
+                    )));
+            }
             let p = simulate(&paper, progress)?;
             let s = simulate(&sq, progress)?;
+            let f = simulate(&fixed, progress)?;
             let pot = |o: &SimOutcome| -> Vec<RunRecord> {
                 o.potentials.iter().map(|p| p.record.clone()).collect()
             };
-            let sqdm = pot(&s)
-                .into_iter()
-                .next()
-                .ok_or_else(|| SimError::Invalid("no Φ* image".into()))?;
+            let first = |o: &SimOutcome| {
+                pot(o)
+                    .into_iter()
+                    .next()
+                    .ok_or_else(|| SimError::Invalid("no Φ* image".into()))
+            };
+            let sqdm = first(&s)?;
+            let sqdm_fixed = first(&f)?;
             Ok(HeadlineRow {
                 sample: built.name.clone(),
                 scan_time_s: t,
                 paper: pot(&p),
                 sqdm,
+                sqdm_fixed,
                 sqdm_recovered_pixels: s
                     .dips
                     .iter()
@@ -686,7 +718,7 @@ pub fn headline(
         })
         .collect::<Result<_, SimError>>()?;
     let mut text = String::from(
-        "Φ* PSNR [dB] (lost?)  sample    T_scan   paper ESC+FF    paper STC+FF    sqdm        recovered px\n",
+        "Φ* PSNR [dB] (lost?)  sample    T_scan   paper ESC+FF    paper STC+FF    sqdm λ=20   sqdm        recovered px\n",
     );
     let cell = |r: &RunRecord| {
         format!(
@@ -704,11 +736,12 @@ pub fn headline(
                 .unwrap_or_default()
         };
         text.push_str(&format!(
-            "                      {:<9} {:>6} min {:<15} {:<15} {:<11} {}\n",
+            "                      {:<9} {:>6} min {:<15} {:<15} {:<11} {:<11} {}\n",
             r.sample,
             r.scan_time_s / 60.0,
             find("esc"),
             find("stc"),
+            cell(&r.sqdm_fixed),
             cell(&r.sqdm),
             r.sqdm_recovered_pixels
         ));

@@ -173,14 +173,7 @@ impl SimConfig {
         let scan = microscope.scan;
         let controller = self
             .params
-            .controller(
-                dip,
-                law,
-                self.ts as f32,
-                scan.length,
-                scan.pixels,
-                self.speed() as f32,
-            )
+            .controller(dip, law, self.ts as f32, scan.length, scan.pixels)
             .map_err(|e| SimError::Invalid(e.to_string()))?;
         Ok(ScanSetup {
             microscope,
