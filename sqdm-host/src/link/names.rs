@@ -154,7 +154,10 @@ pub fn set(p: &BoardParams, name: &str, value: &str) -> Result<BoardParams, Link
             }
         };
     }
-    if node.is_object() {
+    // A group may be switched off as a whole where the core's type has it
+    // optional (`tracker.adaptive null`: a fixed bandwidth); serde below
+    // refuses null for any other group.
+    if node.is_object() && !parse_value(value).is_null() {
         return Err(LinkError::Invalid(format!(
             "{name} is a group; set one of its members (known: {})",
             names(&p).join(", ")
@@ -189,6 +192,39 @@ mod tests {
             assert!(n.iter().any(|x| x == want), "{want} missing from {n:?}");
         }
         assert_eq!(as_json(&board()).unwrap()["law"], "tracker");
+    }
+
+    #[test]
+    fn the_adaptive_bandwidth_is_set_by_member_switched_off_and_on() {
+        let tracker = |p: &BoardParams| match p.controller.feedback {
+            FeedbackParams::Tracker(t) => t,
+            other => panic!("{other:?}"),
+        };
+        let p = set(&board(), "tracker.adaptive.bandwidth_min", "8").unwrap();
+        assert_eq!(tracker(&p).adaptive.unwrap().bandwidth_min, 8.0);
+        assert!(names(&p).iter().any(|n| n == "tracker.adaptive.lag_widths"));
+        // Off: a fixed bandwidth; its members are then unknown names.
+        let off = set(&p, "tracker.adaptive", "null").unwrap();
+        assert_eq!(tracker(&off).adaptive, None);
+        let e = set(&off, "tracker.adaptive.bandwidth_min", "8")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("unknown parameter"), "{e}");
+        // On again, as a whole; an incomplete or misspelt group is refused.
+        let on = set(
+            &off,
+            "tracker.adaptive",
+            r#"{"bandwidth_min": 5, "lag_widths": 0.05, "lookahead_s": 0.2, "full_at_widths": 0.1}"#,
+        )
+        .unwrap();
+        assert_eq!(tracker(&on).adaptive.unwrap().bandwidth_min, 5.0);
+        let e = set(&off, "tracker.adaptive", r#"{"bandwidth_min": 5}"#)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("tracker.adaptive") && e.contains("lag_widths"), "{e}");
+        // A group the core does not have optional cannot be switched off.
+        let e = set(&board(), "limits", "null").unwrap_err().to_string();
+        assert!(e.starts_with("limits = null"), "{e}");
     }
 
     #[test]

@@ -718,7 +718,7 @@ pub fn headline(
         })
         .collect::<Result<_, SimError>>()?;
     let mut text = String::from(
-        "Φ* PSNR [dB] (lost?)  sample    T_scan   paper ESC+FF    paper STC+FF    sqdm λ=20   sqdm        recovered px\n",
+        "Φ* PSNR [dB] (lost?)  sample    T_scan   paper ESC+FF    paper STC+FF    sqdm λ=20    sqdm         recovered px\n",
     );
     let cell = |r: &RunRecord| {
         format!(
