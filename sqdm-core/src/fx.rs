@@ -277,6 +277,31 @@ impl Real for Fx {
         Self::from_bits(q)
     }
 
+    /// `round(self/d)` on the raw representations in `i128` (the dividend
+    /// `self·2⁴⁰` needs up to 103 bits), ties away from zero, saturated.
+    fn div_by(self, d: Self) -> Self {
+        let (n, b) = (
+            (self.to_bits() as i128) << Self::FRAC_BITS,
+            d.to_bits() as i128,
+        );
+        if b == 0 {
+            return Self::ZERO;
+        }
+        let (q, r) = (n / b, n % b);
+        // |r| < |b| ≤ 2⁶³, so 2|r| cannot overflow; the true quotient's sign
+        // is that of n·b whenever r ≠ 0.
+        let q = if 2 * r.abs() >= b.abs() {
+            if (n < 0) != (b < 0) {
+                q - 1
+            } else {
+                q + 1
+            }
+        } else {
+            q
+        };
+        Self::from_bits(q.clamp(i64::MIN as i128, i64::MAX as i128) as i64)
+    }
+
     #[inline]
     fn to_index(self) -> i32 {
         if self.to_bits() <= 0 {
@@ -366,6 +391,29 @@ mod tests {
         }
 
         #[test]
+        fn div_by_rounds_to_nearest(a in any::<i64>(), b in any::<i64>(), s in 0u32..63) {
+            for (a, b) in [(a, b), (a >> s, b >> (62 - s.min(62))), (a >> (62 - s.min(62)), b >> s)] {
+                let q = Fx::from_bits(a).div_by(Fx::from_bits(b)).to_bits() as i128;
+                if b == 0 {
+                    prop_assert_eq!(q, 0);
+                    continue;
+                }
+                // The exact quotient n/b with n = a·2⁴⁰; unsaturated, the
+                // result is the nearest integer: |n − q·b| ≤ |b|/2.
+                let n = (a as i128) << 40;
+                let exact = n / b as i128;
+                if exact > i64::MAX as i128 {
+                    prop_assert_eq!(q, i64::MAX as i128);
+                } else if exact < i64::MIN as i128 {
+                    prop_assert_eq!(q, i64::MIN as i128);
+                } else if q != i64::MAX as i128 && q != i64::MIN as i128 {
+                    let rem = (n - q * b as i128).abs();
+                    prop_assert!(2 * rem <= (b as i128).abs(), "{} / {} = {}", a, b, q);
+                }
+            }
+        }
+
+        #[test]
         fn div_count_rounds_to_nearest(a in any::<i64>(), n in 1u32..=u32::MAX) {
             let q = Fx::from_bits(a).div_count(n).to_bits() as i128;
             // |a − q·n| ≤ n/2 (the nearest integer quotient).
@@ -446,6 +494,29 @@ mod tests {
             min.div_count(u32::MAX).to_bits(),
             i64::MIN / u32::MAX as i64 - 1
         );
+        // Division: exact where representable, ties away from zero,
+        // saturating, zero for a zero divisor.
+        let three = Fx::from_f32(3.0);
+        assert_eq!(Fx::from_f32(1.5).div_by(-three).to_f64(), -0.5);
+        assert_eq!(
+            Fx::from_f32(-6.0).div_by(Fx::from_f32(0.25)).to_f64(),
+            -24.0
+        );
+        assert_eq!(
+            (one.div_by(three) - Fx::from_f64(1.0 / 3.0)).abs_val(),
+            Fx::ZERO
+        );
+        assert_eq!(lsb.div_by(Fx::from_f32(2.0)), lsb); // ½ LSB: tie, away from 0
+        assert_eq!((-lsb).div_by(Fx::from_f32(2.0)), -lsb);
+        assert_eq!(lsb.div_by(Fx::from_f32(4.0)), Fx::ZERO);
+        assert_eq!(one.div_by(lsb), max);
+        assert_eq!(one.div_by(-lsb), min);
+        assert_eq!(min.div_by(-lsb), max);
+        assert_eq!(min.div_by(-one), max);
+        assert_eq!(max.div_by(max), one);
+        assert_eq!(min.div_by(min), one);
+        assert_eq!(max.div_by(Fx::ZERO), Fx::ZERO);
+        assert_eq!(Fx::ZERO.div_by(Fx::ZERO), Fx::ZERO);
         // Clamp and absolute value at the limits.
         assert_eq!(min.abs_val(), max);
         assert_eq!(max.clamp_to(-one, one), one);

@@ -25,6 +25,7 @@ pub mod noise;
 pub mod num;
 pub mod plant;
 pub mod potential;
+pub mod predictor;
 #[cfg(feature = "probe")]
 pub mod probe;
 pub mod spectrum;

@@ -100,6 +100,12 @@ pub trait Real:
     /// feedforward smoother, not per sample). `n == 0` returns zero.
     fn div_count(self, n: u32) -> Self;
 
+    /// Divides by `d` (used a few times per scan line by the line
+    /// predictor, [`crate::predictor`], never per sample): for fixed point
+    /// rounded to nearest (ties away from zero) and saturated at the range
+    /// limits; for `f32` the IEEE quotient. `d == 0` returns zero.
+    fn div_by(self, d: Self) -> Self;
+
     /// Converts a non-negative value to an integer index, truncating towards
     /// zero and saturating at `0..=i32::MAX`; NaN gives 0.
     fn to_index(self) -> i32;
@@ -160,6 +166,15 @@ impl Real for f32 {
             0.0
         } else {
             self / n as f32
+        }
+    }
+
+    #[inline]
+    fn div_by(self, d: Self) -> Self {
+        if d == 0.0 {
+            0.0
+        } else {
+            self / d
         }
     }
 
@@ -303,6 +318,15 @@ mod tests {
         assert_eq!(3.9f32.to_index(), 3);
         assert_eq!(f32::INFINITY.to_index(), i32::MAX);
         assert_eq!(1.0f32.div_count(0), 0.0);
+    }
+
+    #[test]
+    fn f32_division_is_ieee_except_by_zero() {
+        assert_eq!(3.0f32.div_by(4.0), 0.75);
+        assert_eq!((-1.0f32).div_by(3.0), -1.0 / 3.0);
+        assert_eq!(1.0f32.div_by(0.0), 0.0);
+        assert_eq!((-1.0f32).div_by(-0.0), 0.0);
+        assert_eq!(1e30f32.div_by(1e-30), f32::INFINITY);
     }
 
     #[test]
