@@ -81,6 +81,10 @@ fn bench_numeric<T: Real>(c: &mut Criterion, suffix: &str) {
             "twodof_step_tracker",
             FeedbackParams::Tracker(TrackerParams::for_dip(Dip::Negative, 20.0)),
         ),
+        (
+            "twodof_step_tracker_adaptive",
+            FeedbackParams::Tracker(TrackerParams::adaptive(Dip::Negative, ts)),
+        ),
     ] {
         let p = ControllerParams {
             ts,
