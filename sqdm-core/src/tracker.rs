@@ -163,8 +163,8 @@ pub struct TrackerParams {
 ///
 /// One bandwidth is a compromise: every unit of it lets Δf noise into the
 /// bias, and every unit less lets the loop lag further behind a moving
-/// dip (v/λ). On a smooth sample 10 s⁻¹ is best, at an edge 28 (measured
-/// with the simulator; see README). So the loop gain is scaled per sample
+/// dip (v/λ). On a smooth sample 10 s⁻¹ or less is best, at an edge 28
+/// or more (measured with the simulator; see README). So the loop gain is scaled per sample
 /// by the larger of two demands, each in `bandwidth_min … bandwidth`:
 ///
 /// * **Predicted** (ahead of an edge): where the feedforward's line (the
@@ -197,19 +197,21 @@ pub struct AdaptiveBandwidth {
     pub full_at_widths: f32,
 }
 
-/// The adaptive tracker's maximum bandwidth, s⁻¹: what the 60 mV step
-/// sample needs at 2 h per map (71.4 dB; 68.7 at a fixed 20 s⁻¹).
-pub const ADAPTIVE_BANDWIDTH_MAX: f32 = 28.0;
+/// The adaptive tracker's maximum bandwidth, s⁻¹ (capped at 0.2/Ts): for
+/// the edges of the island at 15 min per map and the 60 mV step (README,
+/// "A bandwidth that adapts").
+pub const ADAPTIVE_BANDWIDTH_MAX: f32 = 32.0;
 
 impl AdaptiveBandwidth {
-    /// The default: 10 s⁻¹ where the loop keeps up (the island's best
-    /// fixed bandwidth at 2 h), a lag of 0.05 widths (1.1 mV on the
-    /// negative dip) allowed behind a predicted move, read 0.2 s ahead,
-    /// the full bandwidth at a tracking error of 0.1 widths. One setting
-    /// for every sample and scan speed (README: "A bandwidth that adapts").
+    /// The default: 8 s⁻¹ where the loop keeps up, a lag of 0.08 widths
+    /// (1.8 mV on the negative dip) allowed behind a predicted move, read
+    /// 0.2 s ahead, the full bandwidth at a tracking error of 0.1 widths.
+    /// One setting for every sample and scan speed, chosen from the
+    /// measured grid in README ("A bandwidth that adapts") as the one that
+    /// meets the island at 2 h and 15 min and the step at 2 h together.
     pub const DEFAULT: Self = Self {
-        bandwidth_min: 10.0,
-        lag_widths: 0.05,
+        bandwidth_min: 8.0,
+        lag_widths: 0.08,
         lookahead_s: 0.2,
         full_at_widths: 0.1,
     };
@@ -235,7 +237,7 @@ impl TrackerParams {
     }
 
     /// sqdm's default tracker for `dip` at sample period `ts`: the
-    /// steepest point, the [`AdaptiveBandwidth::DEFAULT`] between 10 s⁻¹
+    /// steepest point, the [`AdaptiveBandwidth::DEFAULT`] between 8 s⁻¹
     /// and [`ADAPTIVE_BANDWIDTH_MAX`], both capped at what the sampling
     /// allows (0.2/Ts: 20 s⁻¹ at 10 ms).
     pub fn adaptive(dip: Dip, ts: f32) -> Self {
@@ -974,12 +976,12 @@ mod tests {
 
     #[test]
     fn the_error_raises_the_adaptive_bandwidth() {
-        // No predicted rate: a large offset (2 mV, 0.09 widths, near
-        // full_at_widths = 0.1) decays faster than λ_min allows.
+        // No predicted rate: a 1 mV offset (0.045 widths, against the full
+        // bandwidth at 0.1) decays faster than λ_min allows.
         let p = TrackerParams::adaptive(Dip::Negative, 5e-3);
         let omega_r = rolloff_omega(p.bandwidth) as f64;
         let rate = decay_rate(&p, 0.0);
-        let floor = slowest_pole(10.0, omega_r);
+        let floor = slowest_pole(AdaptiveBandwidth::DEFAULT.bandwidth_min as f64, omega_r);
         assert!(rate > 1.2 * floor, "{rate} vs λ_min's {floor}");
         assert!(rate < 1.05 * slowest_pole(p.bandwidth as f64, omega_r));
     }

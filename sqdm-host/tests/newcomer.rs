@@ -458,11 +458,11 @@ fn report_json_explains_itself() {
     }
     assert_eq!(
         r["controllers"]["neg"]["tracker"]["feedback"]["tracker"]["bandwidth"],
-        28.0
+        32.0
     );
     assert_eq!(
         r["controllers"]["neg"]["tracker"]["feedback"]["tracker"]["adaptive"]["bandwidth_min"],
-        10.0
+        8.0
     );
     // Tab. III's a_d = 1 mV is printed as 0.001 (shortest f32 decimal).
     assert_eq!(

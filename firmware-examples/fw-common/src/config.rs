@@ -8,7 +8,7 @@
 //!
 //! The law is sqdm's **tracker** (`FeedbackParams::default_for("tracker",
 //! DIP, TS)`: background removal, a PI whose zero cancels the PLL pole,
-//! the adaptive bandwidth of 10 … 28 s⁻¹, dip-loss recovery), and the loop starts at
+//! the adaptive bandwidth of 8 … 32 s⁻¹, dip-loss recovery), and the loop starts at
 //! `ControllerParams::operating_point`, the one start-bias function of
 //! sqdm-core (never a `match` on the law here).
 
@@ -71,7 +71,7 @@ pub const OUTER_SLOPE_OFFSET_WIDTHS: f32 = -0.7;
 pub enum Variant {
     /// The tracker for the negative dip at its defaults
     /// (`FeedbackParams::default_for("tracker", DIP, TS)`: steepest point,
-    /// adaptive λ = 10 … 28 s⁻¹, ω_PLL = 10 s⁻¹), feedforward one bin per map cell from
+    /// adaptive λ = 8 … 32 s⁻¹, ω_PLL = 10 s⁻¹), feedforward one bin per map cell from
     /// the previous pass, engaging after the first line.
     Nominal,
     /// The tracker told that the PLL bandwidth is ω_PLL = 0.25 s⁻¹

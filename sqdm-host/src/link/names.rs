@@ -221,7 +221,10 @@ mod tests {
         let e = set(&off, "tracker.adaptive", r#"{"bandwidth_min": 5}"#)
             .unwrap_err()
             .to_string();
-        assert!(e.contains("tracker.adaptive") && e.contains("lag_widths"), "{e}");
+        assert!(
+            e.contains("tracker.adaptive") && e.contains("lag_widths"),
+            "{e}"
+        );
         // A group the core does not have optional cannot be switched off.
         let e = set(&board(), "limits", "null").unwrap_err().to_string();
         assert!(e.starts_with("limits = null"), "{e}");
