@@ -176,8 +176,9 @@ pub struct TrackerParams {
 ///   operating point, raises the bandwidth linearly from `bandwidth_min`
 ///   to the maximum at `full_at_widths` dip widths.
 ///
-/// The gain multiplies the PI's increment, so a change of bandwidth is
-/// bumpless; the PI's zero and the roll-off stay where they are. Per
+/// The gain scales the filtered error the PI acts on (its zero and the
+/// roll-off stay where they are); it changes smoothly, the measured
+/// demand through its low-pass, the predicted one with the line. Per
 /// sample it costs one low-pass, three multiplications and two compares.
 #[derive(Clone, Copy, Debug, PartialEq)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
@@ -647,13 +648,14 @@ impl<T: Real> Tracker<T> {
         // this result every sample.
         let error = (self.reference + b_seen) - delta_f;
         state.primed = true;
-        if !state.error_valid {
-            // A fresh start (or after a hold or a jump): the filter starts
-            // at the present error and the proportional term does not kick.
+        let fresh = !state.error_valid;
+        if fresh {
+            // A fresh start (or after a hold or a jump): the filters start
+            // at the present error and the proportional term does not kick
+            // (`previous_error` is set to this sample's below).
             state.half_filtered_error = error;
             state.filtered_error = error;
-            state.previous_error = error;
-            state.lag_error = T::ZERO;
+            state.lag_error = error;
             state.error_valid = true;
         }
         let half_filtered = self
@@ -662,7 +664,13 @@ impl<T: Real> Tracker<T> {
         let filtered = self
             .rolloff
             .lowpass_current(&mut state.filtered_error, half_filtered);
-        let mut dvb = self.pi_gain * filtered - self.proportional_gain * state.previous_error;
+        // The adaptive bandwidth scales the error the PI acts on, not the
+        // PI's increment: a gain that varies from sample to sample times
+        // the proportional increment Kp·(ê − ê_prev) rectifies the error's
+        // noise into a bias (with a constant noise density the island at
+        // 2 h lost 10 dB at Ts = 1 ms, `sqdm-host/tests/sim.rs`); scaling ê
+        // keeps the loop one continuous-time loop at every Ts.
+        let mut scaled = filtered;
         if let Some(a) = &self.adapt {
             let lag = a.lowpass.lowpass_current(&mut state.lag_error, filtered);
             let from_error = a.gain_min + a.gain_per_error * lag.abs_val();
@@ -672,9 +680,13 @@ impl<T: Real> Tracker<T> {
             } else {
                 from_error
             };
-            dvb = gain.clamp_to(a.gain_min, a.gain_max) * dvb;
+            scaled = gain.clamp_to(a.gain_min, a.gain_max) * filtered;
         }
-        state.previous_error = filtered;
+        if fresh {
+            state.previous_error = scaled;
+        }
+        let dvb = self.pi_gain * scaled - self.proportional_gain * state.previous_error;
+        state.previous_error = scaled;
         let off_dip = (delta_f - b_seen).abs_val() < self.off_dip_level;
         TrackerStep {
             dvb,
@@ -894,6 +906,13 @@ mod tests {
     /// constant predicted rate `rate` (V per sample), noise-free plant,
     /// between 0.1 and 0.2 s.
     fn decay_rate(p: &TrackerParams, rate: f32) -> f64 {
+        let errs = response(p, rate);
+        (errs[39] / errs[19]).ln() / -0.1
+    }
+
+    /// The bias' distance from the operating point, V, over the first
+    /// second after a 1 mV offset (200 samples at 5 ms; see `decay_rate`).
+    fn response(p: &TrackerParams, rate: f32) -> [f64; 200] {
         let spectrum = Spectrum::paper();
         let dips = SpectrumParams::paper_positions();
         let t = Tracker::<f32>::new(p, &spectrum, Dip::Negative, dips, 5e-3).unwrap();
@@ -913,7 +932,7 @@ mod tests {
             plant.apply(vb, dips);
             *e = (vb - target) as f64;
         }
-        (errs[39] / errs[19]).ln() / -0.1
+        errs
     }
 
     /// The slowest root of s·(1 + s/ω_r)² + λ (bisection).
@@ -977,13 +996,23 @@ mod tests {
     #[test]
     fn the_error_raises_the_adaptive_bandwidth() {
         // No predicted rate: a 1 mV offset (0.045 widths, against the full
-        // bandwidth at 0.1) decays faster than λ_min allows.
+        // bandwidth at 0.1) is corrected faster than by the fixed loop at
+        // the minimum bandwidth and slower than at the maximum, and both
+        // settle on the operating point. (The gain falls with the error,
+        // so the decay is no exponential: it is compared by the time the
+        // offset takes to halve.)
         let p = TrackerParams::adaptive(Dip::Negative, 5e-3);
-        let omega_r = rolloff_omega(p.bandwidth) as f64;
-        let rate = decay_rate(&p, 0.0);
-        let floor = slowest_pole(AdaptiveBandwidth::DEFAULT.bandwidth_min as f64, omega_r);
-        assert!(rate > 1.2 * floor, "{rate} vs λ_min's {floor}");
-        assert!(rate < 1.05 * slowest_pole(p.bandwidth as f64, omega_r));
+        let a = p.adaptive.unwrap();
+        let halved = |errs: &[f64; 200]| errs.iter().position(|e| e.abs() < 0.5e-3).unwrap();
+        let adaptive = response(&p, 0.0);
+        let slow = response(&TrackerParams::for_dip(Dip::Negative, a.bandwidth_min), 0.0);
+        let fast = response(&TrackerParams::for_dip(Dip::Negative, p.bandwidth), 0.0);
+        let (t, t_slow, t_fast) = (halved(&adaptive), halved(&slow), halved(&fast));
+        assert!(
+            t < t_slow && t > t_fast,
+            "{t} samples, fixed min {t_slow}, max {t_fast}"
+        );
+        assert!(adaptive[199].abs() < 1e-5, "{}", adaptive[199]);
     }
 
     #[test]

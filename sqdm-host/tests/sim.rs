@@ -196,6 +196,38 @@ fn the_tracker_works_at_every_sample_period() {
 }
 
 #[test]
+fn the_adaptive_tracker_is_one_loop_at_every_sample_period() {
+    // A constant noise density (how a PLL's output noise behaves): one
+    // continuous-time loop gives the same image at every Ts. The adaptive
+    // bandwidth first scaled the PI's increment, whose proportional part
+    // then rectified the gain's own noise into a bias: on this map 75.7 dB
+    // at 5 ms, 67.2 at 1 ms, 65.2 at 250 µs. It now scales the error the
+    // PI acts on: 77.1, 77.2, 77.3 dB.
+    let psnr = |ts: f64| {
+        let s = BuiltIn::Island
+            .build(100, 600.0, &PotentialReference::paper())
+            .unwrap();
+        let mut cfg = SimConfig::paper(s);
+        cfg.laws = vec!["tracker"];
+        cfg.scan_time_s = 3600.0;
+        cfg.ts = ts;
+        cfg.plant.noise_sigma = sqdm_core::plant::noise_sigma_for_asd(3e-3, ts as f32);
+        let out = simulate(&cfg, &|_| {}).unwrap();
+        let p = &out.potentials[0].record;
+        assert!(!p.lost, "Ts = {ts} s: a dip was lost");
+        sqdm_host::sim::metrics::psnr_db(p.mse_v2)
+    };
+    let at_5ms = psnr(5e-3);
+    for ts in [1e-3, 250e-6] {
+        let p = psnr(ts);
+        assert!(
+            (p - at_5ms).abs() < 1.0,
+            "Ts = {ts} s: {p:.2} dB, 5 ms: {at_5ms:.2} dB"
+        );
+    }
+}
+
+#[test]
 fn sqdm_meets_the_headline_on_the_island_at_2h() {
     // Issue target: ≥ 70 dB at 2 h on the island (200 px), no dip lost.
     let (mse, lost) = sqdm_potential_mse(BuiltIn::Island, 200, 7200.0, 1);

@@ -88,11 +88,27 @@ fn tracker_with(f: impl Fn(&mut TrackerParams)) -> ControllerParams {
 fn no_accepted_bandwidth_is_unstable() {
     // Why `broken-params` mis-sets the PLL model and not λ: the linearised
     // loop is stable up to λ ≈ 330 s⁻¹, TwoDof::new accepts λ ≤ 0.2/Ts.
-    for bandwidth in [5.0, 10.0, 20.0, 30.0, 40.0] {
-        let (vb, _, l) = run_params::<f32>(
-            &format!("bandwidth {bandwidth}"),
-            &tracker_with(|t| t.bandwidth = bandwidth),
-        );
+    // Fixed bandwidths (the adaptive one off), then the adaptive one
+    // between the widest bounds accepted.
+    let fixed = |bandwidth: f32| {
+        tracker_with(move |t| {
+            t.bandwidth = bandwidth;
+            t.adaptive = None;
+        })
+    };
+    let widest = tracker_with(|t| {
+        t.bandwidth = 40.0;
+        if let Some(a) = &mut t.adaptive {
+            a.bandwidth_min = 1.0;
+        }
+    });
+    let cases = [5.0, 10.0, 20.0, 30.0, 40.0]
+        .map(|b| (format!("bandwidth {b}"), fixed(b)))
+        .into_iter()
+        .chain([("adaptive 1 … 40".to_string(), widest)]);
+    for (name, params) in cases {
+        let bandwidth = &name;
+        let (vb, _, l) = run_params::<f32>(&name, &params);
         assert_eq!(l.mode(), Mode::Running);
         assert_eq!(l.counters().holds, 0);
         // Stable: the bias stays within a few dip widths' worth of mV.
