@@ -212,6 +212,119 @@ fn unknown_keys_in_a_params_file_are_refused_at_their_position() {
 }
 
 #[test]
+fn the_adaptive_bandwidth_in_a_params_file_is_checked_before_any_work() {
+    // The tracker's `adaptive` group: out of range, misspelt, incomplete,
+    // of the wrong type: one line each, naming the field or its position,
+    // and no output folder; `null` switches it off (a fixed bandwidth).
+    let d = dir("adaptive-params");
+    std::fs::create_dir_all(&d).unwrap();
+    let base = d.join("base.json");
+    succeeds(&sqdm(&["tune", "--synthetic", "--write-params", s(&base)]));
+    let mut set: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&base).unwrap()).unwrap();
+    let mut write = |name: &str, adaptive: serde_json::Value| {
+        set["neg"]["tracker"] = serde_json::json!({
+            "offset_widths": 0.7, "bandwidth": 32.0, "pll_omega": 10.0,
+            "remove_background": true, "off_dip_fraction": 0.1,
+            "recover_after_s": 0.3, "adaptive": adaptive
+        });
+        let path = d.join(format!("{name}.json"));
+        // One member per line, so a position names its line.
+        std::fs::write(&path, serde_json::to_string_pretty(&set).unwrap()).unwrap();
+        path
+    };
+    let good = serde_json::json!({
+        "bandwidth_min": 8.0, "lag_widths": 0.08, "lookahead_s": 0.2, "full_at_widths": 0.1
+    });
+    let with = |key: &str, value: serde_json::Value| {
+        let mut a = good.clone();
+        a[key] = value;
+        a
+    };
+    let mut missing = good.clone();
+    missing.as_object_mut().unwrap().remove("lag_widths");
+    let out = d.join("run");
+    let run = |file: &Path| {
+        sqdm(&[
+            "simulate",
+            "--controller",
+            "tracker",
+            "--dip",
+            "neg",
+            "--pixels",
+            "20",
+            "--scan-time",
+            "10min",
+            "--params",
+            s(file),
+            "--out",
+            s(&out),
+        ])
+    };
+    let cases: [(&str, serde_json::Value, Vec<String>); 6] = [
+        (
+            "above-max",
+            with("bandwidth_min", 40.0.into()),
+            vec![
+                "tracker.adaptive.bandwidth_min = 40".into(),
+                "[0.001, 32]".into(),
+            ],
+        ),
+        (
+            "negative-lag",
+            with("lag_widths", (-0.1).into()),
+            vec!["tracker.adaptive.lag_widths = -0.1".into()],
+        ),
+        (
+            "huge-lookahead",
+            with("lookahead_s", 1e9.into()),
+            vec!["tracker.adaptive.lookahead_s".into(), "[0, 10]".into()],
+        ),
+        (
+            "misspelt",
+            with("lag", 1.0.into()),
+            vec!["unknown field `lag`".into(), "`lag_widths`".into()],
+        ),
+        (
+            "incomplete",
+            missing,
+            vec!["missing field `lag_widths`".into()],
+        ),
+        (
+            "wrong-type",
+            with("bandwidth_min", "eight".into()),
+            vec!["invalid type: string \"eight\"".into()],
+        ),
+    ];
+    for (name, adaptive, needles) in cases {
+        let file = write(name, adaptive);
+        let needles: Vec<&str> = needles.iter().map(String::as_str).collect();
+        fails_with(&run(&file), 1, &needles);
+        assert!(
+            !out.exists(),
+            "{name}: a refused run made {}",
+            out.display()
+        );
+    }
+    // Switched off: the run goes, at the fixed bandwidth given.
+    let off = write("off", serde_json::Value::Null);
+    succeeds(&run(&off));
+    let r = report(&out);
+    let neg = r["runs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|x| x["dip"] == "neg")
+        .unwrap();
+    assert_eq!(
+        neg["feedback"]["tracker"]["adaptive"],
+        serde_json::Value::Null,
+        "{neg}"
+    );
+    assert_eq!(neg["feedback"]["tracker"]["bandwidth"], 32.0);
+}
+
+#[test]
 fn a_wrong_law_section_is_refused_even_when_the_run_does_not_use_it() {
     let d = dir("stc-section");
     std::fs::create_dir_all(&d).unwrap();
