@@ -538,17 +538,26 @@ fn report_json_explains_itself() {
     assert!(r["units"]["*_mv2"].is_string() && r["units"]["maps"].is_string());
     assert!(r["errors_against"].as_object().unwrap().len() >= 3);
     // Every file listed exists, is listed once, and every file in the
-    // folder is listed.
+    // folder (and in its `truth/`) is listed.
     let files: Vec<&str> = r["files"]
         .as_array()
         .unwrap()
         .iter()
         .map(|f| f.as_str().unwrap())
         .collect();
-    let mut on_disk: Vec<String> = std::fs::read_dir(&out)
-        .unwrap()
-        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-        .collect();
+    let mut on_disk: Vec<String> = Vec::new();
+    for e in std::fs::read_dir(&out).unwrap() {
+        let e = e.unwrap();
+        let name = e.file_name().to_string_lossy().into_owned();
+        if e.file_type().unwrap().is_dir() {
+            for inner in std::fs::read_dir(e.path()).unwrap() {
+                let inner = inner.unwrap().file_name().to_string_lossy().into_owned();
+                on_disk.push(format!("{name}/{inner}"));
+            }
+        } else {
+            on_disk.push(name);
+        }
+    }
     on_disk.sort();
     let mut listed: Vec<String> = files.iter().map(|f| f.to_string()).collect();
     listed.sort();

@@ -229,9 +229,9 @@ pub fn simulate_cmd(a: SimulateArgs) -> Result<(), SimError> {
     let elapsed = started.elapsed().as_secs_f64();
     let runs = outcome.records();
     let mut files = write_outcome(&a.out, &outcome, cfg.feedforward)?;
-    if !cfg.drift.is_still() {
-        files.extend(write_truth(&a.out, &cfg)?);
-    }
+    // Always, so `sqdm potential --truth DIR/truth` scores any run (the
+    // README's drift section compares a drifting run with a still one).
+    files.extend(write_truth(&a.out, &cfg)?);
     let report = write_report(
         &a.out,
         &runs,
@@ -277,9 +277,9 @@ pub fn simulate_cmd(a: SimulateArgs) -> Result<(), SimError> {
     Ok(())
 }
 
-/// Writes `DIR/truth/vneg.npy` and `vpos.npy` (a drifting run's): the
-/// spectrum minima of both dips where the V⁻ scan saw the sample, as `sqdm
-/// potential --truth` reads them.
+/// Writes `DIR/truth/vneg.npy` and `vpos.npy`: the spectrum minima of both
+/// dips where the V⁻ scan saw the sample (a drifting run's V⁻ frame), as
+/// `sqdm potential --truth` reads them.
 fn write_truth(dir: &Path, cfg: &SimConfig) -> Result<Vec<PathBuf>, SimError> {
     let truth = dir.join("truth");
     std::fs::create_dir_all(&truth)
