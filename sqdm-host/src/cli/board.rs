@@ -23,7 +23,7 @@ use crate::io::write_npy;
 use crate::link::record::record_supervised;
 use crate::link::{
     lock, names, open_port, record, relock, Client, EmulatedBoard, EmulatorConfig, LinkError,
-    LockError, LockOptions, Pace, RecordOptions, RelockReport,
+    LinkSettings, LockError, LockOptions, Pace, RecordOptions, RelockReport,
 };
 use crate::sim::sample::BuiltIn;
 
@@ -206,14 +206,14 @@ pub fn run_emulate(a: EmulateArgs) -> ExitCode {
 }
 
 /// How to reach the board.
-#[derive(Args, Debug, Clone)]
+#[derive(Args, Debug, Clone, PartialEq)]
 pub struct PortArgs {
     /// Serial device (e.g. /dev/ttyACM0, a pty from `sqdm emulate --pty`)
     /// or tcp://HOST:PORT.
     #[arg(long)]
     pub port: String,
     /// Baud rate of a serial device.
-    #[arg(long, default_value_t = 115_200)]
+    #[arg(long, default_value_t = DEFAULT_BAUD)]
     pub baud: u32,
     /// Timeout per request attempt, ms.
     #[arg(long, default_value_t = 300)]
@@ -230,10 +230,25 @@ impl PortArgs {
         let mut c = Client::new(t);
         c.set_timeout(Duration::from_millis(self.timeout_ms));
         c.set_retries(self.retries);
+        c.set_opened_as(&self.port, self.baud);
         c.identify()?;
         Ok(c)
     }
+
+    /// The arguments that open a link as `s` describes it (a baud rate
+    /// not known: the default).
+    pub fn of(s: &LinkSettings) -> Self {
+        Self {
+            port: s.port.clone(),
+            baud: s.baud.unwrap_or(DEFAULT_BAUD),
+            timeout_ms: u64::try_from(s.timeout.as_millis()).unwrap_or(u64::MAX),
+            retries: s.retries,
+        }
+    }
 }
+
+/// The serial baud rate when none is given.
+pub const DEFAULT_BAUD: u32 = 115_200;
 
 /// Options of `sqdm ctl`.
 #[derive(Args, Debug, Clone)]
@@ -608,7 +623,7 @@ pub fn ctl(c: &mut Client, command: &CtlCommand) -> Result<serde_json::Value, Li
                 limit: Duration::from_secs_f64(*limit),
                 start: *start,
             };
-            let mut connect = reconnector(c.port());
+            let mut connect = reconnector(&c.settings());
             let rec = record(c, &mut connect, &opts)?;
             json!({
                 "ok": true,
@@ -644,15 +659,10 @@ pub fn ctl(c: &mut Client, command: &CtlCommand) -> Result<serde_json::Value, Li
     })
 }
 
-/// How a recording reconnects to `port` after a link failure: the
-/// default link settings (`PortArgs::connect`).
-fn reconnector(port: &str) -> impl FnMut() -> Result<Client, LinkError> {
-    let args = PortArgs {
-        port: port.to_string(),
-        baud: 115_200,
-        timeout_ms: 300,
-        retries: 3,
-    };
+/// How a recording reconnects after a link failure: with the settings the
+/// link was opened with (`--baud`, `--timeout-ms`, `--retries`).
+fn reconnector(settings: &LinkSettings) -> impl FnMut() -> Result<Client, LinkError> {
+    let args = PortArgs::of(settings);
     move || args.connect()
 }
 
@@ -716,7 +726,7 @@ pub fn run_lock(c: &mut Client, command: &CtlCommand) -> (serde_json::Value, u8)
     };
     // Hold the lock: record, and relock whenever the board reports the
     // dip lost (its search over, the loop held, the scan paused).
-    let mut connect = reconnector(c.port());
+    let mut connect = reconnector(&c.settings());
     let ropts = RecordOptions {
         out: out.clone(),
         lines: *lines,
@@ -823,7 +833,7 @@ pub fn run_console(a: ConsoleArgs) -> ExitCode {
     let client = match (&a.port, a.emulated) {
         (Some(port), _) => PortArgs {
             port: port.clone(),
-            baud: 115_200,
+            baud: DEFAULT_BAUD,
             timeout_ms: 300,
             retries: 3,
         }
@@ -918,6 +928,39 @@ pub fn run_potential(a: PotentialArgs) -> ExitCode {
 mod tests {
     use super::*;
     use clap::Parser;
+
+    #[test]
+    fn a_reconnection_opens_the_link_as_the_user_did() {
+        // The last stop's recorder reconnected at 115 200 baud, 300 ms and
+        // 3 retries whatever the command line said, and to the transport's
+        // name, which for tcp://HOST:PORT is HOST:PORT: a serial path.
+        let mut board = EmulatedBoard::start(
+            EmulatorConfig::small(BuiltIn::Island, 8, 1.0, Pace::Fast).unwrap(),
+        )
+        .unwrap();
+        let addr = board.serve_tcp("127.0.0.1:0").unwrap();
+        let given = PortArgs {
+            port: format!("tcp://{addr}"),
+            baud: 921_600,
+            timeout_ms: 1_250,
+            retries: 7,
+        };
+        let c = given.connect().unwrap();
+        let s = c.settings();
+        assert_eq!(
+            (s.baud, s.timeout, s.retries),
+            (Some(921_600), Duration::from_millis(1_250), 7)
+        );
+        assert_eq!(PortArgs::of(&s), given);
+        // And the reconnection itself reaches the board with them.
+        drop(c);
+        let again = reconnector(&s)().unwrap();
+        assert_eq!(again.settings(), s);
+        // A client made over a bare transport: the default baud.
+        let bare = Client::new(Box::new(board.connect_in_process()));
+        assert_eq!(PortArgs::of(&bare.settings()).baud, DEFAULT_BAUD);
+        board.shutdown();
+    }
 
     #[derive(Parser)]
     struct Emulate {

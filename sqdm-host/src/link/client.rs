@@ -40,6 +40,19 @@ pub struct ClientStats {
     pub bytes: u64,
 }
 
+/// How a [`Client`]'s link was opened and runs ([`Client::settings`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct LinkSettings {
+    /// The port as given (a device path or tcp://HOST:PORT).
+    pub port: String,
+    /// The serial baud rate, if the client was told it.
+    pub baud: Option<u32>,
+    /// Timeout per request attempt.
+    pub timeout: Duration,
+    /// Retries of idempotent requests after a timeout.
+    pub retries: u32,
+}
+
 /// A full line fetched from the board.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct Line {
@@ -86,6 +99,9 @@ impl Transport for Closed {
 /// A protocol client over any [`Transport`].
 pub struct Client {
     transport: Box<dyn Transport>,
+    /// The port as the user gave it and the baud rate it was opened at,
+    /// if known ([`Self::set_opened_as`]).
+    opened_as: Option<(String, u32)>,
     decoder: FrameDecoder,
     seq: u16,
     timeout: Duration,
@@ -111,6 +127,7 @@ impl Client {
         let port = transport.name();
         Self {
             transport,
+            opened_as: None,
             decoder: FrameDecoder::new(),
             seq: 0,
             timeout: Duration::from_millis(300),
@@ -153,6 +170,29 @@ impl Client {
     /// Retries of idempotent requests after a timeout.
     pub fn set_retries(&mut self, retries: u32) {
         self.retries = retries;
+    }
+
+    /// Records how the transport was opened: the port as given (`tcp://`
+    /// included, which the transport's own name drops) and the baud rate,
+    /// for [`Self::settings`].
+    pub fn set_opened_as(&mut self, spec: &str, baud: u32) {
+        self.opened_as = Some((spec.to_string(), baud));
+    }
+
+    /// How this link was opened and runs: what a reconnection after a
+    /// link failure opens again (without [`Self::set_opened_as`], the
+    /// transport's name and no baud rate).
+    pub fn settings(&self) -> LinkSettings {
+        let (port, baud) = match &self.opened_as {
+            Some((spec, baud)) => (spec.clone(), Some(*baud)),
+            None => (self.port.clone(), None),
+        };
+        LinkSettings {
+            port,
+            baud,
+            timeout: self.timeout,
+            retries: self.retries,
+        }
     }
 
     /// Link statistics.

@@ -16,7 +16,7 @@ pub mod pil;
 pub mod record;
 pub mod transport;
 
-pub use client::{Client, ClientStats, Line};
+pub use client::{Client, ClientStats, Line, LinkSettings};
 pub use emulator::{EmulatedBoard, EmulatorConfig, Pace, TimingSnapshot};
 pub use error::LinkError;
 pub use lock::{lock, relock, LockError, LockOptions, LockReport, RelockReport};
