@@ -2,27 +2,15 @@
 //! every bad value is one line naming the flag and the allowed range,
 //! before a port is opened or a board started.
 
-use std::process::{Command, Output};
+use std::process::Output;
 
-fn sqdm(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_sqdm"))
-        .args(args)
-        .output()
-        .unwrap()
-}
+mod common;
+use common::sqdm;
 
 /// Fails with exit `code` and an error naming `needles` in its first two
 /// lines.
 fn fails_with(out: &Output, code: i32, needles: &[&str]) {
-    assert_eq!(out.status.code(), Some(code), "{out:?}");
-    let err = String::from_utf8_lossy(&out.stderr);
-    let first = err.lines().next().unwrap_or("");
-    assert!(first.starts_with("error: "), "{err}");
-    // clap names a missing flag on the line after "required arguments".
-    let said: String = err.lines().take(2).collect::<Vec<_>>().join(" ");
-    for n in needles {
-        assert!(said.contains(n), "{n:?} not in {said:?}");
-    }
+    common::fails_within(out, code, 2, needles);
 }
 
 #[test]

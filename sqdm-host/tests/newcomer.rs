@@ -11,19 +11,11 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-fn sqdm(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_sqdm"))
-        .args(args)
-        .output()
-        .unwrap()
-}
+mod common;
+use common::sqdm;
 
 fn dir(name: &str) -> PathBuf {
-    let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
-        .join("newcomer")
-        .join(name);
-    let _ = std::fs::remove_dir_all(&d);
-    d
+    common::out_dir("newcomer", name)
 }
 
 fn s(p: &Path) -> &str {
@@ -33,13 +25,7 @@ fn s(p: &Path) -> &str {
 /// Fails with exit `code` and exactly one line of stderr, `error: …`,
 /// containing every one of `needles`.
 fn fails_with(out: &Output, code: i32, needles: &[&str]) {
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(code), "{err}");
-    assert_eq!(err.lines().count(), 1, "one line: {err}");
-    assert!(err.starts_with("error: "), "{err}");
-    for n in needles {
-        assert!(err.contains(n), "{n:?} not in {err:?}");
-    }
+    common::fails_with_one_line(out, code, needles);
 }
 
 fn succeeds(out: &Output) -> String {

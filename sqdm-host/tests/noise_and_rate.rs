@@ -4,32 +4,12 @@
 //! value reaches the plant as σ = asd·√(1/(2·Ts)).
 
 use std::path::PathBuf;
-use std::process::{Command, Output};
 
-fn sqdm(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_sqdm"))
-        .args(args)
-        .output()
-        .unwrap()
-}
+mod common;
+use common::{fails_with, sqdm};
 
 fn out_dir(name: &str) -> PathBuf {
-    let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
-        .join("noise-and-rate")
-        .join(name);
-    let _ = std::fs::remove_dir_all(&d);
-    d
-}
-
-/// Fails with exit `code` and one line of stderr that contains `needles`.
-fn fails_with(out: &Output, code: i32, needles: &[&str]) {
-    assert_eq!(out.status.code(), Some(code), "{out:?}");
-    let err = String::from_utf8_lossy(&out.stderr);
-    let first = err.lines().next().unwrap_or("");
-    assert!(first.starts_with("error: "), "{err}");
-    for n in needles {
-        assert!(first.contains(n), "{n:?} not in {first:?}");
-    }
+    common::out_dir("noise-and-rate", name)
 }
 
 #[test]
