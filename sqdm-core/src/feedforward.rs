@@ -448,30 +448,45 @@ impl<T: Real> Feedforward<T> {
         // carries the noise of its few samples (at 15 min per map about two
         // per bin), which neighbouring differences read as a fast dip.
         let span = reach.max(1);
-        let secant = |j: usize| -> Option<T> {
-            match (
+        // First each bin's secant |v[j + span] − v[j]| (0 where either end
+        // is missing), then, from the last bin down so that the lower bins
+        // are still secants when read, the largest within [i − span, i]:
+        // in place, no division per bin (on ARMv6-M an `Fx` division is a
+        // 64-bit soft division; two per bin made the pass turn 266 k
+        // instructions, 92 % of the 5 ms tick).
+        for (j, r) in rate.iter_mut().enumerate().take(bins) {
+            *r = match (
                 valid.get(j),
                 valid.get(j + span),
                 value.get(j),
                 value.get(j + span),
             ) {
                 (Some(true), Some(true), Some(&a), Some(&b)) if j + span < bins => {
-                    Some((b - a).abs_val().div_count(span as u32))
+                    (b - a).abs_val()
                 }
-                _ => None,
-            }
-        };
-        for (i, r) in rate.iter_mut().enumerate().take(bins) {
+                _ => T::ZERO,
+            };
+        }
+        for i in (0..bins.min(N)).rev() {
             let mut m = T::ZERO;
             for j in i.saturating_sub(span)..=i {
-                if let Some(d) = secant(j) {
+                if let Some(&d) = rate.get(j) {
                     if d > m {
                         m = d;
                     }
                 }
             }
-            // Bins per sample × V per bin: V per sample.
-            *r = (m * T::from_index(visited as i32)).div_count(samples);
+            if let Some(r) = rate.get_mut(i) {
+                *r = m;
+            }
+        }
+        // V per `span` bins to V per sample: × bins per sample / span, one
+        // factor for the pass.
+        let scale = T::from_index(visited as i32)
+            .div_count(samples)
+            .div_count(span as u32);
+        for r in rate.iter_mut().take(bins) {
+            *r = *r * scale;
         }
     }
 
