@@ -26,11 +26,12 @@
 //!
 //! # Cost
 //!
-//! `record`, `predict` and `rate_at` are O(1) per sample. The smoothing
-//! runs once per pass, in [`Feedforward::begin_pass`]: O(bins) additions
-//! and `bins` divisions (a sliding window sum), and the line's rate of
-//! change for an adaptive loop bandwidth (O(bins·span), span ≤
-//! [`MAX_RATE_LOOKAHEAD_BINS`]), bounded and allocation-free.
+//! `record` and `predict` are O(1) per sample; the line's rate of change
+//! for an adaptive loop bandwidth ([`Feedforward::rate_at_cached`]) is
+//! O(span ≤ [`MAX_RATE_LOOKAHEAD_BINS`]) once per bin the tip enters and
+//! O(1) otherwise. The smoothing runs once per pass, in
+//! [`Feedforward::begin_pass`]: O(bins) additions and `bins` divisions (a
+//! sliding window sum), bounded and allocation-free.
 
 use crate::error::ParamError;
 use crate::num::{coefficient, level, Accumulator, Real};
@@ -137,9 +138,11 @@ pub const MAX_RATE_LOOKAHEAD_BINS: usize = 16;
 struct Line<T, const N: usize> {
     value: [T; N],
     valid: [bool; N],
-    /// How fast the line's bias changes around each bin, V per sample at
-    /// the pass's own scan speed (see [`Feedforward::rate_at`]).
-    rate: [T; N],
+    /// The secants' span, bins, of [`Feedforward::rate_at`] on this line.
+    rate_span: usize,
+    /// V per `rate_span` bins to V per sample at the pass's own scan speed
+    /// (0: too few samples or bins for a rate).
+    rate_scale: T,
     present: bool,
 }
 
@@ -148,7 +151,8 @@ impl<T: Real, const N: usize> Line<T, N> {
         Self {
             value: [T::ZERO; N],
             valid: [false; N],
-            rate: [T::ZERO; N],
+            rate_span: 1,
+            rate_scale: T::ZERO,
             present: false,
         }
     }
@@ -261,6 +265,20 @@ struct Piece<T> {
     hi: T,
     base: T,
     slope: T,
+}
+
+/// The last rate read and where, for [`Feedforward::rate_at_cached`] (part
+/// of a loop's running state; starts empty).
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+pub struct RateCache<T> {
+    entry: Option<((u32, usize), T)>,
+}
+
+impl<T> RateCache<T> {
+    /// An empty cache.
+    pub const fn new() -> Self {
+        Self { entry: None }
+    }
 }
 
 /// The last prediction's linear piece, for [`Feedforward::predict_cached`]
@@ -415,30 +433,25 @@ impl<T: Real> Feedforward<T> {
             *valid = n > 0;
             *value = acc.value().div_count(n);
         }
-        self.finish_rate(line, bins, visited, *pass_samples);
+        self.finish_rate(line, visited, *pass_samples);
         line.present = true;
         state.last = Some(done);
         state.generation = state.generation.wrapping_add(1);
         state.completed = state.completed.saturating_add(1);
     }
 
-    /// The line's rate of change per sample around each bin: the steepest
-    /// secant over the lookahead's span (converted from samples to bins at
-    /// the pass's speed, at least 1, at most [`MAX_RATE_LOOKAHEAD_BINS`])
-    /// that lies within that span of the bin, times the pass's bins per
-    /// sample. O(bins·span), once per pass.
-    fn finish_rate<const N: usize>(
-        &self,
-        line: &mut Line<T, N>,
-        bins: usize,
-        visited: usize,
-        samples: u32,
-    ) {
-        let Line {
-            value, valid, rate, ..
-        } = line;
+    /// The line's rate settings: the secants' span, the lookahead converted
+    /// from samples to bins at the pass's speed (at least 1, at most
+    /// [`MAX_RATE_LOOKAHEAD_BINS`]), and the factor from V per span to V
+    /// per sample. O(1) at the pass turn: the rate itself is computed
+    /// where it is read, once per bin the tip enters
+    /// ([`Self::rate_at_cached`]), so the turn does not carry it (on
+    /// ARMv6-M, computed for every bin at the turn it took the tick to
+    /// 61 % of the 5 ms period).
+    fn finish_rate<const N: usize>(&self, line: &mut Line<T, N>, visited: usize, samples: u32) {
         if samples == 0 || visited < 2 {
-            rate.iter_mut().for_each(|r| *r = T::ZERO);
+            line.rate_span = 1;
+            line.rate_scale = T::ZERO;
             return;
         }
         let reach = (u64::from(self.lookahead_samples) * visited as u64)
@@ -448,67 +461,62 @@ impl<T: Real> Feedforward<T> {
         // carries the noise of its few samples (at 15 min per map about two
         // per bin), which neighbouring differences read as a fast dip.
         let span = reach.max(1);
-        // First each bin's secant |v[j + span] − v[j]| (0 where either end
-        // is missing), then, from the last bin down so that the lower bins
-        // are still secants when read, the largest within [i − span, i]:
-        // in place, no division per bin (on ARMv6-M an `Fx` division is a
-        // 64-bit soft division; two per bin made the pass turn 266 k
-        // instructions, 92 % of the 5 ms tick).
-        for (j, r) in rate.iter_mut().enumerate().take(bins) {
-            *r = match (
-                valid.get(j),
-                valid.get(j + span),
-                value.get(j),
-                value.get(j + span),
-            ) {
-                (Some(true), Some(true), Some(&a), Some(&b)) if j + span < bins => {
-                    (b - a).abs_val()
-                }
-                _ => T::ZERO,
-            };
-        }
-        for i in (0..bins.min(N)).rev() {
-            let mut m = T::ZERO;
-            for j in i.saturating_sub(span)..=i {
-                if let Some(&d) = rate.get(j) {
-                    if d > m {
-                        m = d;
-                    }
-                }
-            }
-            if let Some(r) = rate.get_mut(i) {
-                *r = m;
-            }
-        }
-        // V per `span` bins to V per sample: × bins per sample / span, one
-        // factor for the pass.
-        let scale = T::from_index(visited as i32)
+        line.rate_span = span;
+        // Bins per sample / span: one factor for the pass.
+        line.rate_scale = T::from_index(visited as i32)
             .div_count(samples)
             .div_count(span as u32);
-        for r in rate.iter_mut().take(bins) {
-            *r = *r * scale;
+    }
+
+    /// The rate of `line` at bin `i`: the steepest secant
+    /// |v[j + span] − v[j]| with both ends known, over j in [i − span, i],
+    /// times the line's scale. O(span).
+    fn line_rate<const N: usize>(&self, line: &Line<T, N>, i: usize) -> T {
+        if !line.present {
+            return T::ZERO;
+        }
+        let bins = self.bins.min(N);
+        let span = line.rate_span;
+        let mut m = T::ZERO;
+        for j in i.saturating_sub(span)..=i {
+            if j + span >= bins {
+                break;
+            }
+            if let (Some(true), Some(true), Some(&a), Some(&b)) = (
+                line.valid.get(j),
+                line.valid.get(j + span),
+                line.value.get(j),
+                line.value.get(j + span),
+            ) {
+                let d = (b - a).abs_val();
+                if d > m {
+                    m = d;
+                }
+            }
+        }
+        m * line.rate_scale
+    }
+
+    /// The bin [`Self::rate_at`] reads at measured position `x`.
+    #[inline]
+    fn rate_bin<const N: usize>(&self, x: T) -> usize {
+        let u = self.bin_coordinate(x);
+        if u <= T::ZERO {
+            0
+        } else {
+            (u.to_index() as usize).min(self.bins.min(N).saturating_sub(1))
         }
     }
 
     /// How fast the bias of the line predictions come from changes around
     /// measured position `x`, V per sample (≥ 0): its steepest secant
     /// within the lookahead ([`Self::with_rate_lookahead`]), at the speed
-    /// that line was scanned. Zero where no earlier pass is known. O(1).
-    #[inline]
+    /// that line was scanned. Zero where no earlier pass is known.
+    /// O(span ≤ [`MAX_RATE_LOOKAHEAD_BINS`]); a loop reads it through
+    /// [`Self::rate_at_cached`].
     pub fn rate_at<const N: usize>(&self, state: &FeedforwardState<T, N>, x: T) -> T {
-        let u = self.bin_coordinate(x);
-        let i = if u <= T::ZERO {
-            0
-        } else {
-            (u.to_index() as usize).min(self.bins.min(N).saturating_sub(1))
-        };
-        let of = |d: Direction| {
-            let line = state.line(d);
-            match line.rate.get(i) {
-                Some(&r) if line.present => r,
-                _ => T::ZERO,
-            }
-        };
+        let i = self.rate_bin::<N>(x);
+        let of = |d: Direction| self.line_rate(state.line(d), i);
         match self.source {
             FeedforwardSource::PreviousPass => state.last.map_or(T::ZERO, of),
             FeedforwardSource::SameDirection => of(state.recording.unwrap_or(Direction::Forward)),
@@ -519,6 +527,27 @@ impl<T: Real> Feedforward<T> {
                 } else {
                     b
                 }
+            }
+        }
+    }
+
+    /// [`Self::rate_at`] through `cache`: computed when the tip enters
+    /// another bin or the lines change (the cache is keyed to the change
+    /// count of the data, like [`PredictCache`]), else one comparison.
+    #[inline]
+    pub fn rate_at_cached<const N: usize>(
+        &self,
+        state: &FeedforwardState<T, N>,
+        cache: &mut RateCache<T>,
+        x: T,
+    ) -> T {
+        let key = (state.epoch, self.rate_bin::<N>(x));
+        match cache.entry {
+            Some((k, r)) if k == key => r,
+            _ => {
+                let r = self.rate_at(state, x);
+                cache.entry = Some((key, r));
+                r
             }
         }
     }
@@ -795,6 +824,43 @@ mod tests {
                     "lookahead {lookahead}, x {x}: {r}"
                 );
             }
+        }
+    }
+
+    #[test]
+    fn the_cached_rate_equals_the_direct_one() {
+        // Through passes in both directions (each turn changes the line the
+        // rate is read from) and for every source, sample by sample.
+        for source in [
+            FeedforwardSource::PreviousPass,
+            FeedforwardSource::SameDirection,
+            FeedforwardSource::BothPasses,
+        ] {
+            let f = ff(3, source).with_rate_lookahead(30);
+            let mut s = FeedforwardState::<f32, N>::new();
+            let mut cache = RateCache::new();
+            let profile = |x: f32| 1e-4 * x + if x > 310.0 { 0.05 } else { 0.0 };
+            let mut compared = 0;
+            for (pass, dir) in [Direction::Forward, Direction::Backward]
+                .into_iter()
+                .cycle()
+                .take(5)
+                .enumerate()
+            {
+                f.begin_pass(&mut s, dir);
+                for n in 0..3000 {
+                    let p = (n as f32 + 0.5) / 3000.0;
+                    let x = match dir {
+                        Direction::Forward => 600.0 * p,
+                        Direction::Backward => 600.0 * (1.0 - p),
+                    };
+                    let cached = f.rate_at_cached(&s, &mut cache, x);
+                    assert_eq!(cached, f.rate_at(&s, x), "{source:?} pass {pass} x {x}");
+                    compared += usize::from(cached > 0.0);
+                    f.record(&mut s, x, profile(x));
+                }
+            }
+            assert!(compared > 1000, "{source:?}: only {compared} nonzero rates");
         }
     }
 

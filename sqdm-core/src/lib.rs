@@ -38,6 +38,7 @@ pub use error::{Guideline, Guidelines, ParamError, Problem};
 pub use esc::{Esc, EscParams, EscState, GainCompensation};
 pub use feedforward::{
     Direction, Feedforward, FeedforwardParams, FeedforwardSource, FeedforwardState, PredictCache,
+    RateCache,
 };
 pub use filter::FirstOrder;
 pub use fx::Fx;

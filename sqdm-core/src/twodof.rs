@@ -28,7 +28,7 @@
 use crate::command::{Command, LoopView};
 use crate::error::ParamError;
 use crate::feedforward::{
-    Direction, Feedforward, FeedforwardParams, FeedforwardState, PredictCache,
+    Direction, Feedforward, FeedforwardParams, FeedforwardState, PredictCache, RateCache,
 };
 use crate::law::{Feedback, FeedbackParams, FeedbackState, OperatingPoint};
 use crate::num::{coefficient, level, Accumulator, Real};
@@ -187,6 +187,8 @@ pub struct TwoDofState<T, const N: usize> {
     vb: T,
     ff_value: T,
     ff_cache: PredictCache<T>,
+    /// The feedforward's rate where it was last read.
+    rate_cache: RateCache<T>,
     ff_generation: u32,
     ff_enabled: bool,
     ff_was_used: bool,
@@ -203,6 +205,7 @@ impl<T: Real, const N: usize> TwoDofState<T, N> {
             vb: vb0,
             ff_value: T::ZERO,
             ff_cache: PredictCache::new(),
+            rate_cache: RateCache::new(),
             ff_generation: 0,
             ff_enabled: false,
             ff_was_used: false,
@@ -405,7 +408,8 @@ impl<T: Real> TwoDof<T> {
             vb_min: self.vb_min,
             vb_max: self.vb_max,
             predicted_rate: if ff_on && self.reads_rate {
-                self.feedforward.rate_at(&state.feedforward, x)
+                self.feedforward
+                    .rate_at_cached(&state.feedforward, &mut state.rate_cache, x)
             } else {
                 T::ZERO
             },
