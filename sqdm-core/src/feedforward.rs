@@ -131,7 +131,7 @@ pub struct Feedforward<T> {
 }
 
 /// The farthest [`Feedforward::rate_at`] looks to either side, bins: bounds
-/// the pass turn's cost at O(bins).
+/// its cost, once per bin the tip enters, at O(span).
 pub const MAX_RATE_LOOKAHEAD_BINS: usize = 16;
 
 #[derive(Clone, Copy, Debug)]

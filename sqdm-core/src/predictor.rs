@@ -118,7 +118,8 @@
 //!
 //! Tried as a feedforward source (each direction's bin means through one
 //! predictor, its next line smoothed like a pass and fed to the next pass
-//! in that direction; the adaptive tracker, 200×200 px), it is better than
+//! in that direction; the first version of the adaptive tracker, λ 10 …
+//! 28 s⁻¹, 200×200 px), it is better than
 //! the previous pass at 2 h (island 78.33 dB against 77.70, step 73.24
 //! against 71.38, contrast 76.10 against 74.34) and diverges at 30 min and
 //! faster (the flat sample at 15 min loses the dip). In the loop, what it

@@ -294,10 +294,8 @@ pub struct Tracker<T> {
 /// [`AdaptiveBandwidth`] in the loop's numeric type.
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct Adapt<T> {
-    /// `bandwidth_min / bandwidth`.
+    /// `bandwidth_min / bandwidth` (the largest gain is 1).
     gain_min: T,
-    /// 1.
-    gain_max: T,
     /// Gain per Hz of low-passed error: `(1 − gain_min) / (S·w·full_at_widths)`.
     gain_per_error: T,
     /// Gain per V/sample of predicted rate: `1 / (Ts·lag_widths·w·λ)`.
@@ -528,7 +526,6 @@ impl<T: Real> Tracker<T> {
                         a.bandwidth_min,
                         gain_min,
                     )?,
-                    gain_max: coefficient("tracker.adaptive.bandwidth_min", a.bandwidth_min, 1.0)?,
                     gain_per_error: coefficient(
                         "tracker.adaptive.full_at_widths",
                         a.full_at_widths,
@@ -680,7 +677,7 @@ impl<T: Real> Tracker<T> {
             } else {
                 from_error
             };
-            scaled = gain.clamp_to(a.gain_min, a.gain_max) * filtered;
+            scaled = gain.clamp_to(a.gain_min, T::ONE) * filtered;
         }
         if fresh {
             state.previous_error = scaled;

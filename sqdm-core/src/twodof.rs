@@ -172,8 +172,6 @@ pub struct TwoDof<T> {
     max_step: T,
     delta_f_limit: T,
     operating_point: OperatingPoint,
-    /// The law reads the feedforward's rate ([`LoopView::predicted_rate`]).
-    reads_rate: bool,
     params: ControllerParams,
 }
 
@@ -272,7 +270,6 @@ impl<T: Real> TwoDof<T> {
         let feedback = Feedback::new(&params.feedback, spectrum, params.dip, dips, ts)?;
         let feedforward = Feedforward::new(&params.feedforward, capacity)?
             .with_rate_lookahead(feedback.rate_lookahead_samples().unwrap_or(0));
-        let reads_rate = feedback.rate_lookahead_samples().is_some();
         let l = &params.limits;
         ParamError::check("limits.vb_min", l.vb_min, -100.0, 100.0)?;
         ParamError::check("limits.vb_max", l.vb_max, l.vb_min + 1e-3, 100.0)?;
@@ -286,7 +283,6 @@ impl<T: Real> TwoDof<T> {
             max_step: coefficient("limits.slew_rate", l.slew_rate, l.slew_rate * ts)?,
             delta_f_limit: level("limits.delta_f_limit", l.delta_f_limit, l.delta_f_limit)?,
             operating_point: feedback.operating_point(spectrum, params.dip, dips)?,
-            reads_rate,
             params: *params,
         })
     }
@@ -407,7 +403,7 @@ impl<T: Real> TwoDof<T> {
             max_step: self.max_step,
             vb_min: self.vb_min,
             vb_max: self.vb_max,
-            predicted_rate: if ff_on && self.reads_rate {
+            predicted_rate: if ff_on && self.feedback.rate_lookahead_samples().is_some() {
                 self.feedforward
                     .rate_at_cached(&state.feedforward, &mut state.rate_cache, x)
             } else {
