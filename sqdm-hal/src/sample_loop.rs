@@ -136,7 +136,9 @@ use core::fmt;
 
 use sqdm_core::{Faults, FeedforwardParams, Real, Status, TwoDof, TwoDofState};
 
-use crate::frontend::{AnalogFrontEnd, BiasError, BiasRange, LineDetector, Position, ReadError};
+use crate::frontend::{
+    AnalogFrontEnd, BiasError, BiasRange, LineDetector, PassStart, Position, ReadError,
+};
 
 /// Which converter operation failed.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
@@ -183,6 +185,11 @@ pub enum Mode {
     /// Vb held (written once on entry), controller frozen, until
     /// [`SampleLoop::resume`].
     SafeHold(HoldReason),
+    /// An interleaved scan moves the bias to the other dip: both
+    /// controllers frozen, the bias ramped at the incoming controller's
+    /// slew rate, then held while the PLL settles (see
+    /// [`SampleLoop::interleaved`]). Running again by itself.
+    Switching,
 }
 
 impl Mode {
@@ -195,7 +202,7 @@ impl Mode {
     pub fn hold_reason(self) -> Option<HoldReason> {
         match self {
             Mode::SafeHold(reason) => Some(reason),
-            Mode::Idle | Mode::Running => None,
+            Mode::Idle | Mode::Running | Mode::Switching => None,
         }
     }
 }
@@ -309,6 +316,12 @@ pub enum ConfigError {
         /// Ts of the refused one, s.
         new: f32,
     },
+    /// The two controllers of an interleaved scan are for the same dip.
+    InterleavedSameDip,
+    /// The two controllers of an interleaved scan bin their lines
+    /// differently (`x_start`, `x_end`, `bins`): one line recorder serves
+    /// both.
+    InterleavedLayoutDiffers,
 }
 
 impl fmt::Display for ConfigError {
@@ -336,6 +349,12 @@ impl fmt::Display for ConfigError {
                 f,
                 "ts = {new} s differs from the running ts = {active} s (set by the timer)"
             ),
+            ConfigError::InterleavedSameDip => {
+                f.write_str("an interleaved scan needs one controller for each dip")
+            }
+            ConfigError::InterleavedLayoutDiffers => f.write_str(
+                "the two dips of an interleaved scan need the same feedforward x_start, x_end and bins",
+            ),
         }
     }
 }
@@ -362,6 +381,9 @@ impl Events {
     pub const BIAS_ERROR: u16 = 1 << 6;
     /// The loop entered SafeHold during this tick.
     pub const ENTERED_HOLD: u16 = 1 << 7;
+    /// An interleaved scan left one dip for the other in this tick (the
+    /// controllers were exchanged; [`Mode::Switching`] begins).
+    pub const DIP_SWITCH: u16 = 1 << 8;
 
     /// Whether `bit` is set.
     pub fn has(self, bit: u16) -> bool {
@@ -403,6 +425,8 @@ pub struct Counters {
     pub holds: u32,
     /// Configurations swapped in.
     pub swaps: u32,
+    /// Dip switches of an interleaved scan.
+    pub dip_switches: u32,
 }
 
 /// Marks the path that calls it as rarely taken (the branch layout and
@@ -487,6 +511,37 @@ pub struct SampleLoop<T, const N: usize> {
     dac_v: f32,
     vb_min: T,
     vb_max: T,
+    /// The other dip of an interleaved scan, frozen while this one runs.
+    parked: Option<Parked<T, N>>,
+    /// x below which the loop leaves the current dip: the line's start
+    /// (plus the hysteresis) while the last pass of a dip runs, −∞
+    /// otherwise (one compare per tick).
+    switch_at: f32,
+    /// Where the current line began: the forward pass's turning point, Å.
+    line_start: f32,
+    /// The bias ramp of a dip switch under way.
+    ramp: Option<Ramp<T>>,
+    /// An interleaved scan runs the first of its two controllers.
+    on_first: bool,
+}
+
+/// The dip an interleaved scan is not on: its configuration and frozen
+/// state, and the samples the PLL is given to settle after the ramp to it.
+#[derive(Clone, Debug)]
+struct Parked<T, const N: usize> {
+    controller: TwoDof<T>,
+    state: TwoDofState<T, N>,
+    settle_samples: u32,
+}
+
+/// A dip switch under way: the bias on its way to `target` by at most
+/// `step` per sample, then `settle_left` samples held there.
+#[derive(Clone, Copy, Debug)]
+struct Ramp<T> {
+    vb: T,
+    target: T,
+    step: T,
+    settle_left: u32,
 }
 
 /// The parts of the feedforward configuration that give kept data its
@@ -520,7 +575,74 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
             dac_v: f32::NAN,
             vb_min: T::from_f32(limits.vb_min),
             vb_max: T::from_f32(limits.vb_max),
+            parked: None,
+            switch_at: f32::NEG_INFINITY,
+            line_start: f32::NAN,
+            ramp: None,
+            on_first: true,
         })
+    }
+
+    /// A loop in [`Mode::Idle`] for an interleaved scan of both dips: each
+    /// line scanned forward and backward on `first`'s dip, then on
+    /// `second`'s, before the slow axis steps (a scanner repeating each
+    /// line, [`ScanParams::repeats`](crate::scan::ScanParams::repeats) 2),
+    /// starting on `first` at bias `vb0` with `second` parked at `vb0_second`.
+    ///
+    /// The loop counts the passes from the line detector's turns: passes
+    /// `4j, 4j + 1` are on `first`, `4j + 2, 4j + 3` on `second`. When the
+    /// last pass of a dip (its backward pass) is back within the
+    /// detector's hysteresis of the line's start, the loop parks the
+    /// running controller with its state, frozen, and brings in the
+    /// other one ([`Events::DIP_SWITCH`], [`Mode::Switching`]): the bias
+    /// ramps from the DAC's value to the incoming state's bias at that
+    /// controller's slew rate, inside its clamp, is held there
+    /// `settle_samples` samples for the PLL, and the incoming controller
+    /// then resumes where it stopped a line earlier (bumpless: its
+    /// integrator, filters and feedforward as they were). The scanner
+    /// rests at the line's start meanwhile
+    /// ([`ScanParams::dwell_time`](crate::scan::ScanParams::dwell_time) at
+    /// least the ramp and the settling). A forward pass that starts on the
+    /// wrong dip (no rest, a line that does not come back) switches at its
+    /// turn. Each dip keeps its own feedforward; the line recorder tells
+    /// the passes apart by [`SampleLoop::controller`]'s dip at each turn.
+    ///
+    /// Errors: those of [`Self::new`] for either controller, or both for
+    /// the same dip, or binned differently, or different Ts.
+    pub fn interleaved(
+        first: TwoDof<T>,
+        second: TwoDof<T>,
+        vb0: f32,
+        vb0_second: f32,
+        settle_samples: u32,
+        config: LoopConfig,
+    ) -> Result<Self, ConfigError> {
+        let (a, b) = (first.params(), second.params());
+        if a.dip == b.dip {
+            return Err(ConfigError::InterleavedSameDip);
+        }
+        if a.ts.to_bits() != b.ts.to_bits() {
+            return Err(ConfigError::SamplePeriodChanged {
+                active: a.ts,
+                new: b.ts,
+            });
+        }
+        let (la, lb) = (&a.feedforward, &b.feedforward);
+        if la.x_start.to_bits() != lb.x_start.to_bits()
+            || la.x_end.to_bits() != lb.x_end.to_bits()
+            || la.bins != lb.bins
+        {
+            return Err(ConfigError::InterleavedLayoutDiffers);
+        }
+        Self::check(&second, config.window)?;
+        Self::check_bias(&second, vb0_second)?;
+        let mut l = Self::new(first, vb0, config)?;
+        l.parked = Some(Parked {
+            controller: second,
+            state: TwoDofState::new(T::from_f32(vb0_second)),
+            settle_samples,
+        });
+        Ok(l)
     }
 
     fn check(controller: &TwoDof<T>, window: BiasRange) -> Result<(), ConfigError> {
@@ -590,8 +712,20 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
         // Pass detection before the step: the sample at the turn is
         // recorded into the new pass.
         if let Some(start) = self.config.detector.update(p.x_angstrom) {
-            self.pass_started(start.direction);
+            if self.pass_started(start) {
+                // A late switch, at the turn (see `follow_passes`).
+                events |= Events::PASS_START | Events::DIP_SWITCH;
+                events = (events & !Events::STEPPED) | self.ramp_tick(fe);
+                return self.finish(fe, deadline, t, events, false, None, Ok(df), Ok(p));
+            }
             events |= Events::PASS_START;
+        }
+        // An interleaved scan back at the line's start on a dip's last pass
+        // (−∞ otherwise, which no x, not even −∞, is below).
+        if p.x_angstrom < self.switch_at {
+            self.switch_dip();
+            events = (events & !Events::STEPPED) | Events::DIP_SWITCH | self.ramp_tick(fe);
+            return self.finish(fe, deadline, t, events, false, None, Ok(df), Ok(p));
         }
 
         let out = self.controller.step_f32(&mut self.state, df, p.x_angstrom);
@@ -692,8 +826,20 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
         // the turn is recorded into the new pass.
         if let Ok(p) = position {
             if let Some(start) = self.config.detector.update(p.x_angstrom) {
-                self.pass_started(start.direction);
+                if self.pass_started(start) {
+                    events |= Events::DIP_SWITCH;
+                }
                 events |= Events::PASS_START;
+            }
+        }
+
+        // A dip switch under way: the ramp, unless a reading failed.
+        if self.mode == Mode::Switching {
+            match (delta_f, position) {
+                (Err(kind), _) | (Ok(_), Err(kind)) => {
+                    self.enter_hold(HoldReason::Converter(kind));
+                }
+                (Ok(_), Ok(_)) => events |= self.ramp_tick(fe),
             }
         }
 
@@ -819,12 +965,107 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
     }
 
     /// A scan pass began (out of line: once per pass, and the feedforward
-    /// smooths the finished pass here).
+    /// smooths the finished pass here). Returns whether an interleaved
+    /// scan switched dips at this turn.
     #[cold]
     #[inline(never)]
-    fn pass_started(&mut self, direction: sqdm_core::Direction) {
-        self.controller.begin_pass(&mut self.state, direction);
+    fn pass_started(&mut self, start: PassStart) -> bool {
+        let switched = self.parked.is_some() && self.follow_passes(start);
+        self.controller.begin_pass(&mut self.state, start.direction);
         bump(&mut self.counters.passes);
+        switched
+    }
+
+    /// An interleaved scan's pass count: passes `4j, 4j + 1` on the first
+    /// controller, `4j + 2, 4j + 3` on the second. On a forward pass the
+    /// line's start is noted; on a backward pass (a dip's last) the switch
+    /// is armed for when x is back within the hysteresis of it. A pass
+    /// that starts on the wrong dip switches now; returns whether it did.
+    fn follow_passes(&mut self, start: PassStart) -> bool {
+        let wants_first = (start.index / 2) % 2 == 0;
+        let late = wants_first != self.on_first;
+        if late {
+            self.switch_dip();
+        }
+        if start.direction == sqdm_core::Direction::Forward {
+            self.line_start = start.from_angstrom;
+            self.switch_at = f32::NEG_INFINITY;
+        } else {
+            // NaN (no line start seen yet) arms nothing.
+            let at = self.line_start + self.config.detector.hysteresis_angstrom();
+            self.switch_at = if at.is_nan() { f32::NEG_INFINITY } else { at };
+        }
+        late
+    }
+
+    /// Leaves the running dip for the parked one: the controllers and
+    /// their states exchanged, the ramp from the DAC's value (or the
+    /// leaving state's bias before any write) to the incoming state's
+    /// bias, inside the incoming clamp. A running loop is then
+    /// [`Mode::Switching`]; a held or idle one ramps when resumed.
+    #[cold]
+    #[inline(never)]
+    fn switch_dip(&mut self) {
+        self.switch_at = f32::NEG_INFINITY;
+        let Some(parked) = self.parked.as_mut() else {
+            return;
+        };
+        core::mem::swap(&mut self.controller, &mut parked.controller);
+        core::mem::swap(&mut self.state, &mut parked.state);
+        self.on_first = !self.on_first;
+        let params = self.controller.params();
+        self.vb_min = T::from_f32(params.limits.vb_min);
+        self.vb_max = T::from_f32(params.limits.vb_max);
+        let from = if self.dac_v.is_finite() {
+            T::from_f32(self.dac_v)
+        } else {
+            parked.state.vb()
+        };
+        self.ramp = Some(Ramp {
+            vb: from.clamp_to(self.vb_min, self.vb_max),
+            target: self.state.vb().clamp_to(self.vb_min, self.vb_max),
+            step: T::from_f32(params.limits.slew_rate * params.ts),
+            settle_left: parked.settle_samples,
+        });
+        if self.mode == Mode::Running {
+            self.mode = Mode::Switching;
+        }
+        bump(&mut self.counters.dip_switches);
+    }
+
+    /// One sample of a dip switch: the ramp's next bias written, or the
+    /// settling counted down; at the end the loop is Running (the
+    /// incoming controller steps from the next tick). Returns the events.
+    fn ramp_tick<F: AnalogFrontEnd>(&mut self, fe: &mut F) -> u16 {
+        let Some(mut r) = self.ramp else {
+            self.mode = Mode::Running;
+            return 0;
+        };
+        let gap = r.target - r.vb;
+        if gap > r.step {
+            r.vb = r.vb + r.step;
+        } else if gap < T::ZERO - r.step {
+            r.vb = r.vb - r.step;
+        } else {
+            r.vb = r.target;
+            r.settle_left = r.settle_left.saturating_sub(1);
+        }
+        let done = r.vb == r.target && r.settle_left == 0;
+        self.ramp = if done { None } else { Some(r) };
+        let events = match fe.write_bias(r.vb.to_f32()) {
+            Ok(v) => {
+                self.dac_v = v;
+                Events::WROTE
+            }
+            Err(e) => {
+                self.bias_write_failed(&e);
+                return Events::BIAS_ERROR;
+            }
+        };
+        if done {
+            self.mode = Mode::Running;
+        }
+        events
     }
 
     /// Counts the clamp and slew limit flags of a step.
@@ -887,9 +1128,12 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
     }
 
     /// The bias held in SafeHold: the controller's image bias (no dither),
-    /// clamped.
+    /// clamped; during a dip switch, where the ramp is.
     fn held_vb(&self) -> T {
-        self.state.vb().clamp_to(self.vb_min, self.vb_max)
+        match &self.ramp {
+            Some(r) => r.vb,
+            None => self.state.vb().clamp_to(self.vb_min, self.vb_max),
+        }
     }
 
     /// Starts (from Idle) or resumes (from SafeHold) the loop: clears the
@@ -899,9 +1143,17 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
     /// next tick holds again.
     pub fn resume(&mut self) -> Mode {
         let previous = self.mode;
-        if previous != Mode::Running {
+        if !matches!(previous, Mode::Running | Mode::Switching) {
             self.controller.clear_faults(&mut self.state);
-            self.mode = Mode::Running;
+            if let Some(p) = self.parked.as_mut() {
+                p.controller.clear_faults(&mut p.state);
+            }
+            // A dip switch interrupted (or begun) while held goes on.
+            self.mode = if self.ramp.is_some() {
+                Mode::Switching
+            } else {
+                Mode::Running
+            };
             self.hold_write_pending = false;
             self.consecutive_overruns = 0;
         }
@@ -911,7 +1163,7 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
     /// Enters `SafeHold(Commanded)` if running (the held bias is written at
     /// the next tick); otherwise does nothing. Returns the mode after.
     pub fn hold(&mut self) -> Mode {
-        if self.mode == Mode::Running {
+        if matches!(self.mode, Mode::Running | Mode::Switching) {
             self.enter_hold(HoldReason::Commanded);
         }
         self.mode
@@ -988,9 +1240,18 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
         self.controller.set_bias(&mut self.state, T::from_f32(vb));
     }
 
-    /// Switches the feedforward on or off (bumpless), from the next step.
+    /// Switches the feedforward on or off (bumpless), from the next step;
+    /// of both dips in an interleaved scan.
     pub fn set_feedforward(&mut self, enabled: bool) {
         self.controller.set_feedforward(&mut self.state, enabled);
+        if let Some(p) = self.parked.as_mut() {
+            p.controller.set_feedforward(&mut p.state, enabled);
+        }
+    }
+
+    /// The parked dip's configuration and state in an interleaved scan.
+    pub fn parked(&self) -> Option<(&TwoDof<T>, &TwoDofState<T, N>)> {
+        self.parked.as_ref().map(|p| (&p.controller, &p.state))
     }
 
     /// The current mode.

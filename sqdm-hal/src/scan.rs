@@ -19,6 +19,18 @@
 //! function. The pixel under the tip is [`pixel_of`] its position, the
 //! same function the board's line recorder bins the measured x with.
 //!
+//! # Repeated lines (multi-pass scans)
+//!
+//! With `repeats` r > 1 every line is scanned r times (forward and
+//! backward each) before the slow axis steps, as the multi-pass modes of
+//! SPM controllers do: pass `i` is on line `i / 2r`. Before every forward
+//! pass but the frame's first, the tip rests at the line's start for
+//! `dwell_time` (`round(dwell_time / ts)` samples at the position of the
+//! pass's first sample, which is also the previous backward pass's last):
+//! the time an interleaved scan of both dips gives the loop to move the
+//! bias to the other dip and let the PLL settle, counted in the frame's
+//! time.
+//!
 //! Everything is `f32` and computed per sample from the sample index (no
 //! running sums), so the firmware and the host produce the same positions
 //! to the bit.
@@ -43,6 +55,19 @@ pub struct ScanParams {
     /// Speed variation v within a pass, `0 ≤ v ≤ 0.9` (see the module
     /// docs). `0` is a constant speed.
     pub speed_variation: f32,
+    /// Times each line is scanned before the slow axis steps, `1 ..= 16`
+    /// (see the module docs). `1`: an ordinary raster.
+    #[serde(default = "one_repeat")]
+    pub repeats: u8,
+    /// Rest at the line's start before every forward pass but the first,
+    /// s (`0 ≤ dwell_time ≤ 3600`, see the module docs).
+    #[serde(default)]
+    pub dwell_time: f32,
+}
+
+/// The serde default of [`ScanParams::repeats`].
+fn one_repeat() -> u8 {
+    1
 }
 
 impl ScanParams {
@@ -54,6 +79,8 @@ impl ScanParams {
             lines,
             pass_time,
             speed_variation: 0.0,
+            repeats: 1,
+            dwell_time: 0.0,
         }
     }
 
@@ -75,11 +102,13 @@ pub struct ScanPoint {
     pub px: u16,
     /// Pixel row (the line), `0..lines`.
     pub py: u16,
-    /// Pass index in the frame (`2·line` forward, `2·line + 1` backward).
+    /// Pass index in the frame (`2·(r·line + j)` forward and
+    /// `2·(r·line + j) + 1` backward for the `j`-th of `r` repeats; `r = 1`:
+    /// `2·line`, `2·line + 1`).
     pub pass: u32,
     /// Direction of the pass.
     pub direction: Direction,
-    /// Sample index within the pass.
+    /// Sample index within the pass (0 while the tip rests before it).
     pub sample_in_pass: u32,
     /// The frame is complete; the tip stays at the last sample's position.
     pub finished: bool,
@@ -119,6 +148,10 @@ pub struct ScanGenerator {
     params: ScanParams,
     ts: f32,
     samples_per_pass: u32,
+    /// Samples of a rest before a forward pass (`round(dwell_time / ts)`).
+    dwell_samples: u32,
+    /// Samples the tip rests before the current pass's first position.
+    lead_in: u32,
     phase_per_sample: f32,
     pixels_per_angstrom: f32,
     pitch: f32,
@@ -139,7 +172,8 @@ impl ScanGenerator {
     /// A raster sampled every `ts` s, at its first sample. Errors name the
     /// field: `scan.length` (1e-3 … 1e7 Å), `scan.pixels`, `scan.lines`
     /// (≥ 1), `scan.pass_time` (at least one sample per pixel and two per
-    /// pass, at most 2³¹ samples), `scan.speed_variation` (0 … 0.9), `ts`
+    /// pass, at most 2³¹ samples), `scan.speed_variation` (0 … 0.9),
+    /// `scan.repeats` (1 … 16), `scan.dwell_time` (0 … 3600 s), `ts`
     /// (10 µs … 1 s).
     pub fn new(params: ScanParams, ts: f32) -> Result<Self, ParamError> {
         ParamError::check("ts", ts, 1e-5, 1.0)?;
@@ -147,6 +181,8 @@ impl ScanGenerator {
         ParamError::check("scan.pixels", f32::from(params.pixels), 1.0, 65535.0)?;
         ParamError::check("scan.lines", f32::from(params.lines), 1.0, 65535.0)?;
         ParamError::check("scan.speed_variation", params.speed_variation, 0.0, 0.9)?;
+        ParamError::check("scan.repeats", f32::from(params.repeats), 1.0, 16.0)?;
+        ParamError::check("scan.dwell_time", params.dwell_time, 0.0, 3600.0)?;
         let samples = f64::from(params.pass_time) / f64::from(ts);
         let least = f64::from(params.pixels).max(2.0);
         if !(samples.is_finite() && (least..=2_147_483_648.0).contains(&samples)) {
@@ -158,10 +194,14 @@ impl ScanGenerator {
             ));
         }
         let samples_per_pass = round_half_up(samples) as u32;
+        // ≤ 3600 s / 10 µs = 3.6e8 samples: fits a u32.
+        let dwell_samples = round_half_up(f64::from(params.dwell_time) / f64::from(ts)) as u32;
         let mut g = Self {
             params,
             ts,
             samples_per_pass,
+            dwell_samples,
+            lead_in: 0,
             phase_per_sample: 1.0 / samples_per_pass as f32,
             pixels_per_angstrom: pixels_per_angstrom(params.pixels, params.length),
             pitch: params.pitch(),
@@ -201,14 +241,34 @@ impl ScanGenerator {
         self.samples_per_pass
     }
 
-    /// Passes per frame, `2·lines`.
-    pub fn passes(&self) -> u32 {
-        2 * u32::from(self.params.lines)
+    /// Samples of a rest before a forward pass, `round(dwell_time / ts)`.
+    pub fn dwell_samples(&self) -> u32 {
+        self.dwell_samples
     }
 
-    /// Samples per frame.
+    /// Passes per frame, `2·repeats·lines`.
+    pub fn passes(&self) -> u32 {
+        2 * u32::from(self.params.repeats) * u32::from(self.params.lines)
+    }
+
+    /// Passes per line, `2·repeats`.
+    pub fn passes_per_line(&self) -> u32 {
+        2 * u32::from(self.params.repeats)
+    }
+
+    /// Samples per frame: every pass, and a rest before every forward pass
+    /// but the first.
     pub fn samples_per_frame(&self) -> u64 {
-        u64::from(self.passes()) * u64::from(self.samples_per_pass)
+        let passes = self.passes();
+        u64::from(passes) * u64::from(self.samples_per_pass)
+            + u64::from(passes / 2 - 1) * u64::from(self.dwell_samples)
+    }
+
+    /// The sample index in the frame of pass `pass`'s first position (after
+    /// its rest): `pass·samples_per_pass + ⌊pass/2⌋·dwell_samples`.
+    pub fn first_position_sample(&self, pass: u32) -> u64 {
+        u64::from(pass) * u64::from(self.samples_per_pass)
+            + u64::from(pass / 2) * u64::from(self.dwell_samples)
     }
 
     /// Whether the frame is complete.
@@ -221,7 +281,8 @@ impl ScanGenerator {
     /// follows it.
     pub fn at_frame_end(&self) -> bool {
         self.point.finished
-            || (self.pass + 1 >= self.passes() && self.k + 1 >= self.samples_per_pass)
+            || (self.pass + 1 >= self.passes()
+                && self.k + 1 >= self.lead_in + self.samples_per_pass)
     }
 
     /// Back to the first sample of the frame.
@@ -240,7 +301,7 @@ impl ScanGenerator {
             return;
         }
         self.k += 1;
-        if self.k >= self.samples_per_pass {
+        if self.k >= self.lead_in + self.samples_per_pass {
             if self.pass + 1 >= self.passes() {
                 // The frame is complete: the tip stays at the last sample.
                 self.pass = self.passes();
@@ -252,11 +313,13 @@ impl ScanGenerator {
             self.pass += 1;
             self.begin_pass(self.pass);
         }
-        self.place(self.k);
+        // At rest before the pass, the tip stays at its first position.
+        self.place(self.k.saturating_sub(self.lead_in));
     }
 
     /// The parts of the point that change at a turn.
     fn begin_pass(&mut self, pass: u32) {
+        let per_line = self.passes_per_line();
         let p = &mut self.point;
         p.pass = pass;
         p.direction = if pass % 2 == 0 {
@@ -264,8 +327,13 @@ impl ScanGenerator {
         } else {
             Direction::Backward
         };
-        p.py = (pass / 2).min(u32::from(self.params.lines) - 1) as u16;
+        p.py = (pass / per_line).min(u32::from(self.params.lines) - 1) as u16;
         p.y = (f32::from(p.py) + 0.5) * self.pitch;
+        self.lead_in = if pass % 2 == 0 && pass > 0 {
+            self.dwell_samples
+        } else {
+            0
+        };
     }
 
     /// The position of sample `k` of the current pass.
@@ -396,6 +464,86 @@ mod tests {
         assert_eq!(s.point(), last);
         s.restart();
         assert_eq!(s.point(), points[0]);
+    }
+
+    #[test]
+    fn repeated_lines_rest_at_the_line_start_before_each_forward_pass() {
+        // 2 lines scanned twice, 40 samples per pass, a rest of 7 samples.
+        let params = ScanParams {
+            repeats: 2,
+            dwell_time: 7.0 * TS,
+            ..ScanParams::new(100.0, 10, 2, 0.2)
+        };
+        let mut s = ScanGenerator::new(params, TS).unwrap();
+        assert_eq!(
+            (s.passes(), s.passes_per_line(), s.dwell_samples()),
+            (8, 4, 7)
+        );
+        // 8 passes and a rest before each of the forward passes 2, 4, 6.
+        assert_eq!(s.samples_per_frame(), 8 * 40 + 3 * 7);
+        let mut points = Vec::new();
+        while !s.is_finished() {
+            points.push(s.point());
+            s.advance();
+        }
+        assert_eq!(points.len() as u64, s.samples_per_frame());
+        let plain = scan(10, 4, 0.2);
+        for pass in 0..8u32 {
+            let first = s.first_position_sample(pass) as usize;
+            let rest = if pass % 2 == 0 && pass > 0 { 7 } else { 0 };
+            // The rest: the tip at the pass's first position, on its line.
+            for p in &points[first - rest..first] {
+                assert_eq!((p.pass, p.sample_in_pass), (pass, 0));
+                assert_eq!(p.x, points[first].x);
+                // …which is where the backward pass before it ended.
+                assert!((p.x - points[first - rest - 1].x).abs() < 1e-4);
+            }
+            // Then the positions of an ordinary pass, on line pass / 4.
+            for k in 0..40 {
+                let p = points[first + k];
+                assert_eq!((p.pass, p.sample_in_pass), (pass, k as u32));
+                assert_eq!(p.py, (pass / 4) as u16);
+                let direction = if pass % 2 == 0 {
+                    Direction::Forward
+                } else {
+                    Direction::Backward
+                };
+                assert_eq!(p.direction, direction);
+                let reference = points_of(plain, pass % 2, k);
+                assert_eq!((p.x, p.px), (reference.x, reference.px));
+            }
+        }
+        let bad = |p: ScanParams| ScanGenerator::new(p, TS).unwrap_err().field;
+        assert_eq!(
+            bad(ScanParams {
+                repeats: 0,
+                ..params
+            }),
+            "scan.repeats"
+        );
+        assert_eq!(
+            bad(ScanParams {
+                repeats: 17,
+                ..params
+            }),
+            "scan.repeats"
+        );
+        let dwell = |d: f32| ScanParams {
+            dwell_time: d,
+            ..params
+        };
+        assert_eq!(bad(dwell(-1.0)), "scan.dwell_time");
+        assert_eq!(bad(dwell(f32::NAN)), "scan.dwell_time");
+        assert_eq!(bad(dwell(1e5)), "scan.dwell_time");
+    }
+
+    /// Sample `k` of the first pass in direction `parity` (0 forward) of
+    /// an ordinary raster.
+    fn points_of(mut s: ScanGenerator, parity: u32, k: usize) -> ScanPoint {
+        for _ in 0..(parity as usize * 40 + k) {
+            s.advance();
+        }
+        s.point()
     }
 
     #[test]

@@ -1093,10 +1093,185 @@ proptest! {
                     }
                 }
                 Mode::Running => writes_in_this_hold = 0,
+                // No second dip here.
+                Mode::Switching => prop_assert!(false, "switching without a second dip"),
             }
             if r.mode == Mode::Running {
                 prop_assert!(r.faults.is_clear());
             }
         }
     }
+}
+
+// ---- an interleaved scan of both dips ------------------------------------
+
+/// The tracker on `dip` over a 16-pixel line of 100 Å, clamped to the ±5 V
+/// test window.
+fn tracker_on(dip: Dip) -> ControllerParams {
+    ControllerParams {
+        dip,
+        ..params(
+            FeedbackParams::Tracker(sqdm_core::TrackerParams::adaptive(dip, TS)),
+            limits(-5.0, 5.0),
+        )
+    }
+}
+
+/// A noise-free microscope scanning each of `lines` lines twice (2 s per
+/// pass), resting `dwell` s at the line's start before each forward pass.
+fn repeated(lines: u16, dwell: f32, vb0: f32) -> PlantFrontEnd<ConstantMap> {
+    let scan = ScanParams {
+        repeats: 2,
+        dwell_time: dwell,
+        ..ScanParams::new(100.0, 16, lines, 2.0)
+    };
+    let plant = PlantParams {
+        noise_sigma: 0.0,
+        ..PlantParams::paper()
+    };
+    let map = ConstantMap(SpectrumParams::paper_positions());
+    let generator = ScanGenerator::new(scan, TS).unwrap();
+    PlantFrontEnd::new(&plant, 7, vb0, generator, map, window()).unwrap()
+}
+
+fn start_bias(p: &ControllerParams) -> f32 {
+    p.operating_point(&Spectrum::paper(), SpectrumParams::paper_positions())
+        .unwrap()
+        .bias
+}
+
+#[test]
+fn an_interleaved_scan_switches_dips_at_the_line_start_and_resumes_bumplessly() {
+    let (neg, pos) = (tracker_on(Dip::Negative), tracker_on(Dip::Positive));
+    let (vb_neg, vb_pos) = (start_bias(&neg), start_bias(&pos));
+    // The ramp across the dips at 5 V/s takes 1.12 s; 1 s to settle (ten
+    // time constants of the 10 s⁻¹ PLL).
+    let settle = 200;
+    let dwell = 2.3;
+    let lines = 4;
+    let mut fe = repeated(lines, dwell, vb_neg);
+    let mut l = SampleLoop::<f32, N>::interleaved(
+        build(&neg),
+        build(&pos),
+        vb_neg,
+        vb_pos,
+        settle,
+        config(),
+    )
+    .unwrap();
+    l.set_feedforward(true);
+    l.resume();
+    let step = 5.0 * TS;
+    let frame = fe.scan().samples_per_frame();
+    let (mut last_dac, mut was) = (vb_neg, Mode::Running);
+    let mut parked_bias = f32::NAN;
+    let mut switches = Vec::new();
+    for _ in 0..frame {
+        let pass_before = fe.scan().point().pass;
+        let r = l.tick(&mut fe, &mut NoDeadline);
+        if r.events.has(Events::DIP_SWITCH) {
+            // Never late: during the rest, or the backward pass's end.
+            assert!(!r.events.has(Events::PASS_START), "{r:?}");
+            assert_eq!(pass_before % 2, 1, "{r:?}");
+            switches.push((r.t, l.controller().params().dip));
+            parked_bias = l.state().vb();
+        }
+        if r.events.has(Events::PASS_START) {
+            // The pass count decides the dip: 4j, 4j+1 on V⁻, then V⁺.
+            let index = r.passes - 1;
+            let dip = if (index / 2) % 2 == 0 {
+                Dip::Negative
+            } else {
+                Dip::Positive
+            };
+            assert_eq!(l.controller().params().dip, dip, "pass {index}");
+            // The rest was long enough: the ramp and settling are over.
+            assert_eq!(r.mode, Mode::Running, "pass {index}");
+        }
+        if r.mode == Mode::Switching || was == Mode::Switching {
+            // The ramp moves at most the slew rate per sample.
+            assert!(
+                (r.vb_mod - last_dac).abs() <= step * 1.0001,
+                "{} → {}",
+                last_dac,
+                r.vb_mod
+            );
+        }
+        if was == Mode::Switching && r.mode == Mode::Running {
+            // Bumpless: the incoming controller steps on from the bias it
+            // was parked at (the tracker has no dither).
+            assert!(r.events.has(Events::STEPPED));
+            // Ten PLL time constants: the transient is down by e⁻¹⁰ (a
+            // 0.3 s settle leaves 7 mV, 0.5 s 0.8 mV, 1 s 5 µV).
+            assert!(
+                (r.vb - parked_bias).abs() < 5e-5,
+                "{} vs {}",
+                r.vb,
+                parked_bias
+            );
+        }
+        last_dac = r.vb_mod;
+        was = r.mode;
+    }
+    // One switch after each dip's backward pass, the frame's last too (the
+    // loop cannot know the frame ends: back on V⁻, where a next one starts).
+    assert_eq!(switches.len(), 2 * usize::from(lines));
+    assert_eq!(l.counters().dip_switches, 2 * u32::from(lines));
+    assert_eq!(l.counters().passes, 4 * u32::from(lines));
+    let dips: Vec<Dip> = switches.iter().map(|s| s.1).collect();
+    assert!(dips.iter().enumerate().all(|(i, d)| *d
+        == if i % 2 == 0 {
+            Dip::Positive
+        } else {
+            Dip::Negative
+        }));
+    // Each dip's tracker ends on its dip: its bias and its parked partner's
+    // are the operating points of a settled loop (noise-free, constant map).
+    let (other, other_state) = l.parked().unwrap();
+    assert_eq!(other.params().dip, Dip::Positive);
+    assert!((l.vb() - vb_neg).abs() < 2e-3, "V⁻ at {}", l.vb());
+    assert!(
+        (other_state.vb() - vb_pos).abs() < 2e-3,
+        "V⁺ at {}",
+        other_state.vb()
+    );
+}
+
+#[test]
+fn an_interleaved_scan_without_a_rest_switches_at_the_turn_and_refuses_bad_pairs() {
+    let (neg, pos) = (tracker_on(Dip::Negative), tracker_on(Dip::Positive));
+    let (vb_neg, vb_pos) = (start_bias(&neg), start_bias(&pos));
+    let mut fe = repeated(2, 0.0, vb_neg);
+    let mut l =
+        SampleLoop::<f32, N>::interleaved(build(&neg), build(&pos), vb_neg, vb_pos, 20, config())
+            .unwrap();
+    l.resume();
+    let mut dips_at_turns = Vec::new();
+    for _ in 0..fe.scan().samples_per_frame() {
+        let r = l.tick(&mut fe, &mut NoDeadline);
+        if r.events.has(Events::PASS_START) {
+            dips_at_turns.push(l.controller().params().dip);
+        }
+    }
+    // Without a rest the backward pass still reaches the line's start (the
+    // switch comes there), and the pass count keeps the dips in step.
+    use Dip::{Negative as M, Positive as P};
+    assert_eq!(dips_at_turns, [M, M, P, P, M, M, P, P]);
+    assert_eq!(l.counters().dip_switches, 4);
+    let same =
+        SampleLoop::<f32, N>::interleaved(build(&neg), build(&neg), vb_neg, vb_neg, 0, config());
+    assert_eq!(same.unwrap_err(), ConfigError::InterleavedSameDip);
+    let coarse = ControllerParams {
+        feedforward: FeedforwardParams::per_pixel(100.0, 10, 7),
+        ..pos
+    };
+    let differs =
+        SampleLoop::<f32, N>::interleaved(build(&neg), build(&coarse), vb_neg, vb_pos, 0, config());
+    assert_eq!(differs.unwrap_err(), ConfigError::InterleavedLayoutDiffers);
+    let outside =
+        SampleLoop::<f32, N>::interleaved(build(&neg), build(&pos), vb_neg, 6.0, 0, config());
+    assert!(matches!(
+        outside.unwrap_err(),
+        ConfigError::BiasOutsideClamp { .. }
+    ));
 }

@@ -407,6 +407,9 @@ impl StateCode {
     /// Running, the re-acquisition's whole range searched in vain
     /// (`BoardStatus::dip_lost`). Added in protocol version 4.
     pub const DIP_LOST: u8 = 5;
+    /// An interleaved scan moving the bias to the other dip
+    /// ([`Mode::Switching`]). Added in protocol version 6.
+    pub const SWITCHING: u8 = 6;
 
     /// The code of a tick: [`Self::of`], and [`Self::RECOVERING`] or
     /// [`Self::DIP_LOST`] for a running loop whose law flagged the sample.
@@ -432,6 +435,7 @@ impl StateCode {
             Mode::Idle => Self::IDLE,
             Mode::Running => Self::RUNNING,
             Mode::SafeHold(_) => Self::HOLD,
+            Mode::Switching => Self::SWITCHING,
         }
     }
 }
@@ -651,6 +655,12 @@ pub enum WireError {
     /// This board arms only on a spectrum model the host pushed (a fitted
     /// one: the paper's Tab. I is no background for a real instrument).
     ModelRequired,
+    /// An interleaved scan's two controllers are for the same dip. Added
+    /// in protocol version 6.
+    InterleavedSameDip,
+    /// An interleaved scan's two controllers bin their lines differently.
+    /// Added in protocol version 6.
+    InterleavedLayoutDiffers,
 }
 
 impl From<ParamError> for WireError {
@@ -686,6 +696,8 @@ impl From<ConfigError> for WireError {
             ConfigError::SamplePeriodChanged { active, new } => {
                 WireError::SamplePeriodChanged { active, new }
             }
+            ConfigError::InterleavedSameDip => WireError::InterleavedSameDip,
+            ConfigError::InterleavedLayoutDiffers => WireError::InterleavedLayoutDiffers,
         }
     }
 }
@@ -756,6 +768,12 @@ impl core::fmt::Display for WireError {
                 f,
                 "this board needs a fitted spectrum model before it arms: push one (sqdm ctl set-model FILE, or sqdm ctl lock)"
             ),
+            WireError::InterleavedSameDip => {
+                write!(f, "{}", ConfigError::InterleavedSameDip)
+            }
+            WireError::InterleavedLayoutDiffers => {
+                write!(f, "{}", ConfigError::InterleavedLayoutDiffers)
+            }
         }
     }
 }
@@ -941,6 +959,7 @@ mod tests {
             passes: u32::MAX,
             holds: u32::MAX,
             swaps: u32::MAX,
+            dip_switches: u32::MAX,
         };
         let link = LinkCounters {
             requests: u32::MAX,

@@ -16,7 +16,7 @@ use crate::sim::experiments::{run_experiment, Experiment};
 use crate::sim::image::ImageSource;
 use crate::sim::map::Interpolation;
 use crate::sim::output::{table, write_outcome, write_report};
-use crate::sim::run::{simulate, Numeric, SimConfig};
+use crate::sim::run::{simulate, Numeric, ScanOrder, SimConfig};
 use crate::sim::sample::BuiltIn;
 use crate::sim::scan::{ScanSetup, FF_CAPACITY};
 use crate::sim::SimError;
@@ -179,6 +179,13 @@ pub struct SimulateArgs {
     /// at the middle of each line, Φ* against the V⁻ scan's.
     #[arg(long, value_name = "VX,VY", value_parser = crate::cli::parse_drift, allow_hyphen_values = true)]
     drift: Option<sqdm_hal::emulation::Drift>,
+    /// How the two dip maps are scanned: sequential (all of V⁻, then all
+    /// of V⁺, --scan-time each) or interleaved (every line forward and
+    /// backward on V⁻, then on V⁺, before the next line: one frame in
+    /// twice --scan-time, the rests for the dip switches at the line starts
+    /// included, so each pass is shorter). Interleaved needs --dip both.
+    #[arg(long, default_value = "sequential", value_parser = choice::<ScanOrder>(&ScanOrder::NAMES))]
+    scan_order: ScanOrder,
     /// What the tracker images: the bias, or its model-based dip estimate.
     #[arg(long, default_value = "bias", value_parser = choice::<ImageSource>(&ImageSource::NAMES))]
     image: ImageSource,
@@ -501,6 +508,10 @@ pub fn simulate_config(a: &SimulateArgs) -> Result<SimConfig, SimError> {
         Which::Pos => vec![Dip::Positive],
         Which::Both => vec![Dip::Negative, Dip::Positive],
     };
+    cfg.scan_order = a.scan_order;
+    if cfg.scan_order == ScanOrder::Interleaved && cfg.dips.len() != 2 {
+        cfg.check_interleaved()?;
+    }
     check_timing(&cfg)?;
     let mut given = None;
     cfg.params = match a.params.as_str() {
@@ -552,6 +563,12 @@ pub fn simulate_config(a: &SimulateArgs) -> Result<SimConfig, SimError> {
                 }
             ));
         }
+    }
+    // The rests of an interleaved scan follow from the model and the slew
+    // limit the parameters give.
+    if cfg.scan_order == ScanOrder::Interleaved {
+        cfg.check_interleaved()?;
+        check_timing(&cfg)?;
     }
     let runs = (cfg.dips.len() * cfg.laws.len()) as f64;
     let estimate = cfg.total_samples() as f64 * bounds::SECONDS_PER_SAMPLE

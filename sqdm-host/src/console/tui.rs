@@ -396,6 +396,7 @@ impl Console {
             let (mode, color) = match s.mode {
                 Mode::Idle => ("IDLE".to_string(), Color::Gray),
                 Mode::Running => ("RUNNING".to_string(), Color::Green),
+                Mode::Switching => ("SWITCHING DIP".to_string(), Color::Yellow),
                 Mode::SafeHold(r) => (format!("HOLD ({r:?})"), Color::Red),
             };
             let sweeping = matches!(s.sweep.state, sqdm_hal::protocol::SweepState::Running);

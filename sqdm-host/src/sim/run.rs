@@ -6,7 +6,7 @@ use super::image::{dip_image, ImageBasis, ImageSource};
 use super::map::{DipGrid, Interpolation};
 use super::metrics::{error_map, error_stats, ErrorStats};
 use super::sample::Sample;
-use super::scan::{minima, run_scan, DipScan, Microscope, RunOptions, ScanSetup, TraceSpec};
+use super::scan::{minima, run_scans, DipScan, Microscope, RunOptions, ScanSetup, TraceSpec};
 use super::SimError;
 use crate::io::Map2;
 use crate::params::ParamSet;
@@ -45,6 +45,48 @@ impl std::str::FromStr for Numeric {
         }
     }
 }
+
+/// How the two dip maps are scanned.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum ScanOrder {
+    /// One frame per dip: all of V⁻, then all of V⁺ (the paper's
+    /// procedure), each in the scan time.
+    #[default]
+    Sequential,
+    /// One frame of both: every line forward and backward on V⁻, then on
+    /// V⁺, before the slow axis steps, the loop switching dips at the
+    /// line's start while the tip rests there; in twice the scan time,
+    /// rests included (so each pass is shorter than a sequential one).
+    Interleaved,
+}
+
+impl ScanOrder {
+    /// The names, as the command line takes them.
+    pub const NAMES: [&'static str; 2] = ["sequential", "interleaved"];
+}
+
+impl std::str::FromStr for ScanOrder {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "sequential" => Ok(Self::Sequential),
+            "interleaved" => Ok(Self::Interleaved),
+            _ => Err(format!("{s:?}: use sequential or interleaved")),
+        }
+    }
+}
+
+/// PLL time constants an interleaved scan waits after the ramp to a dip:
+/// the transient of the dip switch is then down by e⁻¹⁰ (measured on the
+/// emulated microscope: 0.3 s at the paper's 10 s⁻¹ PLL leave a 7 mV bump
+/// in the resumed bias, 0.5 s 0.8 mV, 1 s 5 µV; sqdm-hal's
+/// `an_interleaved_scan_switches_dips_at_the_line_start_and_resumes_bumplessly`).
+pub const SWITCH_SETTLE_TIME_CONSTANTS: f64 = 10.0;
+
+/// The rest at the line's start covers the ramp between the dips this
+/// many times over (the dips move with the sample's potential).
+pub const SWITCH_RAMP_MARGIN: f64 = 1.2;
 
 /// Everything one simulation needs.
 #[derive(Clone, Debug)]
@@ -86,6 +128,8 @@ pub struct SimConfig {
     /// The sample's drift under the tip (velocity; V⁻ is scanned first,
     /// V⁺ right after it: [`Microscope::drift_start`]).
     pub drift: Drift,
+    /// Both dip maps one after the other, or interleaved line by line.
+    pub scan_order: ScanOrder,
 }
 
 impl SimConfig {
@@ -110,6 +154,7 @@ impl SimConfig {
             image_source: ImageSource::Bias,
             controller_model: None,
             drift: Drift::NONE,
+            scan_order: ScanOrder::Sequential,
         }
     }
 
@@ -128,9 +173,36 @@ impl SimConfig {
         self.sample.v_neg.x_real_m() * 1e10
     }
 
-    /// Time per pass (one direction of one line), s.
+    /// Time per pass (one direction of one line), s: sequential, a dip
+    /// map's scan time over its `2·lines` passes; interleaved, twice that
+    /// time less the `2·lines − 1` rests over the frame's `4·lines` passes.
     pub fn pass_time_s(&self) -> f64 {
-        self.scan_time_s / (2.0 * self.lines() as f64)
+        let lines = self.lines() as f64;
+        match self.scan_order {
+            ScanOrder::Sequential => self.scan_time_s / (2.0 * lines),
+            ScanOrder::Interleaved => {
+                (2.0 * self.scan_time_s - (2.0 * lines - 1.0) * self.dwell_s()) / (4.0 * lines)
+            }
+        }
+    }
+
+    /// The PLL settling time of a dip switch, s
+    /// ([`SWITCH_SETTLE_TIME_CONSTANTS`] of the microscope's PLL).
+    pub fn switch_settle_s(&self) -> f64 {
+        SWITCH_SETTLE_TIME_CONSTANTS / f64::from(self.plant.pll_omega)
+    }
+
+    /// The rest at the line's start before each forward pass of an
+    /// interleaved scan, s: the ramp between the model's dips at the slew
+    /// limit ([`SWITCH_RAMP_MARGIN`] over) and the settling; 0 when
+    /// sequential.
+    pub fn dwell_s(&self) -> f64 {
+        if self.scan_order == ScanOrder::Sequential {
+            return 0.0;
+        }
+        let dips = self.model().dips;
+        let gap = f64::from(dips.v_pos - dips.v_neg).abs();
+        SWITCH_RAMP_MARGIN * gap / f64::from(self.params.limits.slew_rate) + self.switch_settle_s()
     }
 
     /// Mean fast-axis speed, Å/s.
@@ -145,6 +217,11 @@ impl SimConfig {
         };
         Ok(ScanParams {
             speed_variation: self.speed_variation as f32,
+            repeats: match self.scan_order {
+                ScanOrder::Sequential => 1,
+                ScanOrder::Interleaved => 2,
+            },
+            dwell_time: self.dwell_s() as f32,
             ..ScanParams::new(
                 self.size_angstrom() as f32,
                 n(self.pixels(), "pixels")?,
@@ -178,10 +255,60 @@ impl SimConfig {
         Ok(ScanSetup {
             microscope,
             controller,
+            second: None,
             model: self.model(),
             feedforward: self.feedforward,
             hysteresis: DEFAULT_HYSTERESIS_ANGSTROM,
         })
+    }
+
+    /// Checks that an interleaved scan can be run: both dips, and passes
+    /// left after the rests.
+    pub fn check_interleaved(&self) -> Result<(), SimError> {
+        if self.dips.len() != 2 {
+            return Err(SimError::Invalid(
+                "--scan-order interleaved scans both dips in one frame: drop --dip (or use --scan-order sequential)".into(),
+            ));
+        }
+        let lines = self.lines() as f64;
+        let rests = (2.0 * lines - 1.0) * self.dwell_s();
+        // One sample per pixel and pass at least, after the rests.
+        let least = self.pixels().max(2) as f64;
+        let per_pass = self.pass_time_s() / self.ts;
+        if per_pass.is_nan() || per_pass < least - 0.5 {
+            let needed = (4.0 * lines * least * self.ts + rests) / 2.0;
+            return Err(SimError::Invalid(format!(
+                "--scan-order interleaved: the {} rests of {:.2} s at the line starts (the ramp \
+                 between the dips at {} V/s and {:.2} s for the PLL to settle) take {:.0} s of the \
+                 {:.0} s of both maps, leaving fewer samples per pass than pixels: give \
+                 --scan-time ≥ {:.0}s",
+                2 * self.lines() - 1,
+                self.dwell_s(),
+                self.params.limits.slew_rate,
+                self.switch_settle_s(),
+                rests,
+                2.0 * self.scan_time_s,
+                needed.ceil()
+            )));
+        }
+        Ok(())
+    }
+
+    /// The interleaved scan of both dips with law `law`: V⁻ first on every
+    /// line, V⁺ second.
+    pub fn interleaved_setup(&self, law: &str) -> Result<ScanSetup, SimError> {
+        if self.scan_order != ScanOrder::Interleaved {
+            return Err(SimError::Invalid(
+                "interleaved_setup of a sequential scan".into(),
+            ));
+        }
+        let mut setup = self.setup(Dip::Negative, law)?;
+        let second = self.setup(Dip::Positive, law)?;
+        setup.second = Some(super::scan::SecondDip {
+            controller: second.controller,
+            settle_samples: (self.switch_settle_s() / self.ts).round() as u32,
+        });
+        Ok(setup)
     }
 
     /// The emulated microscope every scan of `self` runs on.
@@ -210,7 +337,14 @@ impl SimConfig {
     /// Total samples of all runs (for progress bars).
     pub fn total_samples(&self) -> u64 {
         let spp = (self.pass_time_s() / self.ts).round().max(1.0) as u64;
-        2 * spp * self.lines() as u64 * (self.dips.len() * self.laws.len()) as u64
+        let per_line = 2 * spp * self.dips.len() as u64;
+        let rests = match self.scan_order {
+            ScanOrder::Sequential => 0,
+            ScanOrder::Interleaved => {
+                (2 * self.lines() as u64 - 1) * (self.dwell_s() / self.ts).round() as u64
+            }
+        };
+        (per_line * self.lines() as u64 + rests) * self.laws.len() as u64
     }
 }
 
@@ -365,23 +499,32 @@ impl SimOutcome {
 /// sees it (with drift: moved by the drift at each line's middle, the V⁺
 /// scan after the V⁻ one, [`Microscope::seen_dips`]).
 pub fn truth(cfg: &SimConfig, dip: Dip) -> Result<Map2, SimError> {
-    if cfg.drift.is_still() {
-        return truth_from(cfg, dip, 0.0);
-    }
-    truth_from(cfg, dip, cfg.microscope()?.drift_start(dip)?)
-}
-
-/// [`truth`] of `dip` on the sample as a scan whose drift clock starts at
-/// `t0` s sees it: `t0 = 0` is the V⁻ scan's frame, the one a registered
-/// Φ* is in.
-pub fn truth_from(cfg: &SimConfig, dip: Dip, t0: f64) -> Result<Map2, SimError> {
-    let spectrum = Spectrum::new(cfg.plant.spectrum)?;
     let dips = if cfg.drift.is_still() {
         cfg.sample.dip_positions()
     } else {
-        cfg.microscope()?.seen_dips_from(t0)?
+        cfg.microscope()?.seen_dips(dip)?
     };
-    let reference = minima(&spectrum, dip, &dips)?;
+    truth_of(cfg, dip, &dips)
+}
+
+/// [`truth`] of `dip` on the sample as a scan whose drift clock starts at
+/// `t0` s sees it at the times of the first dip's passes: `t0 = 0` is the
+/// V⁻ scan's frame, the one a registered Φ* is in (and an interleaved
+/// scan's V⁻ passes).
+pub fn truth_from(cfg: &SimConfig, dip: Dip, t0: f64) -> Result<Map2, SimError> {
+    let dips = if cfg.drift.is_still() {
+        cfg.sample.dip_positions()
+    } else {
+        cfg.microscope()?.seen_dips_from(t0, 0)?
+    };
+    truth_of(cfg, dip, &dips)
+}
+
+/// The spectrum minima of `dip` over `dips` (row-major) as a map of the
+/// sample's shape.
+fn truth_of(cfg: &SimConfig, dip: Dip, dips: &[sqdm_core::DipPositions]) -> Result<Map2, SimError> {
+    let spectrum = Spectrum::new(cfg.plant.spectrum)?;
+    let reference = minima(&spectrum, dip, dips)?;
     let (w, h) = cfg.sample.v_neg.shape();
     Map2::new(
         w,
@@ -400,26 +543,73 @@ pub fn run_dip(
     law: &'static str,
     progress: &(dyn Fn(u64) + Sync),
 ) -> Result<DipResult, SimError> {
+    let setup = cfg.setup(dip, law)?;
+    let mut results = run_setup(cfg, &setup, law, progress)?;
+    results
+        .pop()
+        .ok_or_else(|| SimError::Invalid("no scan".into()))
+}
+
+/// Scans both dip maps with one law in one interleaved frame (V⁻, V⁺).
+pub fn run_interleaved(
+    cfg: &SimConfig,
+    law: &'static str,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<Vec<DipResult>, SimError> {
+    let setup = cfg.interleaved_setup(law)?;
+    run_setup(cfg, &setup, law, progress)
+}
+
+/// Runs the scan `setup` describes (one dip, or both interleaved) and
+/// images every dip it scanned.
+fn run_setup(
+    cfg: &SimConfig,
+    setup: &ScanSetup,
+    law: &'static str,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<Vec<DipResult>, SimError> {
     // The truth (the plant's spectrum) judges the images; the controllers
     // only know the model they were given.
-    let reference = truth(cfg, dip)?;
-    let setup = cfg.setup(dip, law)?;
+    let controllers = setup.controllers();
+    let references = controllers
+        .iter()
+        .map(|c| truth(cfg, c.dip))
+        .collect::<Result<Vec<_>, _>>()?;
+    let data: Vec<&[f64]> = references.iter().map(|r| r.data()).collect();
     let opts = RunOptions {
         trace: cfg.trace,
         kick: None,
         estimate: cfg.image_source == ImageSource::Estimate,
     };
-    let scan = match cfg.numeric {
-        Numeric::F32 => run_scan::<f32>(&setup, reference.data(), &opts, false, progress)?,
-        Numeric::Fixed => {
-            run_scan::<sqdm_core::Fx>(&setup, reference.data(), &opts, false, progress)?
-        }
+    let scans = match cfg.numeric {
+        Numeric::F32 => run_scans::<f32>(setup, &data, &opts, false, progress)?,
+        Numeric::Fixed => run_scans::<sqdm_core::Fx>(setup, &data, &opts, false, progress)?,
     };
+    controllers
+        .into_iter()
+        .zip(scans)
+        .zip(references)
+        .map(|((controller, scan), reference)| {
+            dip_result(cfg, law, &controller, setup.model, scan, reference)
+        })
+        .collect()
+}
+
+/// The image and figures of one dip's scan.
+fn dip_result(
+    cfg: &SimConfig,
+    law: &'static str,
+    controller: &sqdm_core::ControllerParams,
+    model: SpectrumModel,
+    scan: DipScan,
+    reference: Map2,
+) -> Result<DipResult, SimError> {
+    let dip = controller.dip;
     let basis = ImageBasis {
         dip,
-        feedback: setup.controller.feedback,
+        feedback: controller.feedback,
         operating_point: scan.operating_point,
-        model: setup.model,
+        model,
     };
     let (map, backward) = dip_image(&scan.maps, scan.estimate.as_ref(), &basis, cfg.image_source)?;
     let input = match dip {
@@ -429,7 +619,7 @@ pub fn run_dip(
     let record = RunRecord {
         lost: scan.lost(),
         backward: Some(error_stats(&backward, &reference)),
-        feedback: Some(setup.controller.feedback),
+        feedback: Some(controller.feedback),
         operating_point: Some(scan.operating_point),
         longest_off_dip_samples: Some(scan.longest_off_dip),
         off_dip_fraction: Some(scan.off_dip_samples as f64 / scan.samples.max(1) as f64),
@@ -487,18 +677,33 @@ fn potential(
 /// images.
 pub fn simulate(cfg: &SimConfig, progress: &(dyn Fn(u64) + Sync)) -> Result<SimOutcome, SimError> {
     // Every run's set-up is checked before any runs.
-    let jobs: Vec<(Dip, &'static str)> = cfg
-        .laws
-        .iter()
-        .flat_map(|&l| cfg.dips.iter().map(move |&d| (d, l)))
-        .collect();
-    for &(d, l) in &jobs {
-        cfg.setup(d, l)?.validate()?;
-    }
-    let dips: Vec<DipResult> = jobs
-        .par_iter()
-        .map(|&(d, l)| run_dip(cfg, d, l, progress))
-        .collect::<Result<_, _>>()?;
+    let dips: Vec<DipResult> = match cfg.scan_order {
+        ScanOrder::Sequential => {
+            let jobs: Vec<(Dip, &'static str)> = cfg
+                .laws
+                .iter()
+                .flat_map(|&l| cfg.dips.iter().map(move |&d| (d, l)))
+                .collect();
+            for &(d, l) in &jobs {
+                cfg.setup(d, l)?.validate()?;
+            }
+            jobs.par_iter()
+                .map(|&(d, l)| run_dip(cfg, d, l, progress))
+                .collect::<Result<_, _>>()?
+        }
+        ScanOrder::Interleaved => {
+            cfg.check_interleaved()?;
+            for &l in &cfg.laws {
+                cfg.interleaved_setup(l)?.validate()?;
+            }
+            let runs: Vec<Vec<DipResult>> = cfg
+                .laws
+                .par_iter()
+                .map(|&l| run_interleaved(cfg, l, progress))
+                .collect::<Result<_, _>>()?;
+            runs.into_iter().flatten().collect()
+        }
+    };
     let mut potentials = Vec::new();
     for &l in &cfg.laws {
         let find = |d: Dip| dips.iter().find(|r| r.dip == d && r.law == l);

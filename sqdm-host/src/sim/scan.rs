@@ -131,14 +131,27 @@ impl Microscope {
         }
     }
 
-    /// The sequential protocol's drift clock at the first sample of the
-    /// scan of `dip`, s: V⁻ is scanned first, from 0; V⁺ right after it,
-    /// from the V⁻ frame's duration (its samples × Ts: the V⁺ scan starts
-    /// where the V⁻ scan's time ended).
+    /// Whether the raster scans each line twice, once per dip (an
+    /// interleaved scan: V⁻ first on every line, then V⁺).
+    pub fn interleaved(&self) -> bool {
+        self.scan.repeats > 1
+    }
+
+    /// Which of a line's scans is of `dip`: 0, or 1 for V⁺ in an
+    /// interleaved scan.
+    fn repeat_of(&self, dip: Dip) -> u32 {
+        u32::from(self.interleaved() && dip == Dip::Positive)
+    }
+
+    /// The drift clock at the first sample of the scan of `dip`, s. In
+    /// the sequential protocol V⁻ is scanned first, from 0; V⁺ right
+    /// after it, from the V⁻ frame's duration (its samples × Ts: the V⁺
+    /// scan starts where the V⁻ scan's time ended). An interleaved scan is
+    /// one frame: 0 for both.
     pub fn drift_start(&self, dip: Dip) -> Result<f64, SimError> {
         Ok(match dip {
-            Dip::Negative => 0.0,
-            Dip::Positive => self.samples()? as f64 * f64::from(self.ts),
+            Dip::Positive if !self.interleaved() => self.samples()? as f64 * f64::from(self.ts),
+            Dip::Negative | Dip::Positive => 0.0,
         })
     }
 
@@ -147,25 +160,32 @@ impl Microscope {
     /// the drift at the middle of the pixel's line (the mean time of its
     /// forward and backward samples); without, the map itself.
     pub fn seen_dips(&self, dip: Dip) -> Result<Vec<sqdm_core::DipPositions>, SimError> {
-        self.seen_dips_from(self.drift_start(dip)?)
+        self.seen_dips_from(self.drift_start(dip)?, self.repeat_of(dip))
     }
 
     /// [`Self::seen_dips`] with the drift's clock at `t0` s at the scan's
-    /// first sample.
-    pub fn seen_dips_from(&self, t0: f64) -> Result<Vec<sqdm_core::DipPositions>, SimError> {
+    /// first sample, at the times of the `repeat`-th scan of each line
+    /// (0: the first; 1: V⁺ in an interleaved scan).
+    pub fn seen_dips_from(
+        &self,
+        t0: f64,
+        repeat: u32,
+    ) -> Result<Vec<sqdm_core::DipPositions>, SimError> {
         if self.drift.is_still() {
             return Ok(self.map.dips().to_vec());
         }
         let g = self.generator()?;
-        let pass_s = f64::from(g.samples_per_pass()) * f64::from(self.ts);
+        let spp = u64::from(g.samples_per_pass());
         let drift = self.drift.starting_at(t0);
         let pitch = self.scan.pitch();
         let mut point = g.point();
         let mut out = Vec::with_capacity(self.map.dips().len());
         for py in 0..self.scan.lines {
-            // Forward pass 2·py, backward 2·py + 1: their samples over a
-            // position average to the line's middle, (2·py + 1)·T_pass.
-            let t = (2.0 * f64::from(py) + 1.0) * pass_s;
+            // The forward and backward pass of this scan of the line: their
+            // samples over a position average to the end of the forward
+            // pass (the time between them).
+            let forward = 2 * (u32::from(py) * u32::from(self.scan.repeats) + repeat);
+            let t = (g.first_position_sample(forward) + spp) as f64 * f64::from(self.ts);
             for px in 0..self.scan.pixels {
                 point.px = px;
                 point.py = py;
@@ -183,13 +203,27 @@ impl Microscope {
     }
 }
 
+/// The second dip of an interleaved scan (V⁺, after V⁻ on every line).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SecondDip {
+    /// Its controller.
+    pub controller: ControllerParams,
+    /// Samples the loop holds the bias after the ramp to a dip, for the
+    /// PLL to settle ([`SampleLoop::interleaved`]).
+    pub settle_samples: u32,
+}
+
 /// Everything one dip-map scan is made of: the microscope and the loop.
 #[derive(Clone, Debug)]
 pub struct ScanSetup {
     /// The emulated microscope.
     pub microscope: Microscope,
-    /// The controller (its dip is the dip scanned).
+    /// The controller (its dip is the dip scanned; the first of an
+    /// interleaved scan).
     pub controller: ControllerParams,
+    /// The second dip of an interleaved scan (the microscope repeats each
+    /// line), or `None`.
+    pub second: Option<SecondDip>,
     /// The spectrum model the controller is built on.
     pub model: SpectrumModel,
     /// Feedforward switched on before the first sample.
@@ -222,6 +256,7 @@ impl ScanSetup {
                 drift: Drift::NONE,
             },
             controller,
+            second: None,
             model: SpectrumModel {
                 spectrum: plant.spectrum,
                 dips,
@@ -249,6 +284,13 @@ impl ScanSetup {
             .operating_point(&self.model.build()?, self.model.dips)?)
     }
 
+    /// The controllers of the scan, the first dip's first.
+    pub fn controllers(&self) -> Vec<ControllerParams> {
+        core::iter::once(self.controller)
+            .chain(self.second.map(|s| s.controller))
+            .collect()
+    }
+
     /// The microscope of the scanned dip at its first sample, the DAC at
     /// `vb0`.
     pub fn front_end(&self, vb0: f32) -> Result<PlantFrontEnd<DipGrid>, SimError> {
@@ -262,15 +304,30 @@ impl ScanSetup {
         Ok(LoopConfig::new(self.microscope.bias_window()?, detector))
     }
 
-    /// The loop at bias `vb0`, running, the feedforward as configured.
+    /// The loop at bias `vb0`, running, the feedforward as configured; an
+    /// interleaved scan's second dip parked at its operating point.
     pub fn sample_loop<T: Real, const N: usize>(
         &self,
         vb0: f32,
     ) -> Result<SampleLoop<T, N>, SimError> {
-        let controller =
-            sqdm_core::TwoDof::new(&self.controller, &self.model.build()?, self.model.dips, N)?;
-        let mut l = SampleLoop::new(controller, vb0, self.loop_config()?)
-            .map_err(|e| SimError::Invalid(e.to_string()))?;
+        let model = self.model.build()?;
+        let build = |c: &ControllerParams| sqdm_core::TwoDof::new(c, &model, self.model.dips, N);
+        let controller = build(&self.controller)?;
+        let l = match &self.second {
+            None => SampleLoop::new(controller, vb0, self.loop_config()?),
+            Some(second) => SampleLoop::interleaved(
+                controller,
+                build(&second.controller)?,
+                vb0,
+                second
+                    .controller
+                    .operating_point(&model, self.model.dips)?
+                    .bias,
+                second.settle_samples,
+                self.loop_config()?,
+            ),
+        };
+        let mut l = l.map_err(|e| SimError::Invalid(e.to_string()))?;
         l.set_feedforward(self.feedforward);
         l.resume();
         Ok(l)
@@ -432,20 +489,63 @@ impl Recording {
     }
 }
 
-/// A pass began: close the last one and start recording the new one (out
-/// of line: once per pass).
+/// What one dip of a scan accumulates: its recordings and statistics.
+struct DipTally {
+    vb: Recording,
+    estimate: Option<Recording>,
+    reference: Vec<f64>,
+    off_limit: f64,
+    recovered: Vec<bool>,
+    recovering_samples: u64,
+    off_dip: u64,
+    run: usize,
+    longest: usize,
+    samples: u64,
+}
+
+impl DipTally {
+    fn into_scan(
+        mut self,
+        operating_point: OperatingPoint,
+        samples_per_pass: usize,
+        trace: Vec<TracePoint>,
+        vb: Vec<f32>,
+    ) -> DipScan {
+        // No turn follows the last pass: close it, as the board does at
+        // the end of a frame.
+        self.vb.finish();
+        if let Some(e) = &mut self.estimate {
+            e.finish();
+        }
+        DipScan {
+            maps: self.vb.maps,
+            estimate: self.estimate.map(|e| e.maps),
+            operating_point,
+            recovered_pixels: self.recovered.iter().filter(|&&r| r).count(),
+            recovering_samples: self.recovering_samples,
+            trace,
+            longest_off_dip: self.longest,
+            samples_per_pass,
+            off_dip_samples: self.off_dip,
+            samples: self.samples,
+            vb,
+        }
+    }
+}
+
+/// A pass began: close the last one of its dip and start recording the
+/// new one (out of line: once per pass). `pass` is the dip's own pass
+/// index (`2·line` forward, `2·line + 1` backward).
 #[cold]
 #[inline(never)]
 fn begin_pass(
-    vb_rec: &mut Recording,
-    est_rec: &mut Option<Recording>,
-    passes: u32,
+    tally: &mut DipTally,
+    pass: u32,
     direction: sqdm_core::Direction,
     layout: &sqdm_core::FeedforwardParams,
 ) {
-    let pass = passes.saturating_sub(1);
-    vb_rec.begin(pass, direction, layout);
-    if let Some(e) = est_rec {
+    tally.vb.begin(pass, direction, layout);
+    if let Some(e) = &mut tally.estimate {
         e.begin(pass, direction, layout);
     }
 }
@@ -462,54 +562,99 @@ pub fn run_scan<T: Real>(
     keep_vb: bool,
     progress: &(dyn Fn(u64) + Sync),
 ) -> Result<DipScan, SimError> {
+    if setup.second.is_some() {
+        return Err(SimError::Invalid(
+            "an interleaved scan gives two dip maps: run it with run_scans".into(),
+        ));
+    }
+    let mut scans = run_scans::<T>(setup, &[reference], opts, keep_vb, progress)?;
+    scans
+        .pop()
+        .ok_or_else(|| SimError::Invalid("no scan".into()))
+}
+
+/// Scans the dip maps of `setup` (one, or both of an interleaved scan: the
+/// first dip's first) with the loop running on numeric type `T`: one frame
+/// of the one loop, its passes and statistics told apart by the dip the
+/// loop runs at each turn. `references` holds one per-pixel reference map
+/// per dip (see [`run_scan`]); the trace and `keep_vb` follow the loop
+/// through both dips.
+pub fn run_scans<T: Real>(
+    setup: &ScanSetup,
+    references: &[&[f64]],
+    opts: &RunOptions,
+    keep_vb: bool,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<Vec<DipScan>, SimError> {
     let m = &setup.microscope;
     let (w, h) = (usize::from(m.map.width()), usize::from(m.map.height()));
-    if reference.len() != w * h || usize::from(m.scan.pixels) != w || usize::from(m.scan.lines) != h
+    let controllers = setup.controllers();
+    if references.len() != controllers.len()
+        || references.iter().any(|r| r.len() != w * h)
+        || usize::from(m.scan.pixels) != w
+        || usize::from(m.scan.lines) != h
+        || m.interleaved() != (controllers.len() == 2)
     {
         return Err(SimError::Invalid(format!(
-            "scan of {}×{} px over a {w}×{h} map with {} references",
+            "scan of {}×{} px ({} per line) over a {w}×{h} map with {} dips and {} references",
             m.scan.pixels,
             m.scan.lines,
-            reference.len()
+            m.scan.repeats,
+            controllers.len(),
+            references.len()
         )));
     }
     let op = setup.operating_point()?;
     let vb0 = op.bias;
+    let model = setup.model.build()?;
+    let operating_points = controllers
+        .iter()
+        .map(|c| c.operating_point(&model, setup.model.dips))
+        .collect::<Result<Vec<_>, _>>()?;
     let mut fe = setup.front_end(vb0)?;
     let mut sl = setup.sample_loop::<T, FF_CAPACITY>(vb0)?;
     let layout = setup.controller.feedforward;
     let spp = fe.scan().samples_per_pass() as usize;
     let samples = fe.scan().samples_per_frame();
+    let repeats = u32::from(m.scan.repeats);
     let x_m = f64::from(m.scan.length) * 1e-10;
     let y_m = x_m * h as f64 / w as f64;
-    let mut vb_rec = Recording::new(PassMaps::new(w, h, x_m, y_m)?);
-    let mut est_rec = if opts.estimate {
-        Some(Recording::new(PassMaps::new(w, h, x_m, y_m)?))
-    } else {
-        None
-    };
+    let mut tallies = Vec::with_capacity(controllers.len());
+    for (c, r) in controllers.iter().zip(references) {
+        let maps = || PassMaps::new(w, h, x_m, y_m).map(Recording::new);
+        tallies.push(DipTally {
+            vb: maps()?,
+            estimate: if opts.estimate { Some(maps()?) } else { None },
+            reference: r.to_vec(),
+            off_limit: LOST_WIDTHS * m.plant.spectrum.width(c.dip) as f64,
+            recovered: vec![false; w * h],
+            recovering_samples: 0,
+            off_dip: 0,
+            run: 0,
+            longest: 0,
+            samples: 0,
+        });
+    }
+    let slot_of = |dip: Dip| usize::from(dip != controllers[0].dip);
+    let mut slot = 0usize;
 
-    let width = m.plant.spectrum.width(setup.dip()) as f64;
-    let off_limit = LOST_WIDTHS * width;
-    let mut recovered = vec![false; w * h];
-    let (mut recovering_samples, mut off_dip, mut run, mut longest) = (0u64, 0u64, 0usize, 0usize);
     let mut trace = Vec::new();
     let mut all_vb = Vec::with_capacity(if keep_vb { samples as usize } else { 0 });
     let kick_at = opts
         .kick
         .map(|(t, dv)| ((t / f64::from(m.ts)).round() as u64, dv));
-    let line = 2 * spp as u64;
-    let mut until_progress = line;
+    let chunk = 2 * spp as u64;
+    let mut until_progress = chunk;
     // The optional recordings, tested once per sample in the loop below
     // (a kick, a trace, every Vb, the estimate maps): a plain scan has none.
-    let extras = kick_at.is_some() || opts.trace.is_some() || keep_vb || est_rec.is_some();
+    let extras = kick_at.is_some() || opts.trace.is_some() || keep_vb || opts.estimate;
     // Samples to the next trace point (`n % every == 0`), counted down in
     // the trace branch: a `%` of the sample index there is turned into a
     // counter that runs every sample, traced or not.
     let mut trace_in = 0usize;
     let mut last_pixel = fe.pixel();
     let mut pixel = usize::from(last_pixel.1) * w + usize::from(last_pixel.0);
-    let mut reference_here = reference.get(pixel).copied().unwrap_or(f64::NAN);
+    let mut reference_here = tallies[0].reference.get(pixel).copied().unwrap_or(f64::NAN);
     for n in 0..samples {
         if extras {
             if let Some((at, dv)) = kick_at {
@@ -519,42 +664,59 @@ pub fn run_scan<T: Real>(
             }
         }
         let r = sl.tick(&mut fe, &mut NoDeadline);
-        if r.events.has(Events::PASS_START) {
-            let direction = sl
-                .detector()
-                .direction()
-                .unwrap_or(sqdm_core::Direction::Forward);
-            // (The report's fields, not a reference to it: that would keep
-            // the whole report in memory every sample.)
-            begin_pass(&mut vb_rec, &mut est_rec, r.passes, direction, &layout);
+        if r.events.0 & (Events::PASS_START | Events::DIP_SWITCH) != 0 {
+            // The dip the loop runs now (an interleaved scan's switch).
+            slot = slot_of(sl.controller().params().dip);
+            reference_here = tallies[slot]
+                .reference
+                .get(pixel)
+                .copied()
+                .unwrap_or(f64::NAN);
+            if r.events.has(Events::PASS_START) {
+                let direction = sl
+                    .detector()
+                    .direction()
+                    .unwrap_or(sqdm_core::Direction::Forward);
+                // The pass in the frame, and in its dip's map.
+                let pass = r.passes.saturating_sub(1);
+                let own = (pass / (2 * repeats)) * 2 + pass % 2;
+                begin_pass(&mut tallies[slot], own, direction, &layout);
+            }
         }
-        let recorded = r.events.has(Events::STEPPED) && !r.status.has(Status::HOLDING);
+        let tally = &mut tallies[slot];
+        let stepped = r.events.has(Events::STEPPED);
+        let recorded = stepped && !r.status.has(Status::HOLDING);
         if recorded {
-            vb_rec.recorder.record(r.x, r.y, r.vb);
+            tally.vb.recorder.record(r.x, r.y, r.vb);
         }
         // The pixel and its reference change every few samples only.
         let here = fe.pixel();
         if here != last_pixel {
             last_pixel = here;
             pixel = usize::from(here.1) * w + usize::from(here.0);
-            reference_here = reference.get(pixel).copied().unwrap_or(f64::NAN);
+            reference_here = tally.reference.get(pixel).copied().unwrap_or(f64::NAN);
         }
         let vb = f64::from(r.vb);
         if r.status.has(Status::RECOVERING) {
-            recovering_samples += 1;
-            if let Some(slot) = recovered.get_mut(pixel) {
-                *slot = true;
+            tally.recovering_samples += 1;
+            if let Some(p) = tally.recovered.get_mut(pixel) {
+                *p = true;
             }
         }
-        if (vb - reference_here).abs() > off_limit {
-            off_dip += 1;
-            run += 1;
-            longest = longest.max(run);
-        } else {
-            run = 0;
+        // A dip switch moves the bias between the dips on purpose: only
+        // the samples a controller steps are judged.
+        if stepped {
+            tally.samples += 1;
+            if (vb - reference_here).abs() > tally.off_limit {
+                tally.off_dip += 1;
+                tally.run += 1;
+                tally.longest = tally.longest.max(tally.run);
+            } else {
+                tally.run = 0;
+            }
         }
         if extras {
-            if let Some(e) = &mut est_rec {
+            if let Some(e) = &mut tally.estimate {
                 if recorded {
                     e.recorder.record(r.x, r.y, r.estimate);
                 }
@@ -579,29 +741,22 @@ pub fn run_scan<T: Real>(
         }
         until_progress -= 1;
         if until_progress == 0 {
-            until_progress = line;
-            progress(line);
+            until_progress = chunk;
+            progress(chunk);
         }
     }
-    // No turn follows the last pass: close it, as the board does at the
-    // end of a frame.
-    vb_rec.finish();
-    if let Some(e) = &mut est_rec {
-        e.finish();
+    progress(chunk - until_progress);
+    let mut scans = Vec::with_capacity(tallies.len());
+    for (i, (tally, op)) in tallies.into_iter().zip(operating_points).enumerate() {
+        // The trace and every Vb belong to the scan of the first dip.
+        let (trace, vb) = if i == 0 {
+            (std::mem::take(&mut trace), std::mem::take(&mut all_vb))
+        } else {
+            (Vec::new(), Vec::new())
+        };
+        scans.push(tally.into_scan(op, spp, trace, vb));
     }
-    Ok(DipScan {
-        maps: vb_rec.maps,
-        estimate: est_rec.map(|e| e.maps),
-        operating_point: op,
-        recovered_pixels: recovered.iter().filter(|&&r| r).count(),
-        recovering_samples,
-        trace,
-        longest_off_dip: longest,
-        samples_per_pass: spp,
-        off_dip_samples: off_dip,
-        samples,
-        vb: all_vb,
-    })
+    Ok(scans)
 }
 
 /// The per-pixel reference: the spectrum minimum next to `dip`.
