@@ -193,9 +193,10 @@ pub enum Mode {
 }
 
 impl Mode {
-    /// Whether the controller is being stepped.
+    /// Whether the loop runs: a controller is stepped, or an interleaved
+    /// scan is switching between its two ([`Mode::Switching`]).
     pub fn is_running(self) -> bool {
-        self == Mode::Running
+        matches!(self, Mode::Running | Mode::Switching)
     }
 
     /// Why the loop holds, if it does.
@@ -1192,7 +1193,31 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
     /// * otherwise everything is kept (integrator, the law's state).
     ///
     /// Works in every mode; a SafeHold stays until [`Self::resume`].
+    ///
+    /// In an interleaved scan `new` replaces the controller of its dip,
+    /// running or parked (a parked one is checked against its own bias);
+    /// its bins must stay those of the other dip
+    /// ([`ConfigError::InterleavedLayoutDiffers`]).
     pub fn swap(&mut self, new: TwoDof<T>) -> Result<SwapReport, ConfigError> {
+        if let Some(p) = &self.parked {
+            let (a, b) = (
+                &new.params().feedforward,
+                &p.controller.params().feedforward,
+            );
+            let same_bins = a.x_start.to_bits() == b.x_start.to_bits()
+                && a.x_end.to_bits() == b.x_end.to_bits()
+                && a.bins == b.bins;
+            if new.params().dip == p.controller.params().dip {
+                return self.swap_parked(new);
+            }
+            let c = &self.controller.params().feedforward;
+            let same_as_active = a.x_start.to_bits() == c.x_start.to_bits()
+                && a.x_end.to_bits() == c.x_end.to_bits()
+                && a.bins == c.bins;
+            if !(same_bins && same_as_active) {
+                return Err(ConfigError::InterleavedLayoutDiffers);
+            }
+        }
         let active = self.controller.params();
         let proposed = new.params();
         if active.ts.to_bits() != proposed.ts.to_bits() {
@@ -1227,6 +1252,51 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
         } else if law_changed {
             // The old law's state means nothing to the new one.
             self.state.restart_feedback();
+            report.feedback_restarted = true;
+        }
+        bump(&mut self.counters.swaps);
+        Ok(report)
+    }
+
+    /// [`Self::swap`] of the parked dip of an interleaved scan: the same
+    /// checks against its frozen bias, its state kept (its law's state
+    /// restarted if the law changed, its feedforward emptied if its source
+    /// changed); the bins must not change.
+    fn swap_parked(&mut self, new: TwoDof<T>) -> Result<SwapReport, ConfigError> {
+        let ts = self.controller.params().ts;
+        let proposed = *new.params();
+        if ts.to_bits() != proposed.ts.to_bits() {
+            return Err(ConfigError::SamplePeriodChanged {
+                active: ts,
+                new: proposed.ts,
+            });
+        }
+        Self::check(&new, self.config.window)?;
+        let Some(p) = self.parked.as_mut() else {
+            return Err(ConfigError::InterleavedSameDip);
+        };
+        Self::check_bias(&new, p.state.vb().to_f32())?;
+        let old = *p.controller.params();
+        let (a, b) = (&old.feedforward, &proposed.feedforward);
+        if a.x_start.to_bits() != b.x_start.to_bits()
+            || a.x_end.to_bits() != b.x_end.to_bits()
+            || a.bins != b.bins
+        {
+            return Err(ConfigError::InterleavedLayoutDiffers);
+        }
+        let mut report = SwapReport {
+            feedforward_cleared: false,
+            feedback_restarted: false,
+        };
+        p.controller = new;
+        if a.source != b.source {
+            let enabled = p.state.feedforward_enabled();
+            p.state = TwoDofState::new(p.state.vb());
+            p.controller.set_feedforward(&mut p.state, enabled);
+            report.feedforward_cleared = true;
+            report.feedback_restarted = true;
+        } else if !proposed.feedback.same_law(&old.feedback) {
+            p.state.restart_feedback();
             report.feedback_restarted = true;
         }
         bump(&mut self.counters.swaps);

@@ -8,7 +8,6 @@
 use std::time::Duration;
 
 use sqdm_core::{Dip, PotentialReference};
-use sqdm_hal::protocol::BoardParams;
 use sqdm_host::console::{potential, PotentialOptions};
 use sqdm_host::io::{write_npy, Map2};
 use sqdm_host::link::{
@@ -62,11 +61,7 @@ fn a_recording_from_the_emulated_board_is_the_simulation() {
         // operating point, the feedforward on before the start.
         let setup = cfg.setup(dip, "tracker").unwrap();
         c.stop().unwrap();
-        c.set_params(BoardParams {
-            controller: setup.controller,
-            model: setup.model,
-        })
-        .unwrap();
+        c.set_params(setup.board_params()).unwrap();
         c.arm(None).unwrap();
         c.set_feedforward(true).unwrap();
         let rec = record(

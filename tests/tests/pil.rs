@@ -120,3 +120,50 @@ fn an_f32_scan_through_qemu_is_the_simulators() {
 fn a_fixed_point_scan_through_qemu_is_the_simulators() {
     through_qemu("SQDM_PIL_FX_ELF", Numeric::Fixed, "fx");
 }
+
+/// Both dips interleaved in one frame: the board's pass counting, dip
+/// switches, ramps and parked states against the simulator's `run_scans`.
+fn interleaved_through_qemu(var: &str, numeric: Numeric) {
+    let Some(elf) = std::env::var_os(var) else {
+        eprintln!("skipped: {var} is not set (firmware-examples/run-qemu.sh pil sets it)");
+        return;
+    };
+    let (pixels, dwell) = (12u16, 5u32);
+    let o = PilOptions {
+        elf: PathBuf::from(elf),
+        pixels,
+        dwell,
+        seed: 3,
+        pings: 10,
+        numeric,
+        progress: false,
+        interleaved: true,
+        ..PilOptions::default()
+    };
+    let r = run_pil(&o).unwrap_or_else(|e| panic!("PIL run failed: {e}"));
+    println!("{}", format_report(&r));
+    assert!(r.interleaved && r.params.interleave.is_some());
+    // Four passes per line, every one fetched from the board's recorder.
+    assert_eq!(r.passes, (4 * usize::from(pixels), 4 * usize::from(pixels)));
+    // More samples than the passes alone: the rests at the line starts.
+    let passes_only = 4 * u64::from(pixels) * u64::from(pixels) * u64::from(dwell);
+    assert!(r.samples > passes_only, "{} samples", r.samples);
+    assert_eq!(r.differing_samples, 0, "max |ΔVb| = {:e} V", r.max_abs_dvb);
+    assert_eq!(
+        r.differing_pixels, 0,
+        "maps differ by {:e} V",
+        r.map_max_abs_diff
+    );
+    assert!(r.psnr_simulator_db.is_finite() && r.psnr_simulator_db > 15.0);
+    assert_eq!(r.psnr_pil_db.to_bits(), r.psnr_simulator_db.to_bits());
+}
+
+#[test]
+fn an_interleaved_f32_scan_through_qemu_is_the_simulators() {
+    interleaved_through_qemu("SQDM_PIL_ELF", Numeric::F32);
+}
+
+#[test]
+fn an_interleaved_fixed_point_scan_through_qemu_is_the_simulators() {
+    interleaved_through_qemu("SQDM_PIL_FX_ELF", Numeric::Fixed);
+}

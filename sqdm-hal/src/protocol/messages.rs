@@ -45,6 +45,35 @@ pub struct BoardParams {
     /// background; the STC resolves its reference point on it; every law's
     /// start bias comes from it.
     pub model: SpectrumModel,
+    /// An interleaved scan of both dips: the second dip's controller,
+    /// scanned after `controller`'s on every line (the scanner repeats
+    /// each line; see `SampleLoop::interleaved`). `None`: one dip. Added
+    /// in protocol version 6.
+    #[serde(default)]
+    pub interleave: Option<Interleave>,
+}
+
+/// The second dip of an interleaved scan ([`BoardParams::interleave`]).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+#[serde(deny_unknown_fields)]
+pub struct Interleave {
+    /// The other dip's controller: the same Ts and feedforward bins
+    /// (`x_start`, `x_end`, `bins`) as the first.
+    pub controller: ControllerParams,
+    /// How long the bias is held after the ramp to a dip, for the PLL to
+    /// settle, s (`0 … 60`; ten PLL time constants leave e⁻¹⁰ of the
+    /// switch's transient).
+    pub settle_s: f32,
+}
+
+impl Interleave {
+    /// The settling in samples of `ts`, checked (`interleave.settle_s`).
+    pub fn settle_samples(&self, ts: f32) -> Result<u32, ParamError> {
+        ParamError::check("interleave.settle_s", self.settle_s, 0.0, 60.0)?;
+        // ≤ 60 s / 10 µs: fits a u32.
+        Ok((self.settle_s / ts + 0.5) as u32)
+    }
 }
 
 impl BoardParams {
@@ -64,6 +93,7 @@ impl BoardParams {
                 limits: LimitParams::default(),
             },
             model: SpectrumModel::paper(),
+            interleave: None,
         }
     }
 
@@ -79,6 +109,28 @@ impl BoardParams {
     pub fn operating_point(&self) -> Result<OperatingPoint, ParamError> {
         self.controller
             .operating_point(&self.model.build()?, self.model.dips)
+    }
+
+    /// The same set-up scanning both dips interleaved: `self`'s dip first
+    /// on every line, then the other's with `second` (its own feedback,
+    /// `self`'s Ts, feedforward and limits), the PLL given `settle_s` s
+    /// after each ramp.
+    pub fn interleaved(self, second: FeedbackParams, settle_s: f32) -> Self {
+        let dip = match self.controller.dip {
+            Dip::Negative => Dip::Positive,
+            Dip::Positive => Dip::Negative,
+        };
+        Self {
+            interleave: Some(Interleave {
+                controller: ControllerParams {
+                    dip,
+                    feedback: second,
+                    ..self.controller
+                },
+                settle_s,
+            }),
+            ..self
+        }
     }
 }
 
@@ -527,6 +579,9 @@ pub struct BoardStatus {
     pub dip_lost: bool,
     /// Scan passes detected since arm.
     pub passes: u32,
+    /// The dip the loop runs now (an interleaved scan's changes with the
+    /// passes). Added in protocol version 6.
+    pub dip: Dip,
     /// Loop counters.
     pub counters: Counters,
     /// Link counters.
@@ -982,6 +1037,7 @@ mod tests {
             recovering: true,
             dip_lost: true,
             passes: u32::MAX,
+            dip: Dip::Positive,
             counters,
             link,
             telemetry: TelemetryStatus {
@@ -999,10 +1055,12 @@ mod tests {
         });
         assert!(postcard::to_slice(&st, &mut buf).is_ok());
         // Every law's parameters, with the model, in a GetParams answer and a
-        // SetParams request.
+        // SetParams request, interleaved with the largest law on the other dip.
         for name in FeedbackParams::NAMES {
             let feedback = FeedbackParams::default_for(name, Dip::Positive, 5e-3).unwrap();
-            let p = BoardParams::new(Dip::Positive, feedback, f32::MAX, u16::MAX);
+            let widest = FeedbackParams::default_for("tracker", Dip::Negative, 5e-3).unwrap();
+            let p = BoardParams::new(Dip::Positive, feedback, f32::MAX, u16::MAX)
+                .interleaved(widest, f32::MAX);
             assert!(
                 postcard::to_slice(&Response::Params(p), &mut buf).is_ok(),
                 "{name}"

@@ -599,11 +599,13 @@ fn older_hosts_get_the_typed_version_mismatch() {
     // A version-1 frame (the protocol before the tracker went on the
     // wire), a version-2 frame (before `BoardStatus::tick_cycles_max`) and
     // a version-3 frame (before `Resume` and `LineChunk::interrupted`) and
-    // a version-4 frame (before the tracker's `adaptive` bandwidth):
-    // their payloads would be misread, so the board answers with the
-    // typed error and changes nothing.
+    // a version-4 frame (before the tracker's `adaptive` bandwidth) and a
+    // version-5 frame (before the interleaved scan: `BoardParams::
+    // interleave`, `BoardStatus::dip`, `Mode::Switching`): their payloads
+    // would be misread, so the board answers with the typed error and
+    // changes nothing.
     let mut b = TestBoard::new();
-    for (seq, version) in [(9u16, 1u8), (10, 2), (11, 3), (12, 4)] {
+    for (seq, version) in [(9u16, 1u8), (10, 2), (11, 3), (12, 4), (13, 5)] {
         let mut w = [0u8; MAX_WIRE];
         let n = encode_message(
             Header {
@@ -629,8 +631,8 @@ fn older_hosts_get_the_typed_version_mismatch() {
             })
         );
     }
-    assert_eq!(PROTOCOL_VERSION, 5);
-    assert_eq!(b.handler.link_counters().version_mismatch, 4);
+    assert_eq!(PROTOCOL_VERSION, 6);
+    assert_eq!(b.handler.link_counters().version_mismatch, 5);
 }
 
 #[test]
@@ -963,4 +965,140 @@ fn pil_flags_are_the_converter_errors_and_boards_without_pil_refuse() {
     assert_eq!(fe.written(), None);
     assert_eq!(fe.write_bias(0.5), Ok(0.5));
     assert_eq!(fe.written(), Some(0.5));
+}
+
+#[test]
+fn an_interleaved_board_scans_both_dips_and_is_validated_by_name() {
+    let mut b = TestBoard::new();
+    // Both trackers inside the ±5 V window, 1 s for the PLL.
+    let mut p = BoardParams::tracker(Dip::Negative, 100.0, 10);
+    p.controller.limits.vb_min = -5.0;
+    p.controller.limits.vb_max = 5.0;
+    let second = FeedbackParams::Tracker(sqdm_core::TrackerParams::adaptive(Dip::Positive, 5e-3));
+    let both = p.interleaved(second, 1.0);
+    // Refused by name: a settling out of range, the same dip twice, other
+    // bins; nothing changes.
+    let mut bad = both;
+    bad.interleave.as_mut().unwrap().settle_s = 100.0;
+    let r = b.request(Request::SetParams(bad));
+    assert!(
+        matches!(&r, Response::Error(WireError::Param { field, .. }) if field.as_str() == "interleave.settle_s"),
+        "{r:?}"
+    );
+    let mut bad = both;
+    bad.interleave.as_mut().unwrap().controller = p.controller;
+    assert_eq!(
+        b.request(Request::SetParams(bad)),
+        Response::Error(WireError::InterleavedSameDip)
+    );
+    let mut bad = both;
+    bad.interleave.as_mut().unwrap().controller.feedforward.bins = 9;
+    assert_eq!(
+        b.request(Request::SetParams(bad)),
+        Response::Error(WireError::InterleavedLayoutDiffers)
+    );
+    assert_eq!(b.request(Request::GetParams), Response::Params(params()));
+    // While stopped the board takes it whole, and arms on V⁻ with V⁺
+    // parked at its operating point.
+    assert!(matches!(
+        b.request(Request::SetParams(both)),
+        Response::Applied(Applied {
+            feedforward_cleared: true,
+            ..
+        })
+    ));
+    assert_eq!(b.request(Request::GetParams), Response::Params(both));
+    assert_eq!(
+        b.request(Request::Arm { vb: None }),
+        Response::Mode(Mode::Idle)
+    );
+    let (parked, state) = b.core.sample_loop().parked().unwrap();
+    assert_eq!(parked.params().dip, Dip::Positive);
+    assert_eq!(state.vb(), parked.operating_point().bias);
+    // A scanner repeating each line, resting 2.5 s at the line's start.
+    let scan = ScanParams {
+        repeats: 2,
+        dwell_time: 2.5,
+        ..ScanParams::new(100.0, 10, 3, 0.5)
+    };
+    let dips = SpectrumParams::paper_positions();
+    let vb0 = b.core.sample_loop().vb();
+    let dac = *crate::drivers::ad5791::Ad5791Config::board()
+        .unwrap()
+        .scale();
+    b.fe = PlantFrontEnd::new(
+        &sqdm_core::PlantParams::paper(),
+        7,
+        vb0,
+        ScanGenerator::new(scan, 5e-3).unwrap(),
+        ConstantMap(dips),
+        BiasRange::new(-5.0, 5.0, &dac).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(b.request(Request::Start), Response::Mode(Mode::Running));
+    // Going from one dip to two (or back) needs a new loop: not while running.
+    assert_eq!(
+        b.request(Request::SetParams(p)),
+        Response::Error(WireError::NotWhileRunning)
+    );
+    // …but either dip's parameters are swapped in while it runs.
+    let mut retuned = both;
+    let Some(Interleave { controller, .. }) = retuned.interleave.as_mut() else {
+        panic!()
+    };
+    controller.limits.slew_rate = 6.0;
+    assert!(matches!(
+        b.request(Request::SetParams(retuned)),
+        Response::Applied(_)
+    ));
+    assert_eq!(
+        b.core
+            .sample_loop()
+            .parked()
+            .unwrap()
+            .0
+            .params()
+            .limits
+            .slew_rate,
+        6.0
+    );
+    let mut dips_seen = Vec::new();
+    let frame = b.fe.scan().samples_per_frame();
+    for _ in 0..frame {
+        let r = b.core.tick(&mut b.fe, &mut NoDeadline);
+        if r.events.has(Events::PASS_START) {
+            dips_seen.push(b.core.sample_loop().controller().params().dip);
+        }
+        if r.mode == Mode::Switching {
+            let Response::Status(s) = b.request(Request::Status) else {
+                panic!()
+            };
+            assert_eq!(s.mode, Mode::Switching);
+        }
+    }
+    b.core.end_pass();
+    use Dip::{Negative as M, Positive as P};
+    assert_eq!(dips_seen, [M, M, P, P, M, M, P, P, M, M, P, P]);
+    let Response::Status(s) = b.request(Request::Status) else {
+        panic!()
+    };
+    assert_eq!(s.counters.dip_switches, 6);
+    assert_eq!(s.lines.completed, 12);
+    // The line recorder keeps the last 8 passes, none of them interrupted
+    // by the switches, each on its dip's bias.
+    assert_eq!(s.lines.oldest, 4);
+    for pass in 4..12u32 {
+        let Response::Line(l) = b.request(Request::GetLine { pass, offset: 0 }) else {
+            panic!("pass {pass}")
+        };
+        assert_eq!(l.interrupted, 0, "pass {pass}");
+        let dip = if (pass / 2) % 2 == 0 {
+            dips.v_neg
+        } else {
+            dips.v_pos
+        };
+        for v in &l.values {
+            assert!((v - dip).abs() < 0.1, "pass {pass}: {v} vs {dip}");
+        }
+    }
 }

@@ -8,7 +8,7 @@ use sqdm_core::Dip;
 
 use super::choice;
 use crate::link::pil::{default_elf, format_report, run_pil, PilOptions};
-use crate::sim::run::Numeric;
+use crate::sim::run::{Numeric, ScanOrder};
 use crate::sim::sample::BuiltIn;
 
 fn parse_law(s: &str) -> Result<&'static str, String> {
@@ -81,9 +81,14 @@ pub struct PilArgs {
     /// Feedback law: esc, stc or tracker.
     #[arg(long, default_value = "tracker", value_parser = parse_law)]
     pub controller: &'static str,
-    /// Dip: neg or pos.
-    #[arg(long, default_value = "neg", value_parser = parse_dip)]
-    pub dip: Dip,
+    /// Dip: neg or pos [default: neg] (not with --scan-order interleaved,
+    /// which scans both).
+    #[arg(long, value_parser = parse_dip)]
+    pub dip: Option<Dip>,
+    /// sequential (the one dip of --dip) or interleaved (both dips in one
+    /// frame, V⁻ then V⁺ on every line; the PSNRs are then of Φ*).
+    #[arg(long, default_value = "sequential", value_parser = choice::<ScanOrder>(&ScanOrder::NAMES))]
+    pub scan_order: ScanOrder,
     /// Exit 1 if max |ΔVb| between the board and the simulator exceeds
     /// this, V.
     #[arg(long)]
@@ -96,6 +101,11 @@ pub struct PilArgs {
 /// `sqdm pil`: exit 0 on success, 1 on an error or a difference above
 /// `--max-dvb`.
 pub fn run_pil_cmd(a: PilArgs) -> ExitCode {
+    let interleaved = a.scan_order == ScanOrder::Interleaved;
+    if interleaved && a.dip.is_some() {
+        super::note("error: --dip: --scan-order interleaved scans both dips (drop --dip)");
+        return ExitCode::FAILURE;
+    }
     let o = PilOptions {
         elf: a.elf.unwrap_or_else(|| default_elf(a.numeric)),
         qemu: a.qemu,
@@ -107,7 +117,8 @@ pub fn run_pil_cmd(a: PilArgs) -> ExitCode {
         seed: a.seed,
         pings: a.pings,
         law: a.controller,
-        dip: a.dip,
+        dip: a.dip.unwrap_or(Dip::Negative),
+        interleaved,
         numeric: a.numeric,
         progress: true,
         ts: a.ts,

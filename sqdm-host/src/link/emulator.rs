@@ -114,10 +114,7 @@ impl EmulatorConfig {
     /// dip maps.
     pub fn from_sim(cfg: &SimConfig, dip: Dip, law: &str, pace: Pace) -> Result<Self, LinkError> {
         let setup = cfg.setup(dip, law)?;
-        let params = BoardParams {
-            controller: setup.controller,
-            model: setup.model,
-        };
+        let params = setup.board_params();
         let vb0 = setup.operating_point()?.bias;
         Ok(Self {
             params,

@@ -42,7 +42,7 @@ use crate::sim::image::{dip_image, ImageBasis, ImageSource};
 use crate::sim::metrics::error_stats;
 use crate::sim::run::{truth, Numeric, SimConfig};
 use crate::sim::sample::BuiltIn;
-use crate::sim::scan::{run_scan, PassMaps, RunOptions, ScanSetup};
+use crate::sim::scan::{run_scans, PassMaps, RunOptions, ScanSetup};
 use crate::sim::SimError;
 
 /// Feedforward capacity of the PIL firmware, bins (`fw_qemu::pil::PIL_BINS`).
@@ -118,6 +118,9 @@ pub struct PilOptions {
     /// Δf noise as a density, Hz/√Hz (σ per sample = asd·√(1/(2·Ts)));
     /// `None`: the paper's σ = 0.03 Hz per sample.
     pub noise_asd: Option<f64>,
+    /// Both dips in one interleaved frame (V⁻ then V⁺ on every line; `dip`
+    /// is then ignored), or the one dip `dip`.
+    pub interleaved: bool,
 }
 
 impl Default for PilOptions {
@@ -138,6 +141,7 @@ impl Default for PilOptions {
             progress: true,
             ts: f64::from(TS),
             noise_asd: None,
+            interleaved: false,
         }
     }
 }
@@ -221,7 +225,8 @@ struct Setup {
     scan: ScanSetup,
     params: BoardParams,
     vb0: f32,
-    truth: Map2,
+    /// The spectrum minima of each dip scanned, the first dip's first.
+    truths: Vec<Map2>,
 }
 
 impl Setup {
@@ -262,52 +267,103 @@ impl Setup {
         let pass_time = f64::from(o.dwell) * f64::from(o.pixels) * o.ts;
         cfg.scan_time_s = 2.0 * f64::from(o.pixels) * pass_time;
         cfg.ts = o.ts;
+        cfg.params = ParamSet::paper();
+        cfg.params.limits.vb_min = WINDOW_V.0;
+        cfg.params.limits.vb_max = WINDOW_V.1;
+        if o.interleaved {
+            // The scan time per map whose passes are `dwell` samples per
+            // pixel after the rests: 2T = 4·lines·P + (2·lines − 1)·rest.
+            cfg.scan_order = crate::sim::run::ScanOrder::Interleaved;
+            let lines = f64::from(o.pixels);
+            cfg.scan_time_s = (4.0 * lines * pass_time + (2.0 * lines - 1.0) * cfg.dwell_s()) / 2.0;
+        }
         if let Some(asd) = o.noise_asd {
             cfg.plant.noise_sigma = sqdm_core::plant::noise_sigma_for_asd(asd as f32, o.ts as f32);
         }
         cfg.seed = o.seed;
         cfg.numeric = o.numeric;
-        cfg.dips = vec![o.dip];
         cfg.laws = vec![o.law];
-        cfg.params = ParamSet::paper();
-        cfg.params.limits.vb_min = WINDOW_V.0;
-        cfg.params.limits.vb_max = WINDOW_V.1;
-        let scan = cfg.setup(o.dip, o.law)?;
-        let params = BoardParams {
-            controller: scan.controller,
-            model: scan.model,
+        let scan = if o.interleaved {
+            cfg.dips = vec![Dip::Negative, Dip::Positive];
+            cfg.check_interleaved()?;
+            cfg.interleaved_setup(o.law)?
+        } else {
+            cfg.dips = vec![o.dip];
+            cfg.setup(o.dip, o.law)?
         };
+        let params = scan.board_params();
         let vb0 = scan.operating_point()?.bias;
-        let truth = truth(&cfg, o.dip)?;
+        let truths = scan
+            .controllers()
+            .iter()
+            .map(|c| truth(&cfg, c.dip))
+            .collect::<Result<Vec<_>, _>>()?;
         Ok(Self {
             cfg,
             scan,
             params,
             vb0,
-            truth,
+            truths,
         })
     }
 
-    /// The simulator's run of the scan (every sample's Vb kept).
-    fn simulate(&self) -> Result<crate::sim::scan::DipScan, PilError> {
+    /// The scan's dip maps: one per dip, the first dip's first.
+    fn empty_maps(&self) -> Result<Vec<PassMaps>, PilError> {
+        let m = &self.scan.microscope;
+        let (w, h) = (usize::from(m.scan.pixels), usize::from(m.scan.lines));
+        let x_m = f64::from(m.scan.length) * 1e-10;
+        self.truths
+            .iter()
+            .map(|_| PassMaps::new(w, h, x_m, x_m).map_err(PilError::from))
+            .collect()
+    }
+
+    /// Where pass `pass` of the frame goes: the dip's map and its own pass
+    /// index there (an interleaved frame's passes `4j, 4j + 1` are the
+    /// first dip's line j, `4j + 2, 4j + 3` the second's).
+    fn slot_of(&self, pass: u32) -> (usize, u32) {
+        let per_line = 2 * u32::from(self.scan.microscope.scan.repeats);
+        let slot = ((pass / 2) % (per_line / 2)) as usize;
+        (slot, (pass / per_line) * 2 + pass % 2)
+    }
+
+    /// The simulator's run of the scan (every sample's Vb kept, in the
+    /// first dip's scan): one scan per dip.
+    fn simulate(&self) -> Result<Vec<crate::sim::scan::DipScan>, PilError> {
         let opts = RunOptions::default();
-        let t = self.truth.data();
+        let t: Vec<&[f64]> = self.truths.iter().map(|t| t.data()).collect();
         Ok(match self.cfg.numeric {
-            Numeric::F32 => run_scan::<f32>(&self.scan, t, &opts, true, &|_| {})?,
-            Numeric::Fixed => run_scan::<sqdm_core::Fx>(&self.scan, t, &opts, true, &|_| {})?,
+            Numeric::F32 => run_scans::<f32>(&self.scan, &t, &opts, true, &|_| {})?,
+            Numeric::Fixed => run_scans::<sqdm_core::Fx>(&self.scan, &t, &opts, true, &|_| {})?,
         })
     }
 
-    /// The image of a dip map by the one rule, and its PSNR.
-    fn psnr(&self, maps: &PassMaps, op: sqdm_core::OperatingPoint) -> Result<f64, PilError> {
-        let basis = ImageBasis {
-            dip: self.scan.dip(),
-            feedback: self.params.controller.feedback,
-            operating_point: op,
-            model: self.params.model,
+    /// The image by the one rule, and its PSNR against the spectrum
+    /// minima: of the dip, or of Φ* when both dips were scanned.
+    fn psnr(&self, maps: &[PassMaps], ops: &[sqdm_core::OperatingPoint]) -> Result<f64, PilError> {
+        let mut images = Vec::new();
+        for ((c, maps), op) in self.scan.controllers().iter().zip(maps).zip(ops) {
+            let basis = ImageBasis {
+                dip: c.dip,
+                feedback: c.feedback,
+                operating_point: *op,
+                model: self.params.model,
+            };
+            images.push(dip_image(maps, None, &basis, ImageSource::Bias)?.0);
+        }
+        let (image, truth) = match (images.as_slice(), self.truths.as_slice()) {
+            ([one], [truth]) => (one.clone(), truth.clone()),
+            ([neg, pos], [tn, tp]) => {
+                let r = self.cfg.reference;
+                let phi = |a: &Map2, b: &Map2| {
+                    a.zip_with(b, |n, p| r.phi_star(n, p))
+                        .map_err(|e| PilError::Invalid(e.to_string()))
+                };
+                (phi(neg, pos)?, phi(tn, tp)?)
+            }
+            _ => return Err(PilError::Invalid("no image".into())),
         };
-        let (image, _) = dip_image(maps, None, &basis, ImageSource::Bias)?;
-        Ok(error_stats(&image, &self.truth).psnr_db)
+        Ok(error_stats(&image, &truth).psnr_db)
     }
 }
 
@@ -439,8 +495,10 @@ pub struct PilReport {
     pub law: String,
     /// The law's parameters, as the board ran them.
     pub params: BoardParams,
-    /// The dip scanned.
+    /// The dip scanned (the first of an interleaved scan: V⁻).
     pub dip: Dip,
+    /// Both dips interleaved in one frame (the PSNRs are then of Φ*).
+    pub interleaved: bool,
     /// The bias the board armed at (its own operating point), V.
     pub board_start_v: f32,
     /// The simulator's start bias, V.
@@ -622,14 +680,15 @@ pub fn run_pil(o: &PilOptions) -> Result<PilReport, PilError> {
         bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
     let mut fe = setup.scan.front_end(setup.vb0)?;
-    let (w, h) = (usize::from(o.pixels), usize::from(o.pixels));
-    let x_m = f64::from(o.length) * 1e-10;
-    let mut maps = PassMaps::new(w, h, x_m, x_m)?;
+    let mut maps = setup.empty_maps()?;
     let mut fetched = 0usize;
     let mut vb = Vec::with_capacity(n as usize);
-    let fetch = |c: &mut Client, pass: u32, maps: &mut PassMaps| -> Result<(), LinkError> {
+    let fetch = |c: &mut Client, pass: u32, maps: &mut [PassMaps]| -> Result<(), LinkError> {
         let line = c.get_line(pass)?;
-        maps.put(line.pass, line.direction, &line.values);
+        let (slot, own) = setup.slot_of(line.pass);
+        if let Some(m) = maps.get_mut(slot) {
+            m.put(own, line.direction, &line.values);
+        }
         Ok(())
     };
     let mut completed = 0u32;
@@ -682,8 +741,11 @@ pub fn run_pil(o: &PilOptions) -> Result<PilReport, PilError> {
     drop(qemu.take());
 
     let t0 = Instant::now();
-    let sim = setup.simulate()?;
+    let sims = setup.simulate()?;
     let sim_s = t0.elapsed().as_secs_f64();
+    let sim = sims
+        .first()
+        .ok_or_else(|| PilError::Invalid("no simulated scan".into()))?;
 
     let (mut max, mut s2, mut differing) = (0.0f64, 0.0f64, 0u64);
     for (a, b) in vb.iter().zip(&sim.vb) {
@@ -699,15 +761,27 @@ pub fn run_pil(o: &PilOptions) -> Result<PilReport, PilError> {
     if vb.len() != sim.vb.len() {
         max = f64::INFINITY;
     }
-    let (fd, fpx) = map_difference(&maps.forward, &sim.maps.forward);
-    let (bd, bpx) = map_difference(&maps.backward, &sim.maps.backward);
-    let sim_passes = (sim.samples / sim.samples_per_pass.max(1) as u64) as usize;
+    let (mut map_max, mut map_px) = (0.0f64, 0usize);
+    for (board, simulated) in maps.iter().zip(&sims) {
+        for (a, b) in [
+            (&board.forward, &simulated.maps.forward),
+            (&board.backward, &simulated.maps.backward),
+        ] {
+            let (d, px) = map_difference(a, b);
+            map_max = map_max.max(d);
+            map_px += px;
+        }
+    }
+    let sim_passes = setup.scan.microscope.generator()?.passes() as usize;
+    let ops: Vec<_> = sims.iter().map(|s| s.operating_point).collect();
+    let sim_maps: Vec<PassMaps> = sims.iter().map(|s| s.maps.clone()).collect();
     Ok(PilReport {
         firmware: describe(&id),
         numeric: id.numeric.to_string(),
         law: o.law.to_string(),
         params: setup.params,
-        dip: o.dip,
+        dip: setup.scan.dip(),
+        interleaved: o.interleaved,
         board_start_v: board_start,
         simulator_start_v: setup.vb0,
         samples: n,
@@ -718,10 +792,10 @@ pub fn run_pil(o: &PilOptions) -> Result<PilReport, PilError> {
         rms_dvb: (s2 / n.max(1) as f64).sqrt(),
         differing_samples: differing,
         passes: (fetched, sim_passes),
-        map_max_abs_diff: fd.max(bd),
-        differing_pixels: fpx + bpx,
-        psnr_pil_db: setup.psnr(&maps, sim.operating_point)?,
-        psnr_simulator_db: setup.psnr(&sim.maps, sim.operating_point)?,
+        map_max_abs_diff: map_max,
+        differing_pixels: map_px,
+        psnr_pil_db: setup.psnr(&maps, &ops)?,
+        psnr_simulator_db: setup.psnr(&sim_maps, &ops)?,
         pil_seconds: pil_s,
         simulator_seconds: sim_s,
         samples_per_s: n as f64 / pil_s.max(1e-9),
@@ -743,15 +817,19 @@ pub fn run_pil(o: &PilOptions) -> Result<PilReport, PilError> {
 /// The report as `sqdm pil` prints it.
 pub fn format_report(r: &PilReport) -> String {
     format!(
-        "board {} ({}), law {} on the {} dip, {}×{} px, {} samples/px/pass, {} samples, seed {}\n\
+        "board {} ({}), law {} on {}, {}×{} px, {} samples/px/pass, {} samples, seed {}\n\
          PIL vs simulator: max |ΔVb| = {:.3e} V, RMS {:.3e} V, {} of {} samples differ in any bit; start bias board {} V, simulator {} V\n\
          per-pass maps ({} passes from the board's line recorder, {} simulated): differ by at most {:.3e} V, {} pixels in any bit\n\
-         dip image PSNR against the spectrum minima: PIL {:.2} dB, simulator {:.2} dB\n\
+         {} PSNR against the spectrum minima: PIL {:.2} dB, simulator {:.2} dB\n\
          throughput over QEMU's UART: {:.0} samples/s round trip ({} B request frames; {:.2} s for the scan, the simulator {:.3} s), {:.0} pings/s ({} pings)",
         r.firmware,
         r.numeric,
         r.law,
-        r.dip.name(),
+        if r.interleaved {
+            "both dips, interleaved".to_string()
+        } else {
+            format!("the {} dip", r.dip.name())
+        },
         r.pixels,
         r.pixels,
         r.dwell,
@@ -767,6 +845,7 @@ pub fn format_report(r: &PilReport) -> String {
         r.passes.1,
         r.map_max_abs_diff,
         r.differing_pixels,
+        if r.interleaved { "Φ* image" } else { "dip image" },
         r.psnr_pil_db,
         r.psnr_simulator_db,
         r.samples_per_s,

@@ -284,6 +284,19 @@ impl ScanSetup {
             .operating_point(&self.model.build()?, self.model.dips)?)
     }
 
+    /// The board's parameters for this scan: its controller(s) and model,
+    /// as the emulated board and the firmware under `sqdm pil` get them.
+    pub fn board_params(&self) -> sqdm_hal::protocol::BoardParams {
+        sqdm_hal::protocol::BoardParams {
+            controller: self.controller,
+            model: self.model,
+            interleave: self.second.map(|s| sqdm_hal::protocol::Interleave {
+                controller: s.controller,
+                settle_s: s.settle_samples as f32 * self.controller.ts,
+            }),
+        }
+    }
+
     /// The controllers of the scan, the first dip's first.
     pub fn controllers(&self) -> Vec<ControllerParams> {
         core::iter::once(self.controller)
@@ -665,6 +678,15 @@ pub fn run_scans<T: Real>(
         }
         let r = sl.tick(&mut fe, &mut NoDeadline);
         if r.events.0 & (Events::PASS_START | Events::DIP_SWITCH) != 0 {
+            if r.events.has(Events::DIP_SWITCH) {
+                // The dip left ends its pass at the line's start; the rest
+                // that follows is no pass (nothing is recorded until the
+                // next turn), as on the board.
+                tallies[slot].vb.finish();
+                if let Some(e) = &mut tallies[slot].estimate {
+                    e.finish();
+                }
+            }
             // The dip the loop runs now (an interleaved scan's switch).
             slot = slot_of(sl.controller().params().dip);
             reference_here = tallies[slot]

@@ -128,6 +128,12 @@ impl<T: Real, const N: usize, const L: usize> Core<T, N, L> {
             self.pending_bias = None;
         }
 
+        if report.events.has(Events::DIP_SWITCH) {
+            // An interleaved scan's dip ends its pass at the line's start:
+            // the rest that follows is no pass (nothing is recorded until
+            // the next turn).
+            self.lines.finish();
+        }
         if report.events.has(Events::PASS_START) {
             let layout = self.sample_loop.controller().params().feedforward;
             let direction = self
@@ -152,8 +158,9 @@ impl<T: Real, const N: usize, const L: usize> Core<T, N, L> {
             if report.status.0 & (Status::RECOVERING | Status::HOLDING) != 0 {
                 self.lines.interrupt();
             }
-        } else {
-            // Held or stopped while a pass runs: the pass is interrupted.
+        } else if report.mode != Mode::Switching && !report.events.has(Events::DIP_SWITCH) {
+            // Held or stopped while a pass runs: the pass is interrupted (an
+            // interleaved scan's planned dip switch is not).
             self.lines.interrupt();
         }
 
@@ -315,6 +322,7 @@ impl<T: Real, const N: usize, const L: usize> Core<T, N, L> {
             recovering: self.recovering,
             dip_lost: self.dip_lost,
             passes: l.detector().pass_count(),
+            dip: l.controller().params().dip,
             counters: *l.counters(),
             link,
             telemetry: TelemetryStatus {

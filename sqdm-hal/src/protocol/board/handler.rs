@@ -28,8 +28,7 @@ pub fn board<T: Real, const N: usize, const L: usize>(
     identity: Identity,
 ) -> Result<(Core<T, N, L>, Handler<T, N, L>), WireError> {
     let handler = Handler::new(params, identity);
-    let controller = handler.build(&params)?;
-    let sample_loop = SampleLoop::new(controller, vb0, config)?;
+    let sample_loop = handler.sample_loop(&params, vb0, config)?;
     let mut core = Core::new(sample_loop);
     core.dac_v = vb0;
     Ok((core, handler))
@@ -107,6 +106,35 @@ impl<T: Real, const N: usize, const L: usize> Handler<T, N, L> {
             params.model.dips,
             N,
         )?)
+    }
+
+    /// The second dip's controller of an interleaved scan, validated, and
+    /// its settling in samples; `None` for one dip.
+    fn build_second(&self, params: &BoardParams) -> Result<Option<(TwoDof<T>, u32)>, WireError> {
+        let Some(i) = params.interleave else {
+            return Ok(None);
+        };
+        let spectrum = params.model.build()?;
+        let second = TwoDof::new(&i.controller, &spectrum, params.model.dips, N)?;
+        Ok(Some((second, i.settle_samples(params.controller.ts)?)))
+    }
+
+    /// A loop (Idle) for `params` at bias `vb`: one dip, or both
+    /// interleaved with the second parked at its operating point.
+    pub fn sample_loop(
+        &self,
+        params: &BoardParams,
+        vb: f32,
+        config: LoopConfig,
+    ) -> Result<SampleLoop<T, N>, WireError> {
+        let controller = self.build(params)?;
+        Ok(match self.build_second(params)? {
+            None => SampleLoop::new(controller, vb, config)?,
+            Some((second, settle)) => {
+                let vb_second = second.operating_point().bias;
+                SampleLoop::interleaved(controller, second, vb, vb_second, settle, config)?
+            }
+        })
     }
 
     /// The active parameters.
@@ -219,31 +247,61 @@ impl<T: Real, const N: usize, const L: usize> Handler<T, N, L> {
     ) -> Result<Response, WireError> {
         // The slow part, outside the lock: Newton iterations, range checks.
         let controller = self.build(&params)?;
+        let second = self.build_second(&params)?;
         let ts_changed = params.controller.ts.to_bits() != self.params.controller.ts.to_bits();
+        // One dip to two, two to one, the other order or another settling:
+        // a new loop (as for another Ts), only while stopped.
+        let old = self.params.interleave;
+        let shape_changed = match (old, params.interleave) {
+            (None, None) => false,
+            (Some(a), Some(b)) => {
+                a.controller.dip != b.controller.dip || a.settle_s.to_bits() != b.settle_s.to_bits()
+            }
+            _ => true,
+        };
+        // The loop a rebuild would install, built outside the lock too.
+        let rebuilt = if ts_changed || shape_changed {
+            let config = core.with(|c| fresh(c.sample_loop.config()));
+            let vb = core.with(|c| c.sample_loop.vb());
+            Some(self.sample_loop(&params, vb, config))
+        } else {
+            None
+        };
         let applied = core.with(|c| -> Result<Applied, WireError> {
             if c.sweeping() {
                 return Err(WireError::SweepRunning);
             }
-            if ts_changed && !c.sample_loop.mode().is_running() {
-                // The timer is reprogrammed by the board; the loop restarts
-                // in Idle at its bias.
-                let config = fresh(c.sample_loop.config());
-                let enabled = c.sample_loop.state().feedforward_enabled();
-                let mut rebuilt = SampleLoop::new(controller, c.sample_loop.vb(), config)?;
-                rebuilt.set_feedforward(enabled);
-                c.sample_loop = rebuilt;
-                return Ok(Applied {
-                    feedforward_cleared: true,
-                    feedback_restarted: true,
-                    ts_changed: true,
-                });
+            if let Some(rebuilt) = rebuilt {
+                if c.sample_loop.mode().is_running() {
+                    if shape_changed {
+                        return Err(WireError::NotWhileRunning);
+                    }
+                } else {
+                    // The timer is reprogrammed by the board; the loop
+                    // restarts in Idle at its bias.
+                    let enabled = c.sample_loop.state().feedforward_enabled();
+                    let mut rebuilt = rebuilt?;
+                    rebuilt.set_feedforward(enabled);
+                    c.sample_loop = rebuilt;
+                    return Ok(Applied {
+                        feedforward_cleared: true,
+                        feedback_restarted: true,
+                        ts_changed,
+                    });
+                }
             }
             let r = c.sample_loop.swap(controller)?;
-            Ok(Applied {
+            let mut applied = Applied {
                 feedforward_cleared: r.feedforward_cleared,
                 feedback_restarted: r.feedback_restarted,
                 ts_changed: false,
-            })
+            };
+            if let Some((second, _)) = second {
+                let r = c.sample_loop.swap(second)?;
+                applied.feedforward_cleared |= r.feedforward_cleared;
+                applied.feedback_restarted |= r.feedback_restarted;
+            }
+            Ok(applied)
         })?;
         self.params = params;
         // The host pushed its model: the board may arm on it now.
@@ -271,7 +329,8 @@ impl<T: Real, const N: usize, const L: usize> Handler<T, N, L> {
                     None => self.params.operating_point()?.bias,
                 };
                 ParamError::check("vb", vb, limits.vb_min, limits.vb_max)?;
-                let controller = self.build(&self.params)?;
+                let config = core.with(|c| fresh(c.sample_loop.config()));
+                let sample_loop = self.sample_loop(&self.params, vb, config)?;
                 core.with(|c| -> Result<(), WireError> {
                     if c.sample_loop.mode().is_running() {
                         return Err(WireError::NotWhileRunning);
@@ -279,8 +338,7 @@ impl<T: Real, const N: usize, const L: usize> Handler<T, N, L> {
                     if c.sweeping() {
                         return Err(WireError::SweepRunning);
                     }
-                    let config = fresh(c.sample_loop.config());
-                    c.sample_loop = SampleLoop::new(controller, vb, config)?;
+                    c.sample_loop = sample_loop;
                     c.pending_bias = Some(vb);
                     c.lines.reset();
                     c.sweep.state = SweepState::None;
