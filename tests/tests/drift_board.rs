@@ -52,6 +52,7 @@ fn a_drifting_sample_shifts_the_second_recording_by_the_drift() {
             pass_time: None,
             reuse_model: false,
             no_start: false,
+            interleaved: false,
             hold: true,
             record: Some(out.clone()),
             lines: 40,

@@ -107,3 +107,76 @@ fn a_recording_from_the_emulated_board_is_the_simulation() {
     assert!(score.psnr_db > 35.0);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn an_interleaved_recording_from_the_emulated_board_is_the_simulation() {
+    // Both dips in one frame: the emulated scanner repeats each line and
+    // rests at its start, the board switches dips by counting passes, and
+    // `ctl record` splits the frame into the two dip maps.
+    let pixels = 12;
+    let sample = BuiltIn::Island
+        .build(pixels, 600.0, &PotentialReference::paper())
+        .unwrap();
+    let mut cfg = SimConfig::paper(sample);
+    cfg.scan_order = sqdm_host::sim::run::ScanOrder::Interleaved;
+    cfg.scan_time_s = 2.0 * pixels as f64 * 18.0;
+    cfg.laws = vec!["tracker"];
+    cfg.seed = 5;
+    let sim = simulate(&cfg, &|_| {}).unwrap();
+    let sim_phi = &sim.potentials[0];
+
+    let dir = std::env::temp_dir().join(format!("sqdm-equality-il-{}", std::process::id()));
+    let mut emu = EmulatorConfig::from_sim_interleaved(&cfg, "tracker", Pace::Fast).unwrap();
+    assert_eq!(emu.microscope.scan.repeats, 2);
+    assert!(emu.params.interleave.is_some());
+    emu.vb0 = 0.0;
+    let mut board = EmulatedBoard::start(emu.clone()).unwrap();
+    let mut c = Client::connect(Box::new(board.connect_in_process())).unwrap();
+    c.set_timeout(Duration::from_secs(2));
+    c.set_params(emu.params).unwrap();
+    c.arm(None).unwrap();
+    c.set_feedforward(true).unwrap();
+    let rec = record(
+        &mut c,
+        &mut || Err(LinkError::Invalid("no reconnect in this test".into())),
+        &RecordOptions {
+            out: dir.clone(),
+            lines: pixels as u32,
+            decimation: 0,
+            limit: Duration::from_secs(300),
+            start: true,
+        },
+    )
+    .unwrap();
+    board.shutdown();
+    assert_eq!(rec.passes, 4 * pixels);
+    let second = rec.second.as_deref().expect("the second dip's recording");
+    for (r, dip) in [(&rec, Dip::Negative), (second, Dip::Positive)] {
+        let s = sim.dips.iter().find(|d| d.dip == dip).unwrap();
+        assert_eq!(r.dip, dip.name());
+        same_bits(&r.forward, &s.scan.maps.forward, "forward passes");
+        same_bits(&r.backward, &s.scan.maps.backward, "backward passes");
+        same_bits(&r.image, &s.map, "dip image");
+        assert_eq!(r.basis, s.basis);
+        // The lines a re-acquisition touched (12 px of 50 Å are coarse for
+        // the island's edge: the sequential scan re-acquires as often), and
+        // none a dip switch did.
+        assert_eq!(
+            r.affected_lines.is_empty(),
+            s.scan.recovered_pixels == 0,
+            "{:?}",
+            r.affected_lines
+        );
+    }
+    let (phi, _) = potential(&PotentialOptions {
+        vneg: dir.join("neg.npy"),
+        vpos: dir.join("pos.npy"),
+        out: dir.join("phi"),
+        reference: cfg.reference,
+        size_angstrom: 600.0,
+        truth: None,
+    })
+    .unwrap();
+    same_bits(&phi, &sim_phi.image, "Φ*");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -31,6 +31,7 @@ fn lock_cmd(dip: Dip, hold: Option<(&Path, u32)>) -> CtlCommand {
         pass_time: Some(18.0),
         reuse_model: false,
         no_start: false,
+        interleaved: false,
         hold: hold.is_some(),
         record: hold.map(|(d, _)| d.to_path_buf()),
         lines: hold.map_or(20, |(_, n)| n),
@@ -339,4 +340,111 @@ fn a_valid_last_fit_saves_the_wide_sweep_and_a_stale_one_is_refused() {
         .unwrap()
         .contains("no longer fits"));
     assert_eq!(c.get_params().unwrap(), before);
+}
+
+/// Both dips locked for an interleaved scan: each located by its own local
+/// sweep, the settling from the measured PLL, the scanner's rest it needs
+/// reported; the recording of one frame gives both dip maps and a Φ* that
+/// scores like the sequential scan's.
+#[test]
+fn an_interleaved_lock_scans_both_dips_in_one_frame() {
+    // 60 px of 10 Å (at 20 px of 30 Å the island's edge is a jump the
+    // tracker re-acquires, sequential or interleaved).
+    let mut cfg = EmulatorConfig::small(BuiltIn::Island, 60, 18.0, Pace::Fast).unwrap();
+    // The scanner repeats each line and rests 2.5 s at its start.
+    cfg.microscope.scan.repeats = 2;
+    cfg.microscope.scan.dwell_time = 2.5;
+    let (truth_neg, truth_pos) = cfg.truth().unwrap();
+    let omega = f64::from(cfg.microscope.plant.pll_omega);
+    let (b, mut c) = board(cfg);
+    let out = dir("interleaved");
+    let cmd = match lock_cmd(Dip::Negative, None) {
+        CtlCommand::Lock { .. } => CtlCommand::Lock {
+            dip: Dip::Negative,
+            around: None,
+            span: None,
+            bandwidth: None,
+            ff_after: 1,
+            pass_time: Some(18.0),
+            reuse_model: false,
+            no_start: true,
+            interleaved: true,
+            hold: false,
+            record: None,
+            lines: 20,
+            limit: 600.0,
+        },
+        other => other,
+    };
+    let (v, code) = run_lock(&mut c, &cmd);
+    assert_eq!(code, 0, "{v:#}");
+    let i = &v["interleaved"];
+    assert_eq!(i["dip"], "pos", "{v:#}");
+    let first_pos = truth_pos.get(0, 0).unwrap();
+    assert!(
+        (i["fit"]["v_min"].as_f64().unwrap() - first_pos).abs() < 1e-3,
+        "{i:#}"
+    );
+    // Ten time constants of the measured PLL.
+    let settle = i["settle_s"].as_f64().unwrap();
+    assert!(
+        (settle * omega / 10.0 - 1.0).abs() < 0.05,
+        "settle {settle} s"
+    );
+    // The ramp over the 5.6 V between the dips at 5 V/s, 20 % over, and
+    // the settling: what the scanner's 2.5 s rest must cover.
+    let rest = i["rest_s"].as_f64().unwrap();
+    assert!(
+        rest > 1.2 * 5.5 / 5.0 + settle && rest < 2.5,
+        "rest {rest} s"
+    );
+    let p = c.get_params().unwrap();
+    let second = p.interleave.expect("pushed interleaved");
+    assert_eq!(second.controller.dip, Dip::Positive);
+    let rec = sqdm_host::link::record(
+        &mut c,
+        &mut || Err(sqdm_host::link::LinkError::Invalid("no reconnect".into())),
+        &sqdm_host::link::RecordOptions {
+            out: out.clone(),
+            lines: 10,
+            decimation: 0,
+            limit: std::time::Duration::from_secs(600),
+            start: true,
+        },
+    )
+    .unwrap();
+    assert_eq!(rec.passes, 40);
+    let pos = rec.second.as_deref().expect("both dips recorded");
+    assert_eq!((rec.dip.as_str(), pos.dip.as_str()), ("neg", "pos"));
+    assert!(rec.affected_lines.is_empty() && pos.affected_lines.is_empty());
+    assert!(c.status().unwrap().counters.dip_switches >= 20);
+    drop(b);
+    let truth = out.join("truth");
+    std::fs::create_dir_all(&truth).unwrap();
+    write_npy(truth.join("vneg.npy"), &truth_neg).unwrap();
+    write_npy(truth.join("vpos.npy"), &truth_pos).unwrap();
+    let (_, outcome) = potential(&PotentialOptions {
+        vneg: out.join("neg.npy"),
+        vpos: out.join("pos.npy"),
+        out: out.join("phi"),
+        reference: sqdm_core::PotentialReference::paper(),
+        size_angstrom: 600.0,
+        truth: Some(truth),
+    })
+    .unwrap();
+    let psnr = outcome.phi_vs_truth.as_ref().unwrap().psnr_db;
+    assert_eq!(outcome.lines, 10);
+    // Each dip's map against the truth. A lock whose model was wrong for
+    // one dip (the first version of this lock gave both dips the V⁻ local
+    // fit's background: the V⁻ tracker then sat 3 mV off, 50 dB) fails
+    // here. Measured over runs (the lock's sweeps see other noise each
+    // time): V⁻ 76–82 dB, V⁺ 67–81 dB (its wider, asymmetric dip is the
+    // harder local fit: mean errors up to 0.44 mV), as the sequential
+    // lock's V⁺ (63–65 dB in 10 lines of the same scan).
+    for stats in [&outcome.vneg_vs_truth, &outcome.vpos_vs_truth] {
+        let s = stats.as_ref().unwrap();
+        assert!(s.psnr_db > 60.0 && s.err_mean_v.abs() < 1e-3, "{s:?}");
+    }
+    eprintln!("10 lines of 60 px, interleaved: Φ* {psnr:.2} dB");
+    assert!(psnr > 60.0, "Φ* {psnr:.2} dB");
 }

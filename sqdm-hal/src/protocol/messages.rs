@@ -61,6 +61,10 @@ pub struct Interleave {
     /// The other dip's controller: the same Ts and feedforward bins
     /// (`x_start`, `x_end`, `bins`) as the first.
     pub controller: ControllerParams,
+    /// The spectrum model it is built on: its own (a lock fits the
+    /// background locally around each dip, and one dip's local background
+    /// is no background at the other).
+    pub model: SpectrumModel,
     /// How long the bias is held after the ramp to a dip, for the PLL to
     /// settle, s (`0 … 60`; ten PLL time constants leave e⁻¹⁰ of the
     /// switch's transient).
@@ -113,8 +117,8 @@ impl BoardParams {
 
     /// The same set-up scanning both dips interleaved: `self`'s dip first
     /// on every line, then the other's with `second` (its own feedback,
-    /// `self`'s Ts, feedforward and limits), the PLL given `settle_s` s
-    /// after each ramp.
+    /// `self`'s Ts, feedforward, limits and model), the PLL given
+    /// `settle_s` s after each ramp.
     pub fn interleaved(self, second: FeedbackParams, settle_s: f32) -> Self {
         let dip = match self.controller.dip {
             Dip::Negative => Dip::Positive,
@@ -127,6 +131,7 @@ impl BoardParams {
                     feedback: second,
                     ..self.controller
                 },
+                model: self.model,
                 settle_s,
             }),
             ..self
@@ -184,6 +189,10 @@ pub enum SweepState {
 /// [`protocol`](super) for what each one answers.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
+// `SetParams` carries both dips' controllers and models (268 bytes); a
+// board without an allocator cannot box it, and decodes one request at a
+// time in its main context.
+#[allow(clippy::large_enum_variant)]
 pub enum Request {
     /// Liveness: answered with [`Response::Pong`] carrying the nonce.
     Ping {

@@ -79,6 +79,17 @@ pub struct EmulateArgs {
     /// between their starts (`--truth` is the sample at the start).
     #[arg(long, value_name = "VX,VY", value_parser = crate::cli::parse_drift, allow_hyphen_values = true)]
     pub drift: Option<sqdm_hal::emulation::Drift>,
+    /// The scanner's multi-pass mode: scan each line this many times
+    /// before the slow axis steps, 1 or 2 (2 for a board set to scan both
+    /// dips interleaved: `sqdm ctl lock --interleaved`).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=2))]
+    pub line_repeats: u8,
+    /// With --line-repeats 2: the tip rests this long at the line's start
+    /// before every forward pass but the first (the board's dip switch:
+    /// the ramp between the dips at the slew limit and the PLL's settling;
+    /// `ctl lock --interleaved` prints what it needs), 0 … 1 h.
+    #[arg(long, value_parser = parse_duration, allow_hyphen_values = true)]
+    pub dwell: Option<f64>,
 }
 
 /// A fault the emulated microscope can be told to make.
@@ -150,6 +161,18 @@ impl EmulateArgs {
         if let Some(drift) = self.drift {
             cfg.microscope.drift = drift;
         }
+        let dwell = self.dwell.unwrap_or(0.0);
+        if !(dwell.is_finite() && dwell <= 3600.0) {
+            return Err(format!("--dwell {dwell} s: must lie in 0 s … 1 h"));
+        }
+        if self.dwell.is_some() && self.line_repeats == 1 {
+            return Err(
+                "--dwell: the rest is between a line's repeats: give --line-repeats 2".into(),
+            );
+        }
+        cfg.microscope.scan.repeats = self.line_repeats;
+        cfg.microscope.scan.dwell_time = dwell as f32;
+        cfg.microscope.generator().map_err(|e| e.to_string())?;
         if let Some(asd) = self.noise_asd {
             cfg.microscope.plant.noise_sigma =
                 sqdm_core::plant::noise_sigma_for_asd(asd as f32, self.ts as f32);
@@ -414,6 +437,11 @@ pub enum CtlCommand {
         /// Arm but do not start the loop.
         #[arg(long)]
         no_start: bool,
+        /// Lock both dips for an interleaved scan: --dip first on every
+        /// line, then the other (the scanner must repeat each line and rest
+        /// at its start: the report's `interleaved.rest_s`).
+        #[arg(long, conflicts_with = "hold")]
+        interleaved: bool,
         /// Then hold the lock: record LINES lines into DIR (as `record`),
         /// relocking whenever the board reports the dip lost.
         #[arg(long, requires = "record")]
@@ -638,6 +666,14 @@ pub fn ctl(c: &mut Client, command: &CtlCommand) -> Result<serde_json::Value, Li
                 "files": rec.files,
                 "image_range_v": rec.image.finite_range(),
                 "affected_lines": rec.affected_lines,
+                // An interleaved board's second dip, from the same frame.
+                "second": rec.second.as_ref().map(|s| json!({
+                    "dip": s.dip,
+                    "law": s.basis.feedback.name(),
+                    "passes": s.passes,
+                    "image_range_v": s.image.finite_range(),
+                    "affected_lines": s.affected_lines,
+                })),
             })
         }
         CtlCommand::ResetCounters => {
@@ -678,6 +714,7 @@ pub fn run_lock(c: &mut Client, command: &CtlCommand) -> (serde_json::Value, u8)
         pass_time,
         reuse_model,
         no_start,
+        interleaved,
         hold,
         record: out,
         lines,
@@ -699,6 +736,7 @@ pub fn run_lock(c: &mut Client, command: &CtlCommand) -> (serde_json::Value, u8)
         hold_when_lost: *hold,
         pass_time: *pass_time,
         reuse_model: *reuse_model,
+        interleaved: *interleaved,
     };
     let refused = |e: LockError| match e {
         LockError::Refused { stage, reason } => {

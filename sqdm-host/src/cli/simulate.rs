@@ -509,7 +509,9 @@ pub fn simulate_config(a: &SimulateArgs) -> Result<SimConfig, SimError> {
         Which::Both => vec![Dip::Negative, Dip::Positive],
     };
     cfg.scan_order = a.scan_order;
-    if cfg.scan_order == ScanOrder::Interleaved && cfg.dips.len() != 2 {
+    if cfg.scan_order == ScanOrder::Interleaved {
+        // Its passes are what the rests leave (checked again once the
+        // parameters give the slew limit).
         cfg.check_interleaved()?;
     }
     check_timing(&cfg)?;

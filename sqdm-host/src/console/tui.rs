@@ -288,6 +288,8 @@ impl Console {
             hold_when_lost: false,
             pass_time: None,
             reuse_model: false,
+            // A board set to scan both dips is locked on both again.
+            interleaved: self.params.interleave.is_some(),
         };
         match crate::link::lock(&mut self.client, &opts) {
             Ok(r) => {

@@ -113,7 +113,17 @@ impl EmulatorConfig {
     /// law's operating point. A recording of it equals the simulation's
     /// dip maps.
     pub fn from_sim(cfg: &SimConfig, dip: Dip, law: &str, pace: Pace) -> Result<Self, LinkError> {
-        let setup = cfg.setup(dip, law)?;
+        Self::of_setup(cfg.setup(dip, law)?, pace)
+    }
+
+    /// [`Self::from_sim`] of an interleaved simulation: both dips in one
+    /// frame (its microscope repeats each line), the board set up for
+    /// both. A recording of it equals the simulation's two dip maps.
+    pub fn from_sim_interleaved(cfg: &SimConfig, law: &str, pace: Pace) -> Result<Self, LinkError> {
+        Self::of_setup(cfg.interleaved_setup(law)?, pace)
+    }
+
+    fn of_setup(setup: crate::sim::scan::ScanSetup, pace: Pace) -> Result<Self, LinkError> {
         let params = setup.board_params();
         let vb0 = setup.operating_point()?.bias;
         Ok(Self {

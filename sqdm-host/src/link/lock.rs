@@ -67,6 +67,29 @@ pub struct LockOptions {
     /// for the background and the other dip, if the local sweep shows it
     /// still valid (else refused).
     pub reuse_model: bool,
+    /// Lock both dips for an interleaved scan: `dip` first on every line,
+    /// then the other, each located by its own local sweep, the PLL given
+    /// ten of its measured time constants after every dip switch.
+    pub interleaved: bool,
+}
+
+/// The second dip of an interleaved lock ([`LockReport::interleaved`]).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct InterleavedLock {
+    /// The second dip.
+    pub dip: Dip,
+    /// Its local fit.
+    pub fit: DipFit,
+    /// Its operating point, V (where it is parked until its first pass).
+    pub operating_point: f32,
+    /// The PLL's settling after each ramp to a dip, s (ten time constants
+    /// of the measured PLL).
+    pub settle_s: f32,
+    /// The rest the scanner must make at each line's start for the
+    /// switch, s: the ramp between the two operating points at the slew
+    /// limit, 20 % over (the dips move with the sample's potential), and
+    /// the settling (`sqdm emulate --line-repeats 2 --dwell` at least this).
+    pub rest_s: f32,
 }
 
 /// Why a lock did not happen.
@@ -163,6 +186,8 @@ pub struct LockReport {
     pub advice: Option<super::advise::Advice>,
     /// Wall time of the whole lock, s.
     pub seconds: f64,
+    /// The second dip of an interleaved lock.
+    pub interleaved: Option<InterleavedLock>,
     /// The parameters pushed.
     #[serde(skip)]
     pub params: BoardParams,
@@ -581,19 +606,7 @@ pub fn lock(c: &mut Client, o: &LockOptions) -> Result<LockReport, LockError> {
             "the loop is running: stop it first (sqdm ctl stop)",
         ));
     }
-    // The default is the adaptive bandwidth; a given one is fixed.
-    let tracker = match o.bandwidth {
-        None => TrackerParams::adaptive(o.dip, p.controller.ts),
-        Some(bandwidth) if bandwidth.is_finite() && bandwidth > 0.0 => {
-            TrackerParams::for_dip(o.dip, bandwidth)
-        }
-        Some(bandwidth) => {
-            return Err(refuse(
-                "start",
-                format!("--bandwidth {bandwidth}: must be a positive rate in s⁻¹"),
-            ))
-        }
-    };
+    let tracker = tracker_for(o.dip, o.bandwidth, p.controller.ts)?;
     let before = status.vb;
     let result = lock_inner(c, o, &p, tracker, started);
     if matches!(result, Err(LockError::Refused { .. })) && before.is_finite() {
@@ -601,6 +614,50 @@ pub fn lock(c: &mut Client, o: &LockOptions) -> Result<LockReport, LockError> {
         let _ = c.arm(Some(before));
     }
     result
+}
+
+/// The tracker a lock pushes on `dip`: the adaptive bandwidth by
+/// default; a given one is fixed.
+fn tracker_for(dip: Dip, bandwidth: Option<f32>, ts: f32) -> Result<TrackerParams, LockError> {
+    match bandwidth {
+        None => Ok(TrackerParams::adaptive(dip, ts)),
+        Some(bandwidth) if bandwidth.is_finite() && bandwidth > 0.0 => {
+            Ok(TrackerParams::for_dip(dip, bandwidth))
+        }
+        Some(bandwidth) => Err(refuse(
+            "start",
+            format!("--bandwidth {bandwidth}: must be a positive rate in s⁻¹"),
+        )),
+    }
+}
+
+/// The other dip.
+fn other(dip: Dip) -> Dip {
+    match dip {
+        Dip::Negative => Dip::Positive,
+        Dip::Positive => Dip::Negative,
+    }
+}
+
+/// An interleaved lock's second dip: located by its own local sweep
+/// around where `model` has it; its model is `model` with the local fit's
+/// background and dip (as a lock of that dip alone would have it).
+fn locate_second(
+    c: &mut Client,
+    o: &LockOptions,
+    p: &BoardParams,
+    model: SpectrumModel,
+    pll: &PllFit,
+    sweeps: &mut Vec<SweepMade>,
+) -> Result<Option<(SpectrumFit, SpectrumModel)>, LockError> {
+    if !o.interleaved {
+        return Ok(None);
+    }
+    let dip = other(o.dip);
+    let span = 10.0 * model.spectrum.width(dip);
+    let local = locate(c, p, dip, model.dips.get(dip), span, pll, sweeps)?;
+    let merged = with_dip_of(model, &model_of(&local, None, dip), dip);
+    Ok(Some((local, merged)))
 }
 
 fn lock_inner(
@@ -626,7 +683,8 @@ fn lock_inner(
         let local = locate(c, p, o.dip, centre, span, &pll, &mut sweeps)?;
         still_valid(&p.model, &local, o.dip).map_err(|e| refuse("check", e))?;
         let model = with_dip_of(p.model, &model_of(&local, None, o.dip), o.dip);
-        return engage(c, o, p, local, model, pll, tracker, sweeps, started);
+        let second = locate_second(c, o, p, model, &pll, &mut sweeps)?;
+        return engage(c, o, p, local, model, second, pll, tracker, sweeps, started);
     }
     // The wide sweep: both dips and the background, 0.5 V beyond each dip.
     let from = (guess.v_neg - 0.5 - 5.0 * s.w_neg).max(limits.vb_min);
@@ -663,7 +721,8 @@ fn lock_inner(
     let span = o.span.unwrap_or(10.0 * width);
     let local = locate(c, p, o.dip, centre, span, &pll, &mut sweeps)?;
     let model = model_of(&local, wide.as_ref(), o.dip);
-    engage(c, o, p, local, model, pll, tracker, sweeps, started)
+    let second = locate_second(c, o, p, model, &pll, &mut sweeps)?;
+    engage(c, o, p, local, model, second, pll, tracker, sweeps, started)
 }
 
 /// Checks the parameters of `model`, advises, pushes, arms, starts.
@@ -674,12 +733,15 @@ fn engage(
     p: &BoardParams,
     local: SpectrumFit,
     model: SpectrumModel,
+    second: Option<(SpectrumFit, SpectrumModel)>,
     pll: PllFit,
     tracker: TrackerParams,
     sweeps: Vec<SweepMade>,
     started: Instant,
 ) -> Result<LockReport, LockError> {
-    let (params, op) = tracked(
+    // Each dip on its own model: its local fit's background and dip, the
+    // other dip as the first dip's model has it.
+    let (mut params, op) = tracked(
         p,
         o.dip,
         model,
@@ -688,6 +750,37 @@ fn engage(
         o.ff_after_lines,
         o.hold_when_lost,
     )?;
+    // One dip, unless this lock is interleaved (whatever the board had).
+    params.interleave = None;
+    let mut interleaved = None;
+    if let Some((fit, model_b)) = &second {
+        let dip = other(o.dip);
+        let tracker = tracker_for(dip, o.bandwidth, p.controller.ts)?;
+        let (b, op_b) = tracked(
+            p,
+            dip,
+            *model_b,
+            &pll,
+            tracker,
+            o.ff_after_lines,
+            o.hold_when_lost,
+        )?;
+        let settle_s = (10.0 / pll.omega) as f32;
+        let l = params.controller.limits;
+        let rest_s = 1.2 * (op_b - op).abs() / l.slew_rate + settle_s;
+        params.interleave = Some(sqdm_hal::protocol::Interleave {
+            controller: b.controller,
+            model: b.model,
+            settle_s,
+        });
+        interleaved = Some(InterleavedLock {
+            dip,
+            fit: dip_fit(fit, dip),
+            operating_point: op_b,
+            settle_s,
+            rest_s,
+        });
+    }
     let advice = super::advise::advise(
         &params.controller,
         &params.model,
@@ -717,6 +810,7 @@ fn engage(
         sweeps,
         advice,
         seconds: started.elapsed().as_secs_f64(),
+        interleaved,
         params,
     })
 }

@@ -15,7 +15,7 @@
 //! The board is configured over the link with the simulator's controller
 //! and spectrum model, arms at its own operating point, and its line
 //! recorder's passes are fetched as they complete. [`run_pil`] then runs
-//! the same scan through the simulator ([`run_scan`]) and compares the two
+//! the same scan through the simulator ([`run_scans`]) and compares the two
 //! bias sequences sample by sample and the per-pass maps pixel by pixel
 //! (they are equal to the bit), judges both images against the truth by
 //! the one image rule, and measures the round trips per second over the

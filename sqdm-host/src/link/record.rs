@@ -61,8 +61,13 @@ pub struct Recording {
     pub affected_lines: Vec<u32>,
     /// Samples not measured, per affected pass.
     pub interrupted: BTreeMap<u32, u32>,
-    /// Files written.
+    /// Files written (the second dip's too).
     pub files: Vec<PathBuf>,
+    /// The second dip of an interleaved scan (`BoardParams::interleave`),
+    /// recorded in the same frame: its maps, image, basis and affected
+    /// lines (its passes indexed as its own, `2·line` and `2·line + 1`;
+    /// the telemetry and counts are in this one).
+    pub second: Option<Box<Recording>>,
 }
 
 fn invalid(e: impl std::fmt::Display) -> LinkError {
@@ -137,7 +142,9 @@ pub fn record_supervised(
     if opts.start {
         client.start()?;
     }
-    let wanted = 2 * opts.lines;
+    // An interleaved board scans each line twice, V⁻ then V⁺.
+    let per_line = if params.interleave.is_some() { 4 } else { 2 };
+    let wanted = per_line * opts.lines;
     let mut lines: BTreeMap<u32, Line> = BTreeMap::new();
     let mut next = 0u32;
     let mut telemetry = Vec::new();
@@ -205,37 +212,69 @@ pub fn record_supervised(
             Err(e) => return Err(e),
         }
     }
-    let maps = maps(&lines, pixels, opts.lines as usize, length_a)?;
-    let basis = ImageBasis {
-        dip: params.controller.dip,
-        feedback: params.controller.feedback,
-        operating_point: params.operating_point()?,
-        model: params.model,
-    };
-    let (image, _) = dip_image(&maps, None, &basis, ImageSource::Bias)?;
-    let interrupted: BTreeMap<u32, u32> = lines
-        .iter()
-        .filter(|(_, l)| l.interrupted > 0)
-        .map(|(p, l)| (*p, l.interrupted))
-        .collect();
-    let mut affected_lines: Vec<u32> = interrupted.keys().map(|p| p / 2).collect();
-    affected_lines.dedup();
-    let mut rec = Recording {
-        forward: maps.forward,
-        backward: maps.backward,
-        image,
-        basis,
-        telemetry,
-        telemetry_dropped: dropped,
-        passes: lines.len(),
-        reconnects,
-        dip: params.controller.dip.name().to_string(),
-        params,
-        affected_lines,
-        interrupted,
-        files: Vec::new(),
-    };
+    // Each dip's passes, under their own indices (pass `4j + 2k + d` of
+    // an interleaved frame is the k-th dip's pass `2j + d`).
+    let controllers: Vec<(sqdm_core::ControllerParams, sqdm_core::SpectrumModel)> =
+        core::iter::once((params.controller, params.model))
+            .chain(params.interleave.map(|i| (i.controller, i.model)))
+            .collect();
+    let mut recordings = Vec::new();
+    for (k, (controller, model)) in controllers.iter().enumerate() {
+        let own: BTreeMap<u32, Line> = lines
+            .iter()
+            .filter(|(p, _)| ((*p / 2) % (per_line / 2)) as usize == k)
+            .map(|(p, l)| ((p / per_line) * 2 + p % 2, l.clone()))
+            .collect();
+        let maps = maps(&own, pixels, opts.lines as usize, length_a)?;
+        let dip_params = BoardParams {
+            controller: *controller,
+            model: *model,
+            interleave: None,
+        };
+        let basis = ImageBasis {
+            dip: controller.dip,
+            feedback: controller.feedback,
+            operating_point: dip_params.operating_point()?,
+            model: *model,
+        };
+        let (image, _) = dip_image(&maps, None, &basis, ImageSource::Bias)?;
+        let interrupted: BTreeMap<u32, u32> = own
+            .iter()
+            .filter(|(_, l)| l.interrupted > 0)
+            .map(|(p, l)| (*p, l.interrupted))
+            .collect();
+        let mut affected_lines: Vec<u32> = interrupted.keys().map(|p| p / 2).collect();
+        affected_lines.dedup();
+        recordings.push(Recording {
+            forward: maps.forward,
+            backward: maps.backward,
+            image,
+            basis,
+            telemetry: Vec::new(),
+            telemetry_dropped: dropped,
+            passes: own.len(),
+            reconnects,
+            dip: controller.dip.name().to_string(),
+            params,
+            affected_lines,
+            interrupted,
+            files: Vec::new(),
+            second: None,
+        });
+    }
+    let mut recordings = recordings.into_iter();
+    let mut rec = recordings
+        .next()
+        .ok_or_else(|| invalid("no dip recorded"))?;
+    let second = recordings.next();
+    rec.telemetry = telemetry;
+    rec.passes = lines.len();
     rec.files = write_recording(&opts.out, &rec)?;
+    if let Some(mut s) = second {
+        s.files = write_recording_maps(&opts.out, &s)?;
+        rec.files.extend(s.files.iter().cloned());
+        rec.second = Some(Box::new(s));
+    }
     Ok(rec)
 }
 
@@ -262,6 +301,28 @@ pub fn maps(
 /// operating point and model), `{dip}_affected.json` (the lines the loop
 /// did not wholly measure) and `telemetry.csv`.
 pub fn write_recording(dir: &Path, rec: &Recording) -> Result<Vec<PathBuf>, LinkError> {
+    let mut files = write_recording_maps(dir, rec)?;
+    let csv = dir.join("telemetry.csv");
+    let mut f = std::io::BufWriter::new(
+        std::fs::File::create(&csv).map_err(|e| invalid(format!("{}: {e}", csv.display())))?,
+    );
+    let w = |e: std::io::Error| invalid(format!("{}: {e}", csv.display()));
+    writeln!(f, "tick,vb,vb_mod,delta_f,x,y,error,state,faults").map_err(w)?;
+    for s in &rec.telemetry {
+        writeln!(
+            f,
+            "{},{},{},{},{},{},{},{},{}",
+            s.tick, s.vb, s.vb_mod, s.delta_f, s.x, s.y, s.error, s.state, s.faults
+        )
+        .map_err(w)?;
+    }
+    f.flush().map_err(w)?;
+    files.push(csv);
+    Ok(files)
+}
+
+/// The dip's files of [`write_recording`] (all but the telemetry).
+fn write_recording_maps(dir: &Path, rec: &Recording) -> Result<Vec<PathBuf>, LinkError> {
     std::fs::create_dir_all(dir).map_err(|e| invalid(format!("{}: {e}", dir.display())))?;
     let mut files = Vec::new();
     for (name, map) in [
@@ -297,21 +358,5 @@ pub fn write_recording(dir: &Path, rec: &Recording) -> Result<Vec<PathBuf>, Link
     .map_err(invalid)?;
     std::fs::write(&affected, text).map_err(|e| invalid(format!("{}: {e}", affected.display())))?;
     files.push(affected);
-    let csv = dir.join("telemetry.csv");
-    let mut f = std::io::BufWriter::new(
-        std::fs::File::create(&csv).map_err(|e| invalid(format!("{}: {e}", csv.display())))?,
-    );
-    let w = |e: std::io::Error| invalid(format!("{}: {e}", csv.display()));
-    writeln!(f, "tick,vb,vb_mod,delta_f,x,y,error,state,faults").map_err(w)?;
-    for s in &rec.telemetry {
-        writeln!(
-            f,
-            "{},{},{},{},{},{},{},{},{}",
-            s.tick, s.vb, s.vb_mod, s.delta_f, s.x, s.y, s.error, s.state, s.faults
-        )
-        .map_err(w)?;
-    }
-    f.flush().map_err(w)?;
-    files.push(csv);
     Ok(files)
 }

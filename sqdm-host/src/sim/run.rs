@@ -1,6 +1,6 @@
 //! Whole simulations: one or both dips, any of the feedback laws, the Φ*
-//! images and their figures. Every dip map is one [`ScanSetup`] run by
-//! [`run_scan`], the loop a board runs.
+//! images and their figures. Every dip map (or both, interleaved in one
+//! frame) is one [`ScanSetup`] run by [`run_scans`], the loop a board runs.
 
 use super::image::{dip_image, ImageBasis, ImageSource};
 use super::map::{DipGrid, Interpolation};

@@ -292,6 +292,7 @@ impl ScanSetup {
             model: self.model,
             interleave: self.second.map(|s| sqdm_hal::protocol::Interleave {
                 controller: s.controller,
+                model: self.model,
                 settle_s: s.settle_samples as f32 * self.controller.ts,
             }),
         }

@@ -114,8 +114,8 @@ impl<T: Real, const N: usize, const L: usize> Handler<T, N, L> {
         let Some(i) = params.interleave else {
             return Ok(None);
         };
-        let spectrum = params.model.build()?;
-        let second = TwoDof::new(&i.controller, &spectrum, params.model.dips, N)?;
+        let spectrum = i.model.build()?;
+        let second = TwoDof::new(&i.controller, &spectrum, i.model.dips, N)?;
         Ok(Some((second, i.settle_samples(params.controller.ts)?)))
     }
 
@@ -255,7 +255,9 @@ impl<T: Real, const N: usize, const L: usize> Handler<T, N, L> {
         let shape_changed = match (old, params.interleave) {
             (None, None) => false,
             (Some(a), Some(b)) => {
-                a.controller.dip != b.controller.dip || a.settle_s.to_bits() != b.settle_s.to_bits()
+                a.controller.dip != b.controller.dip
+                    || a.settle_s.to_bits() != b.settle_s.to_bits()
+                    || a.model != b.model
             }
             _ => true,
         };
