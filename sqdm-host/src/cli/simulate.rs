@@ -71,7 +71,7 @@ pub fn experiment_cmd(a: ExperimentArgs) -> Result<(), SimError> {
         Experiment::Images | Experiment::Table => 1,
         Experiment::ScanTime => 10,
         Experiment::DipShape => 0,
-        Experiment::Headline => 18,
+        Experiment::Headline => 26,
         Experiment::All => 17,
     };
     let bar = progress_bar(per_sim * sims / 2, "experiments");

@@ -746,13 +746,141 @@ pub fn headline(
             r.sqdm_recovered_pixels
         ));
     }
+    let orders = scan_orders(base, progress)?;
+    text.push_str(&scan_order_text(&orders));
     std::fs::write(dir.join("headline.txt"), &text).map_err(io_err)?;
-    let json = serde_json::to_string_pretty(
-        &serde_json::json!({ "experiment": "headline", "rows": rows }),
-    )
+    let json = serde_json::to_string_pretty(&serde_json::json!({
+        "experiment": "headline",
+        "rows": rows,
+        "scan_orders": orders,
+    }))
     .map_err(io_err)?;
     std::fs::write(dir.join("headline.json"), json).map_err(io_err)?;
     Ok((rows, text))
+}
+
+/// The drift of the scan-order comparison, Å/min (the issue's).
+pub const ORDER_DRIFT_PER_MIN: (f32, f32) = (0.5, 0.2);
+
+/// One row of the scan-order comparison: the island's Φ* scanned
+/// sequentially (raw, and with V⁺ registered onto V⁻) and interleaved, in
+/// the same total time, the tracker.
+#[derive(Clone, Debug, Serialize)]
+pub struct ScanOrderRow {
+    /// Scan time per dip map, s (an interleaved frame takes twice this).
+    pub scan_time_s: f64,
+    /// Drift, Å/min.
+    pub drift_per_min: (f32, f32),
+    /// Φ* of the sequential scan.
+    pub sequential: RunRecord,
+    /// Φ* PSNR of the sequential scan with V⁺ registered onto V⁻, dB, and
+    /// the pixels scored (those moved in from outside are left out);
+    /// `None` without drift.
+    pub registered: Option<(f64, usize)>,
+    /// Φ* of the interleaved scan.
+    pub interleaved: RunRecord,
+}
+
+/// The scan orders on the island at 2 h and 30 min per map, without and
+/// with [`ORDER_DRIFT_PER_MIN`].
+pub fn scan_orders(
+    base: &SimConfig,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<Vec<ScanOrderRow>, SimError> {
+    use super::run::ScanOrder;
+    use super::sample::BuiltIn;
+    use sqdm_hal::emulation::Drift;
+    let island = BuiltIn::Island.build(base.pixels(), base.size_angstrom(), &base.reference)?;
+    let (vx, vy) = ORDER_DRIFT_PER_MIN;
+    let cases: Vec<(f64, Drift)> = [7200.0, 1800.0]
+        .into_iter()
+        .flat_map(|t| [(t, Drift::NONE), (t, Drift::per_minute(vx, vy))])
+        .collect();
+    cases
+        .par_iter()
+        .map(|&(t, drift)| {
+            let mut cfg = base.clone();
+            cfg.sample = island.clone();
+            cfg.scan_time_s = t;
+            cfg.feedforward = true;
+            cfg.laws = vec!["tracker"];
+            cfg.trace = None;
+            cfg.drift = drift;
+            let sequential = simulate(&cfg, progress)?;
+            let mut il = cfg.clone();
+            il.scan_order = ScanOrder::Interleaved;
+            let interleaved = simulate(&il, progress)?;
+            let phi = |o: &SimOutcome| {
+                o.potentials
+                    .first()
+                    .cloned()
+                    .ok_or_else(|| SimError::Invalid("no Φ* image".into()))
+            };
+            let seq = phi(&sequential)?;
+            let registered = if drift.is_still() {
+                None
+            } else {
+                let map = |d: Dip| {
+                    sequential
+                        .dips
+                        .iter()
+                        .find(|r| r.dip == d)
+                        .map(|r| r.map.clone())
+                        .ok_or_else(|| SimError::Invalid("no dip map".into()))
+                };
+                let (neg, pos) = (map(Dip::Negative)?, map(Dip::Positive)?);
+                let pitch = cfg.size_angstrom() / cfg.pixels() as f64;
+                let r = super::register::register(&neg, &pos, pitch).map_err(SimError::Invalid)?;
+                let moved = super::register::shifted(&pos, r.dx_px, r.dy_px);
+                let reference = cfg.reference;
+                let image = neg
+                    .zip_with(&moved, |n, p| reference.phi_star(n, p))
+                    .map_err(|e| SimError::Invalid(e.to_string()))?;
+                let scored = image
+                    .data()
+                    .iter()
+                    .zip(seq.reference.data())
+                    .filter(|(a, b)| a.is_finite() && b.is_finite())
+                    .count();
+                let stats = super::metrics::error_stats(&image, &seq.reference);
+                Some((stats.psnr_db, scored))
+            };
+            Ok(ScanOrderRow {
+                scan_time_s: t,
+                drift_per_min: if drift.is_still() {
+                    (0.0, 0.0)
+                } else {
+                    (vx, vy)
+                },
+                sequential: seq.record,
+                registered,
+                interleaved: phi(&interleaved)?.record,
+            })
+        })
+        .collect()
+}
+
+/// The scan-order table as the headline prints it.
+pub fn scan_order_text(rows: &[ScanOrderRow]) -> String {
+    let mut text = String::from(
+        "\nΦ* PSNR [dB], island, tracker  T_scan   drift [Å/min]  sequential  registered         interleaved\n",
+    );
+    for r in rows {
+        let registered = r
+            .registered
+            .map_or("—".to_string(), |(db, px)| format!("{db:.2} ({px} px)"));
+        text.push_str(&format!(
+            "                                {:>4} min  {:>4.1}, {:<4.1}     {:>7.2}     {:<18} {:>7.2}{}\n",
+            r.scan_time_s / 60.0,
+            r.drift_per_min.0,
+            r.drift_per_min.1,
+            r.sequential.psnr_db,
+            registered,
+            r.interleaved.psnr_db,
+            if r.interleaved.lost { " LOST" } else { "" }
+        ));
+    }
+    text
 }
 
 #[cfg(test)]
