@@ -834,7 +834,9 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
             }
         }
 
-        // A dip switch under way: the ramp, unless a reading failed.
+        // A dip switch under way: the ramp, unless a reading failed (the
+        // controller steps from the next tick, so one write per tick).
+        let mut output = None;
         if self.mode == Mode::Switching {
             match (delta_f, position) {
                 (Err(kind), _) | (Ok(_), Err(kind)) => {
@@ -842,11 +844,8 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
                 }
                 (Ok(_), Ok(_)) => events |= self.ramp_tick(fe),
             }
-        }
-
-        // Control, only while running.
-        let mut output = None;
-        if self.mode == Mode::Running {
+        } else if self.mode == Mode::Running {
+            // Control, only while running.
             match (delta_f, position) {
                 (Err(kind), _) | (Ok(_), Err(kind)) => {
                     self.enter_hold(HoldReason::Converter(kind));
@@ -1308,6 +1307,10 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
     /// running; the experiments' kicks).
     pub fn set_bias(&mut self, vb: f32) {
         self.controller.set_bias(&mut self.state, T::from_f32(vb));
+        // A dip switch under way ramps to the bias the controller resumes at.
+        if let Some(r) = self.ramp.as_mut() {
+            r.target = self.state.vb().clamp_to(self.vb_min, self.vb_max);
+        }
     }
 
     /// Switches the feedforward on or off (bumpless), from the next step;

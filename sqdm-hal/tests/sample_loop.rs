@@ -1165,6 +1165,7 @@ fn an_interleaved_scan_switches_dips_at_the_line_start_and_resumes_bumplessly() 
     let frame = fe.scan().samples_per_frame();
     let (mut last_dac, mut was) = (vb_neg, Mode::Running);
     let mut parked_bias = f32::NAN;
+    let mut resuming = false;
     let mut switches = Vec::new();
     for _ in 0..frame {
         let pass_before = fe.scan().point().pass;
@@ -1175,6 +1176,7 @@ fn an_interleaved_scan_switches_dips_at_the_line_start_and_resumes_bumplessly() 
             assert_eq!(pass_before % 2, 1, "{r:?}");
             switches.push((r.t, l.controller().params().dip));
             parked_bias = l.state().vb();
+            resuming = true;
         }
         if r.events.has(Events::PASS_START) {
             // The pass count decides the dip: 4j, 4j+1 on V⁻, then V⁺.
@@ -1198,6 +1200,12 @@ fn an_interleaved_scan_switches_dips_at_the_line_start_and_resumes_bumplessly() 
             );
         }
         if was == Mode::Switching && r.mode == Mode::Running {
+            // The switch's last tick writes the target only: one write per
+            // tick; the controller steps from the next.
+            assert!(!r.events.has(Events::STEPPED));
+        }
+        if was == Mode::Running && r.mode == Mode::Running && resuming {
+            resuming = false;
             // Bumpless: the incoming controller steps on from the bias it
             // was parked at (the tracker has no dither).
             assert!(r.events.has(Events::STEPPED));
@@ -1274,4 +1282,52 @@ fn an_interleaved_scan_without_a_rest_switches_at_the_turn_and_refuses_bad_pairs
         outside.unwrap_err(),
         ConfigError::BiasOutsideClamp { .. }
     ));
+}
+
+#[test]
+fn a_hold_during_a_dip_switch_holds_the_ramp_and_resumes_it() {
+    let (neg, pos) = (tracker_on(Dip::Negative), tracker_on(Dip::Positive));
+    let (vb_neg, vb_pos) = (start_bias(&neg), start_bias(&pos));
+    let mut fe = repeated(2, 2.3, vb_neg);
+    let mut l =
+        SampleLoop::<f32, N>::interleaved(build(&neg), build(&pos), vb_neg, vb_pos, 200, config())
+            .unwrap();
+    l.resume();
+    // Into the first switch, and 40 samples of its ramp (0.2 s: 1 V).
+    while l.mode() != Mode::Switching {
+        l.tick(&mut fe, &mut NoDeadline);
+    }
+    for _ in 0..40 {
+        l.tick(&mut fe, &mut NoDeadline);
+    }
+    let on_ramp = l.dac_volts();
+    assert!(
+        on_ramp > vb_neg + 0.9 && on_ramp < vb_pos - 3.0,
+        "{on_ramp}"
+    );
+    // A hold in the middle of the ramp keeps the DAC where the ramp was:
+    // neither back on V⁻ nor on at V⁺.
+    assert_eq!(l.hold(), Mode::SafeHold(HoldReason::Commanded));
+    for _ in 0..100 {
+        let r = l.tick(&mut fe, &mut NoDeadline);
+        assert_eq!(r.vb_mod, on_ramp);
+    }
+    // Resumed, the switch goes on from there at the slew limit, to a bias
+    // moved meanwhile (a `Resume { vb }`), and then the V⁺ controller runs.
+    l.set_bias(vb_pos + 0.01);
+    assert_eq!(l.resume(), Mode::SafeHold(HoldReason::Commanded));
+    assert_eq!(l.mode(), Mode::Switching);
+    let (mut last, mut ramped) = (on_ramp, 0);
+    while l.mode() == Mode::Switching {
+        let r = l.tick(&mut fe, &mut NoDeadline);
+        assert!(!r.events.has(Events::STEPPED));
+        assert!((r.vb_mod - last).abs() <= 5.0 * TS * 1.0001);
+        last = r.vb_mod;
+        ramped += 1;
+    }
+    // From −0.26 V to 4.26 V: 180 steps of 25 mV, then the 200 samples of
+    // settling at the target (the first of them the step onto it).
+    assert!((last - (vb_pos + 0.01)).abs() < 1e-6, "{last}");
+    assert_eq!(ramped, 180 + 200, "{ramped}");
+    assert_eq!(l.controller().params().dip, Dip::Positive);
 }

@@ -256,6 +256,9 @@ impl Console {
             .status
             .as_ref()
             .is_some_and(|s| s.dip_lost || s.faults.has(sqdm_core::Faults::DIP_LOST));
+        // An interleaved board is locked on both dips again (a relock
+        // moves one dip).
+        let lost = lost && self.params.interleave.is_none();
         if let (true, Some(pll), Some(vb)) = (lost, self.pll, self.status.as_ref().map(|s| s.vb)) {
             match crate::link::relock(&mut self.client, &self.params, &pll, vb) {
                 Ok((r, p)) => {
@@ -416,11 +419,16 @@ impl Console {
                     .bg(if sweeping { Color::Cyan } else { color }),
             ));
             spans.push(Span::raw(format!(
-                "  Vb {:+.5} V  DAC {:+.5} V  FF {}  {} dip, {}{}  passes {}  lines {}",
+                "  Vb {:+.5} V  DAC {:+.5} V  FF {}  {} dip{}, {}{}  passes {}  lines {}",
                 s.vb,
                 s.dac_v,
                 if s.feedforward { "on" } else { "off" },
-                self.params.controller.dip.name(),
+                s.dip.name(),
+                if self.params.interleave.is_some() {
+                    " (both, interleaved)"
+                } else {
+                    ""
+                },
                 self.params.controller.law(),
                 if s.dip_lost || s.faults.has(sqdm_core::Faults::DIP_LOST) {
                     " DIP LOST (l relocks)"
@@ -664,6 +672,7 @@ pub fn state_name(code: u8) -> &'static str {
         StateCode::SWEEP => "sweep",
         StateCode::RECOVERING => "recovering",
         StateCode::DIP_LOST => "dip lost",
+        StateCode::SWITCHING => "switching dip",
         _ => "?",
     }
 }

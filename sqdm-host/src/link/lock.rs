@@ -842,6 +842,13 @@ pub fn relock(
     around: f32,
 ) -> Result<(RelockReport, BoardParams), LockError> {
     let started = Instant::now();
+    if params.interleave.is_some() {
+        return Err(refuse(
+            "relock",
+            "the board scans both dips interleaved and a relock moves one: lock both again \
+             (sqdm ctl lock --interleaved)",
+        ));
+    }
     let dip = params.controller.dip;
     c.stop()?;
     let width = params.model.spectrum.width(dip);
