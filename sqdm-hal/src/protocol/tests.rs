@@ -1062,6 +1062,20 @@ fn an_interleaved_board_scans_both_dips_and_is_validated_by_name() {
             .slew_rate,
         6.0
     );
+    // Other bins for both dips change what the kept passes mean: stopped only.
+    let mut rebinned = retuned;
+    rebinned.controller.feedforward.bins = 9;
+    rebinned
+        .interleave
+        .as_mut()
+        .unwrap()
+        .controller
+        .feedforward
+        .bins = 9;
+    assert_eq!(
+        b.request(Request::SetParams(rebinned)),
+        Response::Error(WireError::NotWhileRunning)
+    );
     let mut dips_seen = Vec::new();
     let frame = b.fe.scan().samples_per_frame();
     for _ in 0..frame {

@@ -249,8 +249,9 @@ impl<T: Real, const N: usize, const L: usize> Handler<T, N, L> {
         let controller = self.build(&params)?;
         let second = self.build_second(&params)?;
         let ts_changed = params.controller.ts.to_bits() != self.params.controller.ts.to_bits();
-        // One dip to two, two to one, the other order or another settling:
-        // a new loop (as for another Ts), only while stopped.
+        // One dip to two, two to one, the other order, another settling or
+        // model of the second dip, other bins for both: a new loop (as for
+        // another Ts), only while stopped.
         let old = self.params.interleave;
         let shape_changed = match (old, params.interleave) {
             (None, None) => false,
@@ -260,7 +261,17 @@ impl<T: Real, const N: usize, const L: usize> Handler<T, N, L> {
                     || a.model != b.model
             }
             _ => true,
-        };
+        } || (params.interleave.is_some() && {
+            // Both dips' bins move together: a new loop, as the recorder
+            // and both feedforwards change meaning.
+            let (a, b) = (
+                &params.controller.feedforward,
+                &self.params.controller.feedforward,
+            );
+            a.x_start.to_bits() != b.x_start.to_bits()
+                || a.x_end.to_bits() != b.x_end.to_bits()
+                || a.bins != b.bins
+        });
         // The loop a rebuild would install, built outside the lock too.
         let rebuilt = if ts_changed || shape_changed {
             let config = core.with(|c| fresh(c.sample_loop.config()));
