@@ -61,6 +61,9 @@ pub struct Console {
     rate: f64,
     rate_count: usize,
     rate_since: Instant,
+    /// A sweep the `w` key started runs: its end is announced (a lock's
+    /// sweeps are not, their result is the lock's message).
+    own_sweep: bool,
 }
 
 impl Console {
@@ -89,6 +92,7 @@ impl Console {
             rate: 0.0,
             rate_count: 0,
             rate_since: now,
+            own_sweep: false,
         })
     }
 
@@ -127,9 +131,11 @@ impl Console {
                     }
                 }
                 Event::Sweep(p) => self.sweep.push((f64::from(p.vb), f64::from(p.delta_f))),
-                Event::SweepEnd(s) => {
+                Event::SweepEnd(s) if self.own_sweep => {
+                    self.own_sweep = false;
                     self.say(format!("sweep {:?}: {} points", s.state, s.done), false)
                 }
+                Event::SweepEnd(_) => {}
                 Event::LineDone { .. } => {}
             }
         }
@@ -225,6 +231,7 @@ impl Console {
                     settle: 60,
                     average: 10,
                 });
+                self.own_sweep = r.is_ok();
                 self.report("sweep", r);
             }
             KeyCode::Char('l') => self.lock(),
