@@ -21,8 +21,8 @@
 # root workspace's test (tests/tests/pil.rs, `cargo test --profile ci -p sqdm-tests --test pil`,
 # SQDM_PIL_ELF and SQDM_PIL_FX_ELF set): a 20x20 px scan with the controller on QEMU, the plant on
 # the host, every sample over the emulated UART, must equal the simulator's run of the same scan to
-# the bit (0 differing samples and map pixels, the same start bias), for both images; prints the
-# comparison and the UART throughput.
+# the bit (0 differing samples and map pixels, the same start bias), for both images, and the same
+# for a 12x12 px interleaved scan of both dips; prints the comparisons and the UART throughput.
 # Exit status: 0 iff every expectation held.
 # Env: QEMU_TIMEOUT (s, default 120, per QEMU run); PIL_TIMEOUT (s, default 1800: the PIL
 # step's cargo test, including its first build of the root workspace); FW_NO_INSTALL=1 to
@@ -153,13 +153,15 @@ run_pil() {
   rc=$?
   printf '%s\n' "$out" | grep -vE '^\s*(Compiling|Finished|Running)' || true
   local got; got=$(exit_name $rc)
-  # Both images must have run (a test whose ELF variable is unset is skipped).
+  # Both images must have run, one dip and both interleaved (a test whose
+  # ELF variable is unset is skipped).
   local n detail
   n=$(grep -cF -- "PIL vs simulator: max |ΔVb|" <<<"$out")
-  if [ "$n" = 2 ] && grep -qF -- "(f32), law" <<<"$out" && grep -qF -- "(fx), law" <<<"$out"; then
+  if [ "$n" = 4 ] && grep -qF -- "(f32), law" <<<"$out" && grep -qF -- "(fx), law" <<<"$out" \
+     && [ "$(grep -cF -- "on both dips, interleaved" <<<"$out")" = 2 ]; then
     detail="both images compared: $(grep -oE '[0-9]+ of [0-9]+ samples differ' <<<"$out" | paste -sd ',' -)"
   else
-    detail="output LACKS the f32 and fx comparisons ($n found)"; got="$got-no-msg"
+    detail="output LACKS the f32 and fx comparisons, one dip and interleaved ($n of 4 found)"; got="$got-no-msg"
   fi
   record "$name" pass "$got" "$detail"
 }
