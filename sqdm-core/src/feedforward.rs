@@ -100,6 +100,15 @@ pub struct FeedforwardParams {
 pub const ENGAGE_AFTER_PASSES: u16 = 2;
 
 impl FeedforwardParams {
+    /// Whether `other` bins a line the same (`x_start`, `x_end` to the
+    /// bit, `bins`): kept passes and a line recorder's pixels mean the
+    /// same under both.
+    pub fn same_bins(&self, other: &Self) -> bool {
+        self.x_start.to_bits() == other.x_start.to_bits()
+            && self.x_end.to_bits() == other.x_end.to_bits()
+            && self.bins == other.bins
+    }
+
     /// One bin per pixel of an `pixels`-wide line of `length` Å, with the
     /// given window, from the previous pass, engaging after the first line.
     pub const fn per_pixel(length: f32, pixels: u16, window: u16) -> Self {

@@ -548,10 +548,7 @@ struct Ramp<T> {
 /// The parts of the feedforward configuration that give kept data its
 /// meaning (a window change only affects future smoothing).
 fn same_feedforward_layout(a: &FeedforwardParams, b: &FeedforwardParams) -> bool {
-    a.x_start.to_bits() == b.x_start.to_bits()
-        && a.x_end.to_bits() == b.x_end.to_bits()
-        && a.bins == b.bins
-        && a.source == b.source
+    a.same_bins(b) && a.source == b.source
 }
 
 impl<T: Real, const N: usize> SampleLoop<T, N> {
@@ -628,11 +625,7 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
                 new: b.ts,
             });
         }
-        let (la, lb) = (&a.feedforward, &b.feedforward);
-        if la.x_start.to_bits() != lb.x_start.to_bits()
-            || la.x_end.to_bits() != lb.x_end.to_bits()
-            || la.bins != lb.bins
-        {
+        if !a.feedforward.same_bins(&b.feedforward) {
             return Err(ConfigError::InterleavedLayoutDiffers);
         }
         Self::check(&second, config.window)?;
@@ -982,7 +975,7 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
     /// is armed for when x is back within the hysteresis of it. A pass
     /// that starts on the wrong dip switches now; returns whether it did.
     fn follow_passes(&mut self, start: PassStart) -> bool {
-        let wants_first = (start.index / 2) % 2 == 0;
+        let wants_first = crate::scan::split_pass(start.index, 2).0 == 0;
         let late = wants_first != self.on_first;
         if late {
             self.switch_dip();
@@ -1199,21 +1192,15 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
     /// ([`ConfigError::InterleavedLayoutDiffers`]).
     pub fn swap(&mut self, new: TwoDof<T>) -> Result<SwapReport, ConfigError> {
         if let Some(p) = &self.parked {
-            let (a, b) = (
-                &new.params().feedforward,
-                &p.controller.params().feedforward,
-            );
-            let same_bins = a.x_start.to_bits() == b.x_start.to_bits()
-                && a.x_end.to_bits() == b.x_end.to_bits()
-                && a.bins == b.bins;
             if new.params().dip == p.controller.params().dip {
                 return self.swap_parked(new);
             }
-            let c = &self.controller.params().feedforward;
-            let same_as_active = a.x_start.to_bits() == c.x_start.to_bits()
-                && a.x_end.to_bits() == c.x_end.to_bits()
-                && a.bins == c.bins;
-            if !(same_bins && same_as_active) {
+            // One line recorder serves both dips.
+            if !new
+                .params()
+                .feedforward
+                .same_bins(&p.controller.params().feedforward)
+            {
                 return Err(ConfigError::InterleavedLayoutDiffers);
             }
         }
@@ -1277,10 +1264,7 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
         Self::check_bias(&new, p.state.vb().to_f32())?;
         let old = *p.controller.params();
         let (a, b) = (&old.feedforward, &proposed.feedforward);
-        if a.x_start.to_bits() != b.x_start.to_bits()
-            || a.x_end.to_bits() != b.x_end.to_bits()
-            || a.bins != b.bins
-        {
+        if !a.same_bins(b) {
             return Err(ConfigError::InterleavedLayoutDiffers);
         }
         let mut report = SwapReport {

@@ -134,6 +134,19 @@ pub fn pixel_of(x: f32, x_start: f32, pixels_per_angstrom: f32, pixels: u16) -> 
     }
 }
 
+/// Which of a line's `repeats` scans pass `pass` of a frame belongs to,
+/// and its index among that scan's passes (`2·line` forward, `2·line + 1`
+/// backward): pass `2·(r·line + j) + d` is pass `2·line + d` of scan `j`.
+/// An interleaved scan of both dips is scan 0 on V⁻ and scan 1 on V⁺;
+/// the board's loop, the simulator, `sqdm pil` and `sqdm ctl record` all
+/// split a frame with it. `repeats` 0 counts as 1.
+#[inline]
+pub fn split_pass(pass: u32, repeats: u32) -> (u32, u32) {
+    let r = repeats.max(1);
+    let pair = pass / 2;
+    (pair % r, (pair / r) * 2 + pass % 2)
+}
+
 /// Pixels per Å of a line of `pixels` pixels over `span` Å (the scale of
 /// [`pixel_of`]).
 #[inline]
@@ -535,6 +548,31 @@ mod tests {
         assert_eq!(bad(dwell(-1.0)), "scan.dwell_time");
         assert_eq!(bad(dwell(f32::NAN)), "scan.dwell_time");
         assert_eq!(bad(dwell(1e5)), "scan.dwell_time");
+    }
+
+    #[test]
+    fn a_frame_splits_into_its_repeats_passes() {
+        // Two repeats: passes 0, 1 | 2, 3 | 4, 5 … are scan 0 line 0,
+        // scan 1 line 0, scan 0 line 1 …
+        let split: Vec<(u32, u32)> = (0..8).map(|p| split_pass(p, 2)).collect();
+        assert_eq!(
+            split,
+            [
+                (0, 0),
+                (0, 1),
+                (1, 0),
+                (1, 1),
+                (0, 2),
+                (0, 3),
+                (1, 2),
+                (1, 3)
+            ]
+        );
+        // One repeat (and 0): the frame's own passes.
+        for p in 0..6 {
+            assert_eq!(split_pass(p, 1), (0, p));
+            assert_eq!(split_pass(p, 0), (0, p));
+        }
     }
 
     /// Sample `k` of the first pass in direction `parity` (0 forward) of

@@ -27,6 +27,32 @@ fn same_bits(a: &Map2, b: &Map2, what: &str) {
     assert_eq!(differ, 0, "{what}: {differ} pixels differ");
 }
 
+/// The board set up over the link with `params` (a SetParams), armed at
+/// its operating point, the feedforward on before the start, and `lines`
+/// lines recorded into `dir` from the start.
+fn set_up_and_record(
+    c: &mut Client,
+    params: sqdm_hal::protocol::BoardParams,
+    dir: &std::path::Path,
+    lines: u32,
+) -> sqdm_host::link::Recording {
+    c.set_params(params).unwrap();
+    c.arm(None).unwrap();
+    c.set_feedforward(true).unwrap();
+    record(
+        c,
+        &mut || Err(LinkError::Invalid("no reconnect in this test".into())),
+        &RecordOptions {
+            out: dir.to_path_buf(),
+            lines,
+            decimation: 0,
+            limit: Duration::from_secs(300),
+            start: true,
+        },
+    )
+    .unwrap()
+}
+
 #[test]
 fn a_recording_from_the_emulated_board_is_the_simulation() {
     // The island at 20×20 px and the paper's scan speed (18 s per 600 Å
@@ -61,21 +87,7 @@ fn a_recording_from_the_emulated_board_is_the_simulation() {
         // operating point, the feedforward on before the start.
         let setup = cfg.setup(dip, "tracker").unwrap();
         c.stop().unwrap();
-        c.set_params(setup.board_params()).unwrap();
-        c.arm(None).unwrap();
-        c.set_feedforward(true).unwrap();
-        let rec = record(
-            &mut c,
-            &mut || Err(LinkError::Invalid("no reconnect in this test".into())),
-            &RecordOptions {
-                out: dir.clone(),
-                lines: pixels as u32,
-                decimation: 0,
-                limit: Duration::from_secs(300),
-                start: true,
-            },
-        )
-        .unwrap();
+        let rec = set_up_and_record(&mut c, setup.board_params(), &dir, pixels as u32);
         let s = sim.dips.iter().find(|d| d.dip == dip).unwrap();
         assert_eq!(rec.passes, 2 * pixels);
         same_bits(&rec.forward, &s.scan.maps.forward, "forward passes");
@@ -133,21 +145,7 @@ fn an_interleaved_recording_from_the_emulated_board_is_the_simulation() {
     let mut board = EmulatedBoard::start(emu.clone()).unwrap();
     let mut c = Client::connect(Box::new(board.connect_in_process())).unwrap();
     c.set_timeout(Duration::from_secs(2));
-    c.set_params(emu.params).unwrap();
-    c.arm(None).unwrap();
-    c.set_feedforward(true).unwrap();
-    let rec = record(
-        &mut c,
-        &mut || Err(LinkError::Invalid("no reconnect in this test".into())),
-        &RecordOptions {
-            out: dir.clone(),
-            lines: pixels as u32,
-            decimation: 0,
-            limit: Duration::from_secs(300),
-            start: true,
-        },
-    )
-    .unwrap();
+    let rec = set_up_and_record(&mut c, emu.params, &dir, pixels as u32);
     board.shutdown();
     assert_eq!(rec.passes, 4 * pixels);
     let second = rec.second.as_deref().expect("the second dip's recording");

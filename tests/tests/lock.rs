@@ -39,6 +39,29 @@ fn lock_cmd(dip: Dip, hold: Option<(&Path, u32)>) -> CtlCommand {
     }
 }
 
+/// `sqdm potential --truth` on the `neg.npy`, `pos.npy` recorded in
+/// `out`, against the truth the board scanned (written to `out/truth`).
+fn scored(
+    out: &Path,
+    truth_neg: &sqdm_host::io::Map2,
+    truth_pos: &sqdm_host::io::Map2,
+) -> sqdm_host::console::PotentialOutcome {
+    let truth = out.join("truth");
+    std::fs::create_dir_all(&truth).unwrap();
+    write_npy(truth.join("vneg.npy"), truth_neg).unwrap();
+    write_npy(truth.join("vpos.npy"), truth_pos).unwrap();
+    potential(&PotentialOptions {
+        vneg: out.join("neg.npy"),
+        vpos: out.join("pos.npy"),
+        out: out.join("phi"),
+        reference: sqdm_core::PotentialReference::paper(),
+        size_angstrom: 600.0,
+        truth: Some(truth),
+    })
+    .unwrap()
+    .1
+}
+
 fn board(cfg: EmulatorConfig) -> (EmulatedBoard, Client) {
     let mut b = EmulatedBoard::start(cfg).unwrap();
     let pipe = b.connect_in_process();
@@ -99,19 +122,7 @@ fn lock_finds_both_dips_from_ten_widths_away_and_the_scan_scores_65_db() {
         predicted.push(pixel);
     }
     drop(b);
-    let truth = out.join("truth");
-    std::fs::create_dir_all(&truth).unwrap();
-    write_npy(truth.join("vneg.npy"), &truth_neg).unwrap();
-    write_npy(truth.join("vpos.npy"), &truth_pos).unwrap();
-    let (_, outcome) = potential(&PotentialOptions {
-        vneg: out.join("neg.npy"),
-        vpos: out.join("pos.npy"),
-        out: out.join("phi"),
-        reference: sqdm_core::PotentialReference::paper(),
-        size_angstrom: 600.0,
-        truth: Some(truth),
-    })
-    .unwrap();
+    let outcome = scored(&out, &truth_neg, &truth_pos);
     let psnr = outcome.phi_vs_truth.as_ref().unwrap().psnr_db;
     assert_eq!(outcome.lines, 20);
     assert!(psnr >= 65.0, "Φ* {psnr:.2} dB");
@@ -358,23 +369,20 @@ fn an_interleaved_lock_scans_both_dips_in_one_frame() {
     let omega = f64::from(cfg.microscope.plant.pll_omega);
     let (b, mut c) = board(cfg);
     let out = dir("interleaved");
-    let cmd = match lock_cmd(Dip::Negative, None) {
-        CtlCommand::Lock { .. } => CtlCommand::Lock {
-            dip: Dip::Negative,
-            around: None,
-            span: None,
-            bandwidth: None,
-            ff_after: 1,
-            pass_time: Some(18.0),
-            reuse_model: false,
-            no_start: true,
-            interleaved: true,
-            hold: false,
-            record: None,
-            lines: 20,
-            limit: 600.0,
-        },
-        other => other,
+    let cmd = CtlCommand::Lock {
+        dip: Dip::Negative,
+        around: None,
+        span: None,
+        bandwidth: None,
+        ff_after: 1,
+        pass_time: Some(18.0),
+        reuse_model: false,
+        no_start: true,
+        interleaved: true,
+        hold: false,
+        record: None,
+        lines: 20,
+        limit: 600.0,
     };
     let (v, code) = run_lock(&mut c, &cmd);
     assert_eq!(code, 0, "{v:#}");
@@ -419,19 +427,7 @@ fn an_interleaved_lock_scans_both_dips_in_one_frame() {
     assert!(rec.affected_lines.is_empty() && pos.affected_lines.is_empty());
     assert!(c.status().unwrap().counters.dip_switches >= 20);
     drop(b);
-    let truth = out.join("truth");
-    std::fs::create_dir_all(&truth).unwrap();
-    write_npy(truth.join("vneg.npy"), &truth_neg).unwrap();
-    write_npy(truth.join("vpos.npy"), &truth_pos).unwrap();
-    let (_, outcome) = potential(&PotentialOptions {
-        vneg: out.join("neg.npy"),
-        vpos: out.join("pos.npy"),
-        out: out.join("phi"),
-        reference: sqdm_core::PotentialReference::paper(),
-        size_angstrom: 600.0,
-        truth: Some(truth),
-    })
-    .unwrap();
+    let outcome = scored(&out, &truth_neg, &truth_pos);
     let psnr = outcome.phi_vs_truth.as_ref().unwrap().psnr_db;
     assert_eq!(outcome.lines, 10);
     // Each dip's map against the truth. A lock whose model was wrong for

@@ -322,9 +322,9 @@ impl Setup {
     /// index there (an interleaved frame's passes `4j, 4j + 1` are the
     /// first dip's line j, `4j + 2, 4j + 3` the second's).
     fn slot_of(&self, pass: u32) -> (usize, u32) {
-        let per_line = 2 * u32::from(self.scan.microscope.scan.repeats);
-        let slot = ((pass / 2) % (per_line / 2)) as usize;
-        (slot, (pass / per_line) * 2 + pass % 2)
+        let (slot, own) =
+            sqdm_hal::scan::split_pass(pass, u32::from(self.scan.microscope.scan.repeats));
+        (slot as usize, own)
     }
 
     /// The simulator's run of the scan (every sample's Vb kept, in the

@@ -143,8 +143,8 @@ pub fn record_supervised(
         client.start()?;
     }
     // An interleaved board scans each line twice, V⁻ then V⁺.
-    let per_line = if params.interleave.is_some() { 4 } else { 2 };
-    let wanted = per_line * opts.lines;
+    let repeats: u32 = if params.interleave.is_some() { 2 } else { 1 };
+    let wanted = 2 * repeats * opts.lines;
     let mut lines: BTreeMap<u32, Line> = BTreeMap::new();
     let mut next = 0u32;
     let mut telemetry = Vec::new();
@@ -222,8 +222,10 @@ pub fn record_supervised(
     for (k, (controller, model)) in controllers.iter().enumerate() {
         let own: BTreeMap<u32, Line> = lines
             .iter()
-            .filter(|(p, _)| ((*p / 2) % (per_line / 2)) as usize == k)
-            .map(|(p, l)| ((p / per_line) * 2 + p % 2, l.clone()))
+            .filter_map(|(p, l)| {
+                let (scan, own) = sqdm_hal::scan::split_pass(*p, repeats);
+                (scan as usize == k).then(|| (own, l.clone()))
+            })
             .collect();
         let maps = maps(&own, pixels, opts.lines as usize, length_a)?;
         let dip_params = BoardParams {

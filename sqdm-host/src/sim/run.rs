@@ -336,15 +336,18 @@ impl SimConfig {
 
     /// Total samples of all runs (for progress bars).
     pub fn total_samples(&self) -> u64 {
-        let spp = (self.pass_time_s() / self.ts).round().max(1.0) as u64;
-        let per_line = 2 * spp * self.dips.len() as u64;
-        let rests = match self.scan_order {
-            ScanOrder::Sequential => 0,
-            ScanOrder::Interleaved => {
-                (2 * self.lines() as u64 - 1) * (self.dwell_s() / self.ts).round() as u64
-            }
+        // The scan generator's own count (a frame of each dip, or one of
+        // both with its rests); 0 for a raster it refuses.
+        let frame = self
+            .scan()
+            .ok()
+            .and_then(|s| sqdm_hal::emulation::ScanGenerator::new(s, self.ts as f32).ok())
+            .map_or(0, |g| g.samples_per_frame());
+        let frames = match self.scan_order {
+            ScanOrder::Sequential => self.dips.len() as u64,
+            ScanOrder::Interleaved => 1,
         };
-        (per_line * self.lines() as u64 + rests) * self.laws.len() as u64
+        frame * frames * self.laws.len() as u64
     }
 }
 

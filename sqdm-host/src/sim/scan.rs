@@ -702,7 +702,7 @@ pub fn run_scans<T: Real>(
                     .unwrap_or(sqdm_core::Direction::Forward);
                 // The pass in the frame, and in its dip's map.
                 let pass = r.passes.saturating_sub(1);
-                let own = (pass / (2 * repeats)) * 2 + pass % 2;
+                let (_, own) = sqdm_hal::scan::split_pass(pass, repeats);
                 begin_pass(&mut tallies[slot], own, direction, &layout);
             }
         }

@@ -261,17 +261,13 @@ impl<T: Real, const N: usize, const L: usize> Handler<T, N, L> {
                     || a.model != b.model
             }
             _ => true,
-        } || (params.interleave.is_some() && {
+        } || (params.interleave.is_some()
             // Both dips' bins move together: a new loop, as the recorder
             // and both feedforwards change meaning.
-            let (a, b) = (
-                &params.controller.feedforward,
-                &self.params.controller.feedforward,
-            );
-            a.x_start.to_bits() != b.x_start.to_bits()
-                || a.x_end.to_bits() != b.x_end.to_bits()
-                || a.bins != b.bins
-        });
+            && !params
+                .controller
+                .feedforward
+                .same_bins(&self.params.controller.feedforward));
         // The loop a rebuild would install, built outside the lock too.
         let rebuilt = if ts_changed || shape_changed {
             let config = core.with(|c| fresh(c.sample_loop.config()));
