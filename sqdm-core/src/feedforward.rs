@@ -35,6 +35,7 @@
 
 use crate::error::ParamError;
 use crate::num::{coefficient, level, Accumulator, Real};
+use crate::predictor::{NoiseEstimate, Predictor, PredictorParams, PredictorState};
 
 /// Scan direction of a pass.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -71,6 +72,17 @@ pub enum FeedforwardSource {
     SameDirection,
     /// Mean of the last forward and the last backward pass.
     BothPasses,
+    /// The multi-line predictor ([`crate::predictor`]) over every pass:
+    /// each completed pass's bin means update it, and its prediction of
+    /// the next pass, smoothed like a pass, feeds that pass. It learns
+    /// what the law says the on-point bias was
+    /// ([`crate::law::LawStep::on_point`]: free of the loop's lag, so the
+    /// forward and backward passes measure the same thing and one
+    /// predictor serves both; the bias itself for a law without an
+    /// estimate), and nothing where the law cannot tell it; a bin without
+    /// such a value in the last pass is left to its neighbours, as an
+    /// unvisited bin is.
+    Predicted,
 }
 
 /// Feedforward parameters.
@@ -136,6 +148,8 @@ pub struct Feedforward<T> {
     /// How far ahead [`Self::rate_at`] looks, in samples (0: the bin's own
     /// rate only).
     lookahead_samples: u32,
+    /// The per-direction predictor's configuration (source `Predicted`).
+    predictor: Option<Predictor<T>>,
     params: FeedforwardParams,
 }
 
@@ -176,6 +190,9 @@ pub struct FeedforwardState<T, const N: usize> {
     recording: Option<Direction>,
     forward: Line<T, N>,
     backward: Line<T, N>,
+    /// The multi-line predictor's state (source `Predicted`; empty
+    /// otherwise).
+    predictor: PredictorState<T, N>,
     last: Option<Direction>,
     generation: u32,
     completed: u32,
@@ -206,6 +223,7 @@ impl<T: Real, const N: usize> FeedforwardState<T, N> {
             recording: None,
             forward: Line::new(),
             backward: Line::new(),
+            predictor: PredictorState::new(),
             last: None,
             generation: 0,
             completed: 0,
@@ -345,6 +363,12 @@ impl<T: Real> Feedforward<T> {
             source: params.source,
             engage_after: u32::from(params.engage_after_passes),
             lookahead_samples: 0,
+            predictor: match params.source {
+                FeedforwardSource::Predicted => {
+                    Some(Predictor::new(&PredictorParams::default(), capacity)?)
+                }
+                _ => None,
+            },
             params: *params,
         })
     }
@@ -360,6 +384,24 @@ impl<T: Real> Feedforward<T> {
     /// The parameters this configuration was built from.
     pub fn params(&self) -> &FeedforwardParams {
         &self.params
+    }
+
+    /// Whether the loop should record the law's on-point bias
+    /// ([`crate::law::LawStep::on_point`]) rather than the bias (source
+    /// `Predicted`).
+    #[inline]
+    pub fn learns_on_point(&self) -> bool {
+        self.predictor.is_some()
+    }
+
+    /// The noise levels the predictor has estimated (source `Predicted`;
+    /// `None` for the other sources).
+    pub fn predictor_noise<const N: usize>(
+        &self,
+        state: &FeedforwardState<T, N>,
+    ) -> Option<NoiseEstimate> {
+        let p = self.predictor.as_ref()?;
+        Some(p.noise(&state.predictor))
     }
 
     /// Whether enough passes are recorded for the feedforward to contribute
@@ -408,6 +450,7 @@ impl<T: Real> Feedforward<T> {
             count,
             forward,
             backward,
+            predictor,
             pass_samples,
             ..
         } = state;
@@ -416,11 +459,25 @@ impl<T: Real> Feedforward<T> {
             Direction::Forward => forward,
             Direction::Backward => backward,
         };
-        // Sliding window over the bin means; only visited bins count.
-        let mean = |j: usize| -> Option<T> {
+        let bin_mean = |j: usize| -> Option<T> {
             match (sum.get(j), count.get(j)) {
                 (Some(s), Some(&c)) if c > 0 && j < bins => Some(s.value().div_count(c as u32)),
                 _ => None,
+            }
+        };
+        // With the predictor, the pass's means are its measurement and
+        // its next line is what gets smoothed.
+        let predicted = self.predictor.as_ref().map(|p| {
+            p.update_bins(predictor, bins, (0..bins).map(bin_mean));
+            (p, &*predictor)
+        });
+        // Sliding window over the bin means (or predictions); only
+        // visited (or predicted) bins count.
+        let mean = |j: usize| -> Option<T> {
+            match predicted {
+                Some((p, ps)) if j < bins => bin_mean(j).and_then(|_| p.predicted(ps, j)),
+                Some(_) => None,
+                None => bin_mean(j),
             }
         };
         let mut acc = Accumulator::new(T::ZERO);
@@ -527,7 +584,9 @@ impl<T: Real> Feedforward<T> {
         let i = self.rate_bin::<N>(x);
         let of = |d: Direction| self.line_rate(state.line(d), i);
         match self.source {
-            FeedforwardSource::PreviousPass => state.last.map_or(T::ZERO, of),
+            FeedforwardSource::PreviousPass | FeedforwardSource::Predicted => {
+                state.last.map_or(T::ZERO, of)
+            }
             FeedforwardSource::SameDirection => of(state.recording.unwrap_or(Direction::Forward)),
             FeedforwardSource::BothPasses => {
                 let (f, b) = (of(Direction::Forward), of(Direction::Backward));
@@ -671,7 +730,9 @@ impl<T: Real> Feedforward<T> {
             }
         }
         let line = match self.source {
-            FeedforwardSource::PreviousPass => state.last.map(|d| state.line(d)),
+            FeedforwardSource::PreviousPass | FeedforwardSource::Predicted => {
+                state.last.map(|d| state.line(d))
+            }
             FeedforwardSource::SameDirection => {
                 Some(state.line(state.recording.unwrap_or(Direction::Forward)))
             }
@@ -696,7 +757,9 @@ impl<T: Real> Feedforward<T> {
     pub fn predict<const N: usize>(&self, state: &FeedforwardState<T, N>, x: T) -> Option<T> {
         let current = state.recording.unwrap_or(Direction::Forward);
         match self.source {
-            FeedforwardSource::PreviousPass => self.predict_line(state.line(state.last?), x),
+            FeedforwardSource::PreviousPass | FeedforwardSource::Predicted => {
+                self.predict_line(state.line(state.last?), x)
+            }
             FeedforwardSource::SameDirection => self.predict_line(state.line(current), x),
             FeedforwardSource::BothPasses => {
                 match (
@@ -742,6 +805,7 @@ mod tests {
             FeedforwardSource::PreviousPass,
             FeedforwardSource::SameDirection,
             FeedforwardSource::BothPasses,
+            FeedforwardSource::Predicted,
         ] {
             let f = ff(3, source);
             let mut s = FeedforwardState::<f32, N>::new();
@@ -776,6 +840,69 @@ mod tests {
             }
             assert!(checked > 10_000, "{source:?}: only {checked} predictions");
         }
+    }
+
+    #[test]
+    fn the_predicted_source_extrapolates_a_pass_to_pass_trend() {
+        // A linear profile rising 1 mV per pass, scanned forward and
+        // backward: a linear sequence per bin, which the predictor's level
+        // + trend continues exactly (to rounding) once its trend has
+        // converged, while the previous pass stays one pass behind. Bins
+        // 20 … 24 get no value in the last pass (the law could not tell
+        // it): they have no prediction, like bins the pass did not visit.
+        let profile = |x: f32, pass: usize| -1.3 + 1e-4 * x + 1e-3 * pass as f32;
+        let sources = [
+            FeedforwardSource::Predicted,
+            FeedforwardSource::PreviousPass,
+        ];
+        let fs = sources.map(|source| ff(1, source));
+        let mut states = sources.map(|_| FeedforwardState::<f32, N>::new());
+        let passes = 400;
+        for pass in 0..=passes {
+            let dir = if pass % 2 == 0 {
+                Direction::Forward
+            } else {
+                Direction::Backward
+            };
+            for (f, s) in fs.iter().zip(states.iter_mut()) {
+                f.begin_pass(s, dir);
+                if pass == passes {
+                    continue;
+                }
+                for n in 0..600 {
+                    let x = n as f32 + 0.5;
+                    let x = if dir == Direction::Forward {
+                        x
+                    } else {
+                        600.0 - x
+                    };
+                    if pass + 1 == passes && (200.0..250.0).contains(&x) {
+                        continue;
+                    }
+                    f.record(s, x, profile(x, pass));
+                }
+            }
+        }
+        // Inside the gap there is no prediction (the loop holds its last).
+        assert_eq!(fs[0].predict(&states[0], 225.0), None);
+        let outside_gap = |x: &f32| !(195.0..255.0).contains(x);
+        for x in (1..59).map(|i| 10.0 * i as f32 + 5.0).filter(outside_gap) {
+            let expected = profile(x, passes);
+            let predicted = fs[0].predict(&states[0], x).unwrap();
+            let previous = fs[1].predict(&states[1], x).unwrap();
+            assert!(
+                (predicted - expected).abs() < 5e-5,
+                "x {x}: predicted {predicted}, the next pass is {expected}"
+            );
+            assert!(
+                ((expected - previous) - 1e-3).abs() < 2e-5,
+                "x {x}: {previous}"
+            );
+        }
+        // The predictor reports its noise levels; the other sources have none.
+        assert!(fs[0].predictor_noise(&states[0]).is_some());
+        assert!(fs[1].predictor_noise(&states[1]).is_none());
+        assert!(fs[0].learns_on_point() && !fs[1].learns_on_point());
     }
 
     /// Scans one pass of `profile` with a non-uniform speed profile.

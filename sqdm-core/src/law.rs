@@ -153,6 +153,11 @@ pub struct LawStep<T> {
     pub error: T,
     /// The law's own estimate of the dip parameter, V, if it has one.
     pub estimate: Option<T>,
+    /// The bias that would have held the loop on its operating point, free
+    /// of the loop's lag, V, where the law can tell (the tracker:
+    /// [`crate::tracker::TrackerStep::on_point`]); a predicting feedforward
+    /// learns from it.
+    pub on_point: Option<T>,
     /// The sample is a re-acquisition, not a measurement (the feedforward
     /// does not learn from it).
     pub recovering: bool,
@@ -315,6 +320,7 @@ impl<T: Real> Feedback<T> {
                     dither: s.dither,
                     error: s.gradient,
                     estimate: None,
+                    on_point: None,
                     recovering: false,
                     lost: false,
                 }
@@ -326,6 +332,7 @@ impl<T: Real> Feedback<T> {
                     dither: T::ZERO,
                     error: s.error,
                     estimate: None,
+                    on_point: None,
                     recovering: false,
                     lost: false,
                 }
@@ -337,6 +344,7 @@ impl<T: Real> Feedback<T> {
                     dither: T::ZERO,
                     error: step.error,
                     estimate: Some(step.estimate),
+                    on_point: step.on_point,
                     recovering,
                     lost: s.search_exhausted(),
                 }
@@ -347,6 +355,7 @@ impl<T: Real> Feedback<T> {
                 dither: T::ZERO,
                 error: T::ZERO,
                 estimate: None,
+                on_point: None,
                 recovering: false,
                 lost: false,
             },

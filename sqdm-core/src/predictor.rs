@@ -101,12 +101,17 @@
 //!   is too small for a few lines, so it catches up more slowly than an
 //!   exact per-bin filter would). The same holds for a bin first seen after
 //!   the others.
-//! * Initialisation is the exact diffuse one (P → ∞): a bin's first value
-//!   sets `level = value, trend = 0`; its value in the next line sets
-//!   `level = value, trend = difference` (gain 1, 1); from then on the
-//!   shared gain. The shared `P` starts from the exact posterior after two
-//!   observations, `r̂·[[1, 1], [1, 2 + q̂/(3r̂)]]`. A bin whose second value
-//!   comes after a gap starts again from that value.
+//! * Initialisation: a bin's first value sets `level = value, trend = 0`;
+//!   the shared `P` then starts from that posterior with the trend's prior
+//!   variance one line's process noise, `r̂·[[1, 0], [0, q̂/r̂]]`, and from
+//!   the next line on every value goes through the shared gain. Not the
+//!   exact diffuse prior (P → ∞, which sets the trend to the difference of
+//!   the first two values): in the loop the first passes are the worst
+//!   measured (the loop acquires the dip, a steep edge throws it off), and
+//!   a trend taken from them at full weight was extrapolated into the
+//!   next passes (the step sample at 30 min lost the negative dip, 7.6 dB;
+//!   with the prior 56.2 dB). A second value after a gap starts the bin
+//!   again from that value.
 //! * The shared `P` runs with the current `q̂` and `r̂`, which change slowly
 //!   from line to line.
 //! * Bins are independent: nothing is shared along the fast axis but the
@@ -114,25 +119,22 @@
 //! * Level and trend are clamped to `±value_limit`; a long unvisited bin
 //!   extrapolates its trend until the clamp.
 //!
-//! # Not yet in the loop
+//! # In the loop
 //!
-//! Tried as a feedforward source (each direction's bin means through one
-//! predictor, its next line smoothed like a pass and fed to the next pass
-//! in that direction; the first version of the adaptive tracker, λ 10 …
-//! 28 s⁻¹, 200×200 px), it is better than
-//! the previous pass at 2 h (island 78.33 dB against 77.70, step 73.24
-//! against 71.38, contrast 76.10 against 74.34) and diverges at 30 min and
-//! faster (the flat sample at 15 min loses the dip). In the loop, what it
-//! learns from is not a measurement of the dip alone: the recorded bias is
-//! the feedforward plus the part of the error the feedback corrected
-//! within the pass, so at fast scans the line it sees lags its own
-//! prediction, its innovations correlate from line to line, the whiteness
-//! rule raises `q̂/r̂` and the trend's gain grows until the loop across
-//! lines is unstable. Predicting the level alone is stable but is then
-//! the same as the last pass in the same direction (within 0.05 dB at
-//! every scan time). So no source uses it yet; what it needs is a
-//! lag-free measurement of the dip per bin (or the feedback's share
-//! removed from what it learns), which is the next step.
+//! [`crate::FeedforwardSource::Predicted`] runs one predictor over every
+//! pass of a scan, fed with the law's on-point bias
+//! ([`crate::law::LawStep::on_point`]). It first ran on the recorded bias,
+//! one predictor per direction (each direction's bin means through one
+//! predictor, its next line fed to the next pass in that direction): better
+//! than the previous pass at 2 h and divergent at 30 min and faster. The
+//! recorded bias is not a measurement of the dip alone: it is the
+//! feedforward plus what the feedback corrected within the pass, so at fast
+//! scans the line the predictor sees lags its own prediction, its
+//! innovations correlate from line to line, the whiteness rule raises
+//! `q̂/r̂`, and the loop across lines is unstable. The on-point bias removes
+//! the loop's lag (and the PLL's), which is what makes the forward and
+//! backward passes one measurement; the README's table compares the source
+//! with the previous pass on every built-in sample.
 
 use crate::error::ParamError;
 use crate::num::{coefficient, level, Real};
@@ -472,6 +474,19 @@ impl<T: Real> Predictor<T> {
         self.update_from(state, values.len(), inputs);
     }
 
+    /// [`Self::update`] with each bin's value given as an `Option` (`None`:
+    /// not visited), `len` of them: the feedforward's line turn, which
+    /// computes its bin means on the fly instead of storing them.
+    pub fn update_bins<const N: usize>(
+        &self,
+        state: &mut PredictorState<T, N>,
+        len: usize,
+        values: impl Iterator<Item = Option<T>>,
+    ) {
+        let inputs = values.map(|v| v.filter(|&v| self.accepts(v)));
+        self.update_from(state, len, inputs);
+    }
+
     /// The line turn of [`Self::update`]: `inputs` yields each bin's
     /// accepted value (or `None`), `len` of them.
     fn update_from<const N: usize>(
@@ -535,10 +550,10 @@ impl<T: Real> Predictor<T> {
                 state.p = Some((m00, m01, m11));
             }
         } else if sums.started > 0 {
-            // Exact posterior after two values: level = y₂ (variance r),
-            // trend = y₂ − y₁ (variance 2r + q/3), covariance r.
-            state.p = Some((T::ONE, T::ONE, c.two + ratio * c.third));
-            state.gain = Some((T::ONE, T::ONE));
+            // The posterior after one value: level = y₁ (variance r), the
+            // trend from its prior, 0 with the variance of one line's
+            // process noise (q), uncorrelated.
+            state.p = Some((T::ONE, T::ZERO, ratio));
         }
         self.adapt(state, r_rel, ratio, s, &sums);
     }
@@ -563,15 +578,11 @@ impl<T: Real> Predictor<T> {
         match b.seen {
             0 => {
                 (b.level, b.trend, b.seen) = (y, T::ZERO, 1);
+                sums.started += 1;
             }
             1 if b.run == 0 => {
                 // The second value after a gap: start again from it.
                 (b.level, b.trend) = (y, T::ZERO);
-            }
-            1 => {
-                b.trend = (y - b.level).clamp_to(-lim, lim);
-                (b.level, b.seen) = (y, 2);
-                sums.started += 1;
             }
             _ => {
                 let lp = b.level + b.trend;

@@ -107,6 +107,20 @@ pub const SEARCH_ATTEMPTS: u8 = 13;
 /// unchanged: there the sampling itself limits the bandwidth.
 pub const ROLLOFF_PER_BANDWIDTH: f32 = 20.0;
 
+/// Corner of [`TrackerStep::on_point`]'s correction low-pass in units of
+/// the loop bandwidth λ. Any unity-gain low-pass of the correction `e/S`
+/// added to `PLL(Vb)` cancels a first-order loop's velocity lag
+/// (`PLL(Vb) + LP(V − PLL(Vb))` misses the dip only by `s²/((s + λ)(s +
+/// ω_c))`: acceleration), so the corner trades what is left of the lag
+/// against the Δf noise the correction carries.
+pub const ON_POINT_PER_BANDWIDTH: f32 = 1.0;
+
+/// How far from the operating point, in dip widths, the on-point
+/// correction is trusted: beyond it the dip's slope is no longer the
+/// linear one `e/S` assumes, and off the dip `e` says nothing of where it
+/// is ([`TrackerStep::on_point`] is then `None`).
+pub const ON_POINT_RANGE_WIDTHS: f32 = 0.5;
+
 /// The lowest roll-off corner, s⁻¹: 20·λ at the scheduled λ = 20 s⁻¹. A
 /// slower loop keeps it (its Kp, ∝ λ, passes proportionally less noise,
 /// so it needs no lower corner), because a corner near the PLL's pole
@@ -267,6 +281,14 @@ pub struct Tracker<T> {
     pll: FirstOrder<T>,
     /// The error's low-pass at ω_r = [`rolloff_omega`] (run twice).
     rolloff: FirstOrder<T>,
+    /// The on-point correction's low-pass ([`ON_POINT_PER_BANDWIDTH`]·λ).
+    on_point_lp: FirstOrder<T>,
+    /// `1/b` of the PLL model: its inverse, `x[n−1] = u[n−1] + (u[n] −
+    /// u[n−1])/b`.
+    pll_inverse_gain: T,
+    /// Largest on-point correction trusted, V ([`ON_POINT_RANGE_WIDTHS`]
+    /// dip widths).
+    on_point_range: T,
     reference: T,
     /// Per-sample integral gain plus proportional gain: the increment is
     /// `pi_gain·e[n] − proportional_gain·e[n−1]` (= ki·Ts·e + kp·(e[n] − e[n−1])).
@@ -320,6 +342,12 @@ pub struct TrackerState<T> {
     previous_error: T,
     /// ê low-passed for the adaptive bandwidth, Hz.
     lag_error: T,
+    /// The PLL-inverted `e/S` low-passed for [`TrackerStep::on_point`], V.
+    on_point_correction: T,
+    /// `e/S` of the previous sample, V.
+    previous_correction: T,
+    /// The bias written the period before the last, V.
+    previous_written: T,
     error_valid: bool,
     primed: bool,
     recovery: Recovery<T>,
@@ -357,6 +385,9 @@ impl<T: Real> TrackerState<T> {
             filtered_error: T::ZERO,
             previous_error: T::ZERO,
             lag_error: T::ZERO,
+            on_point_correction: T::ZERO,
+            previous_correction: T::ZERO,
+            previous_written: T::ZERO,
             error_valid: false,
             primed: false,
             recovery: Recovery {
@@ -426,6 +457,18 @@ pub struct TrackerStep<T> {
     /// corrected by what the measured error says about the distance to the
     /// operating point. Unlike Vb it carries no loop lag (only the PLL's).
     pub estimate: T,
+    /// The bias that would have held the loop on its operating point, V:
+    /// the bias written plus the distance `e/S` says it had to the
+    /// operating point, free of the loop's lag and of the PLL's: what a
+    /// predicting feedforward learns from
+    /// ([`crate::FeedforwardSource::Predicted`]). The PLL is inverted on
+    /// `e/S` (its first-order model, then a low-pass at
+    /// [`ON_POINT_PER_BANDWIDTH`]·λ against the noise the inversion
+    /// amplifies), so it refers to two samples back (the PLL's sample of
+    /// delay and the inversion's). `None` where it cannot be trusted:
+    /// off the dip, or more than [`ON_POINT_RANGE_WIDTHS`] from the
+    /// operating point.
+    pub on_point: Option<T>,
 }
 
 impl<T: Real> Tracker<T> {
@@ -463,6 +506,14 @@ impl<T: Real> Tracker<T> {
         // Backward Euler: its delay is the continuous pole's at every Ts.
         let rolloff =
             FirstOrder::backward_euler("tracker.bandwidth", rolloff_omega(params.bandwidth), ts)?;
+        let pll_b = -libm::expm1(-(params.pll_omega as f64) * ts as f64);
+        let pll_inverse_gain =
+            coefficient("tracker.pll_omega", params.pll_omega, (1.0 / pll_b) as f32)?;
+        let on_point_lp = FirstOrder::backward_euler(
+            "tracker.bandwidth",
+            ON_POINT_PER_BANDWIDTH * params.bandwidth,
+            ts,
+        )?;
         let recover_after = if params.recover_after_s > 0.0 {
             ((params.recover_after_s / ts) as u32).max(1)
         } else {
@@ -548,6 +599,9 @@ impl<T: Real> Tracker<T> {
             c3: level("spectrum.c3", c3, c3)?,
             pll,
             rolloff,
+            on_point_lp,
+            pll_inverse_gain,
+            on_point_range: level("spectrum.width", w as f32, ON_POINT_RANGE_WIDTHS * w as f32)?,
             reference: level("tracker.offset_widths", params.offset_widths, y_ref as f32)?,
             pi_gain: coefficient(
                 "tracker.bandwidth",
@@ -685,12 +739,31 @@ impl<T: Real> Tracker<T> {
         let dvb = self.pi_gain * scaled - self.proportional_gain * state.previous_error;
         state.previous_error = scaled;
         let off_dip = (delta_f - b_seen).abs_val() < self.off_dip_level;
+        // e = y_ref − y ≈ −S·(PLL(Vb) − V∓ − offset)  ⇒  V∓ ≈ PLL(Vb) − offset + e/S
+        let correction = error * self.inverse_slope;
+        if fresh {
+            state.on_point_correction = correction;
+            state.previous_correction = correction;
+            state.previous_written = vb_written;
+        }
+        // `e/S` is the PLL's response to (dip + offset − written bias): its
+        // inverse gives that distance for the period before last, whose
+        // written bias is `previous_written`.
+        let distance = state.previous_correction
+            + (correction - state.previous_correction) * self.pll_inverse_gain;
+        state.previous_correction = correction;
+        let smoothed = self
+            .on_point_lp
+            .lowpass_current(&mut state.on_point_correction, distance);
+        let on_point = (smoothed.abs_val() <= self.on_point_range && !off_dip)
+            .then(|| state.previous_written + smoothed);
+        state.previous_written = vb_written;
         TrackerStep {
             dvb,
             error,
             off_dip,
-            // e = y_ref − y ≈ −S·(PLL(Vb) − V∓ − offset)  ⇒  V∓ ≈ PLL(Vb) − offset + e/S
-            estimate: vb_seen - self.offset_t + error * self.inverse_slope,
+            estimate: vb_seen - self.offset_t + correction,
+            on_point,
         }
     }
 

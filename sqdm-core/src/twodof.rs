@@ -478,8 +478,19 @@ impl<T: Real> TwoDof<T> {
         if law.recovering {
             status |= Status::RECOVERING;
         } else {
-            // Only measured biases teach the feedforward.
-            self.feedforward.record(&mut state.feedforward, x, vb);
+            // Only measured biases teach the feedforward; a predicting one
+            // learns the law's lag-free on-point bias where the law has
+            // one (the bias itself for a law without an estimate), and
+            // nothing from a sample the law cannot tell it for (far from
+            // the operating point, where the lagging bias would teach the
+            // next pass its lag).
+            let learned = match (self.feedforward.learns_on_point(), law.estimate) {
+                (true, Some(_)) => law.on_point,
+                _ => Some(vb),
+            };
+            if let Some(v) = learned {
+                self.feedforward.record(&mut state.feedforward, x, v);
+            }
         }
         Output {
             vb,

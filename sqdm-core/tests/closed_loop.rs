@@ -624,3 +624,58 @@ fn noise_of_a_constant_density_never_reaches_the_slew_limit_nor_looks_like_a_los
         );
     }
 }
+
+/// The tracker's on-point bias is free of the loop's lag: with the dip
+/// moving at a constant rate, the bias lags by the velocity error v/λ,
+/// while `on_point` (the PLL inverted on `e/S`, added to the bias it
+/// refers to) sits on the moving operating point.
+#[test]
+fn the_on_point_bias_carries_no_loop_lag_on_a_moving_dip() {
+    use sqdm_core::tracker::{Tracker, TrackerState};
+    let ts = 5e-3;
+    let lambda = 20.0;
+    let rate = 0.1; // V/s: a lag of v/λ = 5 mV
+    let spectrum = Spectrum::paper();
+    let dips0 = SpectrumParams::paper_positions();
+    let params = TrackerParams::for_dip(Dip::Negative, lambda);
+    let tracker = Tracker::<f32>::new(&params, &spectrum, Dip::Negative, dips0, ts).unwrap();
+    let offset = tracker.operating_offset();
+    let dips_at = |n: usize| {
+        let shift = rate * ts * n as f32;
+        DipPositions {
+            v_neg: dips0.v_neg + shift,
+            v_pos: dips0.v_pos + shift,
+        }
+    };
+    let mut vb = dips0.v_neg + offset;
+    let mut state = TrackerState::new(vb);
+    let mut plant = Plant::new(&plant_params(0.0), ts, 3, vb, dips0).unwrap();
+    let (mut lag, mut miss, mut n_seen) = (0.0f64, 0.0f64, 0usize);
+    for n in 0..600 {
+        let s = tracker.step(&mut state, plant.step(vb, dips_at(n)), vb);
+        vb += s.dvb;
+        if n >= 400 {
+            // After 2 s (40 loop time constants): the steady ramp.
+            lag += f64::from(dips_at(n).v_neg + offset - vb);
+            // It refers to two samples back: the plant's PLL delays by one
+            // sample, the inversion by one more.
+            let on_point = s.on_point.expect("the loop is on its operating point");
+            miss += f64::from(on_point - (dips_at(n - 2).v_neg + offset));
+            n_seen += 1;
+        }
+    }
+    let (lag, miss) = (lag / n_seen as f64, miss / n_seen as f64);
+    let expected_lag = f64::from(rate / lambda);
+    assert!(
+        (lag - expected_lag).abs() < 0.25 * expected_lag,
+        "the bias lags {:.2} mV, expected v/λ = {:.2} mV",
+        lag * 1e3,
+        expected_lag * 1e3
+    );
+    assert!(
+        miss.abs() < 0.05 * expected_lag,
+        "on-point misses the moving operating point by {:.3} mV (the bias by {:.2} mV)",
+        miss * 1e3,
+        lag * 1e3
+    );
+}

@@ -124,7 +124,9 @@ fn a_recording_from_the_emulated_board_is_the_simulation() {
 fn an_interleaved_recording_from_the_emulated_board_is_the_simulation() {
     // Both dips in one frame: the emulated scanner repeats each line and
     // rests at its start, the board switches dips by counting passes, and
-    // `ctl record` splits the frame into the two dip maps.
+    // `ctl record` splits the frame into the two dip maps. The
+    // feedforward is the multi-line predictor, one per dip, parked and
+    // resumed with its dip's loop.
     let pixels = 12;
     let sample = BuiltIn::Island
         .build(pixels, 600.0, &PotentialReference::paper())
@@ -134,6 +136,7 @@ fn an_interleaved_recording_from_the_emulated_board_is_the_simulation() {
     cfg.scan_time_s = 2.0 * pixels as f64 * 18.0;
     cfg.laws = vec!["tracker"];
     cfg.seed = 5;
+    cfg.params.feedforward_source = sqdm_core::FeedforwardSource::Predicted;
     let sim = simulate(&cfg, &|_| {}).unwrap();
     let sim_phi = &sim.potentials[0];
 
@@ -141,6 +144,10 @@ fn an_interleaved_recording_from_the_emulated_board_is_the_simulation() {
     let mut emu = EmulatorConfig::from_sim_interleaved(&cfg, "tracker", Pace::Fast).unwrap();
     assert_eq!(emu.microscope.scan.repeats, 2);
     assert!(emu.params.interleave.is_some());
+    assert_eq!(
+        emu.params.controller.feedforward.source,
+        sqdm_core::FeedforwardSource::Predicted
+    );
     emu.vb0 = 0.0;
     let mut board = EmulatedBoard::start(emu.clone()).unwrap();
     let mut c = Client::connect(Box::new(board.connect_in_process())).unwrap();

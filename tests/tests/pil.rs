@@ -122,7 +122,9 @@ fn a_fixed_point_scan_through_qemu_is_the_simulators() {
 }
 
 /// Both dips interleaved in one frame: the board's pass counting, dip
-/// switches, ramps and parked states against the simulator's `run_scans`.
+/// switches, ramps and parked states against the simulator's `run_scans`,
+/// with the multi-line predictor as each dip's feedforward (its line turn
+/// on the Cortex-M, in `f32` and in `Fx`).
 fn interleaved_through_qemu(var: &str, numeric: Numeric) {
     let Some(elf) = std::env::var_os(var) else {
         eprintln!("skipped: {var} is not set (firmware-examples/run-qemu.sh pil sets it)");
@@ -138,11 +140,14 @@ fn interleaved_through_qemu(var: &str, numeric: Numeric) {
         numeric,
         progress: false,
         interleaved: true,
+        feedforward_source: sqdm_core::FeedforwardSource::Predicted,
         ..PilOptions::default()
     };
     let r = run_pil(&o).unwrap_or_else(|e| panic!("PIL run failed: {e}"));
     println!("{}", format_report(&r));
     assert!(r.interleaved && r.params.interleave.is_some());
+    let source = r.params.controller.feedforward.source;
+    assert_eq!(source, sqdm_core::FeedforwardSource::Predicted);
     // Four passes per line, every one fetched from the board's recorder.
     assert_eq!(r.passes, (4 * usize::from(pixels), 4 * usize::from(pixels)));
     // More samples than the passes alone: the rests at the line starts.

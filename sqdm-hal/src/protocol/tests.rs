@@ -631,7 +631,7 @@ fn older_hosts_get_the_typed_version_mismatch() {
             })
         );
     }
-    assert_eq!(PROTOCOL_VERSION, 6);
+    assert_eq!(PROTOCOL_VERSION, 7);
     assert_eq!(b.handler.link_counters().version_mismatch, 5);
 }
 

@@ -156,6 +156,35 @@ where
     PossibleValuesParser::new(names).try_map(|s: String| s.parse::<T>())
 }
 
+/// A feedforward source named on the command line (sqdm-core's
+/// [`sqdm_core::FeedforwardSource`], by its JSON name).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SourceArg(pub sqdm_core::FeedforwardSource);
+
+impl SourceArg {
+    /// The names, as in a parameter file's `feedforward_source`.
+    pub const NAMES: [&'static str; 4] = [
+        "previous_pass",
+        "same_direction",
+        "both_passes",
+        "predicted",
+    ];
+}
+
+impl std::str::FromStr for SourceArg {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        use sqdm_core::FeedforwardSource as F;
+        match s {
+            "previous_pass" => Ok(Self(F::PreviousPass)),
+            "same_direction" => Ok(Self(F::SameDirection)),
+            "both_passes" => Ok(Self(F::BothPasses)),
+            "predicted" => Ok(Self(F::Predicted)),
+            _ => Err(format!("{s:?}: use {}", Self::NAMES.join(", "))),
+        }
+    }
+}
+
 /// Parses a duration such as `2h`, `30min`, `1.5h`, `90s`, `5ms`, `50us`
 /// into seconds.
 pub fn parse_duration(text: &str) -> Result<f64, String> {

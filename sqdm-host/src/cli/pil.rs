@@ -6,7 +6,7 @@ use std::process::ExitCode;
 use clap::Args;
 use sqdm_core::Dip;
 
-use super::choice;
+use super::{choice, SourceArg};
 use crate::link::pil::{default_elf, format_report, run_pil, PilOptions};
 use crate::sim::run::{Numeric, ScanOrder};
 use crate::sim::sample::BuiltIn;
@@ -89,6 +89,10 @@ pub struct PilArgs {
     /// frame, V⁻ then V⁺ on every line; the PSNRs are then of Φ*).
     #[arg(long, default_value = "sequential", value_parser = choice::<ScanOrder>(&ScanOrder::NAMES))]
     pub scan_order: ScanOrder,
+    /// Which earlier passes the feedforward predicts from (as `sqdm
+    /// simulate --feedforward-source`).
+    #[arg(long, default_value = "previous_pass", value_parser = choice::<SourceArg>(&SourceArg::NAMES))]
+    pub feedforward_source: SourceArg,
     /// Exit 1 if max |ΔVb| between the board and the simulator exceeds
     /// this, V.
     #[arg(long)]
@@ -119,6 +123,7 @@ pub fn run_pil_cmd(a: PilArgs) -> ExitCode {
         law: a.controller,
         dip: a.dip.unwrap_or(Dip::Negative),
         interleaved,
+        feedforward_source: a.feedforward_source.0,
         numeric: a.numeric,
         progress: true,
         ts: a.ts,

@@ -9,7 +9,7 @@ use sqdm_core::{
 };
 use sqdm_hal::sample_loop::NoDeadline;
 
-use super::{choice, parse_duration, progress_bar, user_sample};
+use super::{choice, parse_duration, progress_bar, user_sample, SourceArg};
 use crate::laws::{label, parse_list};
 use crate::params::ParamSet;
 use crate::sim::experiments::{run_experiment, Experiment};
@@ -137,6 +137,13 @@ pub struct SimulateArgs {
     /// Feedforward from the previous pass: on or off.
     #[arg(long, default_value = "on", value_parser = choice::<OnOff>(&["on", "off"]))]
     feedforward: OnOff,
+    /// Which earlier passes the feedforward predicts from: previous_pass,
+    /// same_direction, both_passes, or predicted (the multi-line predictor
+    /// per direction, learning the tracker's lag-free on-point bias)
+    /// [default: the parameters' `feedforward_source`, previous_pass for
+    /// paper and auto].
+    #[arg(long, value_parser = choice::<SourceArg>(&SourceArg::NAMES))]
+    feedforward_source: Option<SourceArg>,
     /// Controller parameters: `paper` (Tab. III; the tracker at its
     /// defaults for the scan speed), `auto` (fit a sweep at the first pixel
     /// and derive everything from it) or a JSON file (what `sqdm tune
@@ -532,6 +539,9 @@ pub fn simulate_config(a: &SimulateArgs) -> Result<SimConfig, SimError> {
             p
         }
     };
+    if let Some(SourceArg(f)) = a.feedforward_source {
+        cfg.params.feedforward_source = f;
+    }
     let source = match a.params.as_str() {
         "paper" | "auto" => format!("--params {}", a.params),
         file => file.to_string(),

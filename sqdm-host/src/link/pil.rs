@@ -121,6 +121,8 @@ pub struct PilOptions {
     /// Both dips in one interleaved frame (V⁻ then V⁺ on every line; `dip`
     /// is then ignored), or the one dip `dip`.
     pub interleaved: bool,
+    /// Which earlier passes the feedforward predicts from.
+    pub feedforward_source: sqdm_core::FeedforwardSource,
 }
 
 impl Default for PilOptions {
@@ -142,6 +144,7 @@ impl Default for PilOptions {
             ts: f64::from(TS),
             noise_asd: None,
             interleaved: false,
+            feedforward_source: sqdm_core::FeedforwardSource::PreviousPass,
         }
     }
 }
@@ -268,6 +271,7 @@ impl Setup {
         cfg.scan_time_s = 2.0 * f64::from(o.pixels) * pass_time;
         cfg.ts = o.ts;
         cfg.params = ParamSet::paper();
+        cfg.params.feedforward_source = o.feedforward_source;
         cfg.params.limits.vb_min = WINDOW_V.0;
         cfg.params.limits.vb_max = WINDOW_V.1;
         if o.interleaved {
