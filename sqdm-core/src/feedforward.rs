@@ -364,9 +364,10 @@ impl<T: Real> Feedforward<T> {
             engage_after: u32::from(params.engage_after_passes),
             lookahead_samples: 0,
             predictor: match params.source {
-                FeedforwardSource::Predicted => {
-                    Some(Predictor::new(&PredictorParams::default(), capacity)?)
-                }
+                FeedforwardSource::Predicted => Some(Predictor::new(
+                    &PredictorParams::for_feedforward(),
+                    capacity,
+                )?),
                 _ => None,
             },
             params: *params,

@@ -206,6 +206,30 @@ impl Default for PredictorParams {
     }
 }
 
+impl PredictorParams {
+    /// What [`crate::FeedforwardSource::Predicted`] runs: the defaults with
+    /// the squared tracking index bounded below at [`FEEDFORWARD_RATIO_MIN`].
+    pub fn for_feedforward() -> Self {
+        Self {
+            ratio_min: FEEDFORWARD_RATIO_MIN,
+            ..Self::default()
+        }
+    }
+}
+
+/// The lowest q̂/r̂ of the feedforward's predictor. One q̂ serves every bin,
+/// and on most samples most bins do not change from line to line: their
+/// innovations drive q̂/r̂ down until the few bins that do change (an edge
+/// that moves or steepens from line to line) lag further every line. On
+/// the contrast sample at 15 min per map (`sqdm simulate --sample contrast
+/// --scan-time 15min --controller tracker --params auto
+/// --feedforward-source predicted`) the default bound 10⁻⁸ lost the
+/// negative dip (Φ* 16.5 dB), 10⁻³ gives 58.9 dB, 3·10⁻³ 58.9 dB; with
+/// q̂/r̂ held at 10⁻² 58.4 dB. A lower index averages more lines where
+/// nothing changes: the flat sample at 15 min gives 69.9 dB at 10⁻⁸, 69.0
+/// at 10⁻³, 68.4 at 3·10⁻³.
+pub const FEEDFORWARD_RATIO_MIN: f32 = 1e-3;
+
 /// The noise levels the predictor has estimated, for reports and for an
 /// adaptive loop bandwidth.
 #[derive(Clone, Copy, Debug, PartialEq)]

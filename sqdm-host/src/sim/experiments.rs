@@ -748,11 +748,14 @@ pub fn headline(
     }
     let orders = scan_orders(base, progress)?;
     text.push_str(&scan_order_text(&orders));
+    let sources = feedforward_sources(base, progress)?;
+    text.push_str(&feedforward_source_text(&sources));
     std::fs::write(dir.join("headline.txt"), &text).map_err(io_err)?;
     let json = serde_json::to_string_pretty(&serde_json::json!({
         "experiment": "headline",
         "rows": rows,
         "scan_orders": orders,
+        "feedforward_sources": sources,
     }))
     .map_err(io_err)?;
     std::fs::write(dir.join("headline.json"), json).map_err(io_err)?;
@@ -858,6 +861,97 @@ pub fn scan_orders(
             })
         })
         .collect()
+}
+
+/// One row of the feedforward comparison: the tracker's Φ* with the
+/// previous pass and with the multi-line predictor as its feedforward.
+#[derive(Clone, Debug, Serialize)]
+pub struct SourceRow {
+    /// Sample name.
+    pub sample: String,
+    /// Scan time per dip map, s.
+    pub scan_time_s: f64,
+    /// Φ* with `FeedforwardSource::PreviousPass` (the default), and the
+    /// pixels of both dips a dip-loss recovery touched.
+    pub previous_pass: (RunRecord, usize),
+    /// Φ* with `FeedforwardSource::Predicted`, and its recovered pixels.
+    pub predicted: (RunRecord, usize),
+}
+
+/// Every built-in sample at 2 h, 30, 15 and 10 min per map, the tracker
+/// with the previous pass and with the predictor as its feedforward.
+pub fn feedforward_sources(
+    base: &SimConfig,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<Vec<SourceRow>, SimError> {
+    use super::sample::BuiltIn;
+    use sqdm_core::FeedforwardSource;
+    let cases: Vec<(BuiltIn, f64)> = [
+        BuiltIn::Island,
+        BuiltIn::Step,
+        BuiltIn::Contrast,
+        BuiltIn::Flat,
+    ]
+    .into_iter()
+    .flat_map(|s| [7200.0, 1800.0, 900.0, 600.0].map(|t| (s, t)))
+    .collect();
+    cases
+        .par_iter()
+        .map(|&(sample, t)| {
+            let built = sample.build(base.pixels(), base.size_angstrom(), &base.reference)?;
+            let run = |source| -> Result<(RunRecord, usize), SimError> {
+                let mut cfg = base.clone();
+                cfg.sample = built.clone();
+                cfg.scan_time_s = t;
+                cfg.feedforward = true;
+                cfg.laws = vec!["tracker"];
+                cfg.trace = None;
+                cfg.params.feedforward_source = source;
+                let o = simulate(&cfg, progress)?;
+                let phi = o
+                    .potentials
+                    .first()
+                    .map(|p| p.record.clone())
+                    .ok_or_else(|| SimError::Invalid("no Φ* image".into()))?;
+                let recovered = o
+                    .dips
+                    .iter()
+                    .map(|d| d.record.recovered_pixels.unwrap_or(0))
+                    .sum();
+                Ok((phi, recovered))
+            };
+            Ok(SourceRow {
+                sample: built.name.clone(),
+                scan_time_s: t,
+                previous_pass: run(FeedforwardSource::PreviousPass)?,
+                predicted: run(FeedforwardSource::Predicted)?,
+            })
+        })
+        .collect()
+}
+
+/// The feedforward table as the headline prints it.
+pub fn feedforward_source_text(rows: &[SourceRow]) -> String {
+    let mut text = String::from(
+        "\nΦ* PSNR [dB], tracker  sample    T_scan   previous pass (recovered px)  predicted (recovered px)\n",
+    );
+    let cell = |(r, px): &(RunRecord, usize)| {
+        format!(
+            "{:>7.2}{} ({px})",
+            r.psnr_db,
+            if r.lost { " LOST" } else { "" }
+        )
+    };
+    for r in rows {
+        text.push_str(&format!(
+            "                        {:<9} {:>6} min {:<29} {}\n",
+            r.sample,
+            r.scan_time_s / 60.0,
+            cell(&r.previous_pass),
+            cell(&r.predicted)
+        ));
+    }
+    text
 }
 
 /// The scan-order table as the headline prints it.
