@@ -1,11 +1,14 @@
 #![allow(missing_docs)] // criterion_group! generates undocumented items
 //! Per-sample cost of the control path on the host, `f32` and fixed point
 //! (`Fx`): one ESC step, one STC step, one feedforward lookup and record,
-//! one full 2DOF step, and one fixed-point multiplication.
+//! one pass turn of the feedforward (the previous pass's smoothing, and the
+//! multi-line predictor's update and smoothing), one full 2DOF step (also
+//! with the predictor as the feedforward), and one fixed-point
+//! multiplication.
 //!
 //! `cargo bench -p sqdm-core --bench step`
 
-use criterion::{black_box, criterion_group, criterion_main, Criterion};
+use criterion::{black_box, criterion_group, criterion_main, BatchSize, Criterion};
 use sqdm_core::feedforward::Direction;
 use sqdm_core::num::Real;
 use sqdm_core::*;
@@ -68,29 +71,77 @@ fn bench_numeric<T: Real>(c: &mut Criterion, suffix: &str) {
         })
     });
 
-    for (base_name, feedback) in [
+    // The pass turn: a recorded 200-bin pass (30 samples per bin) ended by
+    // `begin_pass`, after 40 passes (the predictor's noise levels settled).
+    for (turn_name, source) in [
+        (
+            "feedforward_turn_previous_pass",
+            FeedforwardSource::PreviousPass,
+        ),
+        ("feedforward_turn_predicted", FeedforwardSource::Predicted),
+    ] {
+        let f = Feedforward::<T>::new(&FeedforwardParams { source, ..ffp }, N).unwrap();
+        let mut s = FeedforwardState::<T, N>::new();
+        let mut g = noise::Gaussian::new(2);
+        let mut dir = Direction::Forward;
+        for pass in 0..41 {
+            f.begin_pass(&mut s, dir);
+            for i in 0..6000 {
+                let x = if dir == Direction::Forward {
+                    i
+                } else {
+                    5999 - i
+                } as f32
+                    * 0.1;
+                let vb = -1.3 + 0.02 * (x / 60.0 + pass as f32 / 20.0).sin() + 1e-3 * g.sample();
+                f.record(&mut s, T::from_f32(x), T::from_f32(vb));
+            }
+            dir = dir.reversed();
+        }
+        c.bench_function(&name(turn_name), |b| {
+            b.iter_batched(
+                || s.clone(),
+                |mut s| {
+                    f.begin_pass(&mut s, black_box(dir));
+                    s
+                },
+                BatchSize::SmallInput,
+            )
+        });
+    }
+
+    for (base_name, feedback, source) in [
         (
             "twodof_step_esc",
             FeedbackParams::Esc(EscParams::paper(Dip::Negative)),
+            FeedforwardSource::PreviousPass,
         ),
         (
             "twodof_step_stc",
             FeedbackParams::Stc(StcParams::paper(Dip::Negative)),
+            FeedforwardSource::PreviousPass,
         ),
         (
             "twodof_step_tracker",
             FeedbackParams::Tracker(TrackerParams::for_dip(Dip::Negative, 20.0)),
+            FeedforwardSource::PreviousPass,
         ),
         (
             "twodof_step_tracker_adaptive",
             FeedbackParams::Tracker(TrackerParams::adaptive(Dip::Negative, ts)),
+            FeedforwardSource::PreviousPass,
+        ),
+        (
+            "twodof_step_tracker_adaptive_predicted",
+            FeedbackParams::Tracker(TrackerParams::adaptive(Dip::Negative, ts)),
+            FeedforwardSource::Predicted,
         ),
     ] {
         let p = ControllerParams {
             ts,
             dip: Dip::Negative,
             feedback,
-            feedforward: ffp,
+            feedforward: FeedforwardParams { source, ..ffp },
             limits: LimitParams::default(),
         };
         let ctrl = TwoDof::<T>::new(&p, &spectrum, dips, N).unwrap();

@@ -38,4 +38,7 @@ pub struct LoopView<T> {
     /// ([`Feedforward::rate_at`](crate::Feedforward::rate_at); zero without
     /// a feedforward in use, or for a law that does not ask for it).
     pub predicted_rate: T,
+    /// The feedforward learns the law's on-point bias
+    /// ([`crate::law::LawStep::on_point`]): a law computes it only then.
+    pub on_point: bool,
 }

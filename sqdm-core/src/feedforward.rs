@@ -466,39 +466,18 @@ impl<T: Real> Feedforward<T> {
                 _ => None,
             }
         };
-        // With the predictor, the pass's means are its measurement and
-        // its next line is what gets smoothed.
-        let predicted = self.predictor.as_ref().map(|p| {
-            p.update_bins(predictor, bins, (0..bins).map(bin_mean));
-            (p, &*predictor)
-        });
-        // Sliding window over the bin means (or predictions); only
-        // visited (or predicted) bins count.
-        let mean = |j: usize| -> Option<T> {
-            match predicted {
-                Some((p, ps)) if j < bins => bin_mean(j).and_then(|_| p.predicted(ps, j)),
-                Some(_) => None,
-                None => bin_mean(j),
+        // With the predictor, the pass's means are its measurement and its
+        // next line is what gets smoothed (a bin without a measurement in
+        // this pass is left out, as an unvisited one).
+        match &self.predictor {
+            Some(p) => {
+                p.update_bins(predictor, bins, (0..bins).map(bin_mean));
+                let predictor = &*predictor;
+                smooth(line, bins, h, |j| {
+                    bin_mean(j).and_then(|_| p.predicted(predictor, j))
+                });
             }
-        };
-        let mut acc = Accumulator::new(T::ZERO);
-        let mut n = 0u32;
-        for m in (0..h.min(bins)).filter_map(mean) {
-            acc.add(m);
-            n += 1;
-        }
-        let slots = line.valid.iter_mut().zip(line.value.iter_mut());
-        for (i, (valid, value)) in slots.enumerate().take(bins) {
-            if let Some(m) = mean(i + h) {
-                acc.add(m);
-                n += 1;
-            }
-            if let Some(m) = i.checked_sub(h + 1).and_then(mean) {
-                acc.add(-m);
-                n = n.saturating_sub(1);
-            }
-            *valid = n > 0;
-            *value = acc.value().div_count(n);
+            None => smooth(line, bins, h, bin_mean),
         }
         self.finish_rate(line, visited, *pass_samples);
         line.present = true;
@@ -773,6 +752,36 @@ impl<T: Real> Feedforward<T> {
                 }
             }
         }
+    }
+}
+
+/// The moving mean over `2h + 1` bins of `mean` (`None`: the bin does not
+/// count) into `line`'s first `bins` bins: a sliding window sum, one
+/// division per bin.
+fn smooth<T: Real, const N: usize>(
+    line: &mut Line<T, N>,
+    bins: usize,
+    h: usize,
+    mean: impl Fn(usize) -> Option<T>,
+) {
+    let mut acc = Accumulator::new(T::ZERO);
+    let mut n = 0u32;
+    for m in (0..h.min(bins)).filter_map(&mean) {
+        acc.add(m);
+        n += 1;
+    }
+    let slots = line.valid.iter_mut().zip(line.value.iter_mut());
+    for (i, (valid, value)) in slots.enumerate().take(bins) {
+        if let Some(m) = mean(i + h) {
+            acc.add(m);
+            n += 1;
+        }
+        if let Some(m) = i.checked_sub(h + 1).and_then(&mean) {
+            acc.add(-m);
+            n = n.saturating_sub(1);
+        }
+        *valid = n > 0;
+        *value = acc.value().div_count(n);
     }
 }
 

@@ -348,6 +348,8 @@ pub struct TrackerState<T> {
     previous_correction: T,
     /// The bias written the period before the last, V.
     previous_written: T,
+    /// The on-point filter ran last sample (else it starts again).
+    on_point_primed: bool,
     error_valid: bool,
     primed: bool,
     recovery: Recovery<T>,
@@ -388,6 +390,7 @@ impl<T: Real> TrackerState<T> {
             on_point_correction: T::ZERO,
             previous_correction: T::ZERO,
             previous_written: T::ZERO,
+            on_point_primed: false,
             error_valid: false,
             primed: false,
             recovery: Recovery {
@@ -465,9 +468,10 @@ pub struct TrackerStep<T> {
     /// `e/S` (its first-order model, then a low-pass at
     /// [`ON_POINT_PER_BANDWIDTH`]·λ against the noise the inversion
     /// amplifies), so it refers to two samples back (the PLL's sample of
-    /// delay and the inversion's). `None` where it cannot be trusted:
-    /// off the dip, or more than [`ON_POINT_RANGE_WIDTHS`] from the
-    /// operating point.
+    /// delay and the inversion's). `None` where it cannot be trusted
+    /// (off the dip, or more than [`ON_POINT_RANGE_WIDTHS`] from the
+    /// operating point), and from a loop whose feedforward does not learn
+    /// it ([`LoopView::on_point`]), which skips its filter.
     pub on_point: Option<T>,
 }
 
@@ -687,6 +691,21 @@ impl<T: Real> Tracker<T> {
         vb_written: T,
         predicted_rate: T,
     ) -> TrackerStep<T> {
+        self.step_with(state, delta_f, vb_written, predicted_rate, true)
+    }
+
+    /// [`Self::step_at_rate`], computing [`TrackerStep::on_point`] only if
+    /// `on_point` (a loop whose feedforward does not learn it skips its
+    /// filter: `None`).
+    #[inline]
+    fn step_with(
+        &self,
+        state: &mut TrackerState<T>,
+        delta_f: T,
+        vb_written: T,
+        predicted_rate: T,
+        on_point: bool,
+    ) -> TrackerStep<T> {
         let b = self.background(vb_written);
         if !state.primed {
             state.background = b;
@@ -741,10 +760,37 @@ impl<T: Real> Tracker<T> {
         let off_dip = (delta_f - b_seen).abs_val() < self.off_dip_level;
         // e = y_ref − y ≈ −S·(PLL(Vb) − V∓ − offset)  ⇒  V∓ ≈ PLL(Vb) − offset + e/S
         let correction = error * self.inverse_slope;
-        if fresh {
+        let on_point = if on_point {
+            self.on_point(state, correction, vb_written, fresh, off_dip)
+        } else {
+            state.on_point_primed = false;
+            None
+        };
+        TrackerStep {
+            dvb,
+            error,
+            off_dip,
+            estimate: vb_seen - self.offset_t + correction,
+            on_point,
+        }
+    }
+
+    /// The on-point bias of this sample ([`TrackerStep::on_point`]) from
+    /// the correction `e/S`.
+    #[inline]
+    fn on_point(
+        &self,
+        state: &mut TrackerState<T>,
+        correction: T,
+        vb_written: T,
+        fresh: bool,
+        off_dip: bool,
+    ) -> Option<T> {
+        if fresh || !state.on_point_primed {
             state.on_point_correction = correction;
             state.previous_correction = correction;
             state.previous_written = vb_written;
+            state.on_point_primed = true;
         }
         // `e/S` is the PLL's response to (dip + offset − written bias): its
         // inverse gives that distance for the period before last, whose
@@ -758,13 +804,7 @@ impl<T: Real> Tracker<T> {
         let on_point = (smoothed.abs_val() <= self.on_point_range && !off_dip)
             .then(|| state.previous_written + smoothed);
         state.previous_written = vb_written;
-        TrackerStep {
-            dvb,
-            error,
-            off_dip,
-            estimate: vb_seen - self.offset_t + correction,
-            on_point,
-        }
+        on_point
     }
 
     /// How far ahead the adaptive bandwidth reads the feedforward's rate,
@@ -791,7 +831,13 @@ impl<T: Real> Tracker<T> {
         view: &LoopView<T>,
         predict: impl FnOnce() -> Option<T>,
     ) -> (Command<T>, TrackerStep<T>, bool) {
-        let s = self.step_at_rate(state, delta_f, view.vb_written, view.predicted_rate);
+        let s = self.step_with(
+            state,
+            delta_f,
+            view.vb_written,
+            view.predicted_rate,
+            view.on_point,
+        );
         // A predicted branch, not a data dependency: the loop's next
         // sample waits for `dvb`.
         let command = if self.recover_after > 0 {

@@ -409,6 +409,7 @@ impl<T: Real> TwoDof<T> {
             } else {
                 T::ZERO
             },
+            on_point: self.feedforward.learns_on_point(),
         };
         let (feedforward, ff_state) = (&self.feedforward, &state.feedforward);
         let law = self.feedback.step(&mut state.feedback, delta_f, &view, || {

@@ -14,8 +14,8 @@
 
 use super::geometry::{LINES, LINE_ANGSTROM, MAP_COLUMNS, SAMPLES_PER_PASS};
 use sqdm_core::{
-    ControllerParams, Dip, DipPositions, FeedbackParams, FeedforwardParams, LimitParams,
-    OperatingPoint, ParamError, PlantParams, SpectrumModel, TrackerParams,
+    ControllerParams, Dip, DipPositions, FeedbackParams, FeedforwardParams, FeedforwardSource,
+    LimitParams, OperatingPoint, ParamError, PlantParams, SpectrumModel, TrackerParams,
 };
 use sqdm_hal::emulation::ScanParams;
 
@@ -30,6 +30,13 @@ pub const DIP: Dip = Dip::Negative;
 pub const FF_BINS: usize = MAP_COLUMNS;
 /// Moving-mean window of the feedforward smoother, bins (odd).
 pub const FF_WINDOW: u16 = 5;
+/// Where the feedforward predicts from: the previous pass, or with the
+/// `predicted-feedforward` feature the multi-line predictor.
+pub const FF_SOURCE: FeedforwardSource = if cfg!(feature = "predicted-feedforward") {
+    FeedforwardSource::Predicted
+} else {
+    FeedforwardSource::PreviousPass
+};
 /// Noise seed of the emulated microscope (fixed: runs are reproducible).
 pub const PLANT_SEED: u64 = 0x5d0d_2024;
 /// Lowest and highest bias the controller may output (its clamp), V; the
@@ -148,7 +155,10 @@ pub fn controller_params(variant: Variant) -> ControllerParams {
         ts: TS,
         dip: DIP,
         feedback: FeedbackParams::Tracker(tracker),
-        feedforward: FeedforwardParams::per_pixel(LINE_ANGSTROM, FF_BINS as u16, FF_WINDOW),
+        feedforward: FeedforwardParams {
+            source: FF_SOURCE,
+            ..FeedforwardParams::per_pixel(LINE_ANGSTROM, FF_BINS as u16, FF_WINDOW)
+        },
         limits: LimitParams {
             vb_min: BIAS_LIMITS_V.0,
             vb_max: BIAS_LIMITS_V.1,

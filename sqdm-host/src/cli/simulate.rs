@@ -509,6 +509,11 @@ pub fn simulate_config(a: &SimulateArgs) -> Result<SimConfig, SimError> {
     cfg.image_source = a.image;
     cfg.drift = a.drift.unwrap_or(sqdm_hal::emulation::Drift::NONE);
     cfg.feedforward = a.feedforward == OnOff::On;
+    if let (Some(_), false) = (a.feedforward_source, cfg.feedforward) {
+        return Err(invalid(
+            "--feedforward-source: the feedforward is off (--feedforward off); drop one".into(),
+        ));
+    }
     cfg.laws = a.controller.0.clone();
     cfg.dips = match a.dip {
         Which::Neg => vec![Dip::Negative],

@@ -1,0 +1,100 @@
+//! The multi-line predictor as the feedforward (`--feedforward-source
+//! predicted`) as a newcomer meets it: every bad value is refused in one
+//! line naming the flag or the file position, before any work; and against
+//! the previous pass (the second method) on the island at 15 min per map,
+//! where the predictor's lag-free, multi-pass line is the better
+//! feedforward.
+#![allow(clippy::unwrap_used)]
+
+use sqdm_core::{FeedforwardSource, PotentialReference};
+use sqdm_host::sim::run::{simulate, SimConfig};
+use sqdm_host::sim::sample::BuiltIn;
+
+mod common;
+use common::{fails_with, fails_with_one_line, sqdm};
+
+#[test]
+fn bad_feedforward_sources_are_refused_before_any_work() {
+    let out = common::out_dir("predictor", "refused");
+    let o = out.to_str().unwrap();
+    // A misspelt or empty source: clap names the flag and the choices.
+    for bad in ["predict", "", "Predicted", "3"] {
+        let flag = format!("--feedforward-source={bad}");
+        let typo = sqdm(&["simulate", &flag, "--out", o]);
+        fails_with(&typo, 2, &["--feedforward-source"]);
+        let stderr = String::from_utf8_lossy(&typo.stderr);
+        assert!(
+            stderr.contains("previous_pass, same_direction, both_passes, predicted"),
+            "{stderr}"
+        );
+        fails_with(&sqdm(&["pil", &flag]), 2, &["--feedforward-source"]);
+    }
+    // A source for a feedforward that is off would be silently ignored.
+    fails_with_one_line(
+        &sqdm(&[
+            "simulate",
+            "--feedforward",
+            "off",
+            "--feedforward-source",
+            "predicted",
+            "--out",
+            o,
+        ]),
+        1,
+        &["--feedforward-source", "--feedforward off"],
+    );
+    // The same name in a parameter file: file:line:column and the choices.
+    let dir = common::out_dir("predictor", "params");
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("bad.json");
+    std::fs::write(&file, "{\n  \"feedforward_source\": \"predictd\"\n}\n").unwrap();
+    let f = file.to_str().unwrap();
+    fails_with_one_line(
+        &sqdm(&["simulate", "--params", f, "--out", o]),
+        1,
+        &["bad.json:2:", "predictd", "predicted"],
+    );
+    assert!(!out.exists(), "a refused run made {}", out.display());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn the_predictor_beats_the_previous_pass_on_the_island_at_15_min() {
+    // 100 px at 15 min per map (4.5 s per pass): measured 67.50 dB with
+    // the previous pass, 69.46 dB with the predictor (200 px: 62.37 and
+    // 63.96 dB, `sqdm experiment headline`). The bound leaves half of the
+    // gain as margin for other seeds.
+    let sample = BuiltIn::Island
+        .build(100, 600.0, &PotentialReference::paper())
+        .unwrap();
+    let mut cfg = SimConfig::paper(sample);
+    cfg.scan_time_s = 900.0;
+    cfg.laws = vec!["tracker"];
+    let phi = |source| {
+        let mut c = cfg.clone();
+        c.params.feedforward_source = source;
+        let o = simulate(&c, &|_| {}).unwrap();
+        let recovered: usize = o
+            .dips
+            .iter()
+            .map(|d| d.record.recovered_pixels.unwrap_or(0))
+            .sum();
+        (o.potentials[0].record.clone(), recovered)
+    };
+    let (previous, _) = phi(FeedforwardSource::PreviousPass);
+    let (predicted, recovered) = phi(FeedforwardSource::Predicted);
+    eprintln!(
+        "Φ*: previous pass {:.2} dB, predicted {:.2} dB",
+        previous.psnr_db, predicted.psnr_db
+    );
+    assert!(
+        !predicted.lost && recovered == 0,
+        "{recovered} px recovered"
+    );
+    assert!(
+        predicted.psnr_db > previous.psnr_db + 1.0,
+        "predicted {:.2} dB against the previous pass's {:.2} dB",
+        predicted.psnr_db,
+        previous.psnr_db
+    );
+}
