@@ -21,8 +21,14 @@
 //!   "previous line" read literally): same lag direction, one pass older.
 //! * `BothPasses`: the mean of the last forward and last backward pass,
 //!   whose opposite lags cancel to first order.
+//! * `Predicted`: the multi-line predictor ([`crate::predictor`]) over
+//!   every earlier pass, learning the law's lag-free on-point bias: a
+//!   level and a line-to-line trend per bin, so a feature that moves or
+//!   grows from line to line is predicted where it will be.
 //!
-//! The simulator measures all three (`sqdm experiment` in sqdm-host).
+//! The simulator measures the first three (`sqdm experiment` in
+//! sqdm-host) and `sqdm experiment headline` the previous pass against
+//! `Predicted`.
 //!
 //! # Cost
 //!
@@ -31,7 +37,8 @@
 //! O(span ≤ [`MAX_RATE_LOOKAHEAD_BINS`]) once per bin the tip enters and
 //! O(1) otherwise. The smoothing runs once per pass, in
 //! [`Feedforward::begin_pass`]: O(bins) additions and `bins` divisions (a
-//! sliding window sum), bounded and allocation-free.
+//! sliding window sum), bounded and allocation-free; with `Predicted` also
+//! the predictor's update, O(bins) with no division per bin.
 
 use crate::error::ParamError;
 use crate::num::{coefficient, level, Accumulator, Real};
@@ -148,7 +155,7 @@ pub struct Feedforward<T> {
     /// How far ahead [`Self::rate_at`] looks, in samples (0: the bin's own
     /// rate only).
     lookahead_samples: u32,
-    /// The per-direction predictor's configuration (source `Predicted`).
+    /// The multi-line predictor's configuration (source `Predicted`).
     predictor: Option<Predictor<T>>,
     params: FeedforwardParams,
 }

@@ -429,7 +429,18 @@ impl Console {
                 "  Vb {:+.5} V  DAC {:+.5} V  FF {}  {} dip{}, {}{}  passes {}  lines {}",
                 s.vb,
                 s.dac_v,
-                if s.feedforward { "on" } else { "off" },
+                if s.feedforward {
+                    // Which earlier passes it predicts from (a parameter
+                    // the list below edits as feedforward.source).
+                    match self.params.controller.feedforward.source {
+                        sqdm_core::FeedforwardSource::PreviousPass => "on, previous pass",
+                        sqdm_core::FeedforwardSource::SameDirection => "on, same direction",
+                        sqdm_core::FeedforwardSource::BothPasses => "on, both passes",
+                        sqdm_core::FeedforwardSource::Predicted => "on, predicted",
+                    }
+                } else {
+                    "off"
+                },
                 s.dip.name(),
                 if self.params.interleave.is_some() {
                     " (both, interleaved)"
