@@ -287,6 +287,13 @@ impl<T: Real> Feedback<T> {
         )
     }
 
+    /// Whether the law tells its on-point bias ([`LawStep::on_point`]; the
+    /// tracker), so a predicting feedforward learns that instead of the
+    /// bias.
+    pub fn tells_on_point(&self) -> bool {
+        matches!(self, Feedback::Tracker(_))
+    }
+
     /// How far ahead, in samples, the law wants the feedforward's rate
     /// ([`LoopView::predicted_rate`]) to look; `None`: it does not read it
     /// (the loop then does not compute it).

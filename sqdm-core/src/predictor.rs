@@ -109,8 +109,9 @@
 //!   the first two values): in the loop the first passes are the worst
 //!   measured (the loop acquires the dip, a steep edge throws it off), and
 //!   a trend taken from them at full weight was extrapolated into the
-//!   next passes (the step sample at 30 min lost the negative dip, 7.6 dB;
-//!   with the prior 56.2 dB). A second value after a gap starts the bin
+//!   next passes (the step sample fell to 31.8 dB at 30 min and lost the
+//!   negative dip at 15 min, 17.8 dB; with the prior 56.2 and 50.1 dB). A
+//!   second value after a gap starts the bin
 //!   again from that value.
 //! * The shared `P` runs with the current `q̂` and `r̂`, which change slowly
 //!   from line to line.
@@ -475,8 +476,8 @@ impl<T: Real> Predictor<T> {
         let inputs = values
             .iter()
             .zip(valid.iter().chain(core::iter::repeat(&false)))
-            .map(|(&v, &ok)| (ok && self.accepts(v)).then_some(v));
-        self.update_from(state, values.len(), inputs);
+            .map(|(&v, &ok)| ok.then_some(v));
+        self.update_bins(state, values.len(), inputs);
     }
 
     /// [`Self::update`] for a line read as `f32` (from a host or a file):
@@ -491,11 +492,8 @@ impl<T: Real> Predictor<T> {
         let inputs = values
             .iter()
             .zip(valid.iter().chain(core::iter::repeat(&false)))
-            .map(|(&v, &ok)| {
-                let x = T::from_f32(v);
-                (ok && v.is_finite() && self.accepts(x)).then_some(x)
-            });
-        self.update_from(state, values.len(), inputs);
+            .map(|(&v, &ok)| (ok && v.is_finite()).then(|| T::from_f32(v)));
+        self.update_bins(state, values.len(), inputs);
     }
 
     /// [`Self::update`] with each bin's value given as an `Option` (`None`:

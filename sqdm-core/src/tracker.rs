@@ -506,13 +506,15 @@ impl<T: Real> Tracker<T> {
             0.0,
             100.0,
         )?;
-        let pll = FirstOrder::new("tracker.pll_omega", params.pll_omega, ts)?;
+        let pll = FirstOrder::<T>::new("tracker.pll_omega", params.pll_omega, ts)?;
         // Backward Euler: its delay is the continuous pole's at every Ts.
         let rolloff =
             FirstOrder::backward_euler("tracker.bandwidth", rolloff_omega(params.bandwidth), ts)?;
-        let pll_b = -libm::expm1(-(params.pll_omega as f64) * ts as f64);
-        let pll_inverse_gain =
-            coefficient("tracker.pll_omega", params.pll_omega, (1.0 / pll_b) as f32)?;
+        let pll_inverse_gain = coefficient(
+            "tracker.pll_omega",
+            params.pll_omega,
+            1.0 / pll.input_gain().to_f32(),
+        )?;
         let on_point_lp = FirstOrder::backward_euler(
             "tracker.bandwidth",
             ON_POINT_PER_BANDWIDTH * params.bandwidth,

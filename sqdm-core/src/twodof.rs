@@ -297,6 +297,13 @@ impl<T: Real> TwoDof<T> {
         &self.feedback
     }
 
+    /// The feedforward learns the law's on-point bias: it predicts
+    /// ([`crate::FeedforwardSource::Predicted`]) and the law tells it.
+    #[inline]
+    fn learns_on_point(&self) -> bool {
+        self.feedforward.learns_on_point() && self.feedback.tells_on_point()
+    }
+
     /// Where the law settles at the first pixel the loop was built for:
     /// the start bias (procedure step 2) and what Vb stands for.
     pub fn operating_point(&self) -> OperatingPoint {
@@ -409,7 +416,7 @@ impl<T: Real> TwoDof<T> {
             } else {
                 T::ZERO
             },
-            on_point: self.feedforward.learns_on_point(),
+            on_point: self.learns_on_point(),
         };
         let (feedforward, ff_state) = (&self.feedforward, &state.feedforward);
         let law = self.feedback.step(&mut state.feedback, delta_f, &view, || {
@@ -485,9 +492,10 @@ impl<T: Real> TwoDof<T> {
             // nothing from a sample the law cannot tell it for (far from
             // the operating point, where the lagging bias would teach the
             // next pass its lag).
-            let learned = match (self.feedforward.learns_on_point(), law.estimate) {
-                (true, Some(_)) => law.on_point,
-                _ => Some(vb),
+            let learned = if self.learns_on_point() {
+                law.on_point
+            } else {
+                Some(vb)
             };
             if let Some(v) = learned {
                 self.feedforward.record(&mut state.feedforward, x, v);

@@ -665,6 +665,11 @@ fn the_on_point_bias_carries_no_loop_lag_on_a_moving_dip() {
         }
     }
     let (lag, miss) = (lag / n_seen as f64, miss / n_seen as f64);
+    eprintln!(
+        "bias lags {:.3} mV, on-point misses by {:.4} mV",
+        lag * 1e3,
+        miss * 1e3
+    );
     let expected_lag = f64::from(rate / lambda);
     assert!(
         (lag - expected_lag).abs() < 0.25 * expected_lag,

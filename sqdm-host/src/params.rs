@@ -388,9 +388,45 @@ fn strip_position(message: &str) -> String {
     }
 }
 
+/// The feedforward sources by the names a parameter file gives them
+/// (`feedforward_source`; sqdm-core's serde names): the one table the
+/// command line and the console read them from.
+pub const FEEDFORWARD_SOURCES: [(&str, FeedforwardSource); 4] = [
+    ("previous_pass", FeedforwardSource::PreviousPass),
+    ("same_direction", FeedforwardSource::SameDirection),
+    ("both_passes", FeedforwardSource::BothPasses),
+    ("predicted", FeedforwardSource::Predicted),
+];
+
+/// The name of `source` in [`FEEDFORWARD_SOURCES`].
+pub fn feedforward_source_name(source: FeedforwardSource) -> &'static str {
+    FEEDFORWARD_SOURCES
+        .iter()
+        .find(|(_, s)| *s == source)
+        .map_or("?", |(name, _)| name)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_feedforward_source_names_are_the_parameter_files() {
+        for (name, source) in FEEDFORWARD_SOURCES {
+            assert_eq!(serde_json::to_value(source).unwrap(), name);
+            assert_eq!(feedforward_source_name(source), name);
+            // Every variant is in the table (a new one fails to compile here).
+            match source {
+                FeedforwardSource::PreviousPass
+                | FeedforwardSource::SameDirection
+                | FeedforwardSource::BothPasses
+                | FeedforwardSource::Predicted => {}
+            }
+        }
+        let distinct: std::collections::HashSet<_> =
+            FEEDFORWARD_SOURCES.iter().map(|(_, s)| *s as u8).collect();
+        assert_eq!(distinct.len(), FEEDFORWARD_SOURCES.len());
+    }
 
     #[test]
     fn law_sets_read_back_and_default_what_is_not_given() {

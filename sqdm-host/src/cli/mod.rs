@@ -157,31 +157,26 @@ where
 }
 
 /// A feedforward source named on the command line (sqdm-core's
-/// [`sqdm_core::FeedforwardSource`], by its JSON name).
+/// [`sqdm_core::FeedforwardSource`], by its parameter-file name).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct SourceArg(pub sqdm_core::FeedforwardSource);
 
 impl SourceArg {
     /// The names, as in a parameter file's `feedforward_source`.
-    pub const NAMES: [&'static str; 4] = [
-        "previous_pass",
-        "same_direction",
-        "both_passes",
-        "predicted",
-    ];
+    pub const NAMES: [&'static str; 4] = {
+        let t = crate::params::FEEDFORWARD_SOURCES;
+        [t[0].0, t[1].0, t[2].0, t[3].0]
+    };
 }
 
 impl std::str::FromStr for SourceArg {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        use sqdm_core::FeedforwardSource as F;
-        match s {
-            "previous_pass" => Ok(Self(F::PreviousPass)),
-            "same_direction" => Ok(Self(F::SameDirection)),
-            "both_passes" => Ok(Self(F::BothPasses)),
-            "predicted" => Ok(Self(F::Predicted)),
-            _ => Err(format!("{s:?}: use {}", Self::NAMES.join(", "))),
-        }
+        crate::params::FEEDFORWARD_SOURCES
+            .iter()
+            .find(|(name, _)| *name == s)
+            .map(|&(_, source)| Self(source))
+            .ok_or_else(|| format!("{s:?}: use {}", Self::NAMES.join(", ")))
     }
 }
 

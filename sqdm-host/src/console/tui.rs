@@ -432,14 +432,14 @@ impl Console {
                 if s.feedforward {
                     // Which earlier passes it predicts from (a parameter
                     // the list below edits as feedforward.source).
-                    match self.params.controller.feedforward.source {
-                        sqdm_core::FeedforwardSource::PreviousPass => "on, previous pass",
-                        sqdm_core::FeedforwardSource::SameDirection => "on, same direction",
-                        sqdm_core::FeedforwardSource::BothPasses => "on, both passes",
-                        sqdm_core::FeedforwardSource::Predicted => "on, predicted",
-                    }
+                    format!(
+                        "on, {}",
+                        crate::params::feedforward_source_name(
+                            self.params.controller.feedforward.source
+                        )
+                    )
                 } else {
-                    "off"
+                    "off".to_string()
                 },
                 s.dip.name(),
                 if self.params.interleave.is_some() {

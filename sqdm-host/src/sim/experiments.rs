@@ -762,6 +762,19 @@ pub fn headline(
     Ok((rows, text))
 }
 
+/// `base` scanning `sample` in `scan_time_s` per map with the tracker and
+/// its feedforward, no trace: the run the scan-order and feedforward
+/// comparisons vary.
+fn tracker_scan(base: &SimConfig, sample: &super::sample::Sample, scan_time_s: f64) -> SimConfig {
+    let mut cfg = base.clone();
+    cfg.sample = sample.clone();
+    cfg.scan_time_s = scan_time_s;
+    cfg.feedforward = true;
+    cfg.laws = vec!["tracker"];
+    cfg.trace = None;
+    cfg
+}
+
 /// The drift of the scan-order comparison, Å/min (the issue's).
 pub const ORDER_DRIFT_PER_MIN: (f32, f32) = (0.5, 0.2);
 
@@ -802,12 +815,7 @@ pub fn scan_orders(
     cases
         .par_iter()
         .map(|&(t, drift)| {
-            let mut cfg = base.clone();
-            cfg.sample = island.clone();
-            cfg.scan_time_s = t;
-            cfg.feedforward = true;
-            cfg.laws = vec!["tracker"];
-            cfg.trace = None;
+            let mut cfg = tracker_scan(base, &island, t);
             cfg.drift = drift;
             let sequential = simulate(&cfg, progress)?;
             let mut il = cfg.clone();
@@ -900,12 +908,7 @@ pub fn feedforward_sources(
         .map(|&(sample, t)| {
             let built = sample.build(base.pixels(), base.size_angstrom(), &base.reference)?;
             let run = |source| -> Result<(RunRecord, usize), SimError> {
-                let mut cfg = base.clone();
-                cfg.sample = built.clone();
-                cfg.scan_time_s = t;
-                cfg.feedforward = true;
-                cfg.laws = vec!["tracker"];
-                cfg.trace = None;
+                let mut cfg = tracker_scan(base, &built, t);
                 cfg.params.feedforward_source = source;
                 let o = simulate(&cfg, progress)?;
                 let phi = o
