@@ -31,6 +31,20 @@
 //! bias to the other dip and let the PLL settle, counted in the frame's
 //! time.
 //!
+//! # Lead-in lines
+//!
+//! With `lead_in_lines` L > 0 the scanner scans the frame's first line L
+//! times more (each as the frame's lines, all `repeats` of it) before the
+//! frame: the feedforward learns the first line before it is imaged, as
+//! an operator lets the first lines pass before the image counts
+//! (the paper's procedure, step 5), but without losing the frame's first
+//! lines to it. The lead-in passes come first in the pass count (a board
+//! counts every pass from its x turning points); [`frame_pass`] maps a
+//! pass to its index in the frame, or `None` in the lead-in. A lead-in
+//! pass takes `lead_in_pass_time` (the frame's `pass_time` if 0): slow
+//! enough, the loop follows the first line by feedback alone, so what the
+//! feedforward learns there is the sample and not a lost dip.
+//!
 //! Everything is `f32` and computed per sample from the sample index (no
 //! running sums), so the firmware and the host produce the same positions
 //! to the bit.
@@ -63,6 +77,15 @@ pub struct ScanParams {
     /// s (`0 ≤ dwell_time ≤ 3600`, see the module docs).
     #[serde(default)]
     pub dwell_time: f32,
+    /// Lines scanned before the frame, on its first line, `0 ..= 1024`
+    /// (see the module docs). `0`: the frame starts at once.
+    #[serde(default)]
+    pub lead_in_lines: u16,
+    /// Time per pass of the lead-in, s (`0`: `pass_time`; else as long
+    /// as `pass_time` may be): a slower lead-in lets the loop follow the
+    /// first line without the feedforward it is there to teach.
+    #[serde(default)]
+    pub lead_in_pass_time: f32,
 }
 
 /// The serde default of [`ScanParams::repeats`].
@@ -81,7 +104,14 @@ impl ScanParams {
             speed_variation: 0.0,
             repeats: 1,
             dwell_time: 0.0,
+            lead_in_lines: 0,
+            lead_in_pass_time: 0.0,
         }
+    }
+
+    /// Passes of the lead-in, `2·repeats·lead_in_lines`.
+    pub fn lead_in_passes(&self) -> u32 {
+        2 * u32::from(self.repeats.max(1)) * u32::from(self.lead_in_lines)
     }
 
     /// The pixel pitch, Å.
@@ -100,11 +130,13 @@ pub struct ScanPoint {
     pub y: f32,
     /// Pixel column under the tip, `0..pixels` ([`pixel_of`] `x`).
     pub px: u16,
-    /// Pixel row (the line), `0..lines`.
+    /// Pixel row (the line), `0..lines` (0 in the lead-in).
     pub py: u16,
-    /// Pass index in the frame (`2·(r·line + j)` forward and
-    /// `2·(r·line + j) + 1` backward for the `j`-th of `r` repeats; `r = 1`:
-    /// `2·line`, `2·line + 1`).
+    /// Pass index in the scan, the lead-in's first (`2·(r·line + j)`
+    /// forward and `2·(r·line + j) + 1` backward for the `j`-th of `r`
+    /// repeats, the lead-in's lines counted before line 0; `r = 1`, no
+    /// lead-in: `2·line`, `2·line + 1`). [`frame_pass`] gives its index in
+    /// the frame.
     pub pass: u32,
     /// Direction of the pass.
     pub direction: Direction,
@@ -147,6 +179,15 @@ pub fn split_pass(pass: u32, repeats: u32) -> (u32, u32) {
     (pair % r, (pair / r) * 2 + pass % 2)
 }
 
+/// The index in the frame of pass `pass` of a scan that begins with
+/// `lead_in_passes` lead-in passes ([`ScanParams::lead_in_passes`]), or
+/// `None` for a lead-in pass. The simulator, `sqdm pil` and `sqdm ctl
+/// record` drop the lead-in from the images with it.
+#[inline]
+pub fn frame_pass(pass: u32, lead_in_passes: u32) -> Option<u32> {
+    pass.checked_sub(lead_in_passes)
+}
+
 /// Pixels per Å of a line of `pixels` pixels over `span` Å (the scale of
 /// [`pixel_of`]).
 #[inline]
@@ -163,8 +204,14 @@ pub struct ScanGenerator {
     samples_per_pass: u32,
     /// Samples of a rest before a forward pass (`round(dwell_time / ts)`).
     dwell_samples: u32,
+    /// Samples per pass of the lead-in (`round(lead_in_pass_time / ts)`,
+    /// the frame's without one).
+    lead_in_samples_per_pass: u32,
     /// Samples the tip rests before the current pass's first position.
-    lead_in: u32,
+    rest: u32,
+    /// Samples of the current pass (a lead-in's or the frame's).
+    pass_samples: u32,
+    /// `1 / pass_samples`.
     phase_per_sample: f32,
     pixels_per_angstrom: f32,
     pitch: f32,
@@ -186,8 +233,9 @@ impl ScanGenerator {
     /// field: `scan.length` (1e-3 … 1e7 Å), `scan.pixels`, `scan.lines`
     /// (≥ 1), `scan.pass_time` (at least one sample per pixel and two per
     /// pass, at most 2³¹ samples), `scan.speed_variation` (0 … 0.9),
-    /// `scan.repeats` (1 … 16), `scan.dwell_time` (0 … 3600 s), `ts`
-    /// (10 µs … 1 s).
+    /// `scan.repeats` (1 … 16), `scan.dwell_time` (0 … 3600 s),
+    /// `scan.lead_in_lines` (0 … 1024), `scan.lead_in_pass_time` (0, or
+    /// as `scan.pass_time`), `ts` (10 µs … 1 s).
     pub fn new(params: ScanParams, ts: f32) -> Result<Self, ParamError> {
         ParamError::check("ts", ts, 1e-5, 1.0)?;
         ParamError::check("scan.length", params.length, 1e-3, 1e7)?;
@@ -196,17 +244,33 @@ impl ScanGenerator {
         ParamError::check("scan.speed_variation", params.speed_variation, 0.0, 0.9)?;
         ParamError::check("scan.repeats", f32::from(params.repeats), 1.0, 16.0)?;
         ParamError::check("scan.dwell_time", params.dwell_time, 0.0, 3600.0)?;
-        let samples = f64::from(params.pass_time) / f64::from(ts);
+        ParamError::check(
+            "scan.lead_in_lines",
+            f32::from(params.lead_in_lines),
+            0.0,
+            1024.0,
+        )?;
         let least = f64::from(params.pixels).max(2.0);
-        if !(samples.is_finite() && (least..=2_147_483_648.0).contains(&samples)) {
-            return Err(ParamError::range(
-                "scan.pass_time",
-                params.pass_time,
-                (least * f64::from(ts)) as f32,
-                (2_147_483_648.0 * f64::from(ts)) as f32,
-            ));
-        }
-        let samples_per_pass = round_half_up(samples) as u32;
+        // At least one sample per pixel and two per pass, at most 2³¹.
+        let samples_of = |field: &'static str, time: f32| {
+            let samples = f64::from(time) / f64::from(ts);
+            if samples.is_finite() && (least..=2_147_483_648.0).contains(&samples) {
+                Ok(round_half_up(samples) as u32)
+            } else {
+                Err(ParamError::range(
+                    field,
+                    time,
+                    (least * f64::from(ts)) as f32,
+                    (2_147_483_648.0 * f64::from(ts)) as f32,
+                ))
+            }
+        };
+        let samples_per_pass = samples_of("scan.pass_time", params.pass_time)?;
+        let lead_in_samples_per_pass = if params.lead_in_pass_time == 0.0 {
+            samples_per_pass
+        } else {
+            samples_of("scan.lead_in_pass_time", params.lead_in_pass_time)?
+        };
         // ≤ 3600 s / 10 µs = 3.6e8 samples: fits a u32.
         let dwell_samples = round_half_up(f64::from(params.dwell_time) / f64::from(ts)) as u32;
         let mut g = Self {
@@ -214,8 +278,11 @@ impl ScanGenerator {
             ts,
             samples_per_pass,
             dwell_samples,
-            lead_in: 0,
-            phase_per_sample: 1.0 / samples_per_pass as f32,
+            lead_in_samples_per_pass,
+            rest: 0,
+            // Set by the first `begin_pass`.
+            pass_samples: 0,
+            phase_per_sample: 1.0,
             pixels_per_angstrom: pixels_per_angstrom(params.pixels, params.length),
             pitch: params.pitch(),
             constant_speed: params.speed_variation == 0.0,
@@ -259,9 +326,16 @@ impl ScanGenerator {
         self.dwell_samples
     }
 
-    /// Passes per frame, `2·repeats·lines`.
+    /// Passes of the scan, `2·repeats·(lead_in_lines + lines)`: the
+    /// lead-in's and the frame's.
     pub fn passes(&self) -> u32 {
-        2 * u32::from(self.params.repeats) * u32::from(self.params.lines)
+        2 * u32::from(self.params.repeats)
+            * (u32::from(self.params.lead_in_lines) + u32::from(self.params.lines))
+    }
+
+    /// Passes of the lead-in before the frame, `2·repeats·lead_in_lines`.
+    pub fn lead_in_passes(&self) -> u32 {
+        self.params.lead_in_passes()
     }
 
     /// Passes per line, `2·repeats`.
@@ -269,19 +343,31 @@ impl ScanGenerator {
         2 * u32::from(self.params.repeats)
     }
 
-    /// Samples per frame: every pass, and a rest before every forward pass
-    /// but the first.
+    /// Samples of the scan: every pass (the lead-in's too), and a rest
+    /// before every forward pass but the first.
     pub fn samples_per_frame(&self) -> u64 {
         let passes = self.passes();
-        u64::from(passes) * u64::from(self.samples_per_pass)
-            + u64::from(passes / 2 - 1) * u64::from(self.dwell_samples)
+        self.pass_samples_before(passes) + u64::from(passes / 2 - 1) * u64::from(self.dwell_samples)
     }
 
-    /// The sample index in the frame of pass `pass`'s first position (after
-    /// its rest): `pass·samples_per_pass + ⌊pass/2⌋·dwell_samples`.
+    /// Samples of a lead-in pass (the frame's [`Self::samples_per_pass`]
+    /// without a lead-in pass time).
+    pub fn lead_in_samples_per_pass(&self) -> u32 {
+        self.lead_in_samples_per_pass
+    }
+
+    /// The sample index in the scan of pass `pass`'s first position (after
+    /// its rest): the samples of the passes before it and
+    /// `⌊pass/2⌋·dwell_samples`.
     pub fn first_position_sample(&self, pass: u32) -> u64 {
-        u64::from(pass) * u64::from(self.samples_per_pass)
-            + u64::from(pass / 2) * u64::from(self.dwell_samples)
+        self.pass_samples_before(pass) + u64::from(pass / 2) * u64::from(self.dwell_samples)
+    }
+
+    /// The samples of passes `0..pass`, rests not counted.
+    fn pass_samples_before(&self, pass: u32) -> u64 {
+        let lead = pass.min(self.lead_in_passes());
+        u64::from(lead) * u64::from(self.lead_in_samples_per_pass)
+            + u64::from(pass - lead) * u64::from(self.samples_per_pass)
     }
 
     /// Whether the frame is complete.
@@ -294,8 +380,7 @@ impl ScanGenerator {
     /// follows it.
     pub fn at_frame_end(&self) -> bool {
         self.point.finished
-            || (self.pass + 1 >= self.passes()
-                && self.k + 1 >= self.lead_in + self.samples_per_pass)
+            || (self.pass + 1 >= self.passes() && self.k + 1 >= self.rest + self.pass_samples)
     }
 
     /// Back to the first sample of the frame.
@@ -314,7 +399,7 @@ impl ScanGenerator {
             return;
         }
         self.k += 1;
-        if self.k >= self.lead_in + self.samples_per_pass {
+        if self.k >= self.rest + self.pass_samples {
             if self.pass + 1 >= self.passes() {
                 // The frame is complete: the tip stays at the last sample.
                 self.pass = self.passes();
@@ -327,7 +412,7 @@ impl ScanGenerator {
             self.begin_pass(self.pass);
         }
         // At rest before the pass, the tip stays at its first position.
-        self.place(self.k.saturating_sub(self.lead_in));
+        self.place(self.k.saturating_sub(self.rest));
     }
 
     /// The parts of the point that change at a turn.
@@ -340,9 +425,21 @@ impl ScanGenerator {
         } else {
             Direction::Backward
         };
-        p.py = (pass / per_line).min(u32::from(self.params.lines) - 1) as u16;
+        // The lead-in scans line 0.
+        p.py = (pass / per_line)
+            .saturating_sub(u32::from(self.params.lead_in_lines))
+            .min(u32::from(self.params.lines) - 1) as u16;
         p.y = (f32::from(p.py) + 0.5) * self.pitch;
-        self.lead_in = if pass % 2 == 0 && pass > 0 {
+        let samples = if pass < self.params.lead_in_passes() {
+            self.lead_in_samples_per_pass
+        } else {
+            self.samples_per_pass
+        };
+        if samples != self.pass_samples {
+            self.pass_samples = samples;
+            self.phase_per_sample = 1.0 / samples as f32;
+        }
+        self.rest = if pass % 2 == 0 && pass > 0 {
             self.dwell_samples
         } else {
             0
@@ -548,6 +645,121 @@ mod tests {
         assert_eq!(bad(dwell(-1.0)), "scan.dwell_time");
         assert_eq!(bad(dwell(f32::NAN)), "scan.dwell_time");
         assert_eq!(bad(dwell(1e5)), "scan.dwell_time");
+    }
+
+    #[test]
+    fn a_lead_in_scans_the_first_line_before_the_frame() {
+        // 3 lines, 2 lead-in lines, each scanned twice with a rest of 7
+        // samples: the lead-in is line 0's passes, then the frame as
+        // without a lead-in.
+        let frame = ScanParams {
+            repeats: 2,
+            dwell_time: 7.0 * TS,
+            ..ScanParams::new(100.0, 10, 3, 0.2)
+        };
+        let led = ScanParams {
+            lead_in_lines: 2,
+            ..frame
+        };
+        let collect = |p: ScanParams| {
+            let mut s = ScanGenerator::new(p, TS).unwrap();
+            let mut points = Vec::new();
+            while !s.is_finished() {
+                points.push(s.point());
+                s.advance();
+            }
+            (s, points)
+        };
+        let (plain, plain_points) = collect(frame);
+        let (s, points) = collect(led);
+        assert_eq!((s.passes(), s.lead_in_passes()), (12 + 8, 8));
+        // Every pass and every rest but the first's: 20 passes, 9 rests.
+        assert_eq!(s.samples_per_frame(), 20 * 40 + 9 * 7);
+        assert_eq!(points.len() as u64, s.samples_per_frame());
+        let lead = s.first_position_sample(8) as usize - 7;
+        for p in &points[..lead] {
+            assert_eq!(p.py, 0, "pass {}", p.pass);
+            assert_eq!(frame_pass(p.pass, s.lead_in_passes()), None);
+        }
+        // After the lead-in's last pass and the rest before the frame's
+        // first, the frame's own positions, passes shifted by the lead-in.
+        let rest = &points[lead..lead + 7];
+        assert!(rest.iter().all(|p| p.pass == 8 && p.sample_in_pass == 0));
+        for (p, q) in points[lead + 7..].iter().zip(&plain_points) {
+            assert_eq!(frame_pass(p.pass, s.lead_in_passes()), Some(q.pass));
+            assert_eq!(
+                (p.x, p.y, p.px, p.py, p.direction),
+                (q.x, q.y, q.px, q.py, q.direction)
+            );
+        }
+        assert_eq!(points.len() - lead - 7, plain_points.len());
+        assert_eq!(plain.lead_in_passes(), 0);
+        let bad = ScanGenerator::new(
+            ScanParams {
+                lead_in_lines: 1025,
+                ..frame
+            },
+            TS,
+        )
+        .unwrap_err();
+        assert_eq!(bad.field, "scan.lead_in_lines");
+    }
+
+    #[test]
+    fn a_slow_lead_in_sweeps_the_first_line_at_its_own_speed() {
+        // 2 lines at 40 samples per pass after a lead-in line at 100.
+        let params = ScanParams {
+            lead_in_lines: 1,
+            lead_in_pass_time: 100.0 * TS,
+            ..ScanParams::new(100.0, 10, 2, 0.2)
+        };
+        let mut s = ScanGenerator::new(params, TS).unwrap();
+        assert_eq!(
+            (s.lead_in_samples_per_pass(), s.samples_per_pass()),
+            (100, 40)
+        );
+        assert_eq!(s.samples_per_frame(), 2 * 100 + 4 * 40);
+        assert_eq!(s.first_position_sample(3), 200 + 40);
+        let mut points = Vec::new();
+        while !s.is_finished() {
+            points.push(s.point());
+            s.advance();
+        }
+        assert_eq!(points.len(), 360);
+        // The lead-in: line 0 forward then backward, 100 samples each, 10
+        // per pixel, mirrored.
+        for (pass, chunk) in points[..200].chunks(100).enumerate() {
+            let mut per_pixel = [0u32; 10];
+            for (k, p) in chunk.iter().enumerate() {
+                assert_eq!((p.pass, p.py, p.sample_in_pass), (pass as u32, 0, k as u32));
+                per_pixel[usize::from(p.px)] += 1;
+            }
+            assert_eq!(per_pixel, [10; 10]);
+        }
+        assert!((points[0].x - 0.5).abs() < 1e-5);
+        assert!((points[199].x - 0.5).abs() < 1e-4);
+        // Then the frame at its own speed, as without a lead-in.
+        let plain = scan(10, 2, 0.2);
+        for k in 0..40 {
+            let p = points[200 + k];
+            let q = points_of(plain, 0, k);
+            assert_eq!((p.pass, p.x, p.px, p.py), (2, q.x, q.px, 0));
+        }
+        let bad = |t: f32| {
+            ScanGenerator::new(
+                ScanParams {
+                    lead_in_pass_time: t,
+                    ..params
+                },
+                TS,
+            )
+            .unwrap_err()
+            .field
+        };
+        // Fewer samples than pixels, NaN, negative.
+        for t in [0.01, f32::NAN, -1.0] {
+            assert_eq!(bad(t), "scan.lead_in_pass_time", "{t}");
+        }
     }
 
     #[test]

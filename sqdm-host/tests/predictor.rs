@@ -74,11 +74,7 @@ fn the_predictor_beats_the_previous_pass_on_the_island_at_15_min() {
         let mut c = cfg.clone();
         c.params.feedforward_source = source;
         let o = simulate(&c, &|_| {}).unwrap();
-        let recovered: usize = o
-            .dips
-            .iter()
-            .map(|d| d.record.recovered_pixels.unwrap_or(0))
-            .sum();
+        let recovered = o.recovered_pixels();
         (o.potentials[0].record.clone(), recovered)
     };
     let (previous, _) = phi(FeedforwardSource::PreviousPass);

@@ -29,12 +29,13 @@ fn same_bits(a: &Map2, b: &Map2, what: &str) {
 
 /// The board set up over the link with `params` (a SetParams), armed at
 /// its operating point, the feedforward on before the start, and `lines`
-/// lines recorded into `dir` from the start.
+/// lines after `lead_in_lines` recorded into `dir` from the start.
 fn set_up_and_record(
     c: &mut Client,
     params: sqdm_hal::protocol::BoardParams,
     dir: &std::path::Path,
     lines: u32,
+    lead_in_lines: u32,
 ) -> sqdm_host::link::Recording {
     c.set_params(params).unwrap();
     c.arm(None).unwrap();
@@ -45,6 +46,7 @@ fn set_up_and_record(
         &RecordOptions {
             out: dir.to_path_buf(),
             lines,
+            lead_in_lines,
             decimation: 0,
             limit: Duration::from_secs(300),
             start: true,
@@ -87,7 +89,7 @@ fn a_recording_from_the_emulated_board_is_the_simulation() {
         // operating point, the feedforward on before the start.
         let setup = cfg.setup(dip, "tracker").unwrap();
         c.stop().unwrap();
-        let rec = set_up_and_record(&mut c, setup.board_params(), &dir, pixels as u32);
+        let rec = set_up_and_record(&mut c, setup.board_params(), &dir, pixels as u32, 0);
         let s = sim.dips.iter().find(|d| d.dip == dip).unwrap();
         assert_eq!(rec.passes, 2 * pixels);
         same_bits(&rec.forward, &s.scan.maps.forward, "forward passes");
@@ -126,7 +128,9 @@ fn an_interleaved_recording_from_the_emulated_board_is_the_simulation() {
     // rests at its start, the board switches dips by counting passes, and
     // `ctl record` splits the frame into the two dip maps. The
     // feedforward is the multi-line predictor, one per dip, parked and
-    // resumed with its dip's loop.
+    // resumed with its dip's loop. The scanner scans a slow lead-in line
+    // first (both dips), which the recording leaves out as the simulation
+    // does.
     let pixels = 12;
     let sample = BuiltIn::Island
         .build(pixels, 600.0, &PotentialReference::paper())
@@ -137,12 +141,16 @@ fn an_interleaved_recording_from_the_emulated_board_is_the_simulation() {
     cfg.laws = vec!["tracker"];
     cfg.seed = 5;
     cfg.params.feedforward_source = sqdm_core::FeedforwardSource::Predicted;
+    cfg.lead_in_lines = 1;
+    cfg.lead_in_pass_time_s = Some(36.0);
     let sim = simulate(&cfg, &|_| {}).unwrap();
     let sim_phi = &sim.potentials[0];
 
     let dir = std::env::temp_dir().join(format!("sqdm-equality-il-{}", std::process::id()));
     let mut emu = EmulatorConfig::from_sim_interleaved(&cfg, "tracker", Pace::Fast).unwrap();
     assert_eq!(emu.microscope.scan.repeats, 2);
+    assert_eq!(emu.microscope.scan.lead_in_lines, 1);
+    assert_eq!(emu.microscope.scan.lead_in_pass_time, 36.0);
     assert!(emu.params.interleave.is_some());
     assert_eq!(
         emu.params.controller.feedforward.source,
@@ -152,9 +160,10 @@ fn an_interleaved_recording_from_the_emulated_board_is_the_simulation() {
     let mut board = EmulatedBoard::start(emu.clone()).unwrap();
     let mut c = Client::connect(Box::new(board.connect_in_process())).unwrap();
     c.set_timeout(Duration::from_secs(2));
-    let rec = set_up_and_record(&mut c, emu.params, &dir, pixels as u32);
+    let rec = set_up_and_record(&mut c, emu.params, &dir, pixels as u32, 1);
     board.shutdown();
-    assert_eq!(rec.passes, 4 * pixels);
+    // The lead-in's four passes fetched, and left out of the maps.
+    assert_eq!(rec.passes, 4 * (pixels + 1));
     let second = rec.second.as_deref().expect("the second dip's recording");
     for (r, dip) in [(&rec, Dip::Negative), (second, Dip::Positive)] {
         let s = sim.dips.iter().find(|d| d.dip == dip).unwrap();

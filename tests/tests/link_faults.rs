@@ -326,6 +326,7 @@ fn a_link_that_drops_mid_scan_comes_back_with_its_lines() {
     let opts = RecordOptions {
         out: dir.clone(),
         lines: 20,
+        lead_in_lines: 0,
         decimation: 0,
         limit: Duration::from_secs(30),
         start: false,

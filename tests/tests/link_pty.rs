@@ -276,6 +276,7 @@ fn scripted_run_sets_sweeps_scans_and_records_both_dips() {
             CtlCommand::Record {
                 out: dir.clone(),
                 lines: 20,
+                lead_in_lines: 0,
                 telemetry: 10,
                 start: true,
                 limit: 120.0,

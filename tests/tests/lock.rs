@@ -294,6 +294,7 @@ fn a_plain_recording_of_a_lost_dip_marks_the_lines() {
     let cmd = CtlCommand::Record {
         out: out.clone(),
         lines: 10,
+        lead_in_lines: 0,
         telemetry: 0,
         start: true,
         limit: 120.0,
@@ -415,6 +416,7 @@ fn an_interleaved_lock_scans_both_dips_in_one_frame() {
         &sqdm_host::link::RecordOptions {
             out: out.clone(),
             lines: 10,
+            lead_in_lines: 0,
             decimation: 0,
             limit: std::time::Duration::from_secs(600),
             start: true,

@@ -124,7 +124,8 @@ fn a_fixed_point_scan_through_qemu_is_the_simulators() {
 /// Both dips interleaved in one frame: the board's pass counting, dip
 /// switches, ramps and parked states against the simulator's `run_scans`,
 /// with the multi-line predictor as each dip's feedforward (its line turn
-/// on the Cortex-M, in `f32` and in `Fx`).
+/// on the Cortex-M, in `f32` and in `Fx`), after a lead-in line the maps
+/// leave out.
 fn interleaved_through_qemu(var: &str, numeric: Numeric) {
     let Some(elf) = std::env::var_os(var) else {
         eprintln!("skipped: {var} is not set (firmware-examples/run-qemu.sh pil sets it)");
@@ -141,6 +142,7 @@ fn interleaved_through_qemu(var: &str, numeric: Numeric) {
         progress: false,
         interleaved: true,
         feedforward_source: sqdm_core::FeedforwardSource::Predicted,
+        lead_in_lines: 1,
         ..PilOptions::default()
     };
     let r = run_pil(&o).unwrap_or_else(|e| panic!("PIL run failed: {e}"));
@@ -148,10 +150,12 @@ fn interleaved_through_qemu(var: &str, numeric: Numeric) {
     assert!(r.interleaved && r.params.interleave.is_some());
     let source = r.params.controller.feedforward.source;
     assert_eq!(source, sqdm_core::FeedforwardSource::Predicted);
-    // Four passes per line, every one fetched from the board's recorder.
-    assert_eq!(r.passes, (4 * usize::from(pixels), 4 * usize::from(pixels)));
+    // Four passes per line, the lead-in's too, every one fetched from the
+    // board's recorder.
+    let lines = usize::from(pixels) + 1;
+    assert_eq!(r.passes, (4 * lines, 4 * lines));
     // More samples than the passes alone: the rests at the line starts.
-    let passes_only = 4 * u64::from(pixels) * u64::from(pixels) * u64::from(dwell);
+    let passes_only = 4 * lines as u64 * u64::from(pixels) * u64::from(dwell);
     assert!(r.samples > passes_only, "{} samples", r.samples);
     assert_eq!(r.differing_samples, 0, "max |ΔVb| = {:e} V", r.max_abs_dvb);
     assert_eq!(

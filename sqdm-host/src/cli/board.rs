@@ -90,6 +90,19 @@ pub struct EmulateArgs {
     /// `ctl lock --interleaved` prints what it needs), 0 … 1 h.
     #[arg(long, value_parser = parse_duration, allow_hyphen_values = true)]
     pub dwell: Option<f64>,
+    /// The scanner scans each frame's first line this many more times
+    /// before the frame, 0 … 1024 (each with all its --line-repeats), so
+    /// the board's feedforward has learned it before it is imaged; `sqdm
+    /// ctl record --lead-in-lines` with the same count leaves them out of
+    /// the images.
+    #[arg(long, value_name = "LINES", default_value_t = 0, allow_hyphen_values = true,
+          value_parser = clap::value_parser!(u16).range(0..=1024))]
+    pub lead_in_lines: u16,
+    /// Time per pass of the lead-in (slower than --pass-time lets the
+    /// loop follow the first line by feedback alone) [default:
+    /// --pass-time]. Needs --lead-in-lines.
+    #[arg(long, value_name = "DURATION", value_parser = parse_duration, allow_hyphen_values = true)]
+    pub lead_in_pass_time: Option<f64>,
 }
 
 /// A fault the emulated microscope can be told to make.
@@ -172,6 +185,24 @@ impl EmulateArgs {
         }
         cfg.microscope.scan.repeats = self.line_repeats;
         cfg.microscope.scan.dwell_time = dwell as f32;
+        cfg.microscope.scan.lead_in_lines = self.lead_in_lines;
+        if let Some(t) = self.lead_in_pass_time {
+            if self.lead_in_lines == 0 {
+                return Err(
+                    "--lead-in-pass-time: there is no lead-in (--lead-in-lines 0): give \
+                     --lead-in-lines 1 or more, or drop --lead-in-pass-time"
+                        .into(),
+                );
+            }
+            let least = f64::from(self.pixels) * self.ts;
+            if !(t.is_finite() && (least..=3600.0).contains(&t)) {
+                return Err(format!(
+                    "--lead-in-pass-time {t} s: must lie in {least} s (one sample per pixel at \
+                     --ts) … 1 h"
+                ));
+            }
+            cfg.microscope.scan.lead_in_pass_time = t as f32;
+        }
         cfg.microscope.generator().map_err(|e| e.to_string())?;
         if let Some(asd) = self.noise_asd {
             cfg.microscope.plant.noise_sigma =
@@ -390,6 +421,13 @@ pub enum CtlCommand {
         /// Image lines to record.
         #[arg(long)]
         lines: u32,
+        /// Lead-in lines the scanner scans before the frame (`sqdm
+        /// emulate --lead-in-lines`, or the SPM controller's own), 0 …
+        /// 1024: their passes, the first the board counts, are left out
+        /// of the images.
+        #[arg(long, value_name = "LINES", default_value_t = 0, allow_hyphen_values = true,
+              value_parser = clap::value_parser!(u16).range(0..=1024))]
+        lead_in_lines: u16,
         /// Telemetry decimation (0: none).
         #[arg(long, default_value_t = 10)]
         telemetry: u16,
@@ -640,6 +678,7 @@ pub fn ctl(c: &mut Client, command: &CtlCommand) -> Result<serde_json::Value, Li
         CtlCommand::Record {
             out,
             lines,
+            lead_in_lines,
             telemetry,
             start,
             limit,
@@ -647,6 +686,7 @@ pub fn ctl(c: &mut Client, command: &CtlCommand) -> Result<serde_json::Value, Li
             let opts = RecordOptions {
                 out: out.clone(),
                 lines: *lines,
+                lead_in_lines: u32::from(*lead_in_lines),
                 decimation: *telemetry,
                 limit: Duration::from_secs_f64(*limit),
                 start: *start,
@@ -768,6 +808,7 @@ pub fn run_lock(c: &mut Client, command: &CtlCommand) -> (serde_json::Value, u8)
     let ropts = RecordOptions {
         out: out.clone(),
         lines: *lines,
+        lead_in_lines: 0,
         decimation: 10,
         limit: Duration::from_secs_f64(*limit),
         start: !*no_start,

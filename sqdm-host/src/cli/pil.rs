@@ -93,6 +93,12 @@ pub struct PilArgs {
     /// simulate --feedforward-source`).
     #[arg(long, default_value = "previous_pass", value_parser = choice::<SourceArg>(&SourceArg::NAMES))]
     pub feedforward_source: SourceArg,
+    /// Lines the scanner scans on the first line before the frame, at the
+    /// frame's speed, 0 … 1024 (as `sqdm simulate --lead-in-lines`; the
+    /// comparison covers them, the maps leave them out).
+    #[arg(long, value_name = "LINES", default_value_t = 0, allow_hyphen_values = true,
+          value_parser = clap::value_parser!(u16).range(0..=1024))]
+    pub lead_in_lines: u16,
     /// Exit 1 if max |ΔVb| between the board and the simulator exceeds
     /// this, V.
     #[arg(long)]
@@ -124,6 +130,7 @@ pub fn run_pil_cmd(a: PilArgs) -> ExitCode {
         dip: a.dip.unwrap_or(Dip::Negative),
         interleaved,
         feedforward_source: a.feedforward_source.0,
+        lead_in_lines: a.lead_in_lines,
         numeric: a.numeric,
         progress: true,
         ts: a.ts,

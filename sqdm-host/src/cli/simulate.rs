@@ -193,6 +193,19 @@ pub struct SimulateArgs {
     /// included, so each pass is shorter). Interleaved needs --dip both.
     #[arg(long, default_value = "sequential", value_parser = choice::<ScanOrder>(&ScanOrder::NAMES))]
     scan_order: ScanOrder,
+    /// Lines scanned on the first line before each dip map (or the
+    /// interleaved frame), 0 … 1024, so the feedforward has learned the
+    /// first line before it is imaged; their time is in --scan-time, so
+    /// the frame's passes are faster.
+    #[arg(long, value_name = "LINES", default_value_t = 0, allow_hyphen_values = true,
+          value_parser = clap::value_parser!(u16).range(0..=1024))]
+    lead_in_lines: u16,
+    /// Time per pass of the lead-in (e.g. 18s): slow enough for the loop
+    /// to follow the first line without the feedforward it teaches
+    /// [default: a pass of a 2 h map, or the frame's if that is slower].
+    /// Needs --lead-in-lines.
+    #[arg(long, value_name = "DURATION", value_parser = parse_duration)]
+    lead_in_pass_time: Option<f64>,
     /// What the tracker images: the bias, or its model-based dip estimate.
     #[arg(long, default_value = "bias", value_parser = choice::<ImageSource>(&ImageSource::NAMES))]
     image: ImageSource,
@@ -521,6 +534,17 @@ pub fn simulate_config(a: &SimulateArgs) -> Result<SimConfig, SimError> {
         Which::Both => vec![Dip::Negative, Dip::Positive],
     };
     cfg.scan_order = a.scan_order;
+    cfg.lead_in_lines = a.lead_in_lines;
+    if let Some(t) = a.lead_in_pass_time {
+        if a.lead_in_lines == 0 {
+            return Err(invalid(
+                "--lead-in-pass-time: there is no lead-in (--lead-in-lines 0): give \
+                 --lead-in-lines 1 or more, or drop --lead-in-pass-time"
+                    .into(),
+            ));
+        }
+        cfg.lead_in_pass_time_s = Some(t);
+    }
     if cfg.scan_order == ScanOrder::Interleaved {
         // Its passes are what the rests leave (checked again once the
         // parameters give the slew limit).
@@ -616,6 +640,29 @@ fn check_timing(cfg: &SimConfig) -> Result<(), SimError> {
         cfg.pixels(),
         flag_duration(cfg.ts)
     );
+    let lead = cfg.lead_in_pass_s();
+    if lead > 0.0 {
+        let lead_samples = lead / cfg.ts;
+        if !(lead_samples.round() >= least && lead_samples <= bounds::SAMPLES_PER_PASS) {
+            return Err(invalid(format!(
+                "--lead-in-pass-time {}: {what} need {} … {} per pass",
+                flag_duration(lead),
+                flag_duration(least * cfg.ts),
+                flag_duration((bounds::SAMPLES_PER_PASS * cfg.ts).floor())
+            )));
+        }
+        if per_pass.is_nan() || per_pass.round() < least {
+            return Err(invalid(format!(
+                "--lead-in-lines {} at --lead-in-pass-time {}: the lead-in takes {} of \
+                 --scan-time {}, leaving the frame's {what} fewer than one sample per pixel: \
+                 give fewer lead-in lines, a shorter --lead-in-pass-time or a longer --scan-time",
+                cfg.lead_in_lines,
+                flag_duration(lead),
+                flag_duration(cfg.lead_in_time_s().round()),
+                flag_duration(cfg.scan_time_s),
+            )));
+        }
+    }
     if per_pass.is_nan() || per_pass.round() < least {
         return Err(invalid(format!(
             "--scan-time {}: {what} leave {:.0} sample(s) per pass, fewer than one per pixel: \

@@ -123,6 +123,8 @@ pub struct PilOptions {
     pub interleaved: bool,
     /// Which earlier passes the feedforward predicts from.
     pub feedforward_source: sqdm_core::FeedforwardSource,
+    /// Lead-in lines before the frame, at the frame's speed (0 … 1024).
+    pub lead_in_lines: u16,
 }
 
 impl Default for PilOptions {
@@ -143,6 +145,7 @@ impl Default for PilOptions {
             progress: true,
             ts: f64::from(TS),
             noise_asd: None,
+            lead_in_lines: 0,
             interleaved: false,
             feedforward_source: sqdm_core::FeedforwardSource::PreviousPass,
         }
@@ -249,6 +252,12 @@ impl Setup {
                 )));
             }
         }
+        if o.lead_in_lines > 1024 {
+            return Err(PilError::Invalid(format!(
+                "--lead-in-lines {}: must lie in 0..=1024",
+                o.lead_in_lines
+            )));
+        }
         if !(1..=10_000).contains(&o.dwell) {
             return Err(PilError::Invalid(format!(
                 "--dwell {}: must lie in 1..=10000 samples per pixel",
@@ -268,7 +277,11 @@ impl Setup {
         )?;
         let mut cfg = SimConfig::paper(sample);
         let pass_time = f64::from(o.dwell) * f64::from(o.pixels) * o.ts;
-        cfg.scan_time_s = 2.0 * f64::from(o.pixels) * pass_time;
+        // The lead-in's lines at the frame's speed, in the scan time.
+        let lines = f64::from(o.pixels) + f64::from(o.lead_in_lines);
+        cfg.lead_in_lines = o.lead_in_lines;
+        cfg.lead_in_pass_time_s = (o.lead_in_lines > 0).then_some(pass_time);
+        cfg.scan_time_s = 2.0 * lines * pass_time;
         cfg.ts = o.ts;
         cfg.params = ParamSet::paper();
         cfg.params.feedforward_source = o.feedforward_source;
@@ -278,7 +291,6 @@ impl Setup {
             // The scan time per map whose passes are `dwell` samples per
             // pixel after the rests: 2T = 4·lines·P + (2·lines − 1)·rest.
             cfg.scan_order = crate::sim::run::ScanOrder::Interleaved;
-            let lines = f64::from(o.pixels);
             cfg.scan_time_s = (4.0 * lines * pass_time + (2.0 * lines - 1.0) * cfg.dwell_s()) / 2.0;
         }
         if let Some(asd) = o.noise_asd {
@@ -325,10 +337,12 @@ impl Setup {
     /// Where pass `pass` of the frame goes: the dip's map and its own pass
     /// index there (an interleaved frame's passes `4j, 4j + 1` are the
     /// first dip's line j, `4j + 2, 4j + 3` the second's).
-    fn slot_of(&self, pass: u32) -> (usize, u32) {
-        let (slot, own) =
-            sqdm_hal::scan::split_pass(pass, u32::from(self.scan.microscope.scan.repeats));
-        (slot as usize, own)
+    /// `None` for a lead-in pass, which no map shows.
+    fn slot_of(&self, pass: u32) -> Option<(usize, u32)> {
+        let scan = &self.scan.microscope.scan;
+        let frame = sqdm_hal::scan::frame_pass(pass, scan.lead_in_passes())?;
+        let (slot, own) = sqdm_hal::scan::split_pass(frame, u32::from(scan.repeats));
+        Some((slot as usize, own))
     }
 
     /// The simulator's run of the scan (every sample's Vb kept, in the
@@ -689,9 +703,10 @@ pub fn run_pil(o: &PilOptions) -> Result<PilReport, PilError> {
     let mut vb = Vec::with_capacity(n as usize);
     let fetch = |c: &mut Client, pass: u32, maps: &mut [PassMaps]| -> Result<(), LinkError> {
         let line = c.get_line(pass)?;
-        let (slot, own) = setup.slot_of(line.pass);
-        if let Some(m) = maps.get_mut(slot) {
-            m.put(own, line.direction, &line.values);
+        if let Some((slot, own)) = setup.slot_of(line.pass) {
+            if let Some(m) = maps.get_mut(slot) {
+                m.put(own, line.direction, &line.values);
+            }
         }
         Ok(())
     };

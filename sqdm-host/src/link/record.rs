@@ -23,6 +23,10 @@ pub struct RecordOptions {
     pub out: PathBuf,
     /// Image lines to wait for (each a forward and a backward pass).
     pub lines: u32,
+    /// Lead-in lines before them (sqdm-hal's `ScanParams::lead_in_lines`):
+    /// their passes, the first the board counts, are fetched (the count
+    /// of passes is the board's) but left out of the images.
+    pub lead_in_lines: u32,
     /// Telemetry decimation (0: no telemetry).
     pub decimation: u16,
     /// Give up after this long.
@@ -144,7 +148,8 @@ pub fn record_supervised(
     }
     // An interleaved board scans each line twice, V⁻ then V⁺.
     let repeats: u32 = if params.interleave.is_some() { 2 } else { 1 };
-    let wanted = 2 * repeats * opts.lines;
+    let lead_in_passes = 2 * repeats * opts.lead_in_lines;
+    let wanted = lead_in_passes + 2 * repeats * opts.lines;
     let mut lines: BTreeMap<u32, Line> = BTreeMap::new();
     let mut next = 0u32;
     let mut telemetry = Vec::new();
@@ -223,7 +228,8 @@ pub fn record_supervised(
         let own: BTreeMap<u32, Line> = lines
             .iter()
             .filter_map(|(p, l)| {
-                let (scan, own) = sqdm_hal::scan::split_pass(*p, repeats);
+                let frame = sqdm_hal::scan::frame_pass(*p, lead_in_passes)?;
+                let (scan, own) = sqdm_hal::scan::split_pass(frame, repeats);
                 (scan as usize == k).then(|| (own, l.clone()))
             })
             .collect();

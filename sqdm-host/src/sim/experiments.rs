@@ -709,11 +709,7 @@ pub fn headline(
                 paper: pot(&p),
                 sqdm,
                 sqdm_fixed,
-                sqdm_recovered_pixels: s
-                    .dips
-                    .iter()
-                    .map(|d| d.record.recovered_pixels.unwrap_or(0))
-                    .sum(),
+                sqdm_recovered_pixels: s.recovered_pixels(),
             })
         })
         .collect::<Result<_, SimError>>()?;
@@ -872,7 +868,9 @@ pub fn scan_orders(
 }
 
 /// One row of the feedforward comparison: the tracker's Φ* with the
-/// previous pass and with the multi-line predictor as its feedforward.
+/// previous pass and with the multi-line predictor as its feedforward,
+/// then after a lead-in line ([`LEAD_IN_LINES`] at the default lead-in
+/// speed) with the same-direction pass and with the predictor.
 #[derive(Clone, Debug, Serialize)]
 pub struct SourceRow {
     /// Sample name.
@@ -884,7 +882,14 @@ pub struct SourceRow {
     pub previous_pass: (RunRecord, usize),
     /// Φ* with `FeedforwardSource::Predicted`, and its recovered pixels.
     pub predicted: (RunRecord, usize),
+    /// Φ* with `FeedforwardSource::SameDirection` after a lead-in.
+    pub lead_in_same_direction: (RunRecord, usize),
+    /// Φ* with `FeedforwardSource::Predicted` after a lead-in.
+    pub lead_in_predicted: (RunRecord, usize),
 }
+
+/// Lead-in lines of the headline's lead-in columns.
+pub const LEAD_IN_LINES: u16 = 1;
 
 /// Every built-in sample at 2 h, 30, 15 and 10 min per map, the tracker
 /// with the previous pass and with the predictor as its feedforward.
@@ -907,27 +912,26 @@ pub fn feedforward_sources(
         .par_iter()
         .map(|&(sample, t)| {
             let built = sample.build(base.pixels(), base.size_angstrom(), &base.reference)?;
-            let run = |source| -> Result<(RunRecord, usize), SimError> {
+            let run = |source, lead_in_lines| -> Result<(RunRecord, usize), SimError> {
                 let mut cfg = tracker_scan(base, &built, t);
                 cfg.params.feedforward_source = source;
+                cfg.lead_in_lines = lead_in_lines;
                 let o = simulate(&cfg, progress)?;
                 let phi = o
                     .potentials
                     .first()
                     .map(|p| p.record.clone())
                     .ok_or_else(|| SimError::Invalid("no Φ* image".into()))?;
-                let recovered = o
-                    .dips
-                    .iter()
-                    .map(|d| d.record.recovered_pixels.unwrap_or(0))
-                    .sum();
+                let recovered = o.recovered_pixels();
                 Ok((phi, recovered))
             };
             Ok(SourceRow {
                 sample: built.name.clone(),
                 scan_time_s: t,
-                previous_pass: run(FeedforwardSource::PreviousPass)?,
-                predicted: run(FeedforwardSource::Predicted)?,
+                previous_pass: run(FeedforwardSource::PreviousPass, 0)?,
+                predicted: run(FeedforwardSource::Predicted, 0)?,
+                lead_in_same_direction: run(FeedforwardSource::SameDirection, LEAD_IN_LINES)?,
+                lead_in_predicted: run(FeedforwardSource::Predicted, LEAD_IN_LINES)?,
             })
         })
         .collect()
@@ -936,7 +940,8 @@ pub fn feedforward_sources(
 /// The feedforward table as the headline prints it.
 pub fn feedforward_source_text(rows: &[SourceRow]) -> String {
     let mut text = String::from(
-        "\nΦ* PSNR [dB], tracker  sample    T_scan   previous pass (recovered px)  predicted (recovered px)\n",
+        "\nΦ* PSNR [dB], tracker  sample    T_scan   previous pass (recovered px)  predicted (recovered px)  \
+         lead-in, same direction   lead-in, predicted\n",
     );
     let cell = |(r, px): &(RunRecord, usize)| {
         format!(
@@ -947,11 +952,13 @@ pub fn feedforward_source_text(rows: &[SourceRow]) -> String {
     };
     for r in rows {
         text.push_str(&format!(
-            "                        {:<9} {:>6} min {:<29} {}\n",
+            "                        {:<9} {:>6} min {:<29} {:<25} {:<25} {}\n",
             r.sample,
             r.scan_time_s / 60.0,
             cell(&r.previous_pass),
-            cell(&r.predicted)
+            cell(&r.predicted),
+            cell(&r.lead_in_same_direction),
+            cell(&r.lead_in_predicted)
         ));
     }
     text

@@ -130,7 +130,19 @@ pub struct SimConfig {
     pub drift: Drift,
     /// Both dip maps one after the other, or interleaved line by line.
     pub scan_order: ScanOrder,
+    /// Lines scanned on the first line before each frame, for the
+    /// feedforward to learn it (sqdm-hal's `ScanParams::lead_in_lines`),
+    /// in the scan time.
+    pub lead_in_lines: u16,
+    /// Time per pass of the lead-in, s; `None`: [`Self::lead_in_pass_s`]'s
+    /// default, a pass of a [`LEAD_IN_SCAN_TIME_S`] map.
+    pub lead_in_pass_time_s: Option<f64>,
 }
+
+/// The scan time per map whose speed the lead-in takes by default: the
+/// paper's 2 h, at which the loop follows every built-in sample without a
+/// feedforward (none loses a dip there in `sqdm experiment headline`).
+pub const LEAD_IN_SCAN_TIME_S: f64 = 7200.0;
 
 impl SimConfig {
     /// The paper's set-up on `sample`: 2 h per dip map, Ts = 5 ms, both
@@ -155,6 +167,8 @@ impl SimConfig {
             controller_model: None,
             drift: Drift::NONE,
             scan_order: ScanOrder::Sequential,
+            lead_in_lines: 0,
+            lead_in_pass_time_s: None,
         }
     }
 
@@ -168,21 +182,70 @@ impl SimConfig {
         self.sample.v_neg.height()
     }
 
+    /// Lines scanned per frame: the sample's and the lead-in's.
+    pub fn scanned_lines(&self) -> usize {
+        self.lines() + usize::from(self.lead_in_lines)
+    }
+
     /// Side of the sample along x, Å.
     pub fn size_angstrom(&self) -> f64 {
         self.sample.v_neg.x_real_m() * 1e10
     }
 
-    /// Time per pass (one direction of one line), s: sequential, a dip
-    /// map's scan time over its `2·lines` passes; interleaved, twice that
-    /// time less the `2·lines − 1` rests over the frame's `4·lines` passes.
+    /// Time per pass of the frame (one direction of one line), s:
+    /// sequential, a dip map's scan time over its `2·lines` passes;
+    /// interleaved, twice that time less the `2·lines − 1` rests over the
+    /// frame's `4·lines` passes. The lead-in is in the scan time: its
+    /// lines count as the frame's, or, with a lead-in pass time of its
+    /// own, its passes' time comes off the scan time first.
     pub fn pass_time_s(&self) -> f64 {
-        let lines = self.lines() as f64;
-        match self.scan_order {
-            ScanOrder::Sequential => self.scan_time_s / (2.0 * lines),
-            ScanOrder::Interleaved => {
-                (2.0 * self.scan_time_s - (2.0 * lines - 1.0) * self.dwell_s()) / (4.0 * lines)
+        let repeats = match self.scan_order {
+            ScanOrder::Sequential => 1.0,
+            ScanOrder::Interleaved => 2.0,
+        };
+        let lines = self.scanned_lines() as f64;
+        // Both maps' time in one frame when interleaved.
+        let budget = repeats * self.scan_time_s - (2.0 * lines - 1.0) * self.dwell_s();
+        let lead_in_passes = 2.0 * repeats * f64::from(self.lead_in_lines);
+        match self.lead_in_pass_s() {
+            0.0 => budget / (2.0 * repeats * lines),
+            lead => {
+                let frame_passes = 2.0 * repeats * self.lines() as f64;
+                (budget - lead_in_passes * lead) / frame_passes
             }
+        }
+    }
+
+    /// Time per pass of the lead-in, s, 0 for the frame's (sqdm-hal's
+    /// `ScanParams::lead_in_pass_time`): as given, else a pass of a
+    /// [`LEAD_IN_SCAN_TIME_S`] map of these lines, unless the frame is
+    /// as slow (0 without a lead-in).
+    pub fn lead_in_pass_s(&self) -> f64 {
+        if self.lead_in_lines == 0 {
+            return 0.0;
+        }
+        if let Some(t) = self.lead_in_pass_time_s {
+            return t;
+        }
+        let slow = LEAD_IN_SCAN_TIME_S / (2.0 * self.lines() as f64);
+        if self.scan_time_s >= LEAD_IN_SCAN_TIME_S {
+            0.0
+        } else {
+            slow
+        }
+    }
+
+    /// The lead-in's time per frame, s (its passes; an interleaved
+    /// frame's rests between them not counted).
+    pub fn lead_in_time_s(&self) -> f64 {
+        let repeats = match self.scan_order {
+            ScanOrder::Sequential => 1.0,
+            ScanOrder::Interleaved => 2.0,
+        };
+        let passes = 2.0 * repeats * f64::from(self.lead_in_lines);
+        match self.lead_in_pass_s() {
+            0.0 => passes * self.pass_time_s(),
+            lead => passes * lead,
         }
     }
 
@@ -222,6 +285,8 @@ impl SimConfig {
                 ScanOrder::Interleaved => 2,
             },
             dwell_time: self.dwell_s() as f32,
+            lead_in_lines: self.lead_in_lines,
+            lead_in_pass_time: self.lead_in_pass_s() as f32,
             ..ScanParams::new(
                 self.size_angstrom() as f32,
                 n(self.pixels(), "pixels")?,
@@ -270,7 +335,7 @@ impl SimConfig {
                 "--scan-order interleaved scans both dips in one frame: drop --dip (or use --scan-order sequential)".into(),
             ));
         }
-        let lines = self.lines() as f64;
+        let lines = self.scanned_lines() as f64;
         let rests = (2.0 * lines - 1.0) * self.dwell_s();
         // One sample per pixel and pass at least, after the rests.
         let least = self.pixels().max(2) as f64;
@@ -282,7 +347,7 @@ impl SimConfig {
                  between the dips at {} V/s and {:.2} s for the PLL to settle) take {:.0} s of the \
                  {:.0} s of both maps, leaving fewer samples per pass than pixels: give \
                  --scan-time ≥ {:.0}s",
-                2 * self.lines() - 1,
+                2 * self.scanned_lines() - 1,
                 self.dwell_s(),
                 self.params.limits.slew_rate,
                 self.switch_settle_s(),
@@ -370,6 +435,8 @@ pub struct RunRecord {
     pub pixels_per_line: usize,
     /// Lines of the map.
     pub lines: usize,
+    /// Lead-in lines scanned before the map (in the scan time).
+    pub lead_in_lines: u16,
     /// MSE against the spectrum minima, V².
     pub mse_v2: f64,
     /// MSE, mV².
@@ -404,6 +471,10 @@ pub struct RunRecord {
     /// Pixels touched by a dip-loss recovery (dip maps only).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub recovered_pixels: Option<usize>,
+    /// Samples of the lead-in spent re-acquiring a lost dip (dip maps
+    /// only; the lead-in is not imaged).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lead_in_recovering_samples: Option<u64>,
 }
 
 impl RunRecord {
@@ -427,6 +498,7 @@ impl RunRecord {
             scan_time_s: cfg.scan_time_s,
             pixels_per_line: cfg.pixels(),
             lines: cfg.lines(),
+            lead_in_lines: cfg.lead_in_lines,
             mse_v2: stats.mse_v2,
             mse_mv2: stats.mse_mv2,
             psnr_db: stats.psnr_db,
@@ -441,6 +513,7 @@ impl RunRecord {
             longest_off_dip_samples: None,
             off_dip_fraction: None,
             recovered_pixels: None,
+            lead_in_recovering_samples: None,
         }
     }
 }
@@ -487,6 +560,23 @@ pub struct SimOutcome {
 }
 
 impl SimOutcome {
+    /// Pixels a dip-loss recovery touched, over every dip map.
+    pub fn recovered_pixels(&self) -> usize {
+        self.dips
+            .iter()
+            .map(|d| d.record.recovered_pixels.unwrap_or(0))
+            .sum()
+    }
+
+    /// Samples of the lead-ins spent re-acquiring a lost dip, over every
+    /// dip map.
+    pub fn lead_in_recovering_samples(&self) -> u64 {
+        self.dips
+            .iter()
+            .map(|d| d.record.lead_in_recovering_samples.unwrap_or(0))
+            .sum()
+    }
+
     /// All records, dip maps first.
     pub fn records(&self) -> Vec<RunRecord> {
         self.dips
@@ -627,6 +717,7 @@ fn dip_result(
         longest_off_dip_samples: Some(scan.longest_off_dip),
         off_dip_fraction: Some(scan.off_dip_samples as f64 / scan.samples.max(1) as f64),
         recovered_pixels: Some(scan.recovered_pixels),
+        lead_in_recovering_samples: Some(scan.lead_in_recovering_samples),
         ..RunRecord::new(cfg, dip.name(), law, &map, &reference, input)
     };
     Ok(DipResult {

@@ -184,7 +184,8 @@ impl Microscope {
             // The forward and backward pass of this scan of the line: their
             // samples over a position average to the end of the forward
             // pass (the time between them).
-            let forward = 2 * (u32::from(py) * u32::from(self.scan.repeats) + repeat);
+            let forward = self.scan.lead_in_passes()
+                + 2 * (u32::from(py) * u32::from(self.scan.repeats) + repeat);
             let t = (g.first_position_sample(forward) + spp) as f64 * f64::from(self.ts);
             for px in 0..self.scan.pixels {
                 point.px = px;
@@ -441,6 +442,8 @@ pub struct DipScan {
     pub recovered_pixels: usize,
     /// Number of samples spent re-acquiring the dip.
     pub recovering_samples: u64,
+    /// Of those of the lead-in (not imaged, not in the other figures).
+    pub lead_in_recovering_samples: u64,
     /// The time evolution, if requested.
     pub trace: Vec<TracePoint>,
     /// The longest run of consecutive samples more than [`LOST_WIDTHS`] dip
@@ -511,6 +514,7 @@ struct DipTally {
     off_limit: f64,
     recovered: Vec<bool>,
     recovering_samples: u64,
+    lead_in_recovering_samples: u64,
     off_dip: u64,
     run: usize,
     longest: usize,
@@ -537,6 +541,7 @@ impl DipTally {
             operating_point,
             recovered_pixels: self.recovered.iter().filter(|&&r| r).count(),
             recovering_samples: self.recovering_samples,
+            lead_in_recovering_samples: self.lead_in_recovering_samples,
             trace,
             longest_off_dip: self.longest,
             samples_per_pass,
@@ -631,6 +636,9 @@ pub fn run_scans<T: Real>(
     let spp = fe.scan().samples_per_pass() as usize;
     let samples = fe.scan().samples_per_frame();
     let repeats = u32::from(m.scan.repeats);
+    let lead_in_passes = m.scan.lead_in_passes();
+    // The lead-in's passes are scanned but not imaged nor judged.
+    let mut in_lead_in = lead_in_passes > 0;
     let x_m = f64::from(m.scan.length) * 1e-10;
     let y_m = x_m * h as f64 / w as f64;
     let mut tallies = Vec::with_capacity(controllers.len());
@@ -643,6 +651,7 @@ pub fn run_scans<T: Real>(
             off_limit: LOST_WIDTHS * m.plant.spectrum.width(c.dip) as f64,
             recovered: vec![false; w * h],
             recovering_samples: 0,
+            lead_in_recovering_samples: 0,
             off_dip: 0,
             run: 0,
             longest: 0,
@@ -702,12 +711,21 @@ pub fn run_scans<T: Real>(
                     .unwrap_or(sqdm_core::Direction::Forward);
                 // The pass in the frame, and in its dip's map.
                 let pass = r.passes.saturating_sub(1);
-                let (_, own) = sqdm_hal::scan::split_pass(pass, repeats);
-                begin_pass(&mut tallies[slot], own, direction, &layout);
+                match sqdm_hal::scan::frame_pass(pass, lead_in_passes) {
+                    Some(frame) => {
+                        in_lead_in = false;
+                        let (_, own) = sqdm_hal::scan::split_pass(frame, repeats);
+                        begin_pass(&mut tallies[slot], own, direction, &layout);
+                    }
+                    None => in_lead_in = true,
+                }
             }
         }
+
         let tally = &mut tallies[slot];
-        let stepped = r.events.has(Events::STEPPED);
+        // The lead-in is not judged: only the frame's samples step the
+        // tallies.
+        let stepped = r.events.has(Events::STEPPED) && !in_lead_in;
         let recorded = stepped && !r.status.has(Status::HOLDING);
         if recorded {
             tally.vb.recorder.record(r.x, r.y, r.vb);
@@ -720,7 +738,9 @@ pub fn run_scans<T: Real>(
             reference_here = tally.reference.get(pixel).copied().unwrap_or(f64::NAN);
         }
         let vb = f64::from(r.vb);
-        if r.status.has(Status::RECOVERING) {
+        if in_lead_in {
+            tally.lead_in_recovering_samples += u64::from(r.status.has(Status::RECOVERING));
+        } else if r.status.has(Status::RECOVERING) {
             tally.recovering_samples += 1;
             if let Some(p) = tally.recovered.get_mut(pixel) {
                 *p = true;
