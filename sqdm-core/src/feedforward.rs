@@ -19,6 +19,10 @@
 //!   tracking lag points the other way.
 //! * `SameDirection`: the last pass in the same direction (the paper's
 //!   "previous line" read literally): same lag direction, one pass older.
+//!   Learning its own direction's lagging bias, it feeds the lag forward
+//!   too, and also what a pass got wrong: it needs a first line on the
+//!   dip (a slow lead-in line of the scan, sqdm-hal's
+//!   `ScanParams::lead_in_lines`), and a loss it learned it keeps.
 //! * `BothPasses`: the mean of the last forward and last backward pass,
 //!   whose opposite lags cancel to first order.
 //! * `Predicted`: the multi-line predictor ([`crate::predictor`]) over
@@ -28,7 +32,7 @@
 //!
 //! The simulator measures the first three (`sqdm experiment` in
 //! sqdm-host) and `sqdm experiment headline` the previous pass against
-//! `Predicted`.
+//! `Predicted`, and `SameDirection` and `Predicted` after a lead-in line.
 //!
 //! # Cost
 //!

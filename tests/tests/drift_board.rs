@@ -56,6 +56,7 @@ fn a_drifting_sample_shifts_the_second_recording_by_the_drift() {
             hold: true,
             record: Some(out.clone()),
             lines: 40,
+            lead_in_lines: 0,
             limit: 600.0,
         };
         let (v, code) = run_lock(&mut c, &cmd);

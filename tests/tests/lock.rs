@@ -35,6 +35,7 @@ fn lock_cmd(dip: Dip, hold: Option<(&Path, u32)>) -> CtlCommand {
         hold: hold.is_some(),
         record: hold.map(|(d, _)| d.to_path_buf()),
         lines: hold.map_or(20, |(_, n)| n),
+        lead_in_lines: 0,
         limit: 600.0,
     }
 }
@@ -276,37 +277,44 @@ fn a_dip_jump_beyond_the_search_is_relocked_and_the_line_marked() {
 
 /// Without `--hold`, the board searches on (the scan goes on: an island
 /// edge between coarse pixels comes back into range this way) and the
-/// recording completes with every line after the jump marked affected.
+/// recording completes with every line after the jump marked affected;
+/// the same behind two lead-in lines of the scanner, which `record
+/// --lead-in-lines` leaves out, so the lines keep their image numbers.
 #[test]
 fn a_plain_recording_of_a_lost_dip_marks_the_lines() {
-    let cfg = EmulatorConfig::small(BuiltIn::Flat, 40, 4.0, Pace::Fast)
-        .unwrap()
-        .with_dip_jump(2, 10.0)
-        .unwrap();
-    let (_b, mut c) = board(cfg);
-    let mut cmd = lock_cmd(Dip::Negative, None);
-    if let CtlCommand::Lock { no_start, .. } = &mut cmd {
-        *no_start = true;
+    for lead_in_lines in [0u16, 2] {
+        let mut cfg = EmulatorConfig::small(BuiltIn::Flat, 40, 4.0, Pace::Fast)
+            .unwrap()
+            .with_dip_jump(2, 10.0)
+            .unwrap();
+        cfg.microscope.scan.lead_in_lines = lead_in_lines;
+        let (_b, mut c) = board(cfg);
+        let mut cmd = lock_cmd(Dip::Negative, None);
+        if let CtlCommand::Lock { no_start, .. } = &mut cmd {
+            *no_start = true;
+        }
+        let (v, code) = run_lock(&mut c, &cmd);
+        assert_eq!(code, 0, "{v:#}");
+        let out = dir(&format!("plain-{lead_in_lines}"));
+        let cmd = CtlCommand::Record {
+            out: out.clone(),
+            lines: 10,
+            lead_in_lines,
+            telemetry: 0,
+            start: true,
+            limit: 120.0,
+        };
+        let v = sqdm_host::cli::board::ctl(&mut c, &cmd).unwrap();
+        let affected: Vec<u64> = v["affected_lines"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|l| l.as_u64().unwrap())
+            .collect();
+        assert_eq!(affected, (2..10).collect::<Vec<u64>>(), "{v:#}");
+        assert_eq!(v["passes"], 2 * (10 + u64::from(lead_in_lines)), "{v:#}");
+        assert_eq!(v["lines"], 10, "{v:#}");
     }
-    let (v, code) = run_lock(&mut c, &cmd);
-    assert_eq!(code, 0, "{v:#}");
-    let out = dir("plain");
-    let cmd = CtlCommand::Record {
-        out: out.clone(),
-        lines: 10,
-        lead_in_lines: 0,
-        telemetry: 0,
-        start: true,
-        limit: 120.0,
-    };
-    let v = sqdm_host::cli::board::ctl(&mut c, &cmd).unwrap();
-    let affected: Vec<u64> = v["affected_lines"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|l| l.as_u64().unwrap())
-        .collect();
-    assert_eq!(affected, (2..10).collect::<Vec<u64>>(), "{v:#}");
 }
 
 /// `--reuse-model`: a second lock keeps the first lock's fit instead of
@@ -383,6 +391,7 @@ fn an_interleaved_lock_scans_both_dips_in_one_frame() {
         hold: false,
         record: None,
         lines: 20,
+        lead_in_lines: 0,
         limit: 600.0,
     };
     let (v, code) = run_lock(&mut c, &cmd);

@@ -490,6 +490,11 @@ pub enum CtlCommand {
         /// Image lines to record with `--hold`.
         #[arg(long, default_value_t = 20, requires = "hold")]
         lines: u32,
+        /// Lead-in lines of the scanner before the frame, left out of the
+        /// images of `--hold` (as `record --lead-in-lines`), 0 … 1024.
+        #[arg(long, value_name = "LINES", default_value_t = 0, requires = "hold",
+              allow_hyphen_values = true, value_parser = clap::value_parser!(u16).range(0..=1024))]
+        lead_in_lines: u16,
         /// Give up `--hold` after this long.
         #[arg(long, default_value = "1h", value_parser = parse_duration)]
         limit: f64,
@@ -758,6 +763,7 @@ pub fn run_lock(c: &mut Client, command: &CtlCommand) -> (serde_json::Value, u8)
         hold,
         record: out,
         lines,
+        lead_in_lines,
         limit,
     } = command
     else {
@@ -808,7 +814,7 @@ pub fn run_lock(c: &mut Client, command: &CtlCommand) -> (serde_json::Value, u8)
     let ropts = RecordOptions {
         out: out.clone(),
         lines: *lines,
-        lead_in_lines: 0,
+        lead_in_lines: u32::from(*lead_in_lines),
         decimation: 10,
         limit: Duration::from_secs_f64(*limit),
         start: !*no_start,
