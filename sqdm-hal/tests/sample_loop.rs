@@ -589,6 +589,26 @@ fn changing_the_bin_layout_clears_the_feedforward_bumplessly() {
         "{before} -> {}",
         after.vb
     );
+
+    // A source change clears it too, the predictor's state with it: what
+    // it learned from the passes of one source is no state of another, and
+    // switching back starts afresh.
+    run(&mut l, &mut fe, 450);
+    assert!(l.state().feedforward().has_data());
+    for source in [
+        sqdm_core::FeedforwardSource::Predicted,
+        sqdm_core::FeedforwardSource::PreviousPass,
+        sqdm_core::FeedforwardSource::Predicted,
+    ] {
+        let mut switched = finer;
+        switched.feedforward.source = source;
+        let report = l.swap(build(&switched)).unwrap();
+        assert!(report.feedforward_cleared, "{source:?}");
+        assert!(!l.state().feedforward().has_data());
+        assert_eq!(l.state().feedforward().completed(), 0);
+        run(&mut l, &mut fe, 450);
+        assert!(l.state().feedforward().completed() >= 4, "{source:?}");
+    }
 }
 
 #[test]

@@ -59,6 +59,38 @@ fn bad_feedforward_sources_are_refused_before_any_work() {
 }
 
 #[test]
+fn the_predictor_on_a_law_without_an_on_point_bias_is_warned_about() {
+    let out = common::out_dir("predictor", "warned");
+    let o = out.to_str().unwrap();
+    let run = |laws: &str| {
+        let r = sqdm(&[
+            "simulate",
+            "--pixels",
+            "8",
+            "--scan-time",
+            "10min",
+            "--dip",
+            "neg",
+            "--controller",
+            laws,
+            "--feedforward-source",
+            "predicted",
+            "--out",
+            o,
+        ]);
+        let _ = std::fs::remove_dir_all(&out);
+        assert!(r.status.success(), "{r:?}");
+        String::from_utf8_lossy(&r.stderr).into_owned()
+    };
+    let warned = run("esc,tracker");
+    assert!(
+        warned.contains("warning: --feedforward-source predicted: esc tells no on-point bias"),
+        "{warned}"
+    );
+    assert!(!run("tracker").contains("warning"));
+}
+
+#[test]
 fn the_predictor_beats_the_previous_pass_on_the_island_at_15_min() {
     // 100 px at 15 min per map (4.5 s per pass): measured 67.50 dB with
     // the previous pass, 69.46 dB with the predictor (200 px: 62.37 and

@@ -571,6 +571,23 @@ pub fn simulate_config(a: &SimulateArgs) -> Result<SimConfig, SimError> {
     if let Some(SourceArg(f)) = a.feedforward_source {
         cfg.params.feedforward_source = f;
     }
+    if cfg.feedforward && cfg.params.feedforward_source == sqdm_core::FeedforwardSource::Predicted {
+        let blind: Vec<&str> = cfg
+            .laws
+            .iter()
+            .copied()
+            .filter(|&l| l != "tracker")
+            .collect();
+        if !blind.is_empty() {
+            super::note(&format!(
+                "warning: --feedforward-source predicted: {} {} no on-point bias, so the \
+                 predictor learns their lagging bias (measured on the island at 2 h only; \
+                 README, \"A feedforward that predicts\")",
+                blind.join(", "),
+                if blind.len() == 1 { "tells" } else { "tell" }
+            ));
+        }
+    }
     let source = match a.params.as_str() {
         "paper" | "auto" => format!("--params {}", a.params),
         file => file.to_string(),
