@@ -107,6 +107,22 @@ fn the_predictor_beats_the_previous_pass_on_the_island_at_15_min() {
         c.params.feedforward_source = source;
         let o = simulate(&c, &|_| {}).unwrap();
         let recovered = o.recovered_pixels();
+        // The report carries what the predictor estimated, and only when
+        // it ran: its gain never below the floor, its noise positive.
+        for d in &o.dips {
+            let noise = d.record.predictor_noise;
+            assert_eq!(noise.is_some(), source == FeedforwardSource::Predicted);
+            if let Some(n) = noise {
+                assert!(
+                    n.ratio >= sqdm_core::predictor::FEEDFORWARD_RATIO_MIN,
+                    "{n:?}"
+                );
+                assert!(
+                    n.r > 0.0 && n.q > 0.0 && n.rms_innovation.is_some(),
+                    "{n:?}"
+                );
+            }
+        }
         (o.potentials[0].record.clone(), recovered)
     };
     let (previous, _) = phi(FeedforwardSource::PreviousPass);

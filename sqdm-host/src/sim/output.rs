@@ -216,5 +216,22 @@ pub fn table(runs: &[RunRecord]) -> String {
             if r.lost { "LOST" } else { "no" }
         ));
     }
+    // What the multi-line predictor learned of the sample's noise, per
+    // dip map that ran it.
+    for r in runs {
+        if let Some(n) = &r.predictor_noise {
+            s.push_str(&format!(
+                "predictor  {:<10} {:<4} innovation RMS {} mV, measurement noise r̂^½ {:.3} mV, \
+                 trend q̂^½ {:.4} mV/line^1.5, q̂/r̂ {:.2e}\n",
+                r.dip,
+                r.controller,
+                n.rms_innovation
+                    .map_or("—".to_string(), |v| format!("{:.3}", v * 1e3)),
+                n.r.max(0.0).sqrt() * 1e3,
+                n.q.max(0.0).sqrt() * 1e3,
+                n.ratio
+            ));
+        }
+    }
     s
 }

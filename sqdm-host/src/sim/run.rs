@@ -475,6 +475,10 @@ pub struct RunRecord {
     /// only; the lead-in is not imaged).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub lead_in_recovering_samples: Option<u64>,
+    /// The noise levels the multi-line predictor estimated by the end of
+    /// the scan (dip maps with `--feedforward-source predicted` only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub predictor_noise: Option<sqdm_core::predictor::NoiseEstimate>,
 }
 
 impl RunRecord {
@@ -514,6 +518,7 @@ impl RunRecord {
             off_dip_fraction: None,
             recovered_pixels: None,
             lead_in_recovering_samples: None,
+            predictor_noise: None,
         }
     }
 }
@@ -718,6 +723,7 @@ fn dip_result(
         off_dip_fraction: Some(scan.off_dip_samples as f64 / scan.samples.max(1) as f64),
         recovered_pixels: Some(scan.recovered_pixels),
         lead_in_recovering_samples: Some(scan.lead_in_recovering_samples),
+        predictor_noise: scan.predictor_noise,
         ..RunRecord::new(cfg, dip.name(), law, &map, &reference, input)
     };
     Ok(DipResult {

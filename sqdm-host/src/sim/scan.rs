@@ -444,6 +444,9 @@ pub struct DipScan {
     pub recovering_samples: u64,
     /// Of those of the lead-in (not imaged, not in the other figures).
     pub lead_in_recovering_samples: u64,
+    /// The noise levels the multi-line predictor estimated by the end of
+    /// the scan (feedforward source `Predicted`; `None` otherwise).
+    pub predictor_noise: Option<sqdm_core::predictor::NoiseEstimate>,
     /// The time evolution, if requested.
     pub trace: Vec<TracePoint>,
     /// The longest run of consecutive samples more than [`LOST_WIDTHS`] dip
@@ -525,6 +528,7 @@ impl DipTally {
     fn into_scan(
         mut self,
         operating_point: OperatingPoint,
+        predictor_noise: Option<sqdm_core::predictor::NoiseEstimate>,
         samples_per_pass: usize,
         trace: Vec<TracePoint>,
         vb: Vec<f32>,
@@ -542,6 +546,7 @@ impl DipTally {
             recovered_pixels: self.recovered.iter().filter(|&&r| r).count(),
             recovering_samples: self.recovering_samples,
             lead_in_recovering_samples: self.lead_in_recovering_samples,
+            predictor_noise,
             trace,
             longest_off_dip: self.longest,
             samples_per_pass,
@@ -797,7 +802,14 @@ pub fn run_scans<T: Real>(
         } else {
             (Vec::new(), Vec::new())
         };
-        scans.push(tally.into_scan(op, spp, trace, vb));
+        // The dip's loop: running, or parked (an interleaved scan's other
+        // dip).
+        let dip = controllers[i].dip;
+        let noise = std::iter::once((sl.controller(), sl.state()))
+            .chain(sl.parked())
+            .find(|(c, _)| c.params().dip == dip)
+            .and_then(|(c, s)| c.feedforward().predictor_noise(s.feedforward()));
+        scans.push(tally.into_scan(op, noise, spp, trace, vb));
     }
     Ok(scans)
 }
