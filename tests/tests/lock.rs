@@ -398,9 +398,16 @@ fn an_interleaved_lock_scans_both_dips_in_one_frame() {
     assert_eq!(code, 0, "{v:#}");
     let i = &v["interleaved"];
     assert_eq!(i["dip"], "pos", "{v:#}");
+    // The fit's minimum agrees with the truth within four of its own
+    // standard errors (the sweep's noise depends on when the board's
+    // free-running samples meet the host's requests: eight runs here gave
+    // −0.53 … +0.48 mV at a standard error of 0.37 mV, and a fixed 1 mV
+    // bound failed once on a clean CI clone), and that error is small.
     let first_pos = truth_pos.get(0, 0).unwrap();
+    let stderr = i["fit"]["v_min_stderr"].as_f64().unwrap();
+    assert!(stderr > 0.0 && stderr < 1e-3, "{i:#}");
     assert!(
-        (i["fit"]["v_min"].as_f64().unwrap() - first_pos).abs() < 1e-3,
+        (i["fit"]["v_min"].as_f64().unwrap() - first_pos).abs() < 4.0 * stderr,
         "{i:#}"
     );
     // Ten time constants of the measured PLL.
