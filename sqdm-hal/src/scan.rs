@@ -329,8 +329,7 @@ impl ScanGenerator {
     /// Passes of the scan, `2·repeats·(lead_in_lines + lines)`: the
     /// lead-in's and the frame's.
     pub fn passes(&self) -> u32 {
-        2 * u32::from(self.params.repeats)
-            * (u32::from(self.params.lead_in_lines) + u32::from(self.params.lines))
+        self.lead_in_passes() + self.passes_per_line() * u32::from(self.params.lines)
     }
 
     /// Passes of the lead-in before the frame, `2·repeats·lead_in_lines`.

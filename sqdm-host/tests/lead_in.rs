@@ -6,12 +6,12 @@
 //! slow lead-in line teaches the feedforward the edge before the frame.
 #![allow(clippy::unwrap_used)]
 
-use sqdm_core::{FeedforwardSource, PotentialReference};
-use sqdm_host::sim::run::{simulate, SimConfig, LEAD_IN_SCAN_TIME_S};
+use sqdm_core::FeedforwardSource;
+use sqdm_host::sim::run::{simulate, LEAD_IN_SCAN_TIME_S};
 use sqdm_host::sim::sample::BuiltIn;
 
 mod common;
-use common::{fails_with, fails_with_one_line, sqdm};
+use common::{fails_with, fails_with_one_line, fails_within, sqdm};
 
 #[test]
 fn bad_lead_ins_are_refused_before_any_work() {
@@ -44,6 +44,14 @@ fn bad_lead_ins_are_refused_before_any_work() {
         );
     }
     fails_with(&simulate(&["--lead-in-lines", "2000"]), 2, &["0..=1024"]);
+    // `ctl lock` takes it only for the recording of --hold.
+    let lock = |extra: &[&str]| {
+        let mut args = vec!["ctl", "--port", "/dev/null", "lock", "--dip", "neg"];
+        args.extend_from_slice(extra);
+        sqdm(&args)
+    };
+    fails_with(&lock(&["--lead-in-lines", "-3"]), 4, &["--lead-in-lines"]);
+    fails_within(&lock(&["--lead-in-lines", "2"]), 4, 3, &["--hold"]);
     // A lead-in time without a lead-in would be silently ignored.
     fails_with_one_line(
         &simulate(&["--lead-in-pass-time", "18s"]),
@@ -89,12 +97,7 @@ fn bad_lead_ins_are_refused_before_any_work() {
 
 #[test]
 fn a_slow_lead_in_keeps_the_step_at_10_min_on_the_dip() {
-    let sample = BuiltIn::Step
-        .build(200, 600.0, &PotentialReference::paper())
-        .unwrap();
-    let mut cfg = SimConfig::paper(sample);
-    cfg.scan_time_s = 600.0;
-    cfg.laws = vec!["tracker"];
+    let mut cfg = common::tracker_scan(BuiltIn::Step, 200, 600.0);
     cfg.params.feedforward_source = FeedforwardSource::SameDirection;
     let run = |lead_in_lines| {
         let mut c = cfg.clone();

@@ -6,8 +6,8 @@
 //! feedforward.
 #![allow(clippy::unwrap_used)]
 
-use sqdm_core::{FeedforwardSource, PotentialReference};
-use sqdm_host::sim::run::{simulate, SimConfig};
+use sqdm_core::FeedforwardSource;
+use sqdm_host::sim::run::simulate;
 use sqdm_host::sim::sample::BuiltIn;
 
 mod common;
@@ -96,12 +96,7 @@ fn the_predictor_beats_the_previous_pass_on_the_island_at_15_min() {
     // the previous pass, 69.46 dB with the predictor (200 px: 62.37 and
     // 63.96 dB, `sqdm experiment headline`). The bound leaves half of the
     // gain as margin for other seeds.
-    let sample = BuiltIn::Island
-        .build(100, 600.0, &PotentialReference::paper())
-        .unwrap();
-    let mut cfg = SimConfig::paper(sample);
-    cfg.scan_time_s = 900.0;
-    cfg.laws = vec!["tracker"];
+    let cfg = common::tracker_scan(BuiltIn::Island, 100, 900.0);
     let phi = |source| {
         let mut c = cfg.clone();
         c.params.feedforward_source = source;

@@ -192,6 +192,14 @@ impl SimConfig {
         self.sample.v_neg.x_real_m() * 1e10
     }
 
+    /// Scans of each line per frame: 1, or 2 interleaved (one per dip).
+    pub fn repeats(&self) -> u8 {
+        match self.scan_order {
+            ScanOrder::Sequential => 1,
+            ScanOrder::Interleaved => 2,
+        }
+    }
+
     /// Time per pass of the frame (one direction of one line), s:
     /// sequential, a dip map's scan time over its `2·lines` passes;
     /// interleaved, twice that time less the `2·lines − 1` rests over the
@@ -199,10 +207,7 @@ impl SimConfig {
     /// lines count as the frame's, or, with a lead-in pass time of its
     /// own, its passes' time comes off the scan time first.
     pub fn pass_time_s(&self) -> f64 {
-        let repeats = match self.scan_order {
-            ScanOrder::Sequential => 1.0,
-            ScanOrder::Interleaved => 2.0,
-        };
+        let repeats = f64::from(self.repeats());
         let lines = self.scanned_lines() as f64;
         // Both maps' time in one frame when interleaved.
         let budget = repeats * self.scan_time_s - (2.0 * lines - 1.0) * self.dwell_s();
@@ -238,11 +243,7 @@ impl SimConfig {
     /// The lead-in's time per frame, s (its passes; an interleaved
     /// frame's rests between them not counted).
     pub fn lead_in_time_s(&self) -> f64 {
-        let repeats = match self.scan_order {
-            ScanOrder::Sequential => 1.0,
-            ScanOrder::Interleaved => 2.0,
-        };
-        let passes = 2.0 * repeats * f64::from(self.lead_in_lines);
+        let passes = 2.0 * f64::from(self.repeats()) * f64::from(self.lead_in_lines);
         match self.lead_in_pass_s() {
             0.0 => passes * self.pass_time_s(),
             lead => passes * lead,
@@ -280,10 +281,7 @@ impl SimConfig {
         };
         Ok(ScanParams {
             speed_variation: self.speed_variation as f32,
-            repeats: match self.scan_order {
-                ScanOrder::Sequential => 1,
-                ScanOrder::Interleaved => 2,
-            },
+            repeats: self.repeats(),
             dwell_time: self.dwell_s() as f32,
             lead_in_lines: self.lead_in_lines,
             lead_in_pass_time: self.lead_in_pass_s() as f32,

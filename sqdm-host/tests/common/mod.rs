@@ -5,6 +5,9 @@
 #![allow(dead_code)]
 
 use std::path::PathBuf;
+
+use sqdm_host::sim::run::SimConfig;
+use sqdm_host::sim::sample::BuiltIn;
 use std::process::{Command, Output};
 
 /// Runs the `sqdm` binary of this build with `args`.
@@ -48,4 +51,16 @@ pub fn fails_with_one_line(out: &Output, code: i32, needles: &[&str]) {
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(err.lines().count(), 1, "one line: {err}");
     fails_with(out, code, needles);
+}
+
+/// The paper's set-up on built-in `sample` at `pixels` px over 600 Å,
+/// `scan_time_s` per dip map, the tracker alone.
+pub fn tracker_scan(sample: BuiltIn, pixels: usize, scan_time_s: f64) -> SimConfig {
+    let built = sample
+        .build(pixels, 600.0, &sqdm_core::PotentialReference::paper())
+        .unwrap();
+    let mut cfg = SimConfig::paper(built);
+    cfg.scan_time_s = scan_time_s;
+    cfg.laws = vec!["tracker"];
+    cfg
 }
