@@ -84,6 +84,13 @@ impl FeedbackParams {
         })
     }
 
+    /// Whether the law tells its on-point bias (the tracker; as
+    /// [`Feedback::tells_on_point`]), which a predicting feedforward then
+    /// learns instead of the lagging bias.
+    pub const fn tells_on_point(&self) -> bool {
+        matches!(self, FeedbackParams::Tracker(_))
+    }
+
     /// Whether `other` is the same law (whatever its parameters).
     pub fn same_law(&self, other: &Self) -> bool {
         core::mem::discriminant(self) == core::mem::discriminant(other)
@@ -289,7 +296,7 @@ impl<T: Real> Feedback<T> {
 
     /// Whether the law tells its on-point bias ([`LawStep::on_point`]; the
     /// tracker), so a predicting feedforward learns that instead of the
-    /// bias.
+    /// bias (as [`FeedbackParams::tells_on_point`]).
     pub fn tells_on_point(&self) -> bool {
         matches!(self, Feedback::Tracker(_))
     }

@@ -88,6 +88,27 @@ fn the_predictor_on_a_law_without_an_on_point_bias_is_warned_about() {
         "{warned}"
     );
     assert!(!run("tracker").contains("warning"));
+    // `sqdm pil` warns the same way before it starts QEMU (here a missing
+    // ELF then fails the run).
+    let pil = |law: &str| {
+        let r = sqdm(&[
+            "pil",
+            "--controller",
+            law,
+            "--feedforward-source",
+            "predicted",
+            "--elf",
+            "/nonexistent/sqdm-pil.elf",
+        ]);
+        assert!(!r.status.success(), "{r:?}");
+        String::from_utf8_lossy(&r.stderr).into_owned()
+    };
+    let warned = pil("stc");
+    assert!(
+        warned.contains("warning: --feedforward-source predicted: stc tells no on-point bias"),
+        "{warned}"
+    );
+    assert!(!pil("tracker").contains("warning"), "{}", pil("tracker"));
 }
 
 #[test]

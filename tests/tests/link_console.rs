@@ -152,3 +152,46 @@ fn the_lock_key_relocks_a_lost_dip() {
     let text = screen(&console, &mut term);
     assert!(text.contains("relocked on neg: dip at -1.08"), "{text}");
 }
+
+/// A board whose feedforward predicts (source `predicted`): the header's
+/// third line shows the predictor's noise estimates from the board's
+/// status, and switching the law to ESC, which tells no on-point bias, is
+/// applied with the warning.
+#[test]
+fn the_header_shows_the_predictor_and_a_blind_law_is_warned_of() {
+    let mut cfg = EmulatorConfig::small(BuiltIn::Island, 20, 0.2, Pace::Fast).unwrap();
+    cfg.params.controller.feedforward.source = sqdm_core::FeedforwardSource::Predicted;
+    let mut board = EmulatedBoard::start(cfg).unwrap();
+    let pipe = board.connect_in_process();
+    let mut console = Console::new(Client::connect(Box::new(pipe)).unwrap(), 10.0).unwrap();
+    let mut term = Terminal::new(TestBackend::new(150, 46)).unwrap();
+    console.key(KeyCode::Char('s'));
+    let t = Instant::now();
+    // The innovations need a few passes: until then the RMS is "—".
+    let estimated = |s: &str| s.contains("predictor: innovation RMS ") && !s.contains("RMS —");
+    while !estimated(&screen(&console, &mut term)) {
+        assert!(
+            t.elapsed() < Duration::from_secs(30),
+            "{}",
+            screen(&console, &mut term)
+        );
+        console.update(Duration::from_millis(20)).unwrap();
+    }
+    let s = screen(&console, &mut term);
+    assert!(s.contains("measurement noise r̂^½"), "{s}");
+
+    // The law is the first parameter in the list.
+    console.key(KeyCode::Enter);
+    for _ in 0..10 {
+        console.key(KeyCode::Backspace);
+    }
+    for c in "esc".chars() {
+        console.key(KeyCode::Char(c));
+    }
+    console.key(KeyCode::Enter);
+    let s = screen(&console, &mut term);
+    assert!(
+        s.contains("law = esc applied; warning: esc tells no on-point bias"),
+        "{s}"
+    );
+}

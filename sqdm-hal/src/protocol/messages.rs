@@ -607,6 +607,10 @@ pub struct BoardStatus {
     /// does not measure it (the emulated and the QEMU boards: QEMU models
     /// no cycle counter). Added in protocol version 3.
     pub tick_cycles_max: Option<u32>,
+    /// The running dip's multi-line predictor: the noise levels it has
+    /// estimated from the passes so far (feedforward source `predicted`;
+    /// `None` with any other source). Added in protocol version 8.
+    pub predictor: Option<sqdm_core::predictor::NoiseEstimate>,
 }
 
 /// Part of a completed line: pixel means of Vb (no dither) over one pass.
@@ -1061,6 +1065,13 @@ mod tests {
             },
             sweep: status,
             tick_cycles_max: Some(u32::MAX),
+            predictor: Some(sqdm_core::predictor::NoiseEstimate {
+                rms_innovation: Some(f32::MAX),
+                q: f32::MAX,
+                r: f32::MAX,
+                ratio: f32::MAX,
+                consistency: Some(f32::MAX),
+            }),
         });
         assert!(postcard::to_slice(&st, &mut buf).is_ok());
         // Every law's parameters, with the model, in a GetParams answer and a

@@ -601,11 +601,12 @@ fn older_hosts_get_the_typed_version_mismatch() {
     // a version-3 frame (before `Resume` and `LineChunk::interrupted`) and
     // a version-4 frame (before the tracker's `adaptive` bandwidth) and a
     // version-5 frame (before the interleaved scan: `BoardParams::
-    // interleave`, `BoardStatus::dip`, `Mode::Switching`): their payloads
+    // interleave`, `BoardStatus::dip`, `Mode::Switching`) and a
+    // version-7 frame (before `BoardStatus::predictor`): their payloads
     // would be misread, so the board answers with the typed error and
     // changes nothing.
     let mut b = TestBoard::new();
-    for (seq, version) in [(9u16, 1u8), (10, 2), (11, 3), (12, 4), (13, 5)] {
+    for (seq, version) in [(9u16, 1u8), (10, 2), (11, 3), (12, 4), (13, 5), (14, 7)] {
         let mut w = [0u8; MAX_WIRE];
         let n = encode_message(
             Header {
@@ -631,8 +632,8 @@ fn older_hosts_get_the_typed_version_mismatch() {
             })
         );
     }
-    assert_eq!(PROTOCOL_VERSION, 7);
-    assert_eq!(b.handler.link_counters().version_mismatch, 5);
+    assert_eq!(PROTOCOL_VERSION, 8);
+    assert_eq!(b.handler.link_counters().version_mismatch, 6);
 }
 
 #[test]
@@ -1115,4 +1116,45 @@ fn an_interleaved_board_scans_both_dips_and_is_validated_by_name() {
             assert!((v - dip).abs() < 0.1, "pass {pass}: {v} vs {dip}");
         }
     }
+}
+
+#[test]
+fn the_status_carries_the_running_predictors_noise_estimates() {
+    // Protocol version 8: a board whose feedforward predicts from every
+    // pass reports its predictor's noise estimates, exactly the core's;
+    // any other source reports none.
+    let mut b = TestBoard::new();
+    let mut p = params();
+    p.controller.feedforward.source = sqdm_core::FeedforwardSource::Predicted;
+    assert!(matches!(
+        b.request(Request::SetParams(p)),
+        Response::Applied(_)
+    ));
+    b.request(Request::Start);
+    // 8 lines × 2 passes × 20 samples: enough passes for the innovations.
+    b.run(16 * 20);
+    let Response::Status(st) = b.request(Request::Status) else {
+        panic!()
+    };
+    let l = b.core.sample_loop();
+    let core = l
+        .controller()
+        .feedforward()
+        .predictor_noise(l.state().feedforward());
+    assert!(core.is_some());
+    assert_eq!(st.predictor, core);
+    let n = st.predictor.unwrap();
+    // A static sample: the innovations are the bins' noise, well below the
+    // dip's 1 V scale, and the estimated noise is positive.
+    let rms = n.rms_innovation.expect("no innovation after 8 lines");
+    assert!(rms > 0.0 && rms < 0.05, "innovation RMS {rms} V");
+    assert!(n.r > 0.0 && n.ratio > 0.0, "{n:?}");
+
+    let mut b = TestBoard::new();
+    b.request(Request::Start);
+    b.run(16 * 20);
+    let Response::Status(st) = b.request(Request::Status) else {
+        panic!()
+    };
+    assert_eq!(st.predictor, None);
 }

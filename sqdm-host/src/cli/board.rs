@@ -559,6 +559,17 @@ pub fn error_json(e: &LinkError) -> (serde_json::Value, u8) {
     }
 }
 
+/// When the board now predicts on a law that tells no on-point bias:
+/// warns on stderr and in the answer's `warning` (the JSON stays the one
+/// thing on stdout).
+fn warn_of_blind_predictor(p: &sqdm_hal::protocol::BoardParams, answer: &mut serde_json::Value) {
+    if let Some(w) = crate::laws::board_predictor_warning(p) {
+        let w = format!("feedforward.source predicted: {w}");
+        super::note(&format!("warning: {w}"));
+        answer["warning"] = json!(w);
+    }
+}
+
 /// Runs `sqdm ctl`.
 pub fn run_ctl(a: CtlArgs) -> ExitCode {
     if let CtlCommand::Lock { .. } = &a.command {
@@ -630,7 +641,9 @@ pub fn ctl(c: &mut Client, command: &CtlCommand) -> Result<serde_json::Value, Li
                 p = names::set(&p, &pair[0], &pair[1])?;
             }
             let applied = c.set_params(p)?;
-            json!({"ok": true, "applied": applied, "params": names::as_json(&c.get_params()?)?})
+            let mut v = json!({"ok": true, "applied": applied, "params": names::as_json(&c.get_params()?)?});
+            warn_of_blind_predictor(&p, &mut v);
+            v
         }
         CtlCommand::Select { dip, law } => {
             let mut p = c.get_params()?;
@@ -639,7 +652,9 @@ pub fn ctl(c: &mut Client, command: &CtlCommand) -> Result<serde_json::Value, Li
             p.controller.feedback = FeedbackParams::default_for(name, *dip, p.controller.ts)
                 .ok_or_else(|| LinkError::Invalid(format!("no law {name}")))?;
             let applied = c.set_params(p)?;
-            json!({"ok": true, "applied": applied, "params": names::as_json(&p)?})
+            let mut v = json!({"ok": true, "applied": applied, "params": names::as_json(&p)?});
+            warn_of_blind_predictor(&p, &mut v);
+            v
         }
         CtlCommand::Arm { vb } => {
             let mode = c.arm(*vb)?;

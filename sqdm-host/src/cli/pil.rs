@@ -116,6 +116,9 @@ pub fn run_pil_cmd(a: PilArgs) -> ExitCode {
         super::note("error: --dip: --scan-order interleaved scans both dips (drop --dip)");
         return ExitCode::FAILURE;
     }
+    if let Some(w) = crate::laws::predictor_warning(a.feedforward_source.0, [a.controller]) {
+        super::note(&format!("warning: --feedforward-source predicted: {w}"));
+    }
     let o = PilOptions {
         elf: a.elf.unwrap_or_else(|| default_elf(a.numeric)),
         qemu: a.qemu,

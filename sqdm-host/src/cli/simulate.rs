@@ -571,21 +571,11 @@ pub fn simulate_config(a: &SimulateArgs) -> Result<SimConfig, SimError> {
     if let Some(SourceArg(f)) = a.feedforward_source {
         cfg.params.feedforward_source = f;
     }
-    if cfg.feedforward && cfg.params.feedforward_source == sqdm_core::FeedforwardSource::Predicted {
-        let blind: Vec<&str> = cfg
-            .laws
-            .iter()
-            .copied()
-            .filter(|&l| l != "tracker")
-            .collect();
-        if !blind.is_empty() {
-            super::note(&format!(
-                "warning: --feedforward-source predicted: {} {} no on-point bias, so the \
-                 predictor learns their lagging bias (measured on the island at 2 h only; \
-                 README, \"A feedforward that predicts\")",
-                blind.join(", "),
-                if blind.len() == 1 { "tells" } else { "tell" }
-            ));
+    if cfg.feedforward {
+        if let Some(w) =
+            crate::laws::predictor_warning(cfg.params.feedforward_source, cfg.laws.iter().copied())
+        {
+            super::note(&format!("warning: --feedforward-source predicted: {w}"));
         }
     }
     let source = match a.params.as_str() {

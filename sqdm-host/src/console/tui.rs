@@ -335,21 +335,26 @@ impl Console {
         });
         match result {
             Ok((p, a)) => {
+                let warning = crate::laws::board_predictor_warning(&p);
                 self.params = p;
                 // A law or dip switch changes which parameters exist.
                 self.names = names::names(&p);
                 self.selected = self.selected.min(self.names.len().saturating_sub(1));
                 self.say(
                     format!(
-                        "{name} = {value} applied{}{}",
+                        "{name} = {value} applied{}{}{}",
                         if a.feedforward_cleared {
                             ", feedforward cleared"
                         } else {
                             ""
                         },
-                        if a.ts_changed { ", Ts changed" } else { "" }
+                        if a.ts_changed { ", Ts changed" } else { "" },
+                        warning
+                            .as_deref()
+                            .map(|w| format!("; warning: {w}"))
+                            .unwrap_or_default()
                     ),
-                    false,
+                    warning.is_some(),
                 );
             }
             Err(e) => self.say(format!("{name} = {value} refused: {e}"), true),
@@ -359,8 +364,14 @@ impl Console {
     /// Draws the whole console into `frame`.
     pub fn draw(&self, frame: &mut Frame) {
         let area = frame.area();
+        // The header's third line: the predictor's noise estimates.
+        let header_rows = if self.status.is_some_and(|s| s.predictor.is_some()) {
+            5
+        } else {
+            4
+        };
         let rows = Layout::vertical([
-            Constraint::Length(4),
+            Constraint::Length(header_rows),
             Constraint::Min(10),
             Constraint::Length(3),
         ])
@@ -470,6 +481,14 @@ impl Console {
                 .tick_cycles_max
                 .map(|n| format!("  tick max {n} cyc"))
                 .unwrap_or_default();
+            // What the multi-line predictor has learned of the sample's
+            // noise (feedforward source `predicted`).
+            let predictor = s.predictor.map(|n| {
+                Line::raw(format!(
+                    " predictor: {}",
+                    crate::sim::output::predictor_noise_text(&n)
+                ))
+            });
             let line2 = format!(
                 " faults {faults}  holds {}  Δf err {}  bias err {}  overruns {}{tick}  | link: req {} crc {} framing {} oversize {} unknown {}  telemetry {:.0}/s dropped {}",
                 c.holds, c.delta_f_errors + c.delta_f_saturations, c.bias_errors + c.bias_refusals, c.overruns,
@@ -480,10 +499,13 @@ impl Console {
             } else {
                 Style::default().fg(Color::Red)
             };
-            return Paragraph::new(vec![Line::from(spans), Line::styled(line2, fault_style)])
-                .block(
-                    Block::bordered().title(format!(" sqdm console — {} ", self.client.port())),
-                );
+            let lines = [Line::from(spans), Line::styled(line2, fault_style)]
+                .into_iter()
+                .chain(predictor)
+                .collect::<Vec<_>>();
+            return Paragraph::new(lines).block(
+                Block::bordered().title(format!(" sqdm console — {} ", self.client.port())),
+            );
         }
         Paragraph::new(Line::from(spans)).block(Block::bordered().title(" sqdm console "))
     }

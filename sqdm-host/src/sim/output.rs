@@ -221,17 +221,26 @@ pub fn table(runs: &[RunRecord]) -> String {
     for r in runs {
         if let Some(n) = &r.predictor_noise {
             s.push_str(&format!(
-                "predictor  {:<10} {:<4} innovation RMS {} mV, measurement noise r̂^½ {:.3} mV, \
-                 trend q̂^½ {:.4} mV/line^1.5, q̂/r̂ {:.2e}\n",
+                "predictor  {:<10} {:<4} {}\n",
                 r.dip,
                 r.controller,
-                n.rms_innovation
-                    .map_or("—".to_string(), |v| format!("{:.3}", v * 1e3)),
-                n.r.max(0.0).sqrt() * 1e3,
-                n.q.max(0.0).sqrt() * 1e3,
-                n.ratio
+                predictor_noise_text(n)
             ));
         }
     }
     s
+}
+
+/// The multi-line predictor's noise estimates in one line, in mV: one
+/// text for `sqdm simulate`'s table and the console's status line.
+pub fn predictor_noise_text(n: &sqdm_core::predictor::NoiseEstimate) -> String {
+    format!(
+        "innovation RMS {} mV, measurement noise r̂^½ {:.3} mV, trend q̂^½ {:.4} mV/line^1.5, \
+         q̂/r̂ {:.2e}",
+        n.rms_innovation
+            .map_or("—".to_string(), |v| format!("{:.3}", v * 1e3)),
+        n.r.max(0.0).sqrt() * 1e3,
+        n.q.max(0.0).sqrt() * 1e3,
+        n.ratio
+    )
 }

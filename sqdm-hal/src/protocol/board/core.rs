@@ -337,6 +337,10 @@ impl<T: Real, const N: usize, const L: usize> Core<T, N, L> {
             },
             sweep: self.sweep.status(),
             tick_cycles_max: self.tick_cycles_max,
+            predictor: l
+                .controller()
+                .feedforward()
+                .predictor_noise(l.state().feedforward()),
         }
     }
 }
