@@ -108,6 +108,42 @@ fn bench_numeric<T: Real>(c: &mut Criterion, suffix: &str) {
                 BatchSize::SmallInput,
             )
         });
+        // The same turn spread over samples, 16 bins per sample (the
+        // ARMv6-M self-check image's setting): the turn's own sample, and
+        // the whole turn, `begin_pass` and every later sample's share
+        // (200 bins: 13 shares, 26 with the predictor).
+        let spread = Feedforward::<T>::new(
+            &FeedforwardParams {
+                source,
+                turn_bins_per_sample: 16,
+                ..ffp
+            },
+            N,
+        )
+        .unwrap();
+        c.bench_function(&name(&format!("{turn_name}_spread16_begin")), |b| {
+            b.iter_batched(
+                || s.clone(),
+                |mut s| {
+                    spread.begin_pass(&mut s, black_box(dir));
+                    s
+                },
+                BatchSize::SmallInput,
+            )
+        });
+        c.bench_function(&name(&format!("{turn_name}_spread16_all")), |b| {
+            b.iter_batched(
+                || s.clone(),
+                |mut s| {
+                    spread.begin_pass(&mut s, black_box(dir));
+                    while s.turn_pending() {
+                        spread.continue_turn(&mut s);
+                    }
+                    s
+                },
+                BatchSize::SmallInput,
+            )
+        });
     }
 
     for (base_name, feedback, source) in [

@@ -43,10 +43,21 @@
 //! [`Feedforward::begin_pass`]: O(bins) additions and `bins` divisions (a
 //! sliding window sum), bounded and allocation-free; with `Predicted` also
 //! the predictor's update, O(bins) with no division per bin.
+//!
+//! A core too slow for that in one sample (ARMv6-M in `Fx`: 64-bit soft
+//! divisions) spreads the turn: [`FeedforwardParams::turn_bins_per_sample`]
+//! bins per sample, through [`Feedforward::continue_turn`], which the 2DOF
+//! loop calls every sample. The finished pass's sums go to a second buffer
+//! and its line is smoothed into a spare one; until the turn is done the
+//! new pass predicts from the lines before it, then the finished line
+//! takes over (the 2DOF loop's bumpless transfer on the change of
+//! [`FeedforwardState::generation`]), the same to the bit as at once, only
+//! later. A turn still running when the next pass begins is finished
+//! there.
 
 use crate::error::ParamError;
 use crate::num::{coefficient, level, Accumulator, Real};
-use crate::predictor::{NoiseEstimate, Predictor, PredictorParams, PredictorState};
+use crate::predictor::{LineUpdate, NoiseEstimate, Predictor, PredictorParams, PredictorState};
 
 /// Scan direction of a pass.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -116,6 +127,16 @@ pub struct FeedforwardParams {
     /// done by the loop itself so every run engages it at the same pass;
     /// 0: as soon as an earlier pass exists).
     pub engage_after_passes: u16,
+    /// Bins of a finished pass the turn processes per sample (the
+    /// predictor's update, then the smoothing; the first sample of a
+    /// smoothing also sums the window's first half). 0, the default: the
+    /// whole turn in the sample the pass ends. A slow core sets it so that
+    /// no sample overruns its period (ARMv6-M with `Fx`: see
+    /// firmware-examples/README.md); until the turn is done the new pass
+    /// predicts from the lines before it, and the finished line is the
+    /// same to the bit, only later.
+    #[cfg_attr(feature = "serde", serde(default))]
+    pub turn_bins_per_sample: u16,
 }
 
 /// Passes the feedforward waits for by default: one line (a forward and a
@@ -142,6 +163,7 @@ impl FeedforwardParams {
             window,
             source: FeedforwardSource::PreviousPass,
             engage_after_passes: ENGAGE_AFTER_PASSES,
+            turn_bins_per_sample: 0,
         }
     }
 }
@@ -161,6 +183,8 @@ pub struct Feedforward<T> {
     lookahead_samples: u32,
     /// The multi-line predictor's configuration (source `Predicted`).
     predictor: Option<Predictor<T>>,
+    /// Bins a turn processes per sample (`usize::MAX`: all at once).
+    turn_bins: usize,
     params: FeedforwardParams,
 }
 
@@ -168,16 +192,18 @@ pub struct Feedforward<T> {
 /// its cost, once per bin the tip enters, at O(span).
 pub const MAX_RATE_LOOKAHEAD_BINS: usize = 16;
 
+// The per-line scalars before the arrays (see `FeedforwardState`).
 #[derive(Clone, Copy, Debug)]
+#[repr(C)]
 struct Line<T, const N: usize> {
-    value: [T; N],
-    valid: [bool; N],
+    present: bool,
     /// The secants' span, bins, of [`Feedforward::rate_at`] on this line.
     rate_span: usize,
     /// V per `rate_span` bins to V per sample at the pass's own scan speed
     /// (0: too few samples or bins for a rate).
     rate_scale: T,
-    present: bool,
+    value: [T; N],
+    valid: [bool; N],
 }
 
 impl<T: Real, const N: usize> Line<T, N> {
@@ -192,54 +218,139 @@ impl<T: Real, const N: usize> Line<T, N> {
     }
 }
 
-/// Feedforward running state: the pass being recorded and the smoothed
-/// last forward and backward passes, `N` bins each (fixed capacity).
+/// One pass's bin sums and counts.
 #[derive(Clone, Debug)]
-pub struct FeedforwardState<T, const N: usize> {
+#[repr(C)]
+struct PassSums<T, const N: usize> {
+    /// The bins recorded into (`Feedforward::bins` when the pass began):
+    /// the sums beyond are zero, so clearing them is clearing all.
+    bins: usize,
+    /// Samples recorded (saturating): with the bins they visited, the
+    /// pass's scan speed in bins per sample.
+    samples: u32,
     sum: [Accumulator<T>; N],
     count: [u16; N],
+}
+
+impl<T: Real, const N: usize> PassSums<T, N> {
+    fn new() -> Self {
+        Self {
+            sum: [Accumulator::new(T::ZERO); N],
+            count: [0; N],
+            bins: 0,
+            samples: 0,
+        }
+    }
+
+    /// Bin `j`'s mean, `None` if the pass did not visit it or `j ≥ bins`.
+    #[inline]
+    fn mean(&self, j: usize, bins: usize) -> Option<T> {
+        match (self.sum.get(j), self.count.get(j)) {
+            (Some(s), Some(&c)) if c > 0 && j < bins => Some(s.value().div_count(c as u32)),
+            _ => None,
+        }
+    }
+
+    /// Whether the pass visited bin `j < bins`.
+    #[inline]
+    fn visited(&self, j: usize, bins: usize) -> bool {
+        j < bins && self.count.get(j).is_some_and(|&c| c > 0)
+    }
+}
+
+/// What a turn in progress does next ([`Feedforward::begin_pass`]).
+#[derive(Clone, Copy, Debug)]
+enum TurnStage<T> {
+    /// The predictor takes the finished pass's bin means (source
+    /// `Predicted`).
+    Predict(LineUpdate<T>),
+    /// The moving mean into the spare line, from bin `next` on; `acc`
+    /// and `n` are the window's sum and count, `started` whether the
+    /// window's first half is summed.
+    Smooth {
+        next: usize,
+        acc: Accumulator<T>,
+        n: u32,
+        started: bool,
+    },
+}
+
+/// A finished pass on its way into its direction's line.
+#[derive(Clone, Copy, Debug)]
+struct Turn<T> {
+    done: Direction,
+    /// Bins the pass visited (its speed, for the rate).
+    visited: usize,
+    stage: TurnStage<T>,
+    /// Done within `begin_pass` (no budget): read from the recording
+    /// sums before they are cleared, smoothed straight into the line.
+    /// Else spread: from the finished sums into the spare line.
+    at_once: bool,
+}
+
+impl<T: Real> TurnStage<T> {
+    const SMOOTH: Self = TurnStage::Smooth {
+        next: 0,
+        acc: Accumulator::ZERO,
+        n: 0,
+        started: false,
+    };
+}
+
+/// Feedforward running state: the pass being recorded and the smoothed
+/// last forward and backward passes, `N` bins each (fixed capacity).
+// In declaration order (`repr(C)`): the fields every sample reads first,
+// the bin arrays after them, so they stay within the ARMv7-M FPU loads'
+// 1 KB offset reach (5 instructions per sample on the an386; the order of
+// sqdm-hal's `SampleLoop` is what matters most, see there).
+#[derive(Clone, Debug)]
+#[repr(C)]
+pub struct FeedforwardState<T, const N: usize> {
     recording: Option<Direction>,
-    forward: Line<T, N>,
-    backward: Line<T, N>,
-    /// The multi-line predictor's state (source `Predicted`; empty
-    /// otherwise).
-    predictor: PredictorState<T, N>,
     last: Option<Direction>,
     generation: u32,
     completed: u32,
-    /// The bins of the pass being recorded (`Feedforward::bins` at its
-    /// `begin_pass`): the sums beyond are zero, so clearing them is
-    /// clearing all.
-    recorded_bins: usize,
-    /// Samples recorded in the pass being recorded (saturating): with the
-    /// bins they visited, the pass's scan speed in bins per sample.
-    pass_samples: u32,
     /// Counts the changes of what a prediction reads (`generation` and
-    /// `recording`, both changed only by `begin_pass` and `clear`): the
-    /// key of a [`PredictCache`], one comparison.
+    /// `recording`, changed only by `begin_pass`, the end of a turn and
+    /// `clear`): the key of a [`PredictCache`], one comparison.
     epoch: u32,
     /// The bin `record` filled last and its coordinate span `[lo, hi)`:
     /// the next sample usually falls in it again (a bin spans many).
     record_bin: usize,
     record_lo: T,
     record_hi: T,
+    /// The turn in progress, if any.
+    turn: Option<Turn<T>>,
+    /// The pass being recorded.
+    recording_sums: PassSums<T, N>,
+    forward: Line<T, N>,
+    backward: Line<T, N>,
+    /// The finished pass a turn spread over samples reads (exchanged with
+    /// the recording sums at the turn; unused by a turn done at once).
+    finished_sums: PassSums<T, N>,
+    /// The line a turn smooths into, swapped with its direction's line
+    /// when it is done (the old line stays whole until then).
+    spare: Line<T, N>,
+    /// The multi-line predictor's state (source `Predicted`; empty
+    /// otherwise).
+    predictor: PredictorState<T, N>,
 }
 
 impl<T: Real, const N: usize> FeedforwardState<T, N> {
     /// An empty state (no pass recorded, nothing to predict from).
     pub fn new() -> Self {
         Self {
-            sum: [Accumulator::new(T::ZERO); N],
-            count: [0; N],
+            recording_sums: PassSums::new(),
+            finished_sums: PassSums::new(),
             recording: None,
             forward: Line::new(),
             backward: Line::new(),
+            spare: Line::new(),
+            turn: None,
             predictor: PredictorState::new(),
             last: None,
             generation: 0,
             completed: 0,
-            recorded_bins: 0,
-            pass_samples: 0,
             epoch: 0,
             // An empty span: the first sample finds its bin.
             record_bin: 0,
@@ -269,6 +380,12 @@ impl<T: Real, const N: usize> FeedforwardState<T, N> {
     /// Whether any completed pass is available.
     pub fn has_data(&self) -> bool {
         self.forward.present || self.backward.present
+    }
+
+    /// Whether a finished pass is still being turned into its line
+    /// ([`FeedforwardParams::turn_bins_per_sample`]).
+    pub fn turn_pending(&self) -> bool {
+        self.turn.is_some()
     }
 
     /// Drops all recorded data (e.g. after changing the bin layout).
@@ -381,6 +498,10 @@ impl<T: Real> Feedforward<T> {
                 )?),
                 _ => None,
             },
+            turn_bins: match params.turn_bins_per_sample {
+                0 => usize::MAX,
+                n => usize::from(n),
+            },
             params: *params,
         })
     }
@@ -430,71 +551,201 @@ impl<T: Real> Feedforward<T> {
     }
 
     /// Ends the pass being recorded (smoothing it into the kept line of its
-    /// direction) and starts recording a pass in `direction`.
+    /// direction: at once, or over the next samples with
+    /// [`FeedforwardParams::turn_bins_per_sample`]) and starts recording a
+    /// pass in `direction`.
     pub fn begin_pass<const N: usize>(
         &self,
         state: &mut FeedforwardState<T, N>,
         direction: Direction,
     ) {
+        // A turn still in progress ends now: its pass's sums are about to
+        // be recorded over.
+        self.turn_some(state, usize::MAX);
+        let bins = self.bins.min(N);
         if let Some(done) = state.recording {
-            if state.count.iter().take(self.bins).any(|&c| c > 0) {
-                self.finish(state, done);
+            let visited = state
+                .recording_sums
+                .count
+                .iter()
+                .take(bins)
+                .filter(|&&c| c > 0)
+                .count();
+            if visited > 0 {
+                // With the predictor, the pass's means are its measurement
+                // and its next line is what gets smoothed.
+                let stage = self
+                    .predictor
+                    .as_ref()
+                    .and_then(|p| p.begin_line(&mut state.predictor, bins))
+                    .map_or(TurnStage::SMOOTH, TurnStage::Predict);
+                let at_once = self.turn_bins == usize::MAX;
+                state.turn = Some(Turn {
+                    done,
+                    visited,
+                    stage,
+                    at_once,
+                });
+                if at_once {
+                    self.turn_some(state, usize::MAX);
+                } else {
+                    core::mem::swap(&mut state.recording_sums, &mut state.finished_sums);
+                }
             }
         }
         // Only bins below `bins` are recorded into: beyond the larger of
-        // the last pass's and this layout's bins the sums are zero already.
-        let dirty = state.recorded_bins.max(self.bins);
-        for (sum, count) in state.sum.iter_mut().zip(state.count.iter_mut()).take(dirty) {
+        // that pass's and this layout's bins the sums are zero already.
+        let recording = &mut state.recording_sums;
+        let dirty = recording.bins.max(self.bins);
+        let slots = recording.sum.iter_mut().zip(recording.count.iter_mut());
+        for (sum, count) in slots.take(dirty) {
             sum.set(T::ZERO);
             *count = 0;
         }
-        state.recorded_bins = self.bins;
-        state.pass_samples = 0;
+        recording.bins = self.bins;
+        recording.samples = 0;
         state.recording = Some(direction);
         state.epoch = state.epoch.wrapping_add(1);
     }
 
-    fn finish<const N: usize>(&self, state: &mut FeedforwardState<T, N>, done: Direction) {
+    /// Goes on with a turn in progress ([`FeedforwardParams::
+    /// turn_bins_per_sample`] bins); the loop calls it every sample. One
+    /// comparison when there is none.
+    #[inline]
+    pub fn continue_turn<const N: usize>(&self, state: &mut FeedforwardState<T, N>) {
+        if state.turn.is_some() {
+            self.turn_some(state, self.turn_bins);
+        }
+    }
+
+    /// Finishes a turn in progress now (before the configuration that
+    /// began it is replaced: a new window would smooth half a line with
+    /// the old one's sums).
+    pub fn complete_turn<const N: usize>(&self, state: &mut FeedforwardState<T, N>) {
+        self.turn_some(state, usize::MAX);
+    }
+
+    /// Up to `budget` bins of the turn in progress; at its end the line
+    /// replaces its direction's and the predictions read it.
+    #[cold]
+    #[inline(never)]
+    fn turn_some<const N: usize>(&self, state: &mut FeedforwardState<T, N>, mut budget: usize) {
+        let Some(mut turn) = state.turn.take() else {
+            return;
+        };
         let bins = self.bins.min(N);
         let h = self.half_window;
         let FeedforwardState {
-            sum,
-            count,
+            recording_sums,
+            finished_sums,
+            predictor,
             forward,
             backward,
-            predictor,
-            pass_samples,
+            spare,
+            turn: pending,
             ..
         } = state;
-        let visited = count.iter().take(bins).filter(|&&c| c > 0).count();
-        let line = match done {
-            Direction::Forward => forward,
-            Direction::Backward => backward,
+        // A turn at once smooths into the line itself (nothing reads it
+        // meanwhile), a spread one into the spare line.
+        let (finished, target) = if turn.at_once {
+            let line = match turn.done {
+                Direction::Forward => forward,
+                Direction::Backward => backward,
+            };
+            (&*recording_sums, line)
+        } else {
+            (&*finished_sums, spare)
         };
-        let bin_mean = |j: usize| -> Option<T> {
-            match (sum.get(j), count.get(j)) {
-                (Some(s), Some(&c)) if c > 0 && j < bins => Some(s.value().div_count(c as u32)),
-                _ => None,
+        let samples = finished.samples;
+        let mean = |j: usize| finished.mean(j, bins);
+        loop {
+            if budget == 0 {
+                *pending = Some(turn);
+                return;
             }
-        };
-        // With the predictor, the pass's means are its measurement and its
-        // next line is what gets smoothed (a bin without a measurement in
-        // this pass is left out, as an unvisited one).
-        match &self.predictor {
-            Some(p) => {
-                p.update_bins(predictor, bins, (0..bins).map(bin_mean));
-                let predictor = &*predictor;
-                smooth(line, bins, h, |j| {
-                    bin_mean(j).and_then(|_| p.predicted(predictor, j))
-                });
+            match (turn.stage, &self.predictor) {
+                (TurnStage::Predict(mut line), Some(p)) => {
+                    let from = line.next_bin();
+                    let all = p.update_some(predictor, &mut line, budget, (from..bins).map(mean));
+                    budget = budget.saturating_sub(line.next_bin().saturating_sub(from).max(1));
+                    turn.stage = if all {
+                        p.end_line(predictor, line);
+                        TurnStage::SMOOTH
+                    } else {
+                        TurnStage::Predict(line)
+                    };
+                }
+                (
+                    TurnStage::Smooth {
+                        mut next,
+                        mut acc,
+                        mut n,
+                        started,
+                    },
+                    p,
+                ) => {
+                    // With the predictor its next line is smoothed (a bin
+                    // without a measurement in this pass is left out, as
+                    // an unvisited one).
+                    let predictor = &*predictor;
+                    let value = |j: usize| match p {
+                        Some(p) => finished
+                            .visited(j, bins)
+                            .then(|| p.predicted(predictor, j))
+                            .flatten(),
+                        None => mean(j),
+                    };
+                    if !started {
+                        for m in (0..h.min(bins)).filter_map(value) {
+                            acc.add(m);
+                            n += 1;
+                        }
+                    }
+                    let end = next.saturating_add(budget).min(bins);
+                    budget = budget.saturating_sub(end.saturating_sub(next).max(1));
+                    let slots = target.valid.iter_mut().zip(target.value.iter_mut());
+                    for (i, (valid, v)) in slots.enumerate().take(end).skip(next) {
+                        if let Some(m) = value(i + h) {
+                            acc.add(m);
+                            n += 1;
+                        }
+                        if let Some(m) = i.checked_sub(h + 1).and_then(value) {
+                            acc.add(-m);
+                            n = n.saturating_sub(1);
+                        }
+                        *valid = n > 0;
+                        *v = acc.value().div_count(n);
+                    }
+                    next = end;
+                    if next >= bins {
+                        break;
+                    }
+                    turn.stage = TurnStage::Smooth {
+                        next,
+                        acc,
+                        n,
+                        started: true,
+                    };
+                }
+                // A predicting stage without a predictor cannot be made
+                // (`begin_pass` makes one only with it): smooth instead.
+                (TurnStage::Predict(_), None) => turn.stage = TurnStage::SMOOTH,
             }
-            None => smooth(line, bins, h, bin_mean),
         }
-        self.finish_rate(line, visited, *pass_samples);
-        line.present = true;
-        state.last = Some(done);
+        // Done: a spread turn's spare line is the direction's now.
+        self.finish_rate(target, turn.visited, samples);
+        target.present = true;
+        if !turn.at_once {
+            let line = match turn.done {
+                Direction::Forward => &mut state.forward,
+                Direction::Backward => &mut state.backward,
+            };
+            core::mem::swap(line, &mut state.spare);
+        }
+        state.last = Some(turn.done);
         state.generation = state.generation.wrapping_add(1);
         state.completed = state.completed.saturating_add(1);
+        state.epoch = state.epoch.wrapping_add(1);
     }
 
     /// The line's rate settings: the secants' span, the lookahead converted
@@ -636,8 +887,9 @@ impl<T: Real> Feedforward<T> {
             state.record_hi = T::from_index(i as i32 + 1);
             i
         };
-        state.pass_samples = state.pass_samples.saturating_add(1);
-        if let (Some(sum), Some(count)) = (state.sum.get_mut(i), state.count.get_mut(i)) {
+        let recording = &mut state.recording_sums;
+        recording.samples = recording.samples.saturating_add(1);
+        if let (Some(sum), Some(count)) = (recording.sum.get_mut(i), recording.count.get_mut(i)) {
             if *count < u16::MAX {
                 sum.add(vb);
                 *count += 1;
@@ -766,36 +1018,6 @@ impl<T: Real> Feedforward<T> {
     }
 }
 
-/// The moving mean over `2h + 1` bins of `mean` (`None`: the bin does not
-/// count) into `line`'s first `bins` bins: a sliding window sum, one
-/// division per bin.
-fn smooth<T: Real, const N: usize>(
-    line: &mut Line<T, N>,
-    bins: usize,
-    h: usize,
-    mean: impl Fn(usize) -> Option<T>,
-) {
-    let mut acc = Accumulator::new(T::ZERO);
-    let mut n = 0u32;
-    for m in (0..h.min(bins)).filter_map(&mean) {
-        acc.add(m);
-        n += 1;
-    }
-    let slots = line.valid.iter_mut().zip(line.value.iter_mut());
-    for (i, (valid, value)) in slots.enumerate().take(bins) {
-        if let Some(m) = mean(i + h) {
-            acc.add(m);
-            n += 1;
-        }
-        if let Some(m) = i.checked_sub(h + 1).and_then(&mean) {
-            acc.add(-m);
-            n = n.saturating_sub(1);
-        }
-        *valid = n > 0;
-        *value = acc.value().div_count(n);
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -811,6 +1033,7 @@ mod tests {
                 window,
                 source,
                 engage_after_passes: 0,
+                turn_bins_per_sample: 0,
             },
             N,
         )
@@ -860,6 +1083,102 @@ mod tests {
                 }
             }
             assert!(checked > 10_000, "{source:?}: only {checked} predictions");
+        }
+    }
+
+    #[test]
+    fn a_spread_turn_gives_the_same_lines_only_later() {
+        // The same passes into a feedforward that turns at once and one
+        // that turns 7 bins per sample (`turn_bins_per_sample`): while the
+        // spread turn runs, its predictions are those of the lines before
+        // the turn; once it is done, its lines equal the immediate ones to
+        // the bit, for every source. A turn still running when the next
+        // pass begins is finished there (the short last pass).
+        for source in [
+            FeedforwardSource::PreviousPass,
+            FeedforwardSource::SameDirection,
+            FeedforwardSource::BothPasses,
+            FeedforwardSource::Predicted,
+        ] {
+            let at_once = ff(5, source);
+            let mut spread_params = *at_once.params();
+            spread_params.turn_bins_per_sample = 7;
+            let spread = Feedforward::<f32>::new(&spread_params, N).unwrap();
+            let mut a = FeedforwardState::<f32, N>::new();
+            let mut b = FeedforwardState::<f32, N>::new();
+            let xs: [f32; 61] = core::array::from_fn(|k| 5.0 + 9.8 * k as f32);
+            for pass in 0..12usize {
+                let dir = if pass % 2 == 0 {
+                    Direction::Forward
+                } else {
+                    Direction::Backward
+                };
+                let before = a.clone();
+                at_once.begin_pass(&mut a, dir);
+                spread.begin_pass(&mut b, dir);
+                let mut samples = 0;
+                while b.turn_pending() {
+                    // What a pending turn predicts from: the lines before
+                    // it (the same-direction line is not the one turned).
+                    let old = if source == FeedforwardSource::SameDirection {
+                        &a
+                    } else {
+                        &before
+                    };
+                    for &x in &xs {
+                        assert_eq!(
+                            spread.predict(&b, x).map(f32::to_bits),
+                            at_once.predict(old, x).map(f32::to_bits),
+                            "{source:?} pass {pass} x {x} while turning"
+                        );
+                    }
+                    spread.continue_turn(&mut b);
+                    samples += 1;
+                    // The last pass is cut short: its next begin_pass
+                    // finishes the turn.
+                    if pass == 10 && samples == 3 {
+                        break;
+                    }
+                }
+                if pass > 0 && pass != 10 {
+                    // 60 bins, 7 per sample: 9 samples to smooth, with the
+                    // predictor 9 more for its update.
+                    let expected = if source == FeedforwardSource::Predicted {
+                        18
+                    } else {
+                        9
+                    };
+                    assert_eq!(samples, expected, "{source:?} pass {pass}");
+                }
+                if pass != 10 {
+                    assert_eq!(a.generation(), b.generation());
+                    assert_eq!(a.completed(), b.completed());
+                    for &x in &xs {
+                        assert_eq!(
+                            spread.predict(&b, x).map(f32::to_bits),
+                            at_once.predict(&a, x).map(f32::to_bits),
+                            "{source:?} pass {pass} x {x}"
+                        );
+                        assert_eq!(
+                            spread.rate_at(&b, x).to_bits(),
+                            at_once.rate_at(&a, x).to_bits()
+                        );
+                    }
+                }
+                for (k, &x) in xs.iter().enumerate() {
+                    let v = 0.002 * pass as f32 + (x / 40.0).sin() * 0.05 + 1e-4 * k as f32;
+                    // A gap on some passes: unvisited bins.
+                    if !(pass % 3 == 1 && (200.0..260.0).contains(&x)) {
+                        at_once.record(&mut a, x, v);
+                        spread.record(&mut b, x, v);
+                    }
+                }
+            }
+            assert_eq!(
+                at_once.predictor_noise(&a),
+                spread.predictor_noise(&b),
+                "{source:?}"
+            );
         }
     }
 

@@ -225,6 +225,12 @@ pub struct Accumulator<T> {
 }
 
 impl<T: Real> Accumulator<T> {
+    /// An empty accumulator (holding zero).
+    pub const ZERO: Self = Self {
+        sum: T::ZERO,
+        carry: T::ZERO,
+    };
+
     /// An accumulator holding `value`.
     #[inline]
     pub fn new(value: T) -> Self {

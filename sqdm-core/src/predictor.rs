@@ -370,7 +370,32 @@ impl<T: Real, const N: usize> Default for PredictorState<T, N> {
     }
 }
 
+/// One line's update in progress ([`Predictor::begin_line`]): the line's
+/// shared gain and the estimators' sums over the bins done so far.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LineUpdate<T> {
+    /// The predicted covariance `(m00, m01, m11)` over r̂; `None` before a
+    /// bin had two values.
+    predicted: Option<(T, T, T)>,
+    gain: (T, T),
+    /// `(1/S, 1/(22 r̂))` in units of r_initial.
+    scales: (T, T),
+    s: T,
+    r_rel: T,
+    ratio: T,
+    sums: Sums<T>,
+    next: usize,
+}
+
+impl<T> LineUpdate<T> {
+    /// The next bin [`Predictor::update_some`] updates.
+    pub fn next_bin(&self) -> usize {
+        self.next
+    }
+}
+
 /// Per-line sums of the estimators.
+#[derive(Clone, Copy, Debug, PartialEq)]
 struct Sums<T> {
     innovation: T,
     n_innovation: u32,
@@ -505,8 +530,7 @@ impl<T: Real> Predictor<T> {
         len: usize,
         values: impl Iterator<Item = Option<T>>,
     ) {
-        let inputs = values.map(|v| v.filter(|&v| self.accepts(v)));
-        self.update_from(state, len, inputs);
+        self.update_from(state, len, values);
     }
 
     /// The line turn of [`Self::update`]: `inputs` yields each bin's
@@ -517,8 +541,26 @@ impl<T: Real> Predictor<T> {
         len: usize,
         inputs: impl Iterator<Item = Option<T>>,
     ) {
+        if let Some(mut line) = self.begin_line(state, len) {
+            self.update_some(state, &mut line, usize::MAX, inputs);
+            self.end_line(state, line);
+        }
+    }
+
+    /// Starts the update by one line of `len` bins, to be given bin by
+    /// bin to [`Self::update_some`] and closed by [`Self::end_line`]:
+    /// [`Self::update_bins`] in pieces, so a slow core can spread a line's
+    /// bins over several samples (the result is the same to the bit).
+    /// Runs the shared Riccati time update and gain; `None` (nothing to
+    /// do) for an empty line. The state must not be updated otherwise
+    /// until the line is ended.
+    pub fn begin_line<const N: usize>(
+        &self,
+        state: &mut PredictorState<T, N>,
+        len: usize,
+    ) -> Option<LineUpdate<T>> {
         if len == 0 || N == 0 {
-            return;
+            return None;
         }
         let c = self.c;
         let (r_rel, ratio) = self.noise_of(state);
@@ -546,24 +588,60 @@ impl<T: Real> Predictor<T> {
         let inv_r = T::ONE.div_by(r_rel);
         let inv_s = inv_r * inv;
         let inv_r22 = inv_r * c.inv_22;
+        Some(LineUpdate {
+            predicted,
+            gain: (k0, k1),
+            scales: (inv_s, inv_r22),
+            s,
+            r_rel,
+            ratio,
+            sums: Sums {
+                innovation: T::ZERO,
+                n_innovation: 0,
+                lag1: T::ZERO,
+                n_lag1: 0,
+                r: T::ZERO,
+                n_r: 0,
+                tracked: 0,
+                started: 0,
+            },
+            next: 0,
+        })
+    }
 
-        let mut sums = Sums {
-            innovation: T::ZERO,
-            n_innovation: 0,
-            lag1: T::ZERO,
-            n_lag1: 0,
-            r: T::ZERO,
-            n_r: 0,
-            tracked: 0,
-            started: 0,
-        };
-        let inputs = inputs.chain(core::iter::repeat(None));
-        for (bin, y) in state.bins.iter_mut().take(state.extent).zip(inputs) {
-            self.update_bin(bin, y, (k0, k1), (inv_s, inv_r22), &mut sums);
+    /// Updates up to `count` more bins of `line`, from
+    /// [`LineUpdate::next_bin`] on: `inputs` yields their values (`None`:
+    /// not visited) from that bin on, and ends after the line's last bin
+    /// (the bins beyond, that an earlier line had, get the time update
+    /// only). Returns whether every bin is done. O(count).
+    pub fn update_some<const N: usize>(
+        &self,
+        state: &mut PredictorState<T, N>,
+        line: &mut LineUpdate<T>,
+        count: usize,
+        inputs: impl Iterator<Item = Option<T>>,
+    ) -> bool {
+        let extent = state.extent;
+        let end = line.next.saturating_add(count).min(extent);
+        let inputs = inputs
+            .map(|v| v.filter(|&v| self.accepts(v)))
+            .chain(core::iter::repeat(None));
+        let bins = state.bins.iter_mut().take(end).skip(line.next);
+        for (bin, y) in bins.zip(inputs) {
+            self.update_bin(bin, y, line.gain, line.scales, &mut line.sums);
         }
+        line.next = end;
+        end >= extent
+    }
 
-        // The shared measurement update.
-        if let Some((m00, m01, m11)) = predicted {
+    /// Ends `line` (every bin updated, [`Self::update_some`] returned
+    /// `true`): the shared measurement update and the noise estimates'
+    /// step.
+    pub fn end_line<const N: usize>(&self, state: &mut PredictorState<T, N>, line: LineUpdate<T>) {
+        let c = self.c;
+        let (k0, k1) = line.gain;
+        let sums = &line.sums;
+        if let Some((m00, m01, m11)) = line.predicted {
             if sums.tracked > 0 {
                 let p11 = m11 - k1 * m01;
                 state.p = Some((k0, k1, p11.clamp_to(T::ZERO, c.p_cap)));
@@ -575,9 +653,9 @@ impl<T: Real> Predictor<T> {
             // The posterior after one value: level = y₁ (variance r), the
             // trend from its prior, 0 with the variance of one line's
             // process noise (q), uncorrelated.
-            state.p = Some((T::ONE, T::ZERO, ratio));
+            state.p = Some((T::ONE, T::ZERO, line.ratio));
         }
-        self.adapt(state, r_rel, ratio, s, &sums);
+        self.adapt(state, line.r_rel, line.ratio, line.s, sums);
     }
 
     /// One bin's update (see [`Self::update`]).

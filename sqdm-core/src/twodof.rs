@@ -176,21 +176,24 @@ pub struct TwoDof<T> {
 }
 
 /// 2DOF running state with an `N`-bin feedforward buffer.
+// In declaration order (`repr(C)`): the loop's scalars and the law's
+// state first, the feedforward's bins last (see `SampleLoop`).
 #[derive(Clone, Debug)]
+#[repr(C)]
 pub struct TwoDofState<T, const N: usize> {
-    feedback: FeedbackState<T>,
     vb_mod: T,
-    feedforward: FeedforwardState<T, N>,
-    integrator: Accumulator<T>,
     vb: T,
+    integrator: Accumulator<T>,
     ff_value: T,
-    ff_cache: PredictCache<T>,
-    /// The feedforward's rate where it was last read.
-    rate_cache: RateCache<T>,
     ff_generation: u32,
     ff_enabled: bool,
     ff_was_used: bool,
     faults: Faults,
+    ff_cache: PredictCache<T>,
+    /// The feedforward's rate where it was last read.
+    rate_cache: RateCache<T>,
+    feedback: FeedbackState<T>,
+    feedforward: FeedforwardState<T, N>,
 }
 
 impl<T: Real, const N: usize> TwoDofState<T, N> {
@@ -322,6 +325,13 @@ impl<T: Real> TwoDof<T> {
             .begin_pass(&mut state.feedforward, direction);
     }
 
+    /// Finishes a pass turn still spread over samples
+    /// ([`crate::FeedforwardParams::turn_bins_per_sample`]) now: before
+    /// this configuration is replaced by one that keeps the state.
+    pub fn complete_turn<const N: usize>(&self, state: &mut TwoDofState<T, N>) {
+        self.feedforward.complete_turn(&mut state.feedforward);
+    }
+
     /// Switches the feedforward on or off (bumpless).
     pub fn set_feedforward<const N: usize>(&self, state: &mut TwoDofState<T, N>, enabled: bool) {
         state.ff_enabled = enabled;
@@ -403,6 +413,9 @@ impl<T: Real> TwoDof<T> {
             return self.hold(state, 0);
         }
 
+        // A pass turn spread over samples goes on before anything reads
+        // the lines.
+        self.feedforward.continue_turn(&mut state.feedforward);
         let ff_on = state.ff_enabled && self.feedforward.engaged(&state.feedforward);
         let view = LoopView {
             vb: state.vb,

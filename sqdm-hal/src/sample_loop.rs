@@ -499,31 +499,37 @@ pub struct SwapReport {
 
 /// The sample loop: active configuration, running state, pass detection,
 /// counters and mode. See the module docs.
+// In declaration order (`repr(C)`): what every sample touches first, the
+// parked dip's kilobytes last. In the compiler's order the fields a sample
+// reads lay about 10 KB into the loop, beyond the ARMv7-M FPU loads' 1 KB
+// offset reach, and each load paid for its address: the an386's mean
+// sample took 710 instructions, 616 in this order (firmware-examples/
+// README.md).
 #[derive(Clone, Debug)]
+#[repr(C)]
 pub struct SampleLoop<T, const N: usize> {
-    controller: TwoDof<T>,
-    state: TwoDofState<T, N>,
-    config: LoopConfig,
     mode: Mode,
-    counters: Counters,
-    ticks: u64,
-    consecutive_overruns: u16,
+    on_first: bool,
     hold_write_pending: bool,
+    consecutive_overruns: u16,
     dac_v: f32,
     vb_min: T,
     vb_max: T,
-    /// The other dip of an interleaved scan, frozen while this one runs.
-    parked: Option<Parked<T, N>>,
     /// x below which the loop leaves the current dip: the line's start
     /// (plus the hysteresis) while the last pass of a dip runs, −∞
     /// otherwise (one compare per tick).
     switch_at: f32,
     /// Where the current line began: the forward pass's turning point, Å.
     line_start: f32,
+    ticks: u64,
+    counters: Counters,
     /// The bias ramp of a dip switch under way.
     ramp: Option<Ramp<T>>,
-    /// An interleaved scan runs the first of its two controllers.
-    on_first: bool,
+    config: LoopConfig,
+    state: TwoDofState<T, N>,
+    controller: TwoDof<T>,
+    /// The other dip of an interleaved scan, frozen while this one runs.
+    parked: Option<Parked<T, N>>,
 }
 
 /// The dip an interleaved scan is not on: its configuration and frozen
@@ -1218,6 +1224,9 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
         let layout_kept = same_feedforward_layout(&active.feedforward, &proposed.feedforward);
         let law_changed = !proposed.feedback.same_law(&active.feedback);
         let limits = proposed.limits;
+        // A kept state's turn in progress ends under the settings that
+        // began it.
+        self.controller.complete_turn(&mut self.state);
         self.controller = new;
         self.vb_min = T::from_f32(limits.vb_min);
         self.vb_max = T::from_f32(limits.vb_max);
@@ -1271,6 +1280,7 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
             feedforward_cleared: false,
             feedback_restarted: false,
         };
+        p.controller.complete_turn(&mut p.state);
         p.controller = new;
         if a.source != b.source {
             let enabled = p.state.feedforward_enabled();
