@@ -233,6 +233,36 @@ impl<'de> Deserialize<'de> for LawSet {
     }
 }
 
+/// `feedforward_turn_bins`: a whole number of bins, 0 … 65535, with the
+/// range in the message (serde's own says "expected u16").
+fn turn_bins<'de, D: Deserializer<'de>>(d: D) -> Result<u16, D::Error> {
+    struct Bins;
+    impl serde::de::Visitor<'_> for Bins {
+        type Value = u16;
+        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+            f.write_str("a whole number of bins per sample, 0 … 65535 (0: the whole turn at once)")
+        }
+        fn visit_u64<E: serde::de::Error>(self, v: u64) -> Result<u16, E> {
+            u16::try_from(v).map_err(|_| {
+                E::custom(format!(
+                    "feedforward_turn_bins = {v}: must lie in 0 … 65535 bins per sample"
+                ))
+            })
+        }
+        fn visit_i64<E: serde::de::Error>(self, v: i64) -> Result<u16, E> {
+            u64::try_from(v).map_or_else(
+                |_| {
+                    Err(E::custom(format!(
+                        "feedforward_turn_bins = {v}: must lie in 0 … 65535 bins per sample"
+                    )))
+                },
+                |v| self.visit_u64(v),
+            )
+        }
+    }
+    d.deserialize_u64(Bins)
+}
+
 /// A full parameter set (`--params FILE` reads this as JSON; an unknown
 /// key anywhere is an error naming its position).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -249,6 +279,13 @@ pub struct ParamSet {
     /// Lines scanned before the feedforward contributes (procedure step
     /// 5; the loop engages it itself after `2·lines` passes).
     pub feedforward_after_lines: u16,
+    /// Bins of a finished pass the feedforward's turn processes per
+    /// sample (sqdm-core's `FeedforwardParams::turn_bins_per_sample`; 0,
+    /// the default: all in the sample the pass ends). What an ARMv6-M
+    /// board with `Fx` sets so that its turn fits in one sample period;
+    /// give it here to simulate that board.
+    #[serde(default, deserialize_with = "turn_bins")]
+    pub feedforward_turn_bins: u16,
     /// Output limits.
     pub limits: LimitParams,
 }
@@ -281,6 +318,7 @@ impl ParamSet {
             feedforward_window: 5,
             feedforward_source: FeedforwardSource::PreviousPass,
             feedforward_after_lines: 1,
+            feedforward_turn_bins: 0,
             limits: LimitParams::default(),
         }
     }
@@ -307,6 +345,7 @@ impl ParamSet {
         FeedforwardParams {
             source: self.feedforward_source,
             engage_after_passes: self.feedforward_after_lines.saturating_mul(2),
+            turn_bins_per_sample: self.feedforward_turn_bins,
             ..FeedforwardParams::per_pixel(length, pixels, self.feedforward_window)
         }
     }

@@ -311,6 +311,96 @@ fn the_adaptive_bandwidth_in_a_params_file_is_checked_before_any_work() {
 }
 
 #[test]
+fn the_turn_budget_in_a_params_file_and_on_pil_is_checked_before_any_work() {
+    // `feedforward_turn_bins` (the feedforward's pass turn spread over
+    // samples): negative, too large, a string, a fraction: one line naming
+    // its position, the value and the range, and no output folder; a good
+    // value runs and is reported.
+    let d = dir("turn-bins");
+    std::fs::create_dir_all(&d).unwrap();
+    let base = d.join("base.json");
+    succeeds(&sqdm(&["tune", "--synthetic", "--write-params", s(&base)]));
+    let set: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&base).unwrap()).unwrap();
+    let out = d.join("run");
+    let run = |name: &str, value: serde_json::Value| {
+        let mut p = set.clone();
+        p["feedforward_turn_bins"] = value;
+        let path = d.join(format!("{name}.json"));
+        std::fs::write(&path, serde_json::to_string_pretty(&p).unwrap()).unwrap();
+        let o = sqdm(&[
+            "simulate",
+            "--controller",
+            "tracker",
+            "--dip",
+            "neg",
+            "--pixels",
+            "20",
+            "--scan-time",
+            "10min",
+            "--params",
+            s(&path),
+            "--out",
+            s(&out),
+        ]);
+        (o, path)
+    };
+    for (name, value, says) in [
+        (
+            "negative",
+            (-1).into(),
+            "feedforward_turn_bins = -1: must lie in 0 … 65535",
+        ),
+        (
+            "huge",
+            70_000.into(),
+            "feedforward_turn_bins = 70000: must lie in 0 … 65535",
+        ),
+        (
+            "string",
+            "16".into(),
+            "expected a whole number of bins per sample, 0 … 65535",
+        ),
+        (
+            "fraction",
+            1.5.into(),
+            "expected a whole number of bins per sample, 0 … 65535",
+        ),
+    ] {
+        let (o, path) = run(name, value);
+        // file:line:column of the value.
+        let at = format!("{}:", path.display());
+        fails_with(&o, 1, &[&at, says]);
+        assert!(
+            !out.exists(),
+            "{name}: a refused run made {}",
+            out.display()
+        );
+    }
+    let (o, _) = run("good", 4.into());
+    succeeds(&o);
+    assert_eq!(report(&out)["params"]["feedforward_turn_bins"], 4);
+    // Missing: the default, the whole turn at once.
+    let mut p = set.clone();
+    p.as_object_mut().unwrap().remove("feedforward_turn_bins");
+    assert_eq!(
+        serde_json::from_value::<sqdm_host::params::ParamSet>(p)
+            .unwrap()
+            .feedforward_turn_bins,
+        0
+    );
+
+    // `sqdm pil --turn-bins-per-sample`: clap refuses, naming the flag.
+    for bad in ["-1", "70000", "x", ""] {
+        let flag = format!("--turn-bins-per-sample={bad}");
+        let o = sqdm(&["pil", &flag]);
+        assert_eq!(o.status.code(), Some(2), "{bad:?}: {o:?}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains("--turn-bins-per-sample"), "{bad:?}: {err}");
+    }
+}
+
+#[test]
 fn a_wrong_law_section_is_refused_even_when_the_run_does_not_use_it() {
     let d = dir("stc-section");
     std::fs::create_dir_all(&d).unwrap();

@@ -125,7 +125,9 @@ fn a_fixed_point_scan_through_qemu_is_the_simulators() {
 /// switches, ramps and parked states against the simulator's `run_scans`,
 /// with the multi-line predictor as each dip's feedforward (its line turn
 /// on the Cortex-M, in `f32` and in `Fx`), after a lead-in line the maps
-/// leave out.
+/// leave out. The `Fx` board spreads its turns over the samples, 4 bins
+/// per sample (`turn_bins_per_sample`, as the ARMv6-M self-check image
+/// does with 16), the `f32` board turns at once.
 fn interleaved_through_qemu(var: &str, numeric: Numeric) {
     let Some(elf) = std::env::var_os(var) else {
         eprintln!("skipped: {var} is not set (firmware-examples/run-qemu.sh pil sets it)");
@@ -143,6 +145,7 @@ fn interleaved_through_qemu(var: &str, numeric: Numeric) {
         interleaved: true,
         feedforward_source: sqdm_core::FeedforwardSource::Predicted,
         lead_in_lines: 1,
+        turn_bins_per_sample: if numeric == Numeric::Fixed { 4 } else { 0 },
         ..PilOptions::default()
     };
     let r = run_pil(&o).unwrap_or_else(|e| panic!("PIL run failed: {e}"));
@@ -150,6 +153,10 @@ fn interleaved_through_qemu(var: &str, numeric: Numeric) {
     assert!(r.interleaved && r.params.interleave.is_some());
     let source = r.params.controller.feedforward.source;
     assert_eq!(source, sqdm_core::FeedforwardSource::Predicted);
+    assert_eq!(
+        r.params.controller.feedforward.turn_bins_per_sample,
+        o.turn_bins_per_sample
+    );
     // Four passes per line, the lead-in's too, every one fetched from the
     // board's recorder.
     let lines = usize::from(pixels) + 1;

@@ -99,6 +99,12 @@ pub struct PilArgs {
     #[arg(long, value_name = "LINES", default_value_t = 0, allow_hyphen_values = true,
           value_parser = clap::value_parser!(u16).range(0..=1024))]
     pub lead_in_lines: u16,
+    /// Bins of a finished pass the feedforward's turn processes per
+    /// sample, 0 … 65535 (0: the whole turn in one sample; the ARMv6-M
+    /// self-check image runs 16): board and simulation alike.
+    #[arg(long, value_name = "BINS", default_value_t = 0, allow_hyphen_values = true,
+          value_parser = clap::value_parser!(u16))]
+    pub turn_bins_per_sample: u16,
     /// Exit 1 if max |ΔVb| between the board and the simulator exceeds
     /// this, V.
     #[arg(long)]
@@ -134,6 +140,7 @@ pub fn run_pil_cmd(a: PilArgs) -> ExitCode {
         interleaved,
         feedforward_source: a.feedforward_source.0,
         lead_in_lines: a.lead_in_lines,
+        turn_bins_per_sample: a.turn_bins_per_sample,
         numeric: a.numeric,
         progress: true,
         ts: a.ts,

@@ -164,7 +164,25 @@ pub fn set(p: &BoardParams, name: &str, value: &str) -> Result<BoardParams, Link
         )));
     }
     *node = parse_value(value);
-    serde_json::from_value(t).map_err(|e| LinkError::Invalid(format!("{name} = {value}: {e}")))
+    serde_json::from_value(t)
+        .map_err(|e| LinkError::Invalid(format!("{name} = {value}: {}", in_user_terms(&e))))
+}
+
+/// serde's message with its Rust integer type said as the range it allows
+/// (`expected u16` means nothing to a lab scientist).
+fn in_user_terms(e: &serde_json::Error) -> String {
+    let text = e.to_string();
+    for (ty, range) in [
+        ("u8", "0 … 255"),
+        ("u16", "0 … 65535"),
+        ("u32", "0 … 4294967295"),
+    ] {
+        let rust = format!("expected {ty}");
+        if text.contains(&rust) {
+            return text.replace(&rust, &format!("expected a whole number in {range}"));
+        }
+    }
+    text
 }
 
 #[cfg(test)]
@@ -192,6 +210,26 @@ mod tests {
             assert!(n.iter().any(|x| x == want), "{want} missing from {n:?}");
         }
         assert_eq!(as_json(&board()).unwrap()["law"], "tracker");
+    }
+
+    #[test]
+    fn the_turn_budget_is_set_by_name_and_its_range_said_when_refused() {
+        let p = set(&board(), "feedforward.turn_bins_per_sample", "16").unwrap();
+        assert_eq!(p.controller.feedforward.turn_bins_per_sample, 16);
+        for bad in ["70000", "-1", "2.5", "fast", "\"\""] {
+            let e = set(&board(), "feedforward.turn_bins_per_sample", bad)
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.starts_with(&format!("feedforward.turn_bins_per_sample = {bad}:")),
+                "{e}"
+            );
+            assert!(!e.contains("u16"), "{e}");
+        }
+        let e = set(&board(), "feedforward.turn_bins_per_sample", "70000")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("0 … 65535"), "{e}");
     }
 
     #[test]

@@ -125,6 +125,10 @@ pub struct PilOptions {
     pub feedforward_source: sqdm_core::FeedforwardSource,
     /// Lead-in lines before the frame, at the frame's speed (0 … 1024).
     pub lead_in_lines: u16,
+    /// Bins of a finished pass the feedforward's turn processes per sample
+    /// (`FeedforwardParams::turn_bins_per_sample`; 0: all at once), on the
+    /// board and in the simulation alike.
+    pub turn_bins_per_sample: u16,
 }
 
 impl Default for PilOptions {
@@ -146,6 +150,7 @@ impl Default for PilOptions {
             ts: f64::from(TS),
             noise_asd: None,
             lead_in_lines: 0,
+            turn_bins_per_sample: 0,
             interleaved: false,
             feedforward_source: sqdm_core::FeedforwardSource::PreviousPass,
         }
@@ -285,6 +290,7 @@ impl Setup {
         cfg.ts = o.ts;
         cfg.params = ParamSet::paper();
         cfg.params.feedforward_source = o.feedforward_source;
+        cfg.params.feedforward_turn_bins = o.turn_bins_per_sample;
         cfg.params.limits.vb_min = WINDOW_V.0;
         cfg.params.limits.vb_max = WINDOW_V.1;
         if o.interleaved {
