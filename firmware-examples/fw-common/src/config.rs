@@ -37,6 +37,15 @@ pub const FF_SOURCE: FeedforwardSource = if cfg!(feature = "predicted-feedforwar
 } else {
     FeedforwardSource::PreviousPass
 };
+/// The ARMv6-M image's `FeedforwardParams::turn_bins_per_sample`: its
+/// `Fx` pass turn does 64-bit soft divisions and products, about 2.2 k
+/// instructions per bin, twice that with the multi-line predictor, so the
+/// 64 bins at once took 142 k instructions in one sample (and with the
+/// predictor more than the 312 k of a 5 ms sample of the emulated 25 MHz
+/// core: 28 overruns). 16 bins per sample keep every sample's loop below
+/// 81 k; the turn then ends 4 samples (8 with the predictor) into the next
+/// pass of 1 600. The M4F images run `f32` and turn at once.
+pub const ARMV6M_TURN_BINS_PER_SAMPLE: u16 = 16;
 /// Noise seed of the emulated microscope (fixed: runs are reproducible).
 pub const PLANT_SEED: u64 = 0x5d0d_2024;
 /// Lowest and highest bias the controller may output (its clamp), V; the

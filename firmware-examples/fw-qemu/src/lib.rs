@@ -27,6 +27,9 @@
 
 pub mod pil;
 
+/// The ARMv6-M image's pass-turn budget ([`fw_common::config::ARMV6M_TURN_BINS_PER_SAMPLE`]).
+pub use fw_common::config::ARMV6M_TURN_BINS_PER_SAMPLE;
+
 use core::cell::RefCell;
 use core::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 
@@ -373,8 +376,15 @@ fn log_line<T: Real>(cell: &LoopCell<T>, j: u32) {
 
 /// Runs the emulated measurement with [`VARIANT`] on the controller number
 /// type `T` and leaves QEMU with the self-check's verdict. `board` and
-/// `numeric` only label the log.
-pub fn run<T: Real>(cell: &'static LoopCell<T>, board: &str, numeric: &str) -> ! {
+/// `numeric` only label the log; `turn_bins_per_sample` is the image's
+/// `FeedforwardParams::turn_bins_per_sample` (0: the whole pass turn in
+/// one sample; a core too slow for that spreads it).
+pub fn run<T: Real>(
+    cell: &'static LoopCell<T>,
+    board: &str,
+    numeric: &str,
+    turn_bins_per_sample: u16,
+) -> ! {
     let variant = VARIANT;
     let Some(mut cp) = cortex_m::Peripherals::take() else {
         fail("core peripherals already taken")
@@ -391,9 +401,10 @@ pub fn run<T: Real>(cell: &'static LoopCell<T>, board: &str, numeric: &str) -> !
         TOTAL_SAMPLES / (1_000_000 / TS_US),
         variant
     );
-    let params = config::controller_params(variant);
+    let mut params = config::controller_params(variant);
+    params.feedforward.turn_bins_per_sample = turn_bins_per_sample;
     defmt::info!("controller: {}", params);
-    let lp = match ScanLoop::<T>::new(variant) {
+    let lp = match ScanLoop::<T>::with_params(&params) {
         Ok(lp) => lp,
         Err(e) => {
             defmt::error!("set-up rejected the parameters: {}", e);

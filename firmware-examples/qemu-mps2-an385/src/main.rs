@@ -56,5 +56,6 @@ fn main() -> ! {
         } else {
             "ARMv6-M code on Cortex-M3, controller in fixed point Fx = I24F40"
         },
+        fw_qemu::ARMV6M_TURN_BINS_PER_SAMPLE,
     )
 }

@@ -27,5 +27,5 @@ fn SysTick() {
 
 #[entry]
 fn main() -> ! {
-    fw_qemu::run(&LOOP, "qemu-mps2-an386", "Cortex-M4F, f32 on the FPU")
+    fw_qemu::run(&LOOP, "qemu-mps2-an386", "Cortex-M4F, f32 on the FPU", 0)
 }
