@@ -22,20 +22,25 @@ fn dir(name: &str) -> PathBuf {
 }
 
 #[test]
-#[ignore = "timing-dependent: the drift runs on the emulated board's clock, which races on while \
-            the host waits, so on a loaded machine the shift outgrows the registration window \
-            (failed once on a clean CI clone); run with --ignored"]
 fn a_drifting_sample_shifts_the_second_recording_by_the_drift() {
-    let mut cfg = EmulatorConfig::small(BuiltIn::Island, 40, 2.0, Pace::Speedup(100.0)).unwrap();
-    // −8 Å/min along x only (no row skew; the island, near the right
+    let mut cfg = EmulatorConfig::small(BuiltIn::Island, 60, 2.0, Pace::Speedup(100.0)).unwrap();
+    // −4 Å/min along x only (no row skew; the island, near the right
     // edge, moves into the map): the V⁺ map is the V⁻ map moved by vx·Δt,
     // Δt the board time between the two frames' starts (the V⁻ frame, the
     // V⁺ lock's sweeps and the host's requests in between). x100, not
     // fast: the drift runs on the board's clock, which at --pace fast
-    // races on while the host waits.
-    let vx = -8.0f32;
+    // races on while the host waits. The shift is ≈ 4 px on an idle
+    // machine; the registration searches ±15 px, so a host slowed to a
+    // third of its pace still passes, and the expectation is the board's
+    // own Δt either way. 60 px, not 40: at 40 px the island's V⁻ map
+    // steps by 50 mV (2 dip widths) between neighbouring pixels near its
+    // right edge, and the loop loses the dip there at any pass time (the
+    // simulator alike: `sqdm simulate --sample island --pixels 40
+    // --scan-time 960s --dip neg` recovers 95 px; at 60 px, 2 s per
+    // pass, none), so the maps no longer showed the drift alone.
+    let vx = -4.0f32;
     cfg.microscope.drift = Drift::per_minute(vx, 0.0);
-    let pitch = f64::from(cfg.microscope.scan.length) / 40.0;
+    let pitch = f64::from(cfg.microscope.scan.length) / 60.0;
     let mut b = EmulatedBoard::start(cfg).unwrap();
     let mut c = Client::connect(Box::new(b.connect_in_process())).unwrap();
     let mut starts = Vec::new();
@@ -55,7 +60,7 @@ fn a_drifting_sample_shifts_the_second_recording_by_the_drift() {
             interleaved: false,
             hold: true,
             record: Some(out.clone()),
-            lines: 40,
+            lines: 60,
             lead_in_lines: 0,
             limit: 600.0,
         };
@@ -66,16 +71,18 @@ fn a_drifting_sample_shifts_the_second_recording_by_the_drift() {
     }
     drop(c);
     let dt = starts[1] - starts[0];
-    // At least the V⁻ frame (40 lines of 2 × 2 s) and the V⁺ lock's sweeps.
-    assert!(dt > 160.0 + 100.0, "{dt} s between the frames");
+    // At least the V⁻ frame (60 lines of 2 × 2 s) and the V⁺ lock's sweeps.
+    assert!(dt > 240.0 + 100.0, "{dt} s between the frames");
     let expected = f64::from(vx) / 60.0 * dt / pitch;
+    eprintln!("{dt:.1} s between the frames' starts: {expected:.2} px of drift");
     let r = register(&maps[0], &maps[1], pitch).unwrap();
     eprintln!(
         "registered ({:.2}, {:.2}) px, the drift over {dt:.1} s: {expected:.2} px",
         r.dx_px, r.dy_px
     );
     assert!(
-        // Within 1 px (measured: 0.46 px on 5.4): a 40 px map of a
+        // Within 1 px (measured: 0.01 px on 2.47; under a load of two busy
+        // loops on both cores the same, 2.46 on 2.45): a 60 px map of a
         // tracked island, each dip's own tracking lag at the edges.
         (r.dx_px - expected).abs() < 1.0 && r.dy_px.abs() < 0.5,
         "registered ({:.2}, {:.2}) px; the drift over {dt:.1} s is {expected:.2} px along x",
