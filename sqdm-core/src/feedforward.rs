@@ -153,6 +153,26 @@ impl FeedforwardParams {
             && self.bins == other.bins
     }
 
+    /// Samples a pass turn spans ([`Self::turn_bins_per_sample`]): 1 at
+    /// once; spread, `turn_bins_per_sample` bins of work per sample, the
+    /// smoothing one per bin and the predictor's update as many again
+    /// (source [`FeedforwardSource::Predicted`]). A pass shorter than this
+    /// leaves the rest of its turn to the next pass's first sample, all at
+    /// once: a host that knows the pass length refuses such a budget.
+    pub fn turn_samples(&self) -> u32 {
+        if self.turn_bins_per_sample == 0 {
+            return 1;
+        }
+        let stages = if self.source == FeedforwardSource::Predicted {
+            2
+        } else {
+            1
+        };
+        (stages * u32::from(self.bins))
+            .div_ceil(u32::from(self.turn_bins_per_sample))
+            .max(1)
+    }
+
     /// One bin per pixel of an `pixels`-wide line of `length` Å, with the
     /// given window, from the previous pass, engaging after the first line.
     pub const fn per_pixel(length: f32, pixels: u16, window: u16) -> Self {
@@ -1087,6 +1107,68 @@ mod tests {
     }
 
     #[test]
+    fn a_spread_turn_spans_the_samples_its_params_say() {
+        // Counted against the turn itself: passes over every bin, then
+        // continue_turn until nothing is pending.
+        for source in [
+            FeedforwardSource::PreviousPass,
+            FeedforwardSource::Predicted,
+        ] {
+            for bins in [1u16, 2, 7, 60] {
+                for budget in [1u16, 3, 16, 60, 1000] {
+                    let params = FeedforwardParams {
+                        x_start: 0.0,
+                        x_end: 600.0,
+                        bins,
+                        window: if bins > 2 { 3 } else { 1 },
+                        source,
+                        engage_after_passes: 0,
+                        turn_bins_per_sample: budget,
+                    };
+                    let f = Feedforward::<f32>::new(&params, N).unwrap();
+                    let mut st = FeedforwardState::<f32, N>::new();
+                    for (pass, dir) in [Direction::Forward, Direction::Backward, Direction::Forward]
+                        .into_iter()
+                        .enumerate()
+                    {
+                        f.begin_pass(&mut st, dir);
+                        let mut samples = 0u32;
+                        while st.turn_pending() && samples < 10_000 {
+                            f.continue_turn(&mut st);
+                            samples += 1;
+                        }
+                        if pass > 0 {
+                            assert_eq!(
+                                samples,
+                                params.turn_samples(),
+                                "{source:?}, {bins} bins, {budget} per sample"
+                            );
+                        }
+                        for k in 0..u32::from(bins) * 2 {
+                            let x = 600.0 * (k as f32 + 0.5) / (2.0 * f32::from(bins));
+                            f.record(&mut st, x, 1.0 + x * 1e-3);
+                        }
+                    }
+                }
+            }
+        }
+        let mut at_once = *ff(5, FeedforwardSource::Predicted).params();
+        assert_eq!(at_once.turn_samples(), 1);
+        at_once.turn_bins_per_sample = 16;
+        assert_eq!(
+            at_once.turn_samples(),
+            8,
+            "60 bins, 16 per sample, two stages"
+        );
+        at_once.bins = 200;
+        assert_eq!(
+            at_once.turn_samples(),
+            25,
+            "200 bins, 16 per sample, two stages"
+        );
+    }
+
+    #[test]
     fn a_spread_turn_gives_the_same_lines_only_later() {
         // The same passes into a feedforward that turns at once and one
         // that turns 7 bins per sample (`turn_bins_per_sample`): while the
@@ -1148,6 +1230,7 @@ mod tests {
                     } else {
                         9
                     };
+                    assert_eq!(spread_params.turn_samples(), expected, "{source:?}");
                     assert_eq!(samples, expected, "{source:?} pass {pass}");
                 }
                 if pass != 10 {

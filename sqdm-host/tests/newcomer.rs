@@ -398,6 +398,87 @@ fn the_turn_budget_in_a_params_file_and_on_pil_is_checked_before_any_work() {
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(err.contains("--turn-bins-per-sample"), "{bad:?}: {err}");
     }
+
+    // A budget too small for the pass: the turn would not end within it
+    // (200 bins with the predictor, 1 per sample: 400 samples; a pass at
+    // 10 min has 300), so the rest would be done at once after all. Said
+    // with the least budget that fits, before any work; 2 runs.
+    std::fs::remove_dir_all(&out).unwrap();
+    let path = d.join("small.json");
+    let mut small = set.clone();
+    small["feedforward_source"] = "predicted".into();
+    small["feedforward_turn_bins"] = 1.into();
+    std::fs::write(&path, serde_json::to_string_pretty(&small).unwrap()).unwrap();
+    let o = sqdm(&[
+        "simulate",
+        "--controller",
+        "tracker",
+        "--dip",
+        "neg",
+        "--scan-time",
+        "10min",
+        "--params",
+        s(&path),
+        "--out",
+        s(&out),
+    ]);
+    fails_with(
+        &o,
+        1,
+        &[
+            &format!("{}: feedforward_turn_bins = 1", path.display()),
+            "takes 400 samples",
+            "a pass has 300",
+            "at least 2 bins per sample",
+        ],
+    );
+    assert!(!out.exists());
+    let mut two = small.clone();
+    two["feedforward_turn_bins"] = 2.into();
+    std::fs::write(&path, serde_json::to_string_pretty(&two).unwrap()).unwrap();
+    let o = sqdm(&[
+        "simulate",
+        "--controller",
+        "tracker",
+        "--dip",
+        "neg",
+        "--pixels",
+        "20",
+        "--scan-time",
+        "10min",
+        "--params",
+        s(&path),
+        "--out",
+        s(&out),
+    ]);
+    succeeds(&o);
+    // PIL says it before it looks for QEMU or the firmware: 20 px at 1
+    // sample per pixel and pass, the predictor's 40 samples of turn.
+    let o = sqdm(&[
+        "pil",
+        "--pixels",
+        "20",
+        "--dwell",
+        "1",
+        "--feedforward-source",
+        "predicted",
+        "--turn-bins-per-sample",
+        "1",
+        "--elf",
+        "/nonexistent.elf",
+        "--qemu",
+        "/nonexistent-qemu",
+    ]);
+    fails_with(
+        &o,
+        1,
+        &[
+            "--turn-bins-per-sample 1:",
+            "takes 40 samples",
+            "a pass has 20",
+            "at least 2 bins per sample",
+        ],
+    );
 }
 
 #[test]

@@ -582,6 +582,10 @@ pub fn simulate_config(a: &SimulateArgs) -> Result<SimConfig, SimError> {
         "paper" | "auto" => format!("--params {}", a.params),
         file => file.to_string(),
     };
+    cfg.check_turn_budget(&format!(
+        "{source}: feedforward_turn_bins = {}",
+        cfg.params.feedforward_turn_bins
+    ))?;
     // Every run the options ask for, and every law the file gives (a
     // section no run uses is still checked, then named in a warning).
     for &dip in &cfg.dips {

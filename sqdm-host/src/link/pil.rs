@@ -305,6 +305,10 @@ impl Setup {
         cfg.seed = o.seed;
         cfg.numeric = o.numeric;
         cfg.laws = vec![o.law];
+        cfg.check_turn_budget(&format!(
+            "--turn-bins-per-sample {}",
+            o.turn_bins_per_sample
+        ))?;
         let scan = if o.interleaved {
             cfg.dips = vec![Dip::Negative, Dip::Positive];
             cfg.check_interleaved()?;

@@ -325,6 +325,38 @@ impl SimConfig {
         })
     }
 
+    /// Checks that the feedforward's pass turn, spread over samples
+    /// (`feedforward_turn_bins`, named as the user gave it, `given`, e.g.
+    /// `--turn-bins-per-sample 1`), ends within
+    /// a pass of the frame: a pass shorter than the turn would leave the
+    /// rest of it to the next pass's first sample, all at once, which is
+    /// what spreading it was to avoid.
+    pub fn check_turn_budget(&self, given: &str) -> Result<(), SimError> {
+        let budget = self.params.feedforward_turn_bins;
+        if budget == 0 || !self.feedforward {
+            return Ok(());
+        }
+        let bins = u16::try_from(self.pixels()).unwrap_or(u16::MAX);
+        let ff = self.params.feedforward(self.size_angstrom() as f32, bins);
+        let turn = f64::from(ff.turn_samples());
+        let per_pass = (self.pass_time_s() / self.ts).round();
+        if turn <= per_pass {
+            return Ok(());
+        }
+        let predicted = ff.source == sqdm_core::FeedforwardSource::Predicted;
+        let work = if predicted { 2.0 } else { 1.0 } * f64::from(bins);
+        Err(SimError::Invalid(format!(
+            "{given}: the feedforward's turn ({bins} bins{}) takes {turn} samples, and \
+             a pass has {per_pass}: give at least {} bins per sample, or 0 (the whole turn at once)",
+            if predicted {
+                ", smoothed and through the predictor"
+            } else {
+                ", smoothed"
+            },
+            (work / per_pass.max(1.0)).ceil()
+        )))
+    }
+
     /// Checks that an interleaved scan can be run: both dips, and passes
     /// left after the rests.
     pub fn check_interleaved(&self) -> Result<(), SimError> {
