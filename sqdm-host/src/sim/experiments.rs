@@ -868,8 +868,8 @@ pub fn scan_orders(
 }
 
 /// One row of the feedforward comparison: the tracker's Φ* with the
-/// previous pass and with the multi-line predictor as its feedforward,
-/// then after a lead-in line ([`LEAD_IN_LINES`] at the default lead-in
+/// previous pass, with the multi-line predictor and with the mean of both
+/// last passes as its feedforward, then after a lead-in line ([`LEAD_IN_LINES`] at the default lead-in
 /// speed) with the same-direction pass and with the predictor.
 #[derive(Clone, Debug, Serialize)]
 pub struct SourceRow {
@@ -882,6 +882,8 @@ pub struct SourceRow {
     pub previous_pass: (RunRecord, usize),
     /// Φ* with `FeedforwardSource::Predicted`, and its recovered pixels.
     pub predicted: (RunRecord, usize),
+    /// Φ* with `FeedforwardSource::BothPasses`, and its recovered pixels.
+    pub both_passes: (RunRecord, usize),
     /// Φ* with `FeedforwardSource::SameDirection` after a lead-in.
     pub lead_in_same_direction: (RunRecord, usize),
     /// Φ* with `FeedforwardSource::Predicted` after a lead-in.
@@ -892,7 +894,7 @@ pub struct SourceRow {
 pub const LEAD_IN_LINES: u16 = 1;
 
 /// Every built-in sample at 2 h, 30, 15 and 10 min per map, the tracker
-/// with the previous pass and with the predictor as its feedforward.
+/// with each feedforward source of [`SourceRow`].
 pub fn feedforward_sources(
     base: &SimConfig,
     progress: &(dyn Fn(u64) + Sync),
@@ -930,6 +932,7 @@ pub fn feedforward_sources(
                 scan_time_s: t,
                 previous_pass: run(FeedforwardSource::PreviousPass, 0)?,
                 predicted: run(FeedforwardSource::Predicted, 0)?,
+                both_passes: run(FeedforwardSource::BothPasses, 0)?,
                 lead_in_same_direction: run(FeedforwardSource::SameDirection, LEAD_IN_LINES)?,
                 lead_in_predicted: run(FeedforwardSource::Predicted, LEAD_IN_LINES)?,
             })
@@ -941,7 +944,7 @@ pub fn feedforward_sources(
 pub fn feedforward_source_text(rows: &[SourceRow]) -> String {
     let mut text = String::from(
         "\nΦ* PSNR [dB], tracker  sample    T_scan   previous pass (recovered px)  predicted (recovered px)  \
-         lead-in, same direction   lead-in, predicted\n",
+         both passes (recovered px)  lead-in, same direction   lead-in, predicted\n",
     );
     let cell = |(r, px): &(RunRecord, usize)| {
         format!(
@@ -952,11 +955,12 @@ pub fn feedforward_source_text(rows: &[SourceRow]) -> String {
     };
     for r in rows {
         text.push_str(&format!(
-            "                        {:<9} {:>6} min {:<29} {:<25} {:<25} {}\n",
+            "                        {:<9} {:>6} min {:<29} {:<25} {:<27} {:<25} {}\n",
             r.sample,
             r.scan_time_s / 60.0,
             cell(&r.previous_pass),
             cell(&r.predicted),
+            cell(&r.both_passes),
             cell(&r.lead_in_same_direction),
             cell(&r.lead_in_predicted)
         ));
