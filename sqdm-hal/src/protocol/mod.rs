@@ -72,7 +72,9 @@
 //! ignore) the extra bytes of a new field and a new peer could not decode
 //! an old one. Version 8 appends `predictor: Option<NoiseEstimate>` to
 //! [`BoardStatus`] (the running dip's multi-line predictor's noise
-//! estimates; `None` when the feedforward does not predict); versions 4–7
+//! estimates; `None` when the feedforward does not predict) and
+//! `turn_bins_per_sample` to sqdm-core's `FeedforwardParams` (the pass
+//! turn spread over samples); versions 4–7
 //! are listed in `sqdm-host/docs/link.md`. Version 3 appends `tick_cycles_max: Option<u32>` to
 //! [`BoardStatus`] (the longest sample tick in core cycles; `None` on a
 //! board that does not measure it); every other message is as in
