@@ -78,6 +78,56 @@ fn invalid(e: impl std::fmt::Display) -> LinkError {
     LinkError::Invalid(e.to_string())
 }
 
+/// The first pass whose mean y is `threshold` or more from pass 0's, over
+/// the passes fetched without a gap from pass 0 (`None` while they all
+/// are on the first line, or when pass 0 was not fetched or has no y).
+/// The lead-in repeats the frame's first line, so this is where the
+/// scanner's lead-in and first line end, whatever was given.
+fn first_pass_off_the_first_line(lines: &BTreeMap<u32, Line>, threshold: f32) -> Option<u32> {
+    let y0 = lines.get(&0)?.y;
+    if !y0.is_finite() {
+        return None;
+    }
+    lines
+        .iter()
+        .enumerate()
+        .take_while(|(i, (p, _))| u32::try_from(*i).ok() == Some(**p))
+        .find(|(_, (_, l))| (l.y - y0).abs() >= threshold)
+        .map(|(_, (p, _))| *p)
+}
+
+/// The scanner left its first line at pass `first_off`; with
+/// `lead_in_lines` lead-in lines of `per_line` passes it should have at
+/// `per_line·(lead_in_lines + 1)`. A wrong count would shift every image
+/// line (or image the lead-in), so the recording stops here.
+fn check_lead_in(
+    first_off: u32,
+    per_line: u32,
+    lead_in_lines: u32,
+    wanted: u32,
+) -> Result<(), LinkError> {
+    let expected = per_line * (lead_in_lines + 1);
+    if first_off == expected {
+        return Ok(());
+    }
+    let scanned = (first_off % per_line == 0)
+        .then(|| (first_off / per_line).checked_sub(1))
+        .flatten();
+    Err(LinkError::Invalid(match scanned {
+        Some(actual) => format!(
+            "--lead-in-lines {lead_in_lines}: the scanner left its first line after {first_off} \
+             passes, so it scanned {actual} lead-in line(s) of {per_line} passes, not \
+             {lead_in_lines}: give --lead-in-lines {actual} (stopped at pass {first_off} of the \
+             {wanted} wanted, before the images went wrong)"
+        ),
+        None => format!(
+            "--lead-in-lines {lead_in_lines}: the scanner left its first line after {first_off} \
+             passes, not after whole lines of {per_line} passes ({expected} expected): is it \
+             repeating each line as the board expects?"
+        ),
+    }))
+}
+
 /// Records `opts.lines` lines over `client`; after a link failure the
 /// client is closed and `reconnect` called until it succeeds or
 /// `opts.limit` runs out (the board keeps the completed lines meanwhile).
@@ -151,6 +201,10 @@ pub fn record_supervised(
     let lead_in_passes = 2 * repeats * opts.lead_in_lines;
     let wanted = lead_in_passes + 2 * repeats * opts.lines;
     let mut lines: BTreeMap<u32, Line> = BTreeMap::new();
+    // The scanner's lead-in is checked against the one given as soon as
+    // the passes' y show it leave the first line.
+    let mut lead_in_checked = false;
+    let half_pixel = 0.5 * (layout.x_end - layout.x_start).abs() / f32::from(layout.bins.max(1));
     let mut next = 0u32;
     let mut telemetry = Vec::new();
     let mut dropped = 0;
@@ -185,6 +239,12 @@ pub fn record_supervised(
                     Err(e) => return Err(e),
                 }
                 next += 1;
+            }
+            if !lead_in_checked {
+                if let Some(first_off) = first_pass_off_the_first_line(&lines, half_pixel) {
+                    check_lead_in(first_off, 2 * repeats, opts.lead_in_lines, wanted)?;
+                    lead_in_checked = true;
+                }
             }
             let (mut samples, d) = client.take_telemetry();
             telemetry.append(&mut samples);
