@@ -78,22 +78,34 @@ fn invalid(e: impl std::fmt::Display) -> LinkError {
     LinkError::Invalid(e.to_string())
 }
 
-/// The first pass whose mean y is `threshold` or more from pass 0's, over
-/// the passes fetched without a gap from pass 0 (`None` while they all
-/// are on the first line, or when pass 0 was not fetched or has no y).
-/// The lead-in repeats the frame's first line, so this is where the
-/// scanner's lead-in and first line end, whatever was given.
-fn first_pass_off_the_first_line(lines: &BTreeMap<u32, Line>, threshold: f32) -> Option<u32> {
-    let y0 = lines.get(&0)?.y;
-    if !y0.is_finite() {
+/// The first pass on another line than pass 0, over the passes fetched
+/// without a gap from pass 0 (`None` while they are all on the first
+/// line, or when pass 0 was not fetched or has no y). The lead-in repeats
+/// the frame's first line, so this is where the scanner's lead-in and
+/// first line end, whatever was given. A line change is a jump of the
+/// passes' mean y: the first step between two passes larger than three
+/// times every step before it (the y reading's noise) and than `floor`
+/// (a fiftieth of a pixel), so neither a y pitch smaller than the x pixel
+/// nor a noisy reading is taken for a change that is not one.
+fn first_pass_off_the_first_line(lines: &BTreeMap<u32, Line>, floor: f32) -> Option<u32> {
+    let first = lines.get(&0)?;
+    if !first.y.is_finite() {
         return None;
     }
-    lines
-        .iter()
-        .enumerate()
-        .take_while(|(i, (p, _))| u32::try_from(*i).ok() == Some(**p))
-        .find(|(_, (_, l))| (l.y - y0).abs() >= threshold)
-        .map(|(_, (p, _))| *p)
+    let mut previous = first.y;
+    let mut noise = 0.0f32;
+    for (i, (&p, line)) in lines.iter().enumerate().skip(1) {
+        if u32::try_from(i).ok() != Some(p) || !line.y.is_finite() {
+            return None;
+        }
+        let step = (line.y - previous).abs();
+        if step > floor.max(3.0 * noise) {
+            return Some(p);
+        }
+        noise = noise.max(step);
+        previous = line.y;
+    }
+    None
 }
 
 /// The scanner left its first line at pass `first_off`; with
@@ -204,7 +216,7 @@ pub fn record_supervised(
     // The scanner's lead-in is checked against the one given as soon as
     // the passes' y show it leave the first line.
     let mut lead_in_checked = false;
-    let half_pixel = 0.5 * (layout.x_end - layout.x_start).abs() / f32::from(layout.bins.max(1));
+    let y_floor = 0.02 * (layout.x_end - layout.x_start).abs() / f32::from(layout.bins.max(1));
     let mut next = 0u32;
     let mut telemetry = Vec::new();
     let mut dropped = 0;
@@ -241,7 +253,7 @@ pub fn record_supervised(
                 next += 1;
             }
             if !lead_in_checked {
-                if let Some(first_off) = first_pass_off_the_first_line(&lines, half_pixel) {
+                if let Some(first_off) = first_pass_off_the_first_line(&lines, y_floor) {
                     check_lead_in(first_off, 2 * repeats, opts.lead_in_lines, wanted)?;
                     lead_in_checked = true;
                 }
@@ -427,4 +439,62 @@ fn write_recording_maps(dir: &Path, rec: &Recording) -> Result<Vec<PathBuf>, Lin
     std::fs::write(&affected, text).map_err(|e| invalid(format!("{}: {e}", affected.display())))?;
     files.push(affected);
     Ok(files)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn passes(ys: &[f32]) -> BTreeMap<u32, Line> {
+        ys.iter()
+            .enumerate()
+            .map(|(p, &y)| {
+                let line = Line {
+                    pass: p as u32,
+                    direction: sqdm_core::Direction::Forward,
+                    y,
+                    values: vec![],
+                    interrupted: 0,
+                };
+                (p as u32, line)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_first_line_ends_at_the_first_jump_of_y_above_its_noise() {
+        // A pixel of 3 Å: floor 0.06 Å. Exact y, one lead-in line of two
+        // passes, then line 1.
+        let f = 0.06;
+        assert_eq!(first_pass_off_the_first_line(&passes(&[1.5; 4]), f), None);
+        let exact = passes(&[1.5, 1.5, 1.5, 1.5, 4.5, 4.5]);
+        assert_eq!(first_pass_off_the_first_line(&exact, f), Some(4));
+        // A noisy reading (±0.01 Å) and a y pitch a tenth of the x pixel
+        // (0.3 Å): the jump, not the sum of small steps.
+        let noisy = passes(&[1.50, 1.51, 1.49, 1.505, 1.80, 1.79, 2.10]);
+        assert_eq!(first_pass_off_the_first_line(&noisy, f), Some(4));
+        // Noise alone never ends the line, however long.
+        let long: Vec<f32> = (0..50)
+            .map(|k| 1.5 + 0.01 * ((k % 3) as f32 - 1.0))
+            .collect();
+        assert_eq!(first_pass_off_the_first_line(&passes(&long), f), None);
+        // Pass 0 missing or without y: not decided.
+        let mut gap = passes(&[1.5, 1.5, 4.5]);
+        gap.remove(&0);
+        assert_eq!(first_pass_off_the_first_line(&gap, f), None);
+        assert_eq!(
+            first_pass_off_the_first_line(&passes(&[f32::NAN, 1.5, 4.5]), f),
+            None
+        );
+    }
+
+    #[test]
+    fn a_lead_in_count_is_right_only_where_the_scanner_left_its_first_line() {
+        assert!(check_lead_in(4, 2, 1, 18).is_ok());
+        assert!(check_lead_in(8, 4, 1, 20).is_ok());
+        let e = check_lead_in(2, 2, 1, 18).unwrap_err().to_string();
+        assert!(e.contains("give --lead-in-lines 0"), "{e}");
+        let e = check_lead_in(6, 4, 0, 20).unwrap_err().to_string();
+        assert!(e.contains("not after whole lines of 4 passes"), "{e}");
+    }
 }
