@@ -1195,7 +1195,10 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
     /// In an interleaved scan `new` replaces the controller of its dip,
     /// running or parked (a parked one is checked against its own bias);
     /// its bins must stay those of the other dip
-    /// ([`ConfigError::InterleavedLayoutDiffers`]).
+    /// ([`ConfigError::InterleavedLayoutDiffers`]). During a dip switch
+    /// the running one is the incoming dip's, whose ramp holds the DAC:
+    /// its new clamp must hold the ramp's bias too, and the rest of the
+    /// ramp moves at its new slew limit.
     pub fn swap(&mut self, new: TwoDof<T>) -> Result<SwapReport, ConfigError> {
         if let Some(p) = &self.parked {
             if new.params().dip == p.controller.params().dip {
@@ -1220,6 +1223,11 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
         }
         Self::check(&new, self.config.window)?;
         Self::check_bias(&new, self.state.vb().to_f32())?;
+        // During a dip switch the incoming controller's ramp holds the DAC
+        // where it is now: its clamp must hold that too.
+        if let Some(r) = &self.ramp {
+            Self::check_bias(&new, r.vb.to_f32())?;
+        }
 
         let layout_kept = same_feedforward_layout(&active.feedforward, &proposed.feedforward);
         let law_changed = !proposed.feedback.same_law(&active.feedback);
@@ -1230,6 +1238,11 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
         self.controller = new;
         self.vb_min = T::from_f32(limits.vb_min);
         self.vb_max = T::from_f32(limits.vb_max);
+        // The rest of a dip switch's ramp at the new slew limit (a lower
+        // one protects the tip from the next sample on).
+        if let Some(r) = self.ramp.as_mut() {
+            r.step = T::from_f32(limits.slew_rate * proposed.ts);
+        }
 
         let mut report = SwapReport {
             feedforward_cleared: false,

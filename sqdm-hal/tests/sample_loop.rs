@@ -1351,3 +1351,76 @@ fn a_hold_during_a_dip_switch_holds_the_ramp_and_resumes_it() {
     assert_eq!(ramped, 180 + 200, "{ramped}");
     assert_eq!(l.controller().params().dip, Dip::Positive);
 }
+
+#[test]
+fn a_swap_during_a_dip_switch_takes_the_ramp_under_its_limits() {
+    // The incoming controller runs the ramp, so a swap of its dip during
+    // the switch governs the rest of it: a lower slew limit slows the
+    // ramp from the next sample, and a clamp that excludes where the ramp
+    // is now (the DAC) is refused like one that excludes a running loop's
+    // bias, nothing changed; the DAC never leaves the clamp in force.
+    let (neg, pos) = (tracker_on(Dip::Negative), tracker_on(Dip::Positive));
+    let (vb_neg, vb_pos) = (start_bias(&neg), start_bias(&pos));
+    let mut fe = repeated(2, 2.3, vb_neg);
+    let mut l =
+        SampleLoop::<f32, N>::interleaved(build(&neg), build(&pos), vb_neg, vb_pos, 200, config())
+            .unwrap();
+    l.resume();
+    while l.mode() != Mode::Switching {
+        l.tick(&mut fe, &mut NoDeadline);
+    }
+    for _ in 0..40 {
+        l.tick(&mut fe, &mut NoDeadline);
+    }
+    assert_eq!(l.controller().params().dip, Dip::Positive);
+    let on_ramp = l.dac_volts();
+    assert!(
+        on_ramp > vb_neg + 0.9 && on_ramp < vb_pos - 3.0,
+        "{on_ramp}"
+    );
+
+    // A clamp above where the ramp is, below its target: refused.
+    let above = ControllerParams {
+        limits: LimitParams {
+            vb_min: on_ramp + 0.5,
+            ..pos.limits
+        },
+        ..pos
+    };
+    assert!(matches!(
+        l.swap(build(&above)),
+        Err(ConfigError::BiasOutsideClamp { vb, .. }) if vb == on_ramp
+    ));
+    assert_eq!(l.controller().params().limits, pos.limits);
+
+    // Half the slew limit: the ramp goes on at 12.5 mV per sample.
+    let slower = ControllerParams {
+        limits: LimitParams {
+            slew_rate: pos.limits.slew_rate / 2.0,
+            ..pos.limits
+        },
+        ..pos
+    };
+    l.swap(build(&slower)).unwrap();
+    assert_eq!(l.mode(), Mode::Switching);
+    let step = slower.limits.slew_rate * TS;
+    let mut last = l.dac_volts();
+    let mut ramped = 0;
+    while l.mode() == Mode::Switching {
+        let r = l.tick(&mut fe, &mut NoDeadline);
+        assert!(
+            (r.vb_mod - last).abs() <= step * 1.0001,
+            "{last} → {}",
+            r.vb_mod
+        );
+        let lim = l.controller().params().limits;
+        assert!(r.vb_mod >= lim.vb_min && r.vb_mod <= lim.vb_max);
+        last = r.vb_mod;
+        ramped += 1;
+    }
+    assert!((last - vb_pos).abs() < 1e-6, "{last}");
+    // The rest of the ramp at the new rate, then the 200 samples of
+    // settling (the first of them the step onto the target).
+    let rest = ((vb_pos - on_ramp) / step).ceil() as usize;
+    assert_eq!(ramped, rest - 1 + 200, "{rest} steps of ramp");
+}
