@@ -186,3 +186,41 @@ fn register_refuses_flat_and_tiny_maps() {
     ]);
     fails_with(&tiny_run, 1, &["--register", "at least 8×8"]);
 }
+
+#[test]
+fn emulate_says_its_truth_is_the_sample_at_the_start_when_it_drifts() {
+    let truth = out_dir("emulate-truth");
+    let t = truth.to_str().unwrap();
+    let out = sqdm(&[
+        "emulate",
+        "--truth",
+        t,
+        "--drift",
+        "0.5,0.2",
+        "--pace",
+        "fast",
+        "--duration",
+        "0.2s",
+    ]);
+    assert!(out.status.success(), "{out:?}");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("warning: --truth with --drift")
+            && err.contains("the sample at the board's start")
+            && err.contains("0.539 Å/min"),
+        "{err}"
+    );
+    assert!(truth.join("vneg.npy").exists() && truth.join("vpos.npy").exists());
+    // Without drift, no such warning.
+    let still = sqdm(&[
+        "emulate",
+        "--truth",
+        t,
+        "--pace",
+        "fast",
+        "--duration",
+        "0.2s",
+    ]);
+    assert!(still.status.success(), "{still:?}");
+    assert!(!String::from_utf8_lossy(&still.stderr).contains("--drift"));
+}

@@ -222,6 +222,18 @@ pub fn run_emulate(a: EmulateArgs) -> ExitCode {
             std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
             write_npy(dir.join("vneg.npy"), &neg).map_err(|e| e.to_string())?;
             write_npy(dir.join("vpos.npy"), &pos).map_err(|e| e.to_string())?;
+            if let Some(d) = a.drift.filter(|d| !d.is_still()) {
+                let pitch = f64::from(cfg.microscope.scan.length) / f64::from(a.pixels);
+                let speed = f64::from(d.vx.hypot(d.vy)) * 60.0;
+                super::note(&format!(
+                    "warning: --truth with --drift: {} holds the sample at the board's start; a \
+                     recording sees it moved on by {speed:.3} Å/min (a pixel of {pitch:.2} Å every \
+                     {:.1} min), so score a recording against it with that in mind (sqdm potential \
+                     --register aligns V⁺ onto V⁻)",
+                    dir.display(),
+                    pitch / speed
+                ));
+            }
         }
         let mut board = EmulatedBoard::start(cfg).map_err(|e| e.to_string())?;
         let where_ = match &a.tcp {
