@@ -84,21 +84,6 @@ fn bad_interleaving_options_are_refused_before_any_work() {
         1,
         &["--dip", "drop --dip"],
     );
-    // A held lock relocks one dip: not with --interleaved (`ctl`'s exit
-    // code for a command line that does not parse).
-    let held = sqdm(&[
-        "ctl",
-        "--port",
-        "/nonexistent",
-        "lock",
-        "--dip",
-        "neg",
-        "--interleaved",
-        "--hold",
-        "--record",
-        o,
-    ]);
-    fails_with(&held, 4, &["--interleaved", "--hold"]);
 }
 
 /// The island at 100 px, 1 h per dip map: sequential against interleaved

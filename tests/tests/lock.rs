@@ -462,3 +462,62 @@ fn an_interleaved_lock_scans_both_dips_in_one_frame() {
     eprintln!("10 lines of 60 px, interleaved: Φ* {psnr:.2} dB");
     assert!(psnr > 60.0, "Φ* {psnr:.2} dB");
 }
+
+/// `lock --interleaved --hold`: both dips jump beyond the search (a tip
+/// change at line 5); the board holds on each in turn, and each is
+/// relocked on its own (`BoardStatus::dip` says which), the other kept,
+/// the scan going on where it stopped. The recording completes with both
+/// dips measured on where they jumped to.
+#[test]
+fn an_interleaved_hold_relocks_each_dip_it_loses_on_its_own() {
+    let mut cfg = EmulatorConfig::small(BuiltIn::Flat, 40, 4.0, Pace::Fast)
+        .unwrap()
+        .with_dip_jump(5, 10.0)
+        .unwrap();
+    cfg.microscope.scan.repeats = 2;
+    cfg.microscope.scan.dwell_time = 2.5;
+    let (truth_neg, truth_pos) = cfg.truth().unwrap();
+    let (b, mut c) = board(cfg);
+    let out = dir("interleaved-hold");
+    let mut cmd = lock_cmd(Dip::Negative, Some((&out, 10)));
+    if let CtlCommand::Lock { interleaved, .. } = &mut cmd {
+        *interleaved = true;
+    }
+    let (v, code) = run_lock(&mut c, &cmd);
+    assert_eq!(code, 0, "{v:#}");
+    let relocks = v["relocks"].as_array().unwrap();
+    let dips: Vec<&str> = relocks.iter().map(|r| r["dip"].as_str().unwrap()).collect();
+    assert!(dips.contains(&"neg") && dips.contains(&"pos"), "{v:#}");
+    for r in relocks {
+        // Each found its own dip where it jumped to.
+        let truth = if r["dip"] == "neg" {
+            &truth_neg
+        } else {
+            &truth_pos
+        };
+        let jumped = truth.get(20, 5).unwrap();
+        let found = r["fit"]["v_min"].as_f64().unwrap();
+        // Within a twentieth of the dip's own width (measured over six
+        // runs: V⁻ within 0.1 mV of 22, V⁺ 0.45 mV of 87; relocked from
+        // one ±30-width sweep, V⁺ was 8 mV off or did not converge).
+        let width = r["fit"]["width"].as_f64().unwrap();
+        assert!(
+            (found - jumped).abs() < 0.05 * width,
+            "{} relocked at {found}, dip at {jumped}, width {width}",
+            r["dip"]
+        );
+    }
+    assert_eq!(v["recording"]["lines"], 10, "{v:#}");
+    // Still interleaved, and both dips measured on the jumped dips after
+    // the relocks.
+    assert!(c.get_params().unwrap().interleave.is_some());
+    drop(b);
+    for (file, truth) in [("neg.npy", &truth_neg), ("pos.npy", &truth_pos)] {
+        let image = sqdm_host::console::potential::read_any(&out.join(file), 600.0).unwrap();
+        let row = 8;
+        let err: f64 = (0..40)
+            .map(|x| (image.get(x, row).unwrap() - truth.get(x, row).unwrap()).abs())
+            .fold(0.0, f64::max);
+        assert!(err < 5e-3, "{file} line {row}: error {err} V");
+    }
+}

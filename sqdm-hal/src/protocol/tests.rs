@@ -1063,6 +1063,21 @@ fn an_interleaved_board_scans_both_dips_and_is_validated_by_name() {
             .slew_rate,
         6.0
     );
+    // A new model of the second dip (a relock of it) is its controller
+    // swapped in, running or parked, its state kept: not a new loop.
+    let mut refitted = retuned;
+    refitted.interleave.as_mut().unwrap().model.dips.v_pos += 0.002;
+    let passes_before = b.core.sample_loop().counters().passes;
+    assert!(matches!(
+        b.request(Request::SetParams(refitted)),
+        Response::Applied(Applied {
+            feedforward_cleared: false,
+            ..
+        })
+    ));
+    assert_eq!(b.core.sample_loop().mode(), Mode::Running);
+    assert_eq!(b.core.sample_loop().counters().passes, passes_before);
+    assert_eq!(b.request(Request::GetParams), Response::Params(refitted));
     // Other bins for both dips change what the kept passes mean: stopped only.
     let mut rebinned = retuned;
     rebinned.controller.feedforward.bins = 9;

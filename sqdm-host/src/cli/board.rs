@@ -489,8 +489,9 @@ pub enum CtlCommand {
         no_start: bool,
         /// Lock both dips for an interleaved scan: --dip first on every
         /// line, then the other (the scanner must repeat each line and rest
-        /// at its start: the report's `interleaved.rest_s`).
-        #[arg(long, conflicts_with = "hold")]
+        /// at its start: the report's `interleaved.rest_s`); with --hold,
+        /// a dip lost is relocked on its own, the other kept.
+        #[arg(long)]
         interleaved: bool,
         /// Then hold the lock: record LINES lines into DIR (as `record`),
         /// relocking whenever the board reports the dip lost.
@@ -847,13 +848,26 @@ pub fn run_lock(c: &mut Client, command: &CtlCommand) -> (serde_json::Value, u8)
         start: !*no_start,
     };
     let mut params = report.params;
-    let mut last_good = report.operating_point;
+    // The last good bias of each dip (an interleaved board runs both; its
+    // status says which runs), where a relock of that dip looks first.
+    let slot = |d: Dip| usize::from(d == Dip::Positive);
+    let mut last_good = [report.operating_point; 2];
+    if let Some(i) = &report.interleaved {
+        last_good[slot(i.dip)] = i.operating_point;
+    }
     let mut relocks: Vec<RelockReport> = Vec::new();
     let mut failure: Option<LockError> = None;
     let rec = record_supervised(c, &mut connect, &ropts, &mut |c, st| {
-        if st.mode.is_running() && !st.recovering && st.faults.is_clear() && st.vb.is_finite() {
-            last_good = st.vb;
+        let good = &mut last_good[slot(st.dip)];
+        // Not while switching: the bias is on the ramp between the dips.
+        if st.mode == sqdm_hal::sample_loop::Mode::Running
+            && !st.recovering
+            && st.faults.is_clear()
+            && st.vb.is_finite()
+        {
+            *good = st.vb;
         }
+        let around = *good;
         if !(st.dip_lost || st.faults.has(sqdm_core::Faults::DIP_LOST)) {
             return Ok(());
         }
@@ -863,13 +877,14 @@ pub fn run_lock(c: &mut Client, command: &CtlCommand) -> (serde_json::Value, u8)
             )));
         }
         super::note(&format!(
-            "dip lost in pass {}: relocking around {last_good:.4} V",
+            "{} dip lost in pass {}: relocking around {around:.4} V",
+            st.dip.name(),
             st.passes.saturating_sub(1)
         ));
-        match relock(c, &params, &report.pll, last_good) {
+        match relock(c, &params, &report.pll, around) {
             Ok((r, p)) => {
                 params = p;
-                last_good = r.resumed_at;
+                last_good[slot(st.dip)] = r.resumed_at;
                 relocks.push(r);
                 Ok(())
             }

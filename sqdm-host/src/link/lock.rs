@@ -33,7 +33,7 @@ use serde::Serialize;
 use sqdm_core::{
     Dip, DipPositions, FeedbackParams, Spectrum, SpectrumModel, SpectrumParams, TrackerParams,
 };
-use sqdm_hal::protocol::{BoardParams, SweepRequest, SweepState};
+use sqdm_hal::protocol::{BoardParams, Interleave, SweepRequest, SweepState};
 
 use super::client::Client;
 use super::error::LinkError;
@@ -815,9 +815,17 @@ fn engage(
     })
 }
 
+/// Where a relock sweeps, in dip widths from the last good bias: windows
+/// of ±10 widths, nearest first, each overlapping the next by half, so a
+/// dip up to 40 widths off is at most 5 widths from some window's centre
+/// (at a window's edge the local fit misses it).
+pub const RELOCK_WINDOWS: [f32; 7] = [0.0, 10.0, -10.0, 20.0, -20.0, 30.0, -30.0];
+
 /// What a [`relock`] did.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct RelockReport {
+    /// The dip relocked (an interleaved board's: the one that ran).
+    pub dip: Dip,
     /// The bias the search started from (the last good one), V.
     pub around: f32,
     /// The new fit of the dip.
@@ -834,40 +842,76 @@ pub struct RelockReport {
 /// around `around` (the last good bias: the dip's minimum there), wider
 /// if the dip is not in it, the new model pushed with the PLL measured at
 /// the lock, and `Resume` at the new operating point. The feedforward, the
-/// recorded lines and the scan position are kept.
+/// recorded lines and the scan position are kept. On an interleaved board
+/// the dip that runs (`BoardStatus::dip`, the one lost) is relocked, on
+/// its own model, and the other dip's controller and model are kept.
 pub fn relock(
     c: &mut Client,
-    params: &BoardParams,
+    original: &BoardParams,
     pll: &PllFit,
     around: f32,
 ) -> Result<(RelockReport, BoardParams), LockError> {
     let started = Instant::now();
-    if params.interleave.is_some() {
-        return Err(refuse(
-            "relock",
-            "the board scans both dips interleaved and a relock moves one: lock both again \
-             (sqdm ctl lock --interleaved)",
-        ));
-    }
+    // An interleaved board lost the dip that runs: relock that one, as a
+    // board of its own (its controller and model), and give the other
+    // back as it was.
+    let lost = c.status()?.dip;
+    let (single, second_lost) = match original.interleave {
+        Some(i) if i.controller.dip == lost => (
+            BoardParams {
+                controller: i.controller,
+                model: i.model,
+                interleave: None,
+            },
+            true,
+        ),
+        _ => (
+            BoardParams {
+                interleave: None,
+                ..*original
+            },
+            false,
+        ),
+    };
+    let params = &single;
     let dip = params.controller.dip;
     c.stop()?;
     let width = params.model.spectrum.width(dip);
     let mut sweeps = Vec::new();
     let mut last = None;
     let mut fit = None;
-    for widths in [10.0f32, 30.0] {
-        match locate(c, params, dip, around, widths * width, pll, &mut sweeps) {
+    // Sweeps of ±10 widths: around the last good bias, then on either
+    // side of it (`RELOCK_WINDOWS`), nearest first. One sweep of ±30
+    // widths, as before, spans volts of background
+    // for the wide V⁺ dip, which the local model does not follow: V⁺ 10.7
+    // widths away failed to converge there (χ²/dof 3–5) on 4 runs in 6
+    // and was 8 mV off on the others.
+    for offset in RELOCK_WINDOWS {
+        let centre = around + offset * width;
+        match locate(c, params, dip, centre, 10.0 * width, pll, &mut sweeps) {
             Ok(f) => {
-                fit = Some(f);
+                fit = Some((f, offset != 0.0));
                 break;
             }
             Err(e @ LockError::Link(_)) => return Err(e),
             Err(e) => last = Some(e),
         }
     }
-    let Some(fit) = fit else {
+    let Some((mut fit, off_centre)) = fit else {
         return Err(last.unwrap_or_else(|| refuse("relock", "no dip found")));
     };
+    // Found in a window beside the last good bias: fitted again over the
+    // window centred on it, so the dip is not at the fit's edge.
+    if off_centre {
+        if let Some(found) = fit.vmin(dip).filter(|v| v.is_finite()) {
+            match locate(c, params, dip, found as f32, 10.0 * width, pll, &mut sweeps) {
+                Ok(f) => fit = f,
+                Err(e @ LockError::Link(_)) => return Err(e),
+                // The first fit stands.
+                Err(_) => {}
+            }
+        }
+    }
     let model = model_of(&fit, None, dip);
     let ff_lines = params.controller.feedforward.engage_after_passes / 2;
     // The tracker as it ran (another law: the default tracker).
@@ -877,11 +921,26 @@ pub fn relock(
     };
     // Keep the model's other dip: only the tracked one moved.
     let merged = with_dip_of(params.model, &model, dip);
-    let (new_params, op) = tracked(params, dip, merged, pll, tracker, ff_lines, hold_when_lost)?;
+    let (relocked, op) = tracked(params, dip, merged, pll, tracker, ff_lines, hold_when_lost)?;
+    let new_params = match (original.interleave, second_lost) {
+        (Some(i), true) => BoardParams {
+            interleave: Some(Interleave {
+                controller: relocked.controller,
+                model: relocked.model,
+                ..i
+            }),
+            ..*original
+        },
+        (interleave, _) => BoardParams {
+            interleave,
+            ..relocked
+        },
+    };
     c.set_params(new_params)?;
     c.resume(Some(op))?;
     Ok((
         RelockReport {
+            dip,
             around,
             fit: dip_fit(&fit, dip),
             resumed_at: op,

@@ -249,16 +249,16 @@ impl<T: Real, const N: usize, const L: usize> Handler<T, N, L> {
         let controller = self.build(&params)?;
         let second = self.build_second(&params)?;
         let ts_changed = params.controller.ts.to_bits() != self.params.controller.ts.to_bits();
-        // One dip to two, two to one, the other order, another settling or
-        // model of the second dip, other bins for both: a new loop (as for
-        // another Ts), only while stopped.
+        // One dip to two, two to one, the other order, another settling,
+        // other bins for both: a new loop (as for another Ts), only while
+        // stopped. A new model of either dip is that dip's controller
+        // swapped in, running or parked, its state kept (a relock of the
+        // second dip: the scan goes on where it stopped).
         let old = self.params.interleave;
         let shape_changed = match (old, params.interleave) {
             (None, None) => false,
             (Some(a), Some(b)) => {
-                a.controller.dip != b.controller.dip
-                    || a.settle_s.to_bits() != b.settle_s.to_bits()
-                    || a.model != b.model
+                a.controller.dip != b.controller.dip || a.settle_s.to_bits() != b.settle_s.to_bits()
             }
             _ => true,
         } || (params.interleave.is_some()
