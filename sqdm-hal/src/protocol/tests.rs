@@ -1131,6 +1131,47 @@ fn an_interleaved_board_scans_both_dips_and_is_validated_by_name() {
             assert!((v - dip).abs() < 0.1, "pass {pass}: {v} vs {dip}");
         }
     }
+    // Held while V⁺ runs, `Resume` without a bias resumes V⁺ at its own
+    // operating point (the first dip's would be 5.5 V off), and a bias
+    // is checked against the running dip's clamp.
+    // (The frame is over: the scanner starts another.)
+    b.fe = PlantFrontEnd::new(
+        &sqdm_core::PlantParams::paper(),
+        8,
+        b.core.sample_loop().vb(),
+        ScanGenerator::new(scan, 5e-3).unwrap(),
+        ConstantMap(dips),
+        BiasRange::new(-5.0, 5.0, &dac).unwrap(),
+    )
+    .unwrap();
+    for _ in 0..b.fe.scan().samples_per_frame() {
+        let on_pos = b.core.sample_loop().controller().params().dip == Dip::Positive;
+        if on_pos && b.core.sample_loop().mode() == Mode::Running {
+            break;
+        }
+        b.core.tick(&mut b.fe, &mut NoDeadline);
+    }
+    assert_eq!(
+        b.core.sample_loop().controller().params().dip,
+        Dip::Positive
+    );
+    b.request(Request::Stop);
+    let own = b.core.sample_loop().controller().operating_point().bias;
+    assert!(own > 4.0, "{own}");
+    assert_eq!(
+        b.request(Request::Resume { vb: None }),
+        Response::Mode(Mode::Running)
+    );
+    assert_eq!(
+        b.core.sample_loop().controller().params().dip,
+        Dip::Positive
+    );
+    assert_eq!(b.core.sample_loop().vb(), own);
+    b.request(Request::Stop);
+    assert!(matches!(
+        b.request(Request::Resume { vb: Some(6.0) }),
+        Response::Error(WireError::Param { .. })
+    ));
 }
 
 #[test]

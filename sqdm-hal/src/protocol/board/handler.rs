@@ -369,12 +369,6 @@ impl<T: Real, const N: usize, const L: usize> Handler<T, N, L> {
             })?,
             Request::Resume { .. } if self.model_required => return Err(WireError::ModelRequired),
             Request::Resume { vb } => {
-                let limits = self.params.controller.limits;
-                let vb = match vb {
-                    Some(vb) => vb,
-                    None => self.params.operating_point()?.bias,
-                };
-                ParamError::check("vb", vb, limits.vb_min, limits.vb_max)?;
                 core.with(|c| {
                     if c.sample_loop.mode().is_running() {
                         return Err(WireError::NotWhileRunning);
@@ -382,6 +376,16 @@ impl<T: Real, const N: usize, const L: usize> Handler<T, N, L> {
                     if c.sweeping() {
                         return Err(WireError::SweepRunning);
                     }
+                    // The controller that resumes (an interleaved board's
+                    // running dip, e.g. the second after its relock): its
+                    // operating point and its clamp.
+                    let running = c.sample_loop.controller();
+                    let limits = running.params().limits;
+                    let vb = match vb {
+                        Some(vb) => vb,
+                        None => running.operating_point().bias,
+                    };
+                    ParamError::check("vb", vb, limits.vb_min, limits.vb_max)?;
                     c.sample_loop.set_bias(vb);
                     c.sample_loop.resume();
                     c.pending_bias = None;
