@@ -163,14 +163,22 @@ impl FeedforwardParams {
         if self.turn_bins_per_sample == 0 {
             return 1;
         }
+        self.turn_work()
+            .div_ceil(u32::from(self.turn_bins_per_sample))
+            .max(1)
+    }
+
+    /// A pass turn's work in bins: the smoothing's, and as many again for
+    /// the predictor's update (source [`FeedforwardSource::Predicted`]);
+    /// a turn spread over `s` samples needs `⌈turn_work / s⌉` bins per
+    /// sample.
+    pub fn turn_work(&self) -> u32 {
         let stages = if self.source == FeedforwardSource::Predicted {
             2
         } else {
             1
         };
-        (stages * u32::from(self.bins))
-            .div_ceil(u32::from(self.turn_bins_per_sample))
-            .max(1)
+        stages * u32::from(self.bins)
     }
 
     /// One bin per pixel of an `pixels`-wide line of `length` Å, with the
@@ -1117,13 +1125,10 @@ mod tests {
             for bins in [1u16, 2, 7, 60] {
                 for budget in [1u16, 3, 16, 60, 1000] {
                     let params = FeedforwardParams {
-                        x_start: 0.0,
-                        x_end: 600.0,
                         bins,
                         window: if bins > 2 { 3 } else { 1 },
-                        source,
-                        engage_after_passes: 0,
                         turn_bins_per_sample: budget,
+                        ..*ff(1, source).params()
                     };
                     let f = Feedforward::<f32>::new(&params, N).unwrap();
                     let mut st = FeedforwardState::<f32, N>::new();

@@ -134,7 +134,7 @@
 
 use core::fmt;
 
-use sqdm_core::{Faults, FeedforwardParams, Real, Status, TwoDof, TwoDofState};
+use sqdm_core::{ControllerParams, Faults, FeedforwardParams, Real, Status, TwoDof, TwoDofState};
 
 use crate::frontend::{
     AnalogFrontEnd, BiasError, BiasRange, LineDetector, PassStart, Position, ReadError,
@@ -549,6 +549,11 @@ struct Ramp<T> {
     target: T,
     step: T,
     settle_left: u32,
+}
+
+/// A dip switch's ramp per sample: the controller's slew limit.
+fn ramp_step<T: Real>(params: &ControllerParams) -> T {
+    T::from_f32(params.limits.slew_rate * params.ts)
 }
 
 /// The parts of the feedforward configuration that give kept data its
@@ -1023,7 +1028,7 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
         self.ramp = Some(Ramp {
             vb: from.clamp_to(self.vb_min, self.vb_max),
             target: self.state.vb().clamp_to(self.vb_min, self.vb_max),
-            step: T::from_f32(params.limits.slew_rate * params.ts),
+            step: ramp_step(params),
             settle_left: parked.settle_samples,
         });
         if self.mode == Mode::Running {
@@ -1241,7 +1246,7 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
         // The rest of a dip switch's ramp at the new slew limit (a lower
         // one protects the tip from the next sample on).
         if let Some(r) = self.ramp.as_mut() {
-            r.step = T::from_f32(limits.slew_rate * proposed.ts);
+            r.step = ramp_step(self.controller.params());
         }
 
         let mut report = SwapReport {

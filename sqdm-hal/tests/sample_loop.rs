@@ -1304,16 +1304,19 @@ fn an_interleaved_scan_without_a_rest_switches_at_the_turn_and_refuses_bad_pairs
     ));
 }
 
-#[test]
-fn a_hold_during_a_dip_switch_holds_the_ramp_and_resumes_it() {
-    let (neg, pos) = (tracker_on(Dip::Negative), tracker_on(Dip::Positive));
-    let (vb_neg, vb_pos) = (start_bias(&neg), start_bias(&pos));
+/// An interleaved loop of `neg` and `pos` (1 s of settling) over two
+/// repeated lines, 40 samples (0.2 s: 1 V) into the ramp of its first dip
+/// switch, and the DAC's bias there.
+fn on_the_first_ramp(
+    neg: &ControllerParams,
+    pos: &ControllerParams,
+) -> (PlantFrontEnd<ConstantMap>, SampleLoop<f32, N>, f32) {
+    let (vb_neg, vb_pos) = (start_bias(neg), start_bias(pos));
     let mut fe = repeated(2, 2.3, vb_neg);
     let mut l =
-        SampleLoop::<f32, N>::interleaved(build(&neg), build(&pos), vb_neg, vb_pos, 200, config())
+        SampleLoop::<f32, N>::interleaved(build(neg), build(pos), vb_neg, vb_pos, 200, config())
             .unwrap();
     l.resume();
-    // Into the first switch, and 40 samples of its ramp (0.2 s: 1 V).
     while l.mode() != Mode::Switching {
         l.tick(&mut fe, &mut NoDeadline);
     }
@@ -1325,6 +1328,14 @@ fn a_hold_during_a_dip_switch_holds_the_ramp_and_resumes_it() {
         on_ramp > vb_neg + 0.9 && on_ramp < vb_pos - 3.0,
         "{on_ramp}"
     );
+    (fe, l, on_ramp)
+}
+
+#[test]
+fn a_hold_during_a_dip_switch_holds_the_ramp_and_resumes_it() {
+    let (neg, pos) = (tracker_on(Dip::Negative), tracker_on(Dip::Positive));
+    let vb_pos = start_bias(&pos);
+    let (mut fe, mut l, on_ramp) = on_the_first_ramp(&neg, &pos);
     // A hold in the middle of the ramp keeps the DAC where the ramp was:
     // neither back on V⁻ nor on at V⁺.
     assert_eq!(l.hold(), Mode::SafeHold(HoldReason::Commanded));
@@ -1360,24 +1371,9 @@ fn a_swap_during_a_dip_switch_takes_the_ramp_under_its_limits() {
     // is now (the DAC) is refused like one that excludes a running loop's
     // bias, nothing changed; the DAC never leaves the clamp in force.
     let (neg, pos) = (tracker_on(Dip::Negative), tracker_on(Dip::Positive));
-    let (vb_neg, vb_pos) = (start_bias(&neg), start_bias(&pos));
-    let mut fe = repeated(2, 2.3, vb_neg);
-    let mut l =
-        SampleLoop::<f32, N>::interleaved(build(&neg), build(&pos), vb_neg, vb_pos, 200, config())
-            .unwrap();
-    l.resume();
-    while l.mode() != Mode::Switching {
-        l.tick(&mut fe, &mut NoDeadline);
-    }
-    for _ in 0..40 {
-        l.tick(&mut fe, &mut NoDeadline);
-    }
+    let vb_pos = start_bias(&pos);
+    let (mut fe, mut l, on_ramp) = on_the_first_ramp(&neg, &pos);
     assert_eq!(l.controller().params().dip, Dip::Positive);
-    let on_ramp = l.dac_volts();
-    assert!(
-        on_ramp > vb_neg + 0.9 && on_ramp < vb_pos - 3.0,
-        "{on_ramp}"
-    );
 
     // A clamp above where the ramp is, below its target: refused.
     let above = ControllerParams {

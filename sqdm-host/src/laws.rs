@@ -34,16 +34,18 @@ pub fn image_passes(law: &FeedbackParams) -> ImagePasses {
     }
 }
 
-/// Whether the law called `name` tells its on-point bias
-/// (sqdm-core's [`FeedbackParams::tells_on_point`] by name).
+/// Whether the law called `name` tells its on-point bias: sqdm-core's
+/// [`FeedbackParams::tells_on_point`] of the law's defaults (the answer
+/// is the law's, not its parameters').
 pub fn tells_on_point(name: &str) -> bool {
-    name == "tracker"
+    FeedbackParams::default_for(name, sqdm_core::Dip::Negative, 5e-3)
+        .is_some_and(|p| p.tells_on_point())
 }
 
 /// What to warn of when the feedforward predicts from every pass (source
 /// `predicted`) on laws among `laws` that tell no on-point bias (ESC,
-/// STC): the predictor then learns their lagging bias, which nothing has
-/// measured beyond the island at 2 h. `None` with another source or when
+/// STC): the predictor then learns their lagging bias, and on the island
+/// it did no better than the previous pass. `None` with another source or when
 /// every law tells it. One text for `sqdm simulate`, `sqdm pil`, `sqdm ctl
 /// set`/`select` and the console, each of which names its own setting
 /// before it.
@@ -64,8 +66,8 @@ pub fn predictor_warning<'a>(
         return None;
     }
     Some(format!(
-        "{} {} no on-point bias, so the predictor learns {} lagging bias (measured on \
-         the island at 2 h only; README, \"A feedforward that predicts\")",
+        "{} {} no on-point bias, so the predictor learns {} lagging bias (on the island \
+         no better than the previous pass; README, \"A feedforward that predicts\")",
         blind.join(", "),
         if blind.len() == 1 { "tells" } else { "tell" },
         if blind.len() == 1 { "its" } else { "their" },
@@ -117,9 +119,9 @@ mod tests {
     #[test]
     fn the_predictor_warning_names_exactly_the_laws_core_says_are_blind() {
         use sqdm_core::Dip;
-        // The host's rule by name against the core's on the parameters.
+        // The core's rule, on either dip's defaults.
         for n in FeedbackParams::NAMES {
-            let p = FeedbackParams::default_for(n, Dip::Negative, 5e-3).unwrap();
+            let p = FeedbackParams::default_for(n, Dip::Positive, 5e-3).unwrap();
             assert_eq!(tells_on_point(n), p.tells_on_point(), "{n}");
             let w = predictor_warning(FeedforwardSource::Predicted, [n]);
             assert_eq!(w.is_some(), !p.tells_on_point(), "{n}");

@@ -323,11 +323,10 @@ fn the_turn_budget_in_a_params_file_and_on_pil_is_checked_before_any_work() {
     let set: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&base).unwrap()).unwrap();
     let out = d.join("run");
-    let run = |name: &str, value: serde_json::Value| {
-        let mut p = set.clone();
-        p["feedforward_turn_bins"] = value;
+    // `p` as the file `name`.json, simulated at 10 min on `pixels` px.
+    let simulate = |name: &str, p: &serde_json::Value, pixels: &str| {
         let path = d.join(format!("{name}.json"));
-        std::fs::write(&path, serde_json::to_string_pretty(&p).unwrap()).unwrap();
+        std::fs::write(&path, serde_json::to_string_pretty(p).unwrap()).unwrap();
         let o = sqdm(&[
             "simulate",
             "--controller",
@@ -335,7 +334,7 @@ fn the_turn_budget_in_a_params_file_and_on_pil_is_checked_before_any_work() {
             "--dip",
             "neg",
             "--pixels",
-            "20",
+            pixels,
             "--scan-time",
             "10min",
             "--params",
@@ -344,6 +343,11 @@ fn the_turn_budget_in_a_params_file_and_on_pil_is_checked_before_any_work() {
             s(&out),
         ]);
         (o, path)
+    };
+    let run = |name: &str, value: serde_json::Value| {
+        let mut p = set.clone();
+        p["feedforward_turn_bins"] = value;
+        simulate(name, &p, "20")
     };
     for (name, value, says) in [
         (
@@ -404,24 +408,10 @@ fn the_turn_budget_in_a_params_file_and_on_pil_is_checked_before_any_work() {
     // 10 min has 300), so the rest would be done at once after all. Said
     // with the least budget that fits, before any work; 2 runs.
     std::fs::remove_dir_all(&out).unwrap();
-    let path = d.join("small.json");
     let mut small = set.clone();
     small["feedforward_source"] = "predicted".into();
     small["feedforward_turn_bins"] = 1.into();
-    std::fs::write(&path, serde_json::to_string_pretty(&small).unwrap()).unwrap();
-    let o = sqdm(&[
-        "simulate",
-        "--controller",
-        "tracker",
-        "--dip",
-        "neg",
-        "--scan-time",
-        "10min",
-        "--params",
-        s(&path),
-        "--out",
-        s(&out),
-    ]);
+    let (o, path) = simulate("small", &small, "200");
     fails_with(
         &o,
         1,
@@ -433,25 +423,10 @@ fn the_turn_budget_in_a_params_file_and_on_pil_is_checked_before_any_work() {
         ],
     );
     assert!(!out.exists());
+    // The least budget it names runs.
     let mut two = small.clone();
     two["feedforward_turn_bins"] = 2.into();
-    std::fs::write(&path, serde_json::to_string_pretty(&two).unwrap()).unwrap();
-    let o = sqdm(&[
-        "simulate",
-        "--controller",
-        "tracker",
-        "--dip",
-        "neg",
-        "--pixels",
-        "20",
-        "--scan-time",
-        "10min",
-        "--params",
-        s(&path),
-        "--out",
-        s(&out),
-    ]);
-    succeeds(&o);
+    succeeds(&simulate("small", &two, "200").0);
     // PIL says it before it looks for QEMU or the firmware: 20 px at 1
     // sample per pixel and pass, the predictor's 40 samples of turn.
     let o = sqdm(&[

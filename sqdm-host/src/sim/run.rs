@@ -344,7 +344,7 @@ impl SimConfig {
             return Ok(());
         }
         let predicted = ff.source == sqdm_core::FeedforwardSource::Predicted;
-        let work = if predicted { 2.0 } else { 1.0 } * f64::from(bins);
+        let work = f64::from(ff.turn_work());
         Err(SimError::Invalid(format!(
             "{given}: the feedforward's turn ({bins} bins{}) takes {turn} samples, and \
              a pass has {per_pass}: give at least {} bins per sample, or 0 (the whole turn at once)",
