@@ -653,6 +653,21 @@ impl<T: Real> Feedforward<T> {
         self.turn_some(state, usize::MAX);
     }
 
+    /// After a gap in the scan (the loop held, a dip relocked elsewhere):
+    /// the predictor (source `Predicted`) finishes a turn in progress and
+    /// starts afresh from the next finished pass, its noise estimates kept
+    /// ([`PredictorState::forget_lines`]). A trend it learned before the
+    /// gap would otherwise carry a jump across it into many lines (a dip
+    /// relocked 10 widths away was 4–5 mV off three lines later); the
+    /// other sources need nothing, their next pass replaces what they
+    /// hold.
+    pub fn restart_prediction<const N: usize>(&self, state: &mut FeedforwardState<T, N>) {
+        if self.predictor.is_some() {
+            self.turn_some(state, usize::MAX);
+            state.predictor.forget_lines();
+        }
+    }
+
     /// Up to `budget` bins of the turn in progress; at its end the line
     /// replaces its direction's and the predictions read it.
     #[cold]
@@ -1369,6 +1384,38 @@ mod tests {
             f.record(s, x, profile(x));
         }
         f.begin_pass(s, Direction::Backward);
+    }
+
+    /// After a gap (`restart_prediction`) the predictor takes the next
+    /// pass as a first one: a dip that jumped is predicted where it is,
+    /// while without the restart the trend it learned before, and the
+    /// jump taken for one, carry on.
+    #[test]
+    fn a_restarted_prediction_starts_from_the_next_pass() {
+        let predicted_after = |restart: bool| {
+            let f = ff(1, FeedforwardSource::Predicted);
+            let mut s = FeedforwardState::<f32, N>::new();
+            // Eight passes rising 1 mV per pass, then the dip 0.2 V away.
+            for k in 0..8 {
+                uniform_pass(&f, &mut s, 2, |_| 1e-3 * k as f32);
+            }
+            if restart {
+                f.restart_prediction(&mut s);
+            }
+            uniform_pass(&f, &mut s, 2, |_| 0.2);
+            f.predict(&s, 300.0).unwrap()
+        };
+        let restarted = predicted_after(true);
+        assert!((restarted - 0.2).abs() < 1e-6, "{restarted}");
+        let carried = predicted_after(false);
+        assert!((carried - 0.2).abs() > 0.01, "{carried}");
+        // The other sources hold no history to restart: nothing changes.
+        let f = ff(1, FeedforwardSource::PreviousPass);
+        let mut s = FeedforwardState::<f32, N>::new();
+        uniform_pass(&f, &mut s, 2, |x| 1e-4 * x);
+        let before = f.predict(&s, 300.0);
+        f.restart_prediction(&mut s);
+        assert_eq!(f.predict(&s, 300.0), before);
     }
 
     #[test]

@@ -26,6 +26,7 @@
 use crate::command::{Command, LoopView};
 use crate::error::ParamError;
 use crate::esc::{Esc, EscParams, EscState};
+use crate::feedforward::FeedforwardSource;
 use crate::num::Real;
 use crate::spectrum::{Dip, DipPositions, Spectrum};
 use crate::stc::{Stc, StcParams};
@@ -89,6 +90,20 @@ impl FeedbackParams {
     /// learns instead of the lagging bias.
     pub const fn tells_on_point(&self) -> bool {
         matches!(self, FeedbackParams::Tracker(_))
+    }
+
+    /// The feedforward source this law runs best with where none is
+    /// given: the multi-line predictor ([`FeedforwardSource::Predicted`])
+    /// for a law that tells its on-point bias, which the predictor learns
+    /// free of the loop's lag; the previous pass for one that does not
+    /// (the predictor would learn its lagging bias). The host's
+    /// parameter sets leave the source to this unless a user gives one.
+    pub const fn default_feedforward_source(&self) -> FeedforwardSource {
+        if self.tells_on_point() {
+            FeedforwardSource::Predicted
+        } else {
+            FeedforwardSource::PreviousPass
+        }
     }
 
     /// Whether `other` is the same law (whatever its parameters).

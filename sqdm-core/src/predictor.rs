@@ -362,6 +362,20 @@ impl<T: Real, const N: usize> PredictorState<T, N> {
     pub fn clear(&mut self) {
         *self = Self::new();
     }
+
+    /// Forgets every bin's level and trend and the shared covariance,
+    /// keeping the noise estimates (and the line count): the next line
+    /// starts every bin afresh from its value, as a first line does. For
+    /// a gap in the measurements that a trend must not be carried across
+    /// (the loop held, a dip relocked elsewhere).
+    pub fn forget_lines(&mut self) {
+        *self = Self {
+            extent: self.extent,
+            noise: self.noise,
+            lines: self.lines,
+            ..Self::new()
+        };
+    }
 }
 
 impl<T: Real, const N: usize> Default for PredictorState<T, N> {

@@ -332,6 +332,12 @@ impl<T: Real> TwoDof<T> {
         self.feedforward.complete_turn(&mut state.feedforward);
     }
 
+    /// After a gap in the scan: the feedforward's predictor starts afresh
+    /// from the next pass ([`Feedforward::restart_prediction`]).
+    pub fn restart_prediction<const N: usize>(&self, state: &mut TwoDofState<T, N>) {
+        self.feedforward.restart_prediction(&mut state.feedforward);
+    }
+
     /// Switches the feedforward on or off (bumpless).
     pub fn set_feedforward<const N: usize>(&self, state: &mut TwoDofState<T, N>, enabled: bool) {
         state.ff_enabled = enabled;

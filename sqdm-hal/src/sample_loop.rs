@@ -1142,7 +1142,11 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
 
     /// Starts (from Idle) or resumes (from SafeHold) the loop: clears the
     /// controller's latched faults, re-primes the ESC and continues from
-    /// the held bias at the next tick. Returns the mode it left (`Running`
+    /// the held bias at the next tick. From SafeHold the feedforward's
+    /// predictors (both dips') start afresh from the next pass: the lines
+    /// scanned during the hold were not measured, and what held the loop
+    /// (a lost dip, a fault) may have moved the dip, a jump the predictor
+    /// must not take for a trend. Returns the mode it left (`Running`
     /// if it was running: then nothing changes). If the cause persists the
     /// next tick holds again.
     pub fn resume(&mut self) -> Mode {
@@ -1151,6 +1155,12 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
             self.controller.clear_faults(&mut self.state);
             if let Some(p) = self.parked.as_mut() {
                 p.controller.clear_faults(&mut p.state);
+            }
+            if matches!(previous, Mode::SafeHold(_)) {
+                self.controller.restart_prediction(&mut self.state);
+                if let Some(p) = self.parked.as_mut() {
+                    p.controller.restart_prediction(&mut p.state);
+                }
             }
             // A dip switch interrupted (or begun) while held goes on.
             self.mode = if self.ramp.is_some() {

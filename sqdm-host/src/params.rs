@@ -274,8 +274,11 @@ pub struct ParamSet {
     pub pos: LawSet,
     /// Feedforward moving-mean window, pixels (odd).
     pub feedforward_window: u16,
-    /// Which earlier pass the feedforward uses.
-    pub feedforward_source: FeedforwardSource,
+    /// Which earlier pass the feedforward uses; absent (`None`): each
+    /// law's own ([`FeedbackParams::default_feedforward_source`]: the
+    /// predictor for the tracker, the previous pass for ESC and STC).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub feedforward_source: Option<FeedforwardSource>,
     /// Lines scanned before the feedforward contributes (procedure step
     /// 5; the loop engages it itself after `2·lines` passes).
     pub feedforward_after_lines: u16,
@@ -304,7 +307,9 @@ impl ParamSet {
     /// Tab. III as the paper ran it (the core's conventions, see
     /// `sqdm_core::esc`: `k_core = −k_table`; the ESC with
     /// [`paper_esc`]), the tracker at its defaults for the scan, a 5-pixel
-    /// mean over the previous pass, feedforward from the second line.
+    /// mean, each law's own feedforward source (the paper's previous pass
+    /// for ESC and STC, the predictor for the tracker), feedforward from
+    /// the second line.
     pub fn paper() -> Self {
         let laws = |dip| {
             LawSet::new([
@@ -316,7 +321,7 @@ impl ParamSet {
             neg: laws(Dip::Negative),
             pos: laws(Dip::Positive),
             feedforward_window: 5,
-            feedforward_source: FeedforwardSource::PreviousPass,
+            feedforward_source: None,
             feedforward_after_lines: 1,
             feedforward_turn_bins: 0,
             limits: LimitParams::default(),
@@ -339,11 +344,24 @@ impl ParamSet {
         }
     }
 
-    /// The feedforward of a line of `pixels` pixels over `length` Å, one
-    /// bin per pixel, with this set's window, source and engagement.
-    pub fn feedforward(&self, length: f32, pixels: u16) -> FeedforwardParams {
+    /// The feedforward source `feedback` runs with: the one given, else
+    /// the law's own.
+    pub fn feedforward_source_for(&self, feedback: &FeedbackParams) -> FeedforwardSource {
+        self.feedforward_source
+            .unwrap_or(feedback.default_feedforward_source())
+    }
+
+    /// The feedforward of law `feedback` on a line of `pixels` pixels over
+    /// `length` Å, one bin per pixel, with this set's window, source (see
+    /// [`Self::feedforward_source_for`]) and engagement.
+    pub fn feedforward(
+        &self,
+        feedback: &FeedbackParams,
+        length: f32,
+        pixels: u16,
+    ) -> FeedforwardParams {
         FeedforwardParams {
-            source: self.feedforward_source,
+            source: self.feedforward_source_for(feedback),
             engage_after_passes: self.feedforward_after_lines.saturating_mul(2),
             turn_bins_per_sample: self.feedforward_turn_bins,
             ..FeedforwardParams::per_pixel(length, pixels, self.feedforward_window)
@@ -360,11 +378,13 @@ impl ParamSet {
         length: f32,
         pixels: u16,
     ) -> Result<ControllerParams, ParamsError> {
+        let feedback = self.dip(dip).resolve(law, dip, ts)?;
+        let feedforward = self.feedforward(&feedback, length, pixels);
         Ok(ControllerParams {
             ts,
             dip,
-            feedback: self.dip(dip).resolve(law, dip, ts)?,
-            feedforward: self.feedforward(length, pixels),
+            feedback,
+            feedforward,
             limits: self.limits,
         })
     }
@@ -533,7 +553,44 @@ mod tests {
     fn the_feedforward_engages_after_the_set_lines() {
         let mut p = ParamSet::paper();
         p.feedforward_after_lines = 3;
-        let ff = p.feedforward(600.0, 200);
+        let tracker = p
+            .dip(Dip::Negative)
+            .resolve("tracker", Dip::Negative, 5e-3)
+            .unwrap();
+        let ff = p.feedforward(&tracker, 600.0, 200);
         assert_eq!((ff.bins, ff.window, ff.engage_after_passes), (200, 5, 6));
+    }
+
+    /// No source given: the tracker, which tells its lag-free on-point
+    /// bias, predicts; ESC and STC, which do not, take the previous pass.
+    /// A source given (set, or in a file) is every law's.
+    #[test]
+    fn each_law_takes_its_own_feedforward_source_unless_one_is_given() {
+        let source = |p: &ParamSet, law: &str| {
+            p.controller(Dip::Positive, law, 5e-3, 600.0, 200)
+                .unwrap()
+                .feedforward
+                .source
+        };
+        let mut p = ParamSet::paper();
+        assert_eq!(source(&p, "tracker"), FeedforwardSource::Predicted);
+        assert_eq!(source(&p, "esc"), FeedforwardSource::PreviousPass);
+        assert_eq!(source(&p, "stc"), FeedforwardSource::PreviousPass);
+        p.feedforward_source = Some(FeedforwardSource::SameDirection);
+        for law in ["tracker", "esc", "stc"] {
+            assert_eq!(source(&p, law), FeedforwardSource::SameDirection, "{law}");
+        }
+        // A file: absent is each law's own (and is how the paper set is
+        // written), present is the one given.
+        let f = Path::new("p.json");
+        let text = serde_json::to_string(&ParamSet::paper()).unwrap();
+        assert!(!text.contains("feedforward_source"), "{text}");
+        assert_eq!(
+            ParamSet::from_json(f, &text).unwrap().feedforward_source,
+            None
+        );
+        let given = text.replacen('{', "{\"feedforward_source\":\"previous_pass\",", 1);
+        let read = ParamSet::from_json(f, &given).unwrap();
+        assert_eq!(source(&read, "tracker"), FeedforwardSource::PreviousPass);
     }
 }

@@ -98,7 +98,7 @@ fn bad_lead_ins_are_refused_before_any_work() {
 #[test]
 fn a_slow_lead_in_keeps_the_step_at_10_min_on_the_dip() {
     let mut cfg = common::tracker_scan(BuiltIn::Step, 200, 600.0);
-    cfg.params.feedforward_source = FeedforwardSource::SameDirection;
+    cfg.params.feedforward_source = Some(FeedforwardSource::SameDirection);
     let run = |lead_in_lines| {
         let mut c = cfg.clone();
         c.lead_in_lines = lead_in_lines;

@@ -120,7 +120,7 @@ fn the_predictor_beats_the_previous_pass_on_the_island_at_15_min() {
     let cfg = common::tracker_scan(BuiltIn::Island, 100, 900.0);
     let phi = |source| {
         let mut c = cfg.clone();
-        c.params.feedforward_source = source;
+        c.params.feedforward_source = Some(source);
         let o = simulate(&c, &|_| {}).unwrap();
         let recovered = o.recovered_pixels();
         // The report carries what the predictor estimated, and only when

@@ -140,7 +140,7 @@ fn an_interleaved_recording_from_the_emulated_board_is_the_simulation() {
     cfg.scan_time_s = 2.0 * pixels as f64 * 18.0;
     cfg.laws = vec!["tracker"];
     cfg.seed = 5;
-    cfg.params.feedforward_source = sqdm_core::FeedforwardSource::Predicted;
+    cfg.params.feedforward_source = Some(sqdm_core::FeedforwardSource::Predicted);
     cfg.lead_in_lines = 1;
     cfg.lead_in_pass_time_s = Some(36.0);
     let sim = simulate(&cfg, &|_| {}).unwrap();

@@ -220,7 +220,12 @@ fn refusals_push_nothing_and_say_why() {
 /// good bias and resumes; the recording completes and marks the line.
 #[test]
 fn a_dip_jump_beyond_the_search_is_relocked_and_the_line_marked() {
-    let cfg = EmulatorConfig::small(BuiltIn::Flat, 40, 4.0, Pace::Fast)
+    // 200 times real time, not as fast as it goes: the recording fetches
+    // the passes as a lab's host does, and a board ticking back to back
+    // while the test's host thread waits for a core (other tests, CI)
+    // overwrites its ring of passes before they are fetched ("N of the 40
+    // passes were overwritten"; 1 run in 6 with two busy loops beside it).
+    let cfg = EmulatorConfig::small(BuiltIn::Flat, 40, 4.0, Pace::Speedup(200.0))
         .unwrap()
         .with_dip_jump(5, 10.0)
         .unwrap();
@@ -470,7 +475,8 @@ fn an_interleaved_lock_scans_both_dips_in_one_frame() {
 /// dips measured on where they jumped to.
 #[test]
 fn an_interleaved_hold_relocks_each_dip_it_loses_on_its_own() {
-    let mut cfg = EmulatorConfig::small(BuiltIn::Flat, 40, 4.0, Pace::Fast)
+    // At 200 times real time, as the sequential relock (above).
+    let mut cfg = EmulatorConfig::small(BuiltIn::Flat, 40, 4.0, Pace::Speedup(200.0))
         .unwrap()
         .with_dip_jump(5, 10.0)
         .unwrap();

@@ -143,7 +143,7 @@ fn interleaved_through_qemu(var: &str, numeric: Numeric) {
         numeric,
         progress: false,
         interleaved: true,
-        feedforward_source: sqdm_core::FeedforwardSource::Predicted,
+        feedforward_source: Some(sqdm_core::FeedforwardSource::Predicted),
         lead_in_lines: 1,
         turn_bins_per_sample: if numeric == Numeric::Fixed { 4 } else { 0 },
         ..PilOptions::default()

@@ -85,15 +85,19 @@ impl BoardParams {
     pub const TS: f32 = 5e-3;
 
     /// `feedback` on `dip`, Ts = 5 ms, one feedforward bin per pixel of a
-    /// `pixels`-wide line of `length` Å (window 5), default limits, the
-    /// paper's Tab. I as the model.
+    /// `pixels`-wide line of `length` Å (window 5) from the law's own
+    /// source (`FeedbackParams::default_feedforward_source`), default
+    /// limits, the paper's Tab. I as the model.
     pub fn new(dip: Dip, feedback: FeedbackParams, length: f32, pixels: u16) -> Self {
         Self {
             controller: ControllerParams {
                 ts: Self::TS,
                 dip,
                 feedback,
-                feedforward: FeedforwardParams::per_pixel(length, pixels, 5),
+                feedforward: FeedforwardParams {
+                    source: feedback.default_feedforward_source(),
+                    ..FeedforwardParams::per_pixel(length, pixels, 5)
+                },
                 limits: LimitParams::default(),
             },
             model: SpectrumModel::paper(),

@@ -90,9 +90,10 @@ pub struct PilArgs {
     #[arg(long, default_value = "sequential", value_parser = choice::<ScanOrder>(&ScanOrder::NAMES))]
     pub scan_order: ScanOrder,
     /// Which earlier passes the feedforward predicts from (as `sqdm
-    /// simulate --feedforward-source`).
-    #[arg(long, default_value = "previous_pass", value_parser = choice::<SourceArg>(&SourceArg::NAMES))]
-    pub feedforward_source: SourceArg,
+    /// simulate --feedforward-source`) [default: the law's own, predicted
+    /// for the tracker, previous_pass for esc and stc].
+    #[arg(long, value_parser = choice::<SourceArg>(&SourceArg::NAMES))]
+    pub feedforward_source: Option<SourceArg>,
     /// Lines the scanner scans on the first line before the frame, at the
     /// frame's speed, 0 … 1024 (as `sqdm simulate --lead-in-lines`; the
     /// comparison covers them, the maps leave them out).
@@ -122,8 +123,10 @@ pub fn run_pil_cmd(a: PilArgs) -> ExitCode {
         super::note("error: --dip: --scan-order interleaved scans both dips (drop --dip)");
         return ExitCode::FAILURE;
     }
-    if let Some(w) = crate::laws::predictor_warning(a.feedforward_source.0, [a.controller]) {
-        super::note(&format!("warning: --feedforward-source predicted: {w}"));
+    if let Some(SourceArg(given)) = a.feedforward_source {
+        if let Some(w) = crate::laws::predictor_warning(given, [a.controller]) {
+            super::note(&format!("warning: --feedforward-source predicted: {w}"));
+        }
     }
     let o = PilOptions {
         elf: a.elf.unwrap_or_else(|| default_elf(a.numeric)),
@@ -138,7 +141,7 @@ pub fn run_pil_cmd(a: PilArgs) -> ExitCode {
         law: a.controller,
         dip: a.dip.unwrap_or(Dip::Negative),
         interleaved,
-        feedforward_source: a.feedforward_source.0,
+        feedforward_source: a.feedforward_source.map(|s| s.0),
         lead_in_lines: a.lead_in_lines,
         turn_bins_per_sample: a.turn_bins_per_sample,
         numeric: a.numeric,

@@ -134,14 +134,15 @@ pub struct SimulateArgs {
     /// background-compensated tracker), or all.
     #[arg(long, default_value = "all", value_parser = parse_laws)]
     controller: Laws,
-    /// Feedforward from the previous pass: on or off.
+    /// Feedforward from earlier passes: on or off.
     #[arg(long, default_value = "on", value_parser = choice::<OnOff>(&["on", "off"]))]
     feedforward: OnOff,
     /// Which earlier passes the feedforward predicts from: previous_pass,
     /// same_direction, both_passes, or predicted (the multi-line predictor
-    /// per direction, learning the tracker's lag-free on-point bias)
-    /// [default: the parameters' `feedforward_source`, previous_pass for
-    /// paper and auto].
+    /// over every pass, learning the tracker's lag-free on-point bias)
+    /// [default: the parameters' `feedforward_source`; paper, auto and a
+    /// file without one: each law's own, predicted for the tracker,
+    /// previous_pass for esc and stc].
     #[arg(long, value_parser = choice::<SourceArg>(&SourceArg::NAMES))]
     feedforward_source: Option<SourceArg>,
     /// Controller parameters: `paper` (Tab. III; the tracker at its
@@ -569,12 +570,12 @@ pub fn simulate_config(a: &SimulateArgs) -> Result<SimConfig, SimError> {
         }
     };
     if let Some(SourceArg(f)) = a.feedforward_source {
-        cfg.params.feedforward_source = f;
+        cfg.params.feedforward_source = Some(f);
     }
-    if cfg.feedforward {
-        if let Some(w) =
-            crate::laws::predictor_warning(cfg.params.feedforward_source, cfg.laws.iter().copied())
-        {
+    // Only a source the user gave can be the wrong one for a law: each
+    // law's own is right for it.
+    if let (true, Some(given)) = (cfg.feedforward, cfg.params.feedforward_source) {
+        if let Some(w) = crate::laws::predictor_warning(given, cfg.laws.iter().copied()) {
             super::note(&format!("warning: --feedforward-source predicted: {w}"));
         }
     }

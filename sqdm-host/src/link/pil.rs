@@ -121,8 +121,9 @@ pub struct PilOptions {
     /// Both dips in one interleaved frame (V⁻ then V⁺ on every line; `dip`
     /// is then ignored), or the one dip `dip`.
     pub interleaved: bool,
-    /// Which earlier passes the feedforward predicts from.
-    pub feedforward_source: sqdm_core::FeedforwardSource,
+    /// Which earlier passes the feedforward predicts from; `None`: the
+    /// law's own (`FeedbackParams::default_feedforward_source`).
+    pub feedforward_source: Option<sqdm_core::FeedforwardSource>,
     /// Lead-in lines before the frame, at the frame's speed (0 … 1024).
     pub lead_in_lines: u16,
     /// Bins of a finished pass the feedforward's turn processes per sample
@@ -152,7 +153,7 @@ impl Default for PilOptions {
             lead_in_lines: 0,
             turn_bins_per_sample: 0,
             interleaved: false,
-            feedforward_source: sqdm_core::FeedforwardSource::PreviousPass,
+            feedforward_source: None,
         }
     }
 }

@@ -916,7 +916,7 @@ pub fn feedforward_sources(
             let built = sample.build(base.pixels(), base.size_angstrom(), &base.reference)?;
             let run = |source, lead_in_lines| -> Result<(RunRecord, usize), SimError> {
                 let mut cfg = tracker_scan(base, &built, t);
-                cfg.params.feedforward_source = source;
+                cfg.params.feedforward_source = Some(source);
                 cfg.lead_in_lines = lead_in_lines;
                 let o = simulate(&cfg, progress)?;
                 let phi = o

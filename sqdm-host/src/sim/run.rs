@@ -337,7 +337,26 @@ impl SimConfig {
             return Ok(());
         }
         let bins = u16::try_from(self.pixels()).unwrap_or(u16::MAX);
-        let ff = self.params.feedforward(self.size_angstrom() as f32, bins);
+        // The longest turn of the runs asked for (each law's source may be
+        // its own); a law that does not resolve is left to the run's own
+        // check, which names it.
+        let length = self.size_angstrom() as f32;
+        let Some(ff) = self
+            .dips
+            .iter()
+            .flat_map(|&dip| self.laws.iter().map(move |&law| (dip, law)))
+            .filter_map(|(dip, law)| {
+                let feedback = self
+                    .params
+                    .dip(dip)
+                    .resolve(law, dip, self.ts as f32)
+                    .ok()?;
+                Some(self.params.feedforward(&feedback, length, bins))
+            })
+            .max_by_key(|ff| ff.turn_samples())
+        else {
+            return Ok(());
+        };
         let turn = f64::from(ff.turn_samples());
         let per_pass = (self.pass_time_s() / self.ts).round();
         if turn <= per_pass {
