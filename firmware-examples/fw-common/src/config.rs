@@ -31,7 +31,11 @@ pub const FF_BINS: usize = MAP_COLUMNS;
 /// Moving-mean window of the feedforward smoother, bins (odd).
 pub const FF_WINDOW: u16 = 5;
 /// Where the feedforward predicts from: the previous pass, or with the
-/// `predicted-feedforward` feature the multi-line predictor.
+/// `predicted-feedforward` feature the multi-line predictor. The host's
+/// default for the tracker is the predictor
+/// (`FeedbackParams::default_feedforward_source`); these self-check images
+/// keep the previous pass as their default so that their figures compare
+/// with the earlier ones, and `run-qemu.sh` runs both.
 pub const FF_SOURCE: FeedforwardSource = if cfg!(feature = "predicted-feedforward") {
     FeedforwardSource::Predicted
 } else {
