@@ -905,6 +905,59 @@ fn injected_failures_on_the_emulator_hold_and_resume() {
     assert_eq!(l.tick(&mut fe, &mut NoDeadline).mode, Mode::Running);
 }
 
+/// A resume from SafeHold starts the feedforward's predictor afresh: the
+/// pass after it has no bin the filter tracks (no innovation), the next
+/// one has; running on without a hold, every pass after the second has
+/// one. (What the restart is for: a dip relocked elsewhere during the
+/// hold, `tests/tests/lock.rs`.)
+#[test]
+fn a_resume_from_a_hold_restarts_the_predictor() {
+    let mut p = params(
+        FeedbackParams::Tracker(sqdm_core::TrackerParams::adaptive(Dip::Negative, TS)),
+        limits(-1.4, -1.2),
+    );
+    p.feedforward.source = sqdm_core::FeedforwardSource::Predicted;
+    let vb0 = p
+        .operating_point(&Spectrum::paper(), SpectrumParams::paper_positions())
+        .unwrap()
+        .bias;
+    // Whether the predictor had a tracked bin in its last line, after each
+    // of the frame's passes; `hold_after` passes then a hold and resume.
+    let tracked = |hold_after: Option<u32>| {
+        let mut fe = emulated(0.03, vb0, false);
+        let mut l = SampleLoop::<f32, N>::new(build(&p), vb0, config()).unwrap();
+        l.set_feedforward(true);
+        l.resume();
+        let mut seen = Vec::new();
+        let mut passes = 0;
+        for _ in 0..fe.scan().samples_per_frame() {
+            let r = l.tick(&mut fe, &mut NoDeadline);
+            if r.events.has(Events::PASS_START) {
+                passes += 1;
+                let noise = l
+                    .controller()
+                    .feedforward()
+                    .predictor_noise(l.state().feedforward());
+                seen.push(noise.unwrap().rms_innovation.is_some());
+                if Some(passes) == hold_after {
+                    l.hold();
+                    l.tick(&mut fe, &mut NoDeadline);
+                    assert!(matches!(l.mode(), Mode::SafeHold(_)));
+                    l.resume();
+                }
+            }
+        }
+        seen
+    };
+    let kept = tracked(None);
+    assert!(kept[3..].iter().all(|&t| t), "{kept:?}");
+    let restarted = tracked(Some(6));
+    // Turn 6 is the last before the hold; turn 7 updates a restarted
+    // predictor (a first line: nothing tracked); turn 8 tracks again.
+    assert_eq!(restarted[..6], kept[..6], "{restarted:?}");
+    assert!(!restarted[6] && restarted[7], "{restarted:?}");
+}
+
 // ---- on the real drivers, over a fake SPI bus ---------------------------
 
 /// An ADS8688 stand-in: answers every `MAN_Ch_n` frame with the code of
