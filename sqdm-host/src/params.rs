@@ -263,6 +263,35 @@ fn turn_bins<'de, D: Deserializer<'de>>(d: D) -> Result<u16, D::Error> {
     d.deserialize_u64(Bins)
 }
 
+/// `feedforward_source`: one of [`FEEDFORWARD_SOURCES`]' names, or `null`
+/// (as leaving it out: each law's own), with the names in the message for
+/// anything else (serde's own says "expected value" for a number).
+fn source_name<'de, D: Deserializer<'de>>(d: D) -> Result<Option<FeedforwardSource>, D::Error> {
+    struct Name;
+    impl serde::de::Visitor<'_> for Name {
+        type Value = Option<FeedforwardSource>;
+        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+            let names: Vec<&str> = FEEDFORWARD_SOURCES.iter().map(|(n, _)| *n).collect();
+            write!(
+                f,
+                "one of {} (or no feedforward_source: each law's own)",
+                names.join(", ")
+            )
+        }
+        fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<Self::Value, E> {
+            FEEDFORWARD_SOURCES
+                .iter()
+                .find(|(n, _)| *n == v)
+                .map(|(_, s)| Some(*s))
+                .ok_or_else(|| E::invalid_value(serde::de::Unexpected::Str(v), &self))
+        }
+        fn visit_unit<E: serde::de::Error>(self) -> Result<Self::Value, E> {
+            Ok(None)
+        }
+    }
+    d.deserialize_any(Name)
+}
+
 /// A full parameter set (`--params FILE` reads this as JSON; an unknown
 /// key anywhere is an error naming its position).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -277,7 +306,11 @@ pub struct ParamSet {
     /// Which earlier pass the feedforward uses; absent (`None`): each
     /// law's own ([`FeedbackParams::default_feedforward_source`]: the
     /// predictor for the tracker, the previous pass for ESC and STC).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "source_name"
+    )]
     pub feedforward_source: Option<FeedforwardSource>,
     /// Lines scanned before the feedforward contributes (procedure step
     /// 5; the loop engages it itself after `2·lines` passes).
@@ -592,5 +625,11 @@ mod tests {
         let given = text.replacen('{', "{\"feedforward_source\":\"previous_pass\",", 1);
         let read = ParamSet::from_json(f, &given).unwrap();
         assert_eq!(source(&read, "tracker"), FeedforwardSource::PreviousPass);
+        // `null` is as leaving it out.
+        let null = text.replacen('{', "{\"feedforward_source\":null,", 1);
+        assert_eq!(
+            ParamSet::from_json(f, &null).unwrap().feedforward_source,
+            None
+        );
     }
 }

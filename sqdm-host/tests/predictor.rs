@@ -47,13 +47,20 @@ fn bad_feedforward_sources_are_refused_before_any_work() {
     let dir = common::out_dir("predictor", "params");
     std::fs::create_dir_all(&dir).unwrap();
     let file = dir.join("bad.json");
-    std::fs::write(&file, "{\n  \"feedforward_source\": \"predictd\"\n}\n").unwrap();
     let f = file.to_str().unwrap();
-    fails_with_one_line(
-        &sqdm(&["simulate", "--params", f, "--out", o]),
-        1,
-        &["bad.json:2:", "predictd", "predicted"],
-    );
+    // A misspelt name, another case, a number, a list: each named with
+    // the choices (serde's own said "expected value" for a number).
+    for bad in ["\"predictd\"", "\"Predicted\"", "3", "[\"predicted\"]"] {
+        std::fs::write(&file, format!("{{\n  \"feedforward_source\": {bad}\n}}\n")).unwrap();
+        fails_with_one_line(
+            &sqdm(&["simulate", "--params", f, "--out", o]),
+            1,
+            &[
+                "bad.json:2:",
+                "previous_pass, same_direction, both_passes, predicted",
+            ],
+        );
+    }
     assert!(!out.exists(), "a refused run made {}", out.display());
     let _ = std::fs::remove_dir_all(&dir);
 }
