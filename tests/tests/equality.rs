@@ -10,11 +10,15 @@ use std::time::Duration;
 use sqdm_core::{Dip, PotentialReference};
 use sqdm_host::console::{potential, PotentialOptions};
 use sqdm_host::io::{write_npy, Map2};
-use sqdm_host::link::{
-    record, Client, EmulatedBoard, EmulatorConfig, LinkError, Pace, RecordOptions,
-};
+use sqdm_host::link::{Client, EmulatedBoard, EmulatorConfig, Pace};
 use sqdm_host::sim::run::{simulate, SimConfig};
 use sqdm_host::sim::sample::BuiltIn;
+
+mod common;
+use common::set_up_and_record;
+
+/// A recording's time limit (the scans here take seconds).
+const LIMIT: Duration = Duration::from_secs(300);
 
 fn same_bits(a: &Map2, b: &Map2, what: &str) {
     assert_eq!(a.shape(), b.shape(), "{what}");
@@ -25,34 +29,6 @@ fn same_bits(a: &Map2, b: &Map2, what: &str) {
         .filter(|(x, y)| x.to_bits() != y.to_bits())
         .count();
     assert_eq!(differ, 0, "{what}: {differ} pixels differ");
-}
-
-/// The board set up over the link with `params` (a SetParams), armed at
-/// its operating point, the feedforward on before the start, and `lines`
-/// lines after `lead_in_lines` recorded into `dir` from the start.
-fn set_up_and_record(
-    c: &mut Client,
-    params: sqdm_hal::protocol::BoardParams,
-    dir: &std::path::Path,
-    lines: u32,
-    lead_in_lines: u32,
-) -> sqdm_host::link::Recording {
-    c.set_params(params).unwrap();
-    c.arm(None).unwrap();
-    c.set_feedforward(true).unwrap();
-    record(
-        c,
-        &mut || Err(LinkError::Invalid("no reconnect in this test".into())),
-        &RecordOptions {
-            out: dir.to_path_buf(),
-            lines,
-            lead_in_lines,
-            decimation: 0,
-            limit: Duration::from_secs(300),
-            start: true,
-        },
-    )
-    .unwrap()
 }
 
 #[test]
@@ -89,7 +65,8 @@ fn a_recording_from_the_emulated_board_is_the_simulation() {
         // operating point, the feedforward on before the start.
         let setup = cfg.setup(dip, "tracker").unwrap();
         c.stop().unwrap();
-        let rec = set_up_and_record(&mut c, setup.board_params(), &dir, pixels as u32, 0);
+        let rec =
+            set_up_and_record(&mut c, setup.board_params(), &dir, pixels as u32, 0, LIMIT).unwrap();
         let s = sim.dips.iter().find(|d| d.dip == dip).unwrap();
         assert_eq!(rec.passes, 2 * pixels);
         same_bits(&rec.forward, &s.scan.maps.forward, "forward passes");
@@ -160,7 +137,7 @@ fn an_interleaved_recording_from_the_emulated_board_is_the_simulation() {
     let mut board = EmulatedBoard::start(emu.clone()).unwrap();
     let mut c = Client::connect(Box::new(board.connect_in_process())).unwrap();
     c.set_timeout(Duration::from_secs(2));
-    let rec = set_up_and_record(&mut c, emu.params, &dir, pixels as u32, 1);
+    let rec = set_up_and_record(&mut c, emu.params, &dir, pixels as u32, 1, LIMIT).unwrap();
     board.shutdown();
     // The lead-in's four passes fetched, and left out of the maps.
     assert_eq!(rec.passes, 4 * (pixels + 1));

@@ -10,11 +10,12 @@
 use std::time::Duration;
 
 use sqdm_core::{Dip, PotentialReference};
-use sqdm_host::link::{
-    record, Client, EmulatedBoard, EmulatorConfig, LinkError, Pace, RecordOptions,
-};
+use sqdm_host::link::{Client, EmulatedBoard, EmulatorConfig, LinkError, Pace};
 use sqdm_host::sim::run::{ScanOrder, SimConfig};
 use sqdm_host::sim::sample::BuiltIn;
+
+mod common;
+use common::set_up_and_record;
 
 /// Records `lines` lines with `told` lead-in lines from a board whose
 /// scanner makes `scanned`.
@@ -50,20 +51,13 @@ fn recorded(
     let mut board = EmulatedBoard::start(emu.clone()).unwrap();
     let mut c = Client::connect(Box::new(board.connect_in_process())).unwrap();
     c.set_timeout(Duration::from_secs(2));
-    c.set_params(emu.params).unwrap();
-    c.arm(None).unwrap();
-    c.set_feedforward(true).unwrap();
-    let r = record(
+    let r = set_up_and_record(
         &mut c,
-        &mut || Err(LinkError::Invalid("no reconnect in this test".into())),
-        &RecordOptions {
-            out: dir.clone(),
-            lines,
-            lead_in_lines: told,
-            decimation: 0,
-            limit: Duration::from_secs(120),
-            start: true,
-        },
+        emu.params,
+        &dir,
+        lines,
+        told,
+        Duration::from_secs(120),
     );
     board.shutdown();
     let _ = std::fs::remove_dir_all(&dir);
