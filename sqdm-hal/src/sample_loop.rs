@@ -1152,13 +1152,14 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
     pub fn resume(&mut self) -> Mode {
         let previous = self.mode;
         if !matches!(previous, Mode::Running | Mode::Switching) {
+            let held = matches!(previous, Mode::SafeHold(_));
             self.controller.clear_faults(&mut self.state);
+            if held {
+                self.controller.restart_prediction(&mut self.state);
+            }
             if let Some(p) = self.parked.as_mut() {
                 p.controller.clear_faults(&mut p.state);
-            }
-            if matches!(previous, Mode::SafeHold(_)) {
-                self.controller.restart_prediction(&mut self.state);
-                if let Some(p) = self.parked.as_mut() {
+                if held {
                     p.controller.restart_prediction(&mut p.state);
                 }
             }

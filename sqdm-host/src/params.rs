@@ -279,10 +279,8 @@ fn source_name<'de, D: Deserializer<'de>>(d: D) -> Result<Option<FeedforwardSour
             )
         }
         fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<Self::Value, E> {
-            FEEDFORWARD_SOURCES
-                .iter()
-                .find(|(n, _)| *n == v)
-                .map(|(_, s)| Some(*s))
+            feedforward_source_named(v)
+                .map(Some)
                 .ok_or_else(|| E::invalid_value(serde::de::Unexpected::Str(v), &self))
         }
         fn visit_unit<E: serde::de::Error>(self) -> Result<Self::Value, E> {
@@ -489,6 +487,14 @@ pub const FEEDFORWARD_SOURCES: [(&str, FeedforwardSource); 4] = [
     ("both_passes", FeedforwardSource::BothPasses),
     ("predicted", FeedforwardSource::Predicted),
 ];
+
+/// The source called `name` in [`FEEDFORWARD_SOURCES`].
+pub fn feedforward_source_named(name: &str) -> Option<FeedforwardSource> {
+    FEEDFORWARD_SOURCES
+        .iter()
+        .find(|(n, _)| *n == name)
+        .map(|&(_, source)| source)
+}
 
 /// The name of `source` in [`FEEDFORWARD_SOURCES`].
 pub fn feedforward_source_name(source: FeedforwardSource) -> &'static str {

@@ -172,10 +172,8 @@ impl SourceArg {
 impl std::str::FromStr for SourceArg {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        crate::params::FEEDFORWARD_SOURCES
-            .iter()
-            .find(|(name, _)| *name == s)
-            .map(|&(_, source)| Self(source))
+        crate::params::feedforward_source_named(s)
+            .map(Self)
             .ok_or_else(|| format!("{s:?}: use {}", Self::NAMES.join(", ")))
     }
 }

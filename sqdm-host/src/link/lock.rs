@@ -817,8 +817,9 @@ fn engage(
 
 /// Where a relock sweeps, in dip widths from the last good bias: windows
 /// of ±10 widths, nearest first, each overlapping the next by half, so a
-/// dip up to 40 widths off is at most 5 widths from some window's centre
-/// (at a window's edge the local fit misses it).
+/// dip up to 35 widths off is at most 5 widths from some window's centre
+/// (at a window's edge the local fit misses it; up to 40 widths off it
+/// is still inside the last window).
 pub const RELOCK_WINDOWS: [f32; 7] = [0.0, 10.0, -10.0, 20.0, -20.0, 30.0, -30.0];
 
 /// What a [`relock`] did.

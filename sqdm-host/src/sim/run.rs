@@ -346,12 +346,10 @@ impl SimConfig {
             .iter()
             .flat_map(|&dip| self.laws.iter().map(move |&law| (dip, law)))
             .filter_map(|(dip, law)| {
-                let feedback = self
+                let c = self
                     .params
-                    .dip(dip)
-                    .resolve(law, dip, self.ts as f32)
-                    .ok()?;
-                Some(self.params.feedforward(&feedback, length, bins))
+                    .controller(dip, law, self.ts as f32, length, bins);
+                Some(c.ok()?.feedforward)
             })
             .max_by_key(|ff| ff.turn_samples())
         else {
