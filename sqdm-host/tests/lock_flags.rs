@@ -63,6 +63,29 @@ fn bad_lock_flags_are_refused_before_the_port_is_opened() {
             &["--pass-time", "unit"],
         ),
         (&[], &["--dip"]),
+        (
+            &["--dip", "neg", "--feedforward-source", "predict"],
+            &[
+                "--feedforward-source",
+                "previous_pass, same_direction, both_passes, predicted",
+            ],
+        ),
+        (
+            &["--dip", "neg", "--feedforward-source", ""],
+            &["--feedforward-source"],
+        ),
+        // A source for a feedforward that stays off would be ignored.
+        (
+            &[
+                "--dip",
+                "neg",
+                "--ff-after",
+                "0",
+                "--feedforward-source",
+                "predicted",
+            ],
+            &["--feedforward-source", "--ff-after 0"],
+        ),
     ] {
         let mut full = vec!["ctl", "--port", port, "lock"];
         full.extend_from_slice(args);

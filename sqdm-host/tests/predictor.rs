@@ -69,32 +69,38 @@ fn bad_feedforward_sources_are_refused_before_any_work() {
 fn the_predictor_on_a_law_without_an_on_point_bias_is_warned_about() {
     let out = common::out_dir("predictor", "warned");
     let o = out.to_str().unwrap();
-    let run = |laws: &str| {
-        let r = sqdm(&[
-            "simulate",
-            "--pixels",
-            "8",
-            "--scan-time",
-            "10min",
-            "--dip",
-            "neg",
-            "--controller",
-            laws,
-            "--feedforward-source",
-            "predicted",
-            "--out",
-            o,
-        ]);
+    // `source`: the flag's or the parameter file's arguments.
+    let run = |laws: &str, source: [&str; 2]| {
+        let mut args = vec!["simulate", "--pixels", "8", "--scan-time", "10min"];
+        args.extend(["--dip", "neg", "--controller", laws, "--out", o]);
+        args.extend(source);
+        let r = sqdm(&args);
         let _ = std::fs::remove_dir_all(&out);
         assert!(r.status.success(), "{r:?}");
         String::from_utf8_lossy(&r.stderr).into_owned()
     };
-    let warned = run("esc,tracker");
+    let flag = ["--feedforward-source", "predicted"];
+    let warned = run("esc,tracker", flag);
     assert!(
         warned.contains("warning: --feedforward-source predicted: esc tells no on-point bias"),
         "{warned}"
     );
-    assert!(!run("tracker").contains("warning"));
+    assert!(!run("tracker", flag).contains("warning"));
+    // The same source from a parameter file: the warning names the file's
+    // key, not a flag the user never typed.
+    let dir = common::out_dir("predictor", "warned-params");
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("predicted.json");
+    let mut params = sqdm_host::params::ParamSet::paper();
+    params.feedforward_source = Some(FeedforwardSource::Predicted);
+    std::fs::write(&file, serde_json::to_string_pretty(&params).unwrap()).unwrap();
+    let warned = run("esc", ["--params", file.to_str().unwrap()]);
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(
+        warned.contains("predicted.json: \"feedforward_source\": \"predicted\": esc tells no"),
+        "{warned}"
+    );
+    assert!(!warned.contains("--feedforward-source"), "{warned}");
     // `sqdm pil` warns the same way before it starts QEMU (here a missing
     // ELF then fails the run).
     let pil = |law: &str| {

@@ -54,6 +54,7 @@ fn a_drifting_sample_shifts_the_second_recording_by_the_drift() {
             span: None,
             bandwidth: None,
             ff_after: 1,
+            feedforward_source: None,
             pass_time: None,
             reuse_model: false,
             no_start: false,

@@ -28,6 +28,7 @@ fn lock_cmd(dip: Dip, hold: Option<(&Path, u32)>) -> CtlCommand {
         span: None,
         bandwidth: None,
         ff_after: 1,
+        feedforward_source: None,
         pass_time: Some(18.0),
         reuse_model: false,
         no_start: false,
@@ -215,6 +216,65 @@ fn refusals_push_nothing_and_say_why() {
         .contains("stop it first"));
 }
 
+/// The feedforward source a lock leaves on the board, as `simulate` and
+/// `BoardParams::new` choose it: a board switched to the tracker from ESC
+/// (whose own source is the previous pass) gets the tracker's own, the
+/// predictor; a board already on the tracker keeps the source chosen for
+/// it; `--feedforward-source` wins over both.
+#[test]
+fn a_lock_gives_the_tracker_its_own_feedforward_source_unless_one_was_chosen() {
+    use sqdm_core::{FeedbackParams, FeedforwardSource};
+    use sqdm_host::cli::SourceArg;
+    let cfg = EmulatorConfig::small(BuiltIn::Flat, 20, 1.0, Pace::Fast).unwrap();
+    let (_b, mut c) = board(cfg);
+    let lock = |c: &mut Client, source: Option<FeedforwardSource>| {
+        let mut cmd = lock_cmd(Dip::Negative, None);
+        if let CtlCommand::Lock {
+            feedforward_source,
+            no_start,
+            ..
+        } = &mut cmd
+        {
+            *feedforward_source = source.map(SourceArg);
+            *no_start = true;
+        }
+        let (v, code) = run_lock(c, &cmd);
+        assert_eq!(code, 0, "{v:#}");
+        let on_board = c.get_params().unwrap().controller.feedforward.source;
+        (
+            v["feedforward_source"].as_str().unwrap().to_string(),
+            on_board,
+        )
+    };
+    // Armed with ESC and its own previous pass.
+    let mut p = c.get_params().unwrap();
+    p.controller.feedback =
+        FeedbackParams::default_for("esc", Dip::Negative, p.controller.ts).unwrap();
+    p.controller.feedforward.source = FeedforwardSource::PreviousPass;
+    c.set_params(p).unwrap();
+    c.arm(None).unwrap();
+    let (said, on_board) = lock(&mut c, None);
+    assert_eq!(
+        (said.as_str(), on_board),
+        ("predicted", FeedforwardSource::Predicted)
+    );
+    // On the tracker with a source chosen for it: kept.
+    let mut p = c.get_params().unwrap();
+    p.controller.feedforward.source = FeedforwardSource::SameDirection;
+    c.set_params(p).unwrap();
+    let (said, on_board) = lock(&mut c, None);
+    assert_eq!(
+        (said.as_str(), on_board),
+        ("same_direction", FeedforwardSource::SameDirection)
+    );
+    // The flag wins.
+    let (said, on_board) = lock(&mut c, Some(FeedforwardSource::PreviousPass));
+    assert_eq!(
+        (said.as_str(), on_board),
+        ("previous_pass", FeedforwardSource::PreviousPass)
+    );
+}
+
 /// A jump of 10 widths (the search reaches 6): the board reports the dip
 /// lost and holds, the scan pauses, `lock --hold` relocks around the last
 /// good bias and resumes; the recording completes and marks the line.
@@ -389,6 +449,7 @@ fn an_interleaved_lock_scans_both_dips_in_one_frame() {
         span: None,
         bandwidth: None,
         ff_after: 1,
+        feedforward_source: None,
         pass_time: Some(18.0),
         reuse_model: false,
         no_start: true,

@@ -17,7 +17,7 @@ use sqdm_core::{Dip, FeedbackParams, PotentialReference};
 use sqdm_hal::protocol::SweepRequest;
 
 use super::simulate::OnOff;
-use super::{choice, parse_duration};
+use super::{choice, parse_duration, SourceArg};
 use crate::console::{potential_with, PotentialOptions};
 use crate::io::write_npy;
 use crate::link::record::record_supervised;
@@ -475,6 +475,12 @@ pub enum CtlCommand {
         /// Image lines after which the feedforward engages (0: off).
         #[arg(long, default_value_t = 1, allow_negative_numbers = true)]
         ff_after: u16,
+        /// Which earlier passes the feedforward predicts from:
+        /// previous_pass, same_direction, both_passes or predicted
+        /// [default: the board's own if it already runs the tracker, else
+        /// the tracker's own, predicted].
+        #[arg(long, value_parser = choice::<SourceArg>(&SourceArg::NAMES))]
+        feedforward_source: Option<SourceArg>,
         /// The scan's time per pass (e.g. 18s): the advisor then predicts
         /// the noise-limited error of an image pixel (1 ms … 1 h).
         #[arg(long, value_parser = parse_pass_time)]
@@ -585,6 +591,17 @@ fn warn_of_blind_predictor(p: &sqdm_hal::protocol::BoardParams, answer: &mut ser
 
 /// Runs `sqdm ctl`.
 pub fn run_ctl(a: CtlArgs) -> ExitCode {
+    if let CtlCommand::Lock {
+        ff_after: 0,
+        feedforward_source: Some(_),
+        ..
+    } = &a.command
+    {
+        // A source for a feedforward that stays off would be ignored; a
+        // command line error (exit 4), before the port is opened.
+        super::error(&"--feedforward-source: the feedforward is off (--ff-after 0): drop one");
+        return ExitCode::from(4);
+    }
     if let CtlCommand::Lock { .. } = &a.command {
         let (v, code) = match a.port.connect() {
             Ok(mut c) => run_lock(&mut c, &a.command),
@@ -784,6 +801,7 @@ pub fn run_lock(c: &mut Client, command: &CtlCommand) -> (serde_json::Value, u8)
         span,
         bandwidth,
         ff_after,
+        feedforward_source,
         pass_time,
         reuse_model,
         no_start,
@@ -803,6 +821,7 @@ pub fn run_lock(c: &mut Client, command: &CtlCommand) -> (serde_json::Value, u8)
         span: *span,
         bandwidth: *bandwidth,
         ff_after_lines: *ff_after,
+        feedforward_source: feedforward_source.map(|SourceArg(s)| s),
         // With --hold the recorder starts the loop, so no pass runs before
         // it listens (at --pace fast the board outruns a late recorder).
         start: !*no_start && !*hold,

@@ -294,6 +294,9 @@ impl Console {
             span: None,
             bandwidth: None,
             ff_after_lines: 1,
+            // The board's source if it runs the tracker (the list edits
+            // it), else the tracker's own.
+            feedforward_source: None,
             start: true,
             hold_when_lost: false,
             pass_time: None,

@@ -31,7 +31,8 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 use sqdm_core::{
-    Dip, DipPositions, FeedbackParams, Spectrum, SpectrumModel, SpectrumParams, TrackerParams,
+    Dip, DipPositions, FeedbackParams, FeedforwardSource, Spectrum, SpectrumModel, SpectrumParams,
+    TrackerParams,
 };
 use sqdm_hal::protocol::{BoardParams, Interleave, SweepRequest, SweepState};
 
@@ -55,6 +56,12 @@ pub struct LockOptions {
     pub bandwidth: Option<f32>,
     /// Image lines after which the feedforward engages (0: off).
     pub ff_after_lines: u16,
+    /// Which earlier passes the feedforward predicts from. `None`: the
+    /// board's own source if it already runs the tracker (a choice made
+    /// for it is kept), else the tracker's own
+    /// (`FeedbackParams::default_feedforward_source`: the predictor), as
+    /// `sqdm simulate` and `BoardParams::new` give it.
+    pub feedforward_source: Option<FeedforwardSource>,
     /// Start the loop after arming.
     pub start: bool,
     /// The tracker holds when its search for a lost dip is over
@@ -179,6 +186,9 @@ pub struct LockReport {
     pub started: bool,
     /// Image lines after which the feedforward engages (0: off).
     pub ff_after_lines: u16,
+    /// Which earlier passes the feedforward predicts from (its
+    /// parameter-file name).
+    pub feedforward_source: &'static str,
     /// The sweeps made.
     pub sweeps: Vec<SweepMade>,
     /// What the pushed parameters were predicted to do before engaging
@@ -557,7 +567,8 @@ fn dip_fit(fit: &SpectrumFit, dip: Dip) -> DipFit {
     }
 }
 
-/// The board parameters of the tracker on the fitted model.
+/// The board parameters of the tracker on the fitted model (`source`:
+/// see [`LockOptions::feedforward_source`]).
 fn tracked(
     p: &BoardParams,
     dip: Dip,
@@ -565,16 +576,22 @@ fn tracked(
     pll: &PllFit,
     tracker: TrackerParams,
     ff_after_lines: u16,
-    hold_when_lost: bool,
+    source: Option<FeedforwardSource>,
 ) -> Result<(BoardParams, f32), LockError> {
-    let tracker = TrackerParams {
+    let tracker = FeedbackParams::Tracker(TrackerParams {
         pll_omega: pll.omega as f32,
-        hold_when_lost,
         ..tracker
-    };
+    });
     let mut params = *p;
+    // A board switched to the tracker from another law gets the tracker's
+    // own source: the other law's (the previous pass for ESC and STC) is
+    // not a choice made for the tracker.
+    params.controller.feedforward.source = source.unwrap_or(match p.controller.feedback {
+        FeedbackParams::Tracker(_) => p.controller.feedforward.source,
+        _ => tracker.default_feedforward_source(),
+    });
     params.controller.dip = dip;
-    params.controller.feedback = FeedbackParams::Tracker(tracker);
+    params.controller.feedback = tracker;
     params.controller.feedforward.engage_after_passes = ff_after_lines.saturating_mul(2);
     params.model = model;
     let op = params
@@ -739,6 +756,10 @@ fn engage(
     sweeps: Vec<SweepMade>,
     started: Instant,
 ) -> Result<LockReport, LockError> {
+    let held = |tracker| TrackerParams {
+        hold_when_lost: o.hold_when_lost,
+        ..tracker
+    };
     // Each dip on its own model: its local fit's background and dip, the
     // other dip as the first dip's model has it.
     let (mut params, op) = tracked(
@@ -746,9 +767,9 @@ fn engage(
         o.dip,
         model,
         &pll,
-        tracker,
+        held(tracker),
         o.ff_after_lines,
-        o.hold_when_lost,
+        o.feedforward_source,
     )?;
     // One dip, unless this lock is interleaved (whatever the board had).
     params.interleave = None;
@@ -761,9 +782,9 @@ fn engage(
             dip,
             *model_b,
             &pll,
-            tracker,
+            held(tracker),
             o.ff_after_lines,
-            o.hold_when_lost,
+            o.feedforward_source,
         )?;
         let settle_s = (10.0 / pll.omega) as f32;
         let l = params.controller.limits;
@@ -807,6 +828,9 @@ fn engage(
         adaptive: tracker.adaptive,
         started: o.start,
         ff_after_lines: o.ff_after_lines,
+        feedforward_source: crate::params::feedforward_source_name(
+            params.controller.feedforward.source,
+        ),
         sweeps,
         advice,
         seconds: started.elapsed().as_secs_f64(),
@@ -915,14 +939,23 @@ pub fn relock(
     }
     let model = model_of(&fit, None, dip);
     let ff_lines = params.controller.feedforward.engage_after_passes / 2;
-    // The tracker as it ran (another law: the default tracker).
-    let (tracker, hold_when_lost) = match params.controller.feedback {
-        FeedbackParams::Tracker(t) => (t, t.hold_when_lost),
-        _ => (TrackerParams::adaptive(dip, params.controller.ts), false),
+    // The tracker as it ran, its hold included (another law: the default
+    // tracker, which does not hold).
+    let tracker = match params.controller.feedback {
+        FeedbackParams::Tracker(t) => t,
+        _ => TrackerParams {
+            hold_when_lost: false,
+            ..TrackerParams::adaptive(dip, params.controller.ts)
+        },
     };
     // Keep the model's other dip: only the tracked one moved.
     let merged = with_dip_of(params.model, &model, dip);
-    let (relocked, op) = tracked(params, dip, merged, pll, tracker, ff_lines, hold_when_lost)?;
+    let (relocked, op) = tracked(
+        params, dip, merged, pll, tracker, ff_lines,
+        // A relock keeps the source the lock gave (the board runs the
+        // tracker).
+        None,
+    )?;
     let new_params = match (original.interleave, second_lost) {
         (Some(i), true) => BoardParams {
             interleave: Some(Interleave {
