@@ -5,9 +5,11 @@
 #   1. cargo build --release             -> flash/RAM sizes via llvm-size
 #   2. run on QEMU                        -> must PASS (exit 0): the emulated raster
 #                                            scan's image is within the self-check bounds
-#   2b. --features predicted-feedforward  -> must PASS: the multi-line predictor as the
-#                                            feedforward, its pass turn within the sample
-#                                            period (the an385 spreads it, 16 bins per sample)
+#      (the tracker's own feedforward, the multi-line predictor: its pass turn within
+#      the sample period; the an385 spreads it, 16 bins per sample)
+#   2b. --features previous-pass-feedforward -> must PASS: the previous pass as the
+#                                            feedforward (the tracker's default before
+#                                            the predictor; figures comparable with it)
 #   3. --features broken-params           -> must FAIL (exit 1): the tracker's PLL model
 #                                            40x too slow, the loop is unstable, loses the
 #                                            dip, the image check fails
@@ -123,7 +125,7 @@ run_variant() { # board features expect(pass|fail|hang) [must-contain] [timeout]
 
 for b in "${boards[@]}"; do
   run_variant "$b" "" pass "SELF-CHECK PASS"
-  run_variant "$b" predicted-feedforward pass "SELF-CHECK PASS"
+  run_variant "$b" previous-pass-feedforward pass "SELF-CHECK PASS"
   run_variant "$b" broken-params fail "vb_rms: true"
   run_variant "$b" broken-sign fail "controller parameters rejected"
   run_variant "$b" force-panic fail "deliberate panic"

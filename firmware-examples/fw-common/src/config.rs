@@ -30,17 +30,20 @@ pub const DIP: Dip = Dip::Negative;
 pub const FF_BINS: usize = MAP_COLUMNS;
 /// Moving-mean window of the feedforward smoother, bins (odd).
 pub const FF_WINDOW: u16 = 5;
-/// Where the feedforward predicts from: the previous pass, or with the
-/// `predicted-feedforward` feature the multi-line predictor. The host's
-/// default for the tracker is the predictor
-/// (`FeedbackParams::default_feedforward_source`); these self-check images
-/// keep the previous pass as their default so that their figures compare
-/// with the earlier ones, and `run-qemu.sh` runs both.
-pub const FF_SOURCE: FeedforwardSource = if cfg!(feature = "predicted-feedforward") {
-    FeedforwardSource::Predicted
-} else {
-    FeedforwardSource::PreviousPass
-};
+/// Where the feedforward predicts from: the law's own source, as the host
+/// and sqdm-hal's `BoardParams::new` choose it
+/// (`FeedbackParams::default_feedforward_source`: the multi-line predictor
+/// for the tracker); with the `previous-pass-feedforward` feature the
+/// previous pass, the tracker's default before the predictor, so its
+/// instruction counts and figures stay comparable (`run-qemu.sh` runs
+/// both).
+pub fn feedforward_source(feedback: &FeedbackParams) -> FeedforwardSource {
+    if cfg!(feature = "previous-pass-feedforward") {
+        FeedforwardSource::PreviousPass
+    } else {
+        feedback.default_feedforward_source()
+    }
+}
 /// The ARMv6-M image's `FeedforwardParams::turn_bins_per_sample`: its
 /// `Fx` pass turn does 64-bit soft divisions and products, about 2.2 k
 /// instructions per bin, twice that with the multi-line predictor, so the
@@ -92,7 +95,8 @@ pub enum Variant {
     /// The tracker for the negative dip at its defaults
     /// (`FeedbackParams::default_for("tracker", DIP, TS)`: steepest point,
     /// adaptive λ = 8 … 32 s⁻¹, ω_PLL = 10 s⁻¹), feedforward one bin per map cell from
-    /// the previous pass, engaging after the first line.
+    /// the tracker's own source (the multi-line predictor; see
+    /// [`feedforward_source`]), engaging after the first line.
     Nominal,
     /// The tracker told that the PLL bandwidth is ω_PLL = 0.25 s⁻¹
     /// ([`BROKEN_PLL_OMEGA`], the plant's is 10 s⁻¹), closed-loop bandwidth
@@ -164,12 +168,13 @@ pub fn controller_params(variant: Variant) -> ControllerParams {
             ..nominal
         },
     };
+    let feedback = FeedbackParams::Tracker(tracker);
     ControllerParams {
         ts: TS,
         dip: DIP,
-        feedback: FeedbackParams::Tracker(tracker),
+        feedback,
         feedforward: FeedforwardParams {
-            source: FF_SOURCE,
+            source: feedforward_source(&feedback),
             ..FeedforwardParams::per_pixel(LINE_ANGSTROM, FF_BINS as u16, FF_WINDOW)
         },
         limits: LimitParams {

@@ -75,14 +75,18 @@ pub struct Bounds {
 /// The error is mostly Δf noise through the loop (the tracker's
 /// proportional gain λ/(S·ω_PLL) ≈ 0.047 V/Hz puts the 0.03 Hz noise on
 /// Vb as ≈ 1.4 mV per sample, averaged over the 100 samples of a pixel)
-/// plus the lag where the dip moves fastest, which the feedforward from
-/// the previous pass mostly removes. Measured on the host
-/// (`cargo test -p fw-common --release -- --nocapture`): 0.0981 mV RMS /
-/// 0.403 mV max (`f32`), 0.0981 / 0.402 mV (`Fx`); the QEMU images' figures
-/// are in the README. The bounds leave ≈ 1.5× margin and fail when the
-/// feedforward never engages (0.247 / 0.654 mV), when the bandwidth is 4×
-/// too low (λ = 5 s⁻¹: 0.235 / 0.654 mV), and by far when the loop is
-/// unstable (`Variant::PllModelTooSlow`: ≈ 1.7 V RMS, the loop leaves the
+/// plus the lag where the dip moves fastest, which the feedforward mostly
+/// removes. Measured on the host (`cargo test -p fw-common --release --
+/// --nocapture`), with the tracker's own feedforward, the multi-line
+/// predictor: 0.1282 mV RMS / 0.448 mV max (`f32`), 0.1283 / 0.448 mV
+/// (`Fx`); with `--features previous-pass-feedforward` 0.1210 / 0.434 mV
+/// (on this 16-line scan the predictor has few lines to learn from; the
+/// host's full scans are where it wins). The QEMU images' figures are in
+/// the README. The bounds leave 1.17× margin (1.24× with the previous
+/// pass) and fail when the feedforward never engages (0.330 / 0.788 mV),
+/// when the bandwidth is 4× too low (λ = 5 s⁻¹: 0.245 / 0.671 mV), and by
+/// far when the loop is unstable (`Variant::PllModelTooSlow`: ≈ 1.7 V
+/// RMS, the loop leaves the
 /// dip). Both are a small fraction of the dip width w⁻ = 22 mV.
 pub const BOUNDS: Bounds = Bounds {
     vb_rms: 0.15e-3,
