@@ -108,15 +108,17 @@ fn lock_finds_both_dips_from_ten_widths_away_and_the_scan_scores_65_db() {
         assert_eq!(v["recording"]["lines"], 20);
         assert_eq!(v["relocks"].as_array().unwrap().len(), 0, "{v:#}");
         // The advisor: the adaptive tracker's slowest pole lies between
-        // 1.12·λ of its minimum (8 s⁻¹) and of its maximum (32 s⁻¹), near
-        // the minimum's for a 1 mV step (0.05 widths, against the full
-        // bandwidth at 0.1); 10 % below it for the sampled loop's delay.
-        // Its pixel noise is checked against the recorded image below.
+        // 1.12·λ of its minimum (sqdm-core's default) and of its maximum
+        // (32 s⁻¹), near the minimum's for a 1 mV step (0.05 widths,
+        // against the full bandwidth at 0.1); 10 % below it for the
+        // sampled loop's delay. Its pixel noise is checked against the
+        // recorded image below.
         let a = &v["advice"];
         let bw = a["bandwidth_s"].as_f64().unwrap();
-        assert_eq!(v["adaptive"]["bandwidth_min"], 8.0, "{v:#}");
+        let lambda_min = f64::from(sqdm_core::AdaptiveBandwidth::DEFAULT.bandwidth_min);
+        assert_eq!(v["adaptive"]["bandwidth_min"], lambda_min, "{v:#}");
         assert!(
-            bw > 0.9 * 1.12 * 8.0 && bw < 1.12 * 32.0,
+            bw > 0.9 * 1.12 * lambda_min && bw < 1.12 * 32.0,
             "predicted bandwidth {bw}"
         );
         let pixel = a["pixel_noise_rms_v"].as_f64().unwrap();
