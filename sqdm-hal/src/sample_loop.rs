@@ -428,6 +428,14 @@ pub struct Counters {
     pub swaps: u32,
     /// Dip switches of an interleaved scan.
     pub dip_switches: u32,
+    /// Pass turns still spread over samples when the next pass began
+    /// (`FeedforwardParams::turn_bins_per_sample` too small for the
+    /// scanner's pass): that pass's first sample did the rest at once,
+    /// the long sample the budget was meant to avoid. A board does not
+    /// know its scanner's pass ahead (`sqdm simulate` and `sqdm pil`
+    /// refuse such a budget before they start); this says it happened.
+    /// Added in protocol version 9.
+    pub late_turns: u32,
 }
 
 /// Marks the path that calls it as rarely taken (the branch layout and
@@ -975,6 +983,9 @@ impl<T: Real, const N: usize> SampleLoop<T, N> {
     #[inline(never)]
     fn pass_started(&mut self, start: PassStart) -> bool {
         let switched = self.parked.is_some() && self.follow_passes(start);
+        if self.state.feedforward().turn_pending() {
+            bump(&mut self.counters.late_turns);
+        }
         self.controller.begin_pass(&mut self.state, start.direction);
         bump(&mut self.counters.passes);
         switched

@@ -211,7 +211,7 @@ fn a_request_split_into_single_bytes_is_answered_once() {
         panic!("no identity")
     };
     assert_eq!((id.magic, id.protocol), (MAGIC, PROTOCOL_VERSION));
-    assert_eq!(id.protocol, 8);
+    assert_eq!(id.protocol, 9);
     assert_eq!(
         rig.ask(Request::Ping { nonce: 77 }),
         Response::Pong { nonce: 77 }

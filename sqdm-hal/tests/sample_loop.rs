@@ -746,7 +746,12 @@ fn turns_start_passes_in_the_right_direction() {
 
 fn emulated(noise: f32, vb0: f32, quantised: bool) -> PlantFrontEnd<ConstantMap> {
     // 8 lines of 16 pixels over 100 Å, 2 s per pass: 32 s, 6400 samples.
-    let scan = ScanGenerator::new(ScanParams::new(100.0, 16, 8, 2.0), TS).unwrap();
+    emulated_at(2.0, noise, vb0, quantised)
+}
+
+/// [`emulated`] with `pass_s` seconds per pass.
+fn emulated_at(pass_s: f32, noise: f32, vb0: f32, quantised: bool) -> PlantFrontEnd<ConstantMap> {
+    let scan = ScanGenerator::new(ScanParams::new(100.0, 16, 8, pass_s), TS).unwrap();
     let plant = PlantParams {
         noise_sigma: noise,
         ..PlantParams::paper()
@@ -956,6 +961,53 @@ fn a_resume_from_a_hold_restarts_the_predictor() {
     // predictor (a first line: nothing tracked); turn 8 tracks again.
     assert_eq!(restarted[..6], kept[..6], "{restarted:?}");
     assert!(!restarted[6] && restarted[7], "{restarted:?}");
+}
+
+/// A pass turn spread over more samples than the scanner's pass has
+/// (`FeedforwardParams::turn_samples` against the pass's samples, the
+/// independent rule) is finished at once by the next pass's first sample,
+/// and the board counts it (`Counters::late_turns`): of the 16 pass
+/// starts, the first ends no pass and the second begins the first turn,
+/// so 14 find one pending; the last turn no pass follows. A budget within
+/// the pass, or a turn at once, counts none.
+#[test]
+fn turns_longer_than_the_pass_are_counted_late() {
+    // 80 ms per pass (the scan's shortest): 16 samples; 20 bins.
+    let pass_s = 0.08;
+    for source in [
+        sqdm_core::FeedforwardSource::PreviousPass,
+        sqdm_core::FeedforwardSource::Predicted,
+    ] {
+        for budget in [0u16, 1, 8] {
+            let mut p = params(
+                FeedbackParams::Tracker(sqdm_core::TrackerParams::adaptive(Dip::Negative, TS)),
+                limits(-1.4, -1.2),
+            );
+            p.feedforward.source = source;
+            p.feedforward.turn_bins_per_sample = budget;
+            let vb0 = p
+                .operating_point(&Spectrum::paper(), SpectrumParams::paper_positions())
+                .unwrap()
+                .bias;
+            let mut fe = emulated_at(pass_s, 0.0, vb0, false);
+            let per_pass = fe.scan().samples_per_pass();
+            let mut l = SampleLoop::<f32, N>::new(build(&p), vb0, config()).unwrap();
+            l.set_feedforward(true);
+            l.resume();
+            for _ in 0..fe.scan().samples_per_frame() {
+                l.tick(&mut fe, &mut NoDeadline);
+            }
+            let c = l.counters();
+            assert_eq!(c.passes, 16, "{source:?} {budget}");
+            let late = p.feedforward.turn_samples() > per_pass;
+            assert_eq!(late, budget == 1, "{source:?} {budget}: the cases as meant");
+            let expected = if late { c.passes - 2 } else { 0 };
+            assert_eq!(
+                c.late_turns, expected,
+                "{source:?}, {budget} bins per sample"
+            );
+        }
+    }
 }
 
 // ---- on the real drivers, over a fake SPI bus ---------------------------

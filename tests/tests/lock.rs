@@ -106,6 +106,8 @@ fn lock_finds_both_dips_from_ten_widths_away_and_the_scan_scores_65_db() {
             "{dip:?}: ω_PLL {measured} against {omega}"
         );
         assert_eq!(v["recording"]["lines"], 20);
+        // The turn at once (budget 0) is never late.
+        assert_eq!(v["recording"]["late_turns"], 0, "{v:#}");
         assert_eq!(v["relocks"].as_array().unwrap().len(), 0, "{v:#}");
         // The advisor: the adaptive tracker's slowest pole lies between
         // 1.12·λ of its minimum (sqdm-core's default) and of its maximum

@@ -24,7 +24,7 @@
 use crc::{Crc, CRC_16_IBM_SDLC};
 
 /// The protocol version carried by every frame.
-pub const PROTOCOL_VERSION: u8 = 8;
+pub const PROTOCOL_VERSION: u8 = 9;
 /// Header bytes before the payload: version, channel, seq (2).
 pub const HEADER_LEN: usize = 4;
 /// CRC bytes after the payload.

@@ -1032,6 +1032,7 @@ mod tests {
             holds: u32::MAX,
             swaps: u32::MAX,
             dip_switches: u32::MAX,
+            late_turns: u32::MAX,
         };
         let link = LinkCounters {
             requests: u32::MAX,

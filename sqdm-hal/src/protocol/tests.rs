@@ -602,11 +602,20 @@ fn older_hosts_get_the_typed_version_mismatch() {
     // a version-4 frame (before the tracker's `adaptive` bandwidth) and a
     // version-5 frame (before the interleaved scan: `BoardParams::
     // interleave`, `BoardStatus::dip`, `Mode::Switching`) and a
-    // version-7 frame (before `BoardStatus::predictor`): their payloads
-    // would be misread, so the board answers with the typed error and
-    // changes nothing.
+    // version-7 frame (before `BoardStatus::predictor`) and a version-8
+    // frame (before `Counters::late_turns`): their payloads would be
+    // misread, so the board answers with the typed error and changes
+    // nothing.
     let mut b = TestBoard::new();
-    for (seq, version) in [(9u16, 1u8), (10, 2), (11, 3), (12, 4), (13, 5), (14, 7)] {
+    for (seq, version) in [
+        (9u16, 1u8),
+        (10, 2),
+        (11, 3),
+        (12, 4),
+        (13, 5),
+        (14, 7),
+        (15, 8),
+    ] {
         let mut w = [0u8; MAX_WIRE];
         let n = encode_message(
             Header {
@@ -632,8 +641,8 @@ fn older_hosts_get_the_typed_version_mismatch() {
             })
         );
     }
-    assert_eq!(PROTOCOL_VERSION, 8);
-    assert_eq!(b.handler.link_counters().version_mismatch, 6);
+    assert_eq!(PROTOCOL_VERSION, 9);
+    assert_eq!(b.handler.link_counters().version_mismatch, 7);
 }
 
 #[test]
@@ -780,8 +789,9 @@ fn unknown_version_and_corrupt_frames_are_typed_or_counted() {
         postcard::from_bytes::<Response>(&f[0].1).unwrap(),
         Response::Error(WireError::UnknownRequest)
     );
-    // Another protocol version: answered with the seq.
-    let body = [9u8, 1, 5, 0, 0, 7];
+    // Another protocol version (a newer one): answered with the seq.
+    let newer = PROTOCOL_VERSION + 1;
+    let body = [newer, 1, 5, 0, 0, 7];
     let mut raw = body.to_vec();
     raw.extend_from_slice(&crc16(&body).to_le_bytes());
     let mut enc = [0u8; 32];
@@ -796,7 +806,7 @@ fn unknown_version_and_corrupt_frames_are_typed_or_counted() {
         postcard::from_bytes::<Response>(&f[0].1).unwrap(),
         Response::Error(WireError::VersionMismatch {
             board: PROTOCOL_VERSION,
-            host: 9
+            host: newer
         })
     );
     // Wrong CRC, oversize, a response-channel frame: counted, not answered.

@@ -753,6 +753,7 @@ pub fn ctl(c: &mut Client, command: &CtlCommand) -> Result<serde_json::Value, Li
                 "telemetry_samples": rec.telemetry.len(),
                 "telemetry_dropped": rec.telemetry_dropped,
                 "reconnects": rec.reconnects,
+                "late_turns": rec.late_turns,
                 "files": rec.files,
                 "image_range_v": rec.image.finite_range(),
                 "affected_lines": rec.affected_lines,
@@ -944,6 +945,7 @@ pub fn run_lock(c: &mut Client, command: &CtlCommand) -> (serde_json::Value, u8)
                 "affected_lines": rec.affected_lines,
                 "files": rec.files,
                 "reconnects": rec.reconnects,
+                "late_turns": rec.late_turns,
             }),
         );
     }

@@ -493,8 +493,8 @@ impl Console {
                 ))
             });
             let line2 = format!(
-                " faults {faults}  holds {}  Δf err {}  bias err {}  overruns {}{tick}  | link: req {} crc {} framing {} oversize {} unknown {}  telemetry {:.0}/s dropped {}",
-                c.holds, c.delta_f_errors + c.delta_f_saturations, c.bias_errors + c.bias_refusals, c.overruns,
+                " faults {faults}  holds {}  Δf err {}  bias err {}  overruns {}  late turns {}{tick}  | link: req {} crc {} framing {} oversize {} unknown {}  telemetry {:.0}/s dropped {}",
+                c.holds, c.delta_f_errors + c.delta_f_saturations, c.bias_errors + c.bias_refusals, c.overruns, c.late_turns,
                 l.requests, l.crc_errors, l.framing_errors, l.oversize, l.unknown, self.rate, s.telemetry.dropped
             );
             let fault_style = if s.faults.is_clear() && c.holds == 0 {

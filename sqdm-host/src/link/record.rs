@@ -50,6 +50,10 @@ pub struct Recording {
     pub passes: usize,
     /// Reconnections after a link failure.
     pub reconnects: u32,
+    /// Pass turns the board finished late during the recording
+    /// (`Counters::late_turns`: its feedforward's turn budget did not fit
+    /// the scanner's pass, so a pass's first sample did the rest at once).
+    pub late_turns: u32,
     /// The dip recorded (`neg`/`pos`), from the board's parameters.
     pub dip: String,
     /// The board's parameters during the recording.
@@ -86,24 +90,35 @@ fn invalid(e: impl std::fmt::Display) -> LinkError {
 /// passes' mean y: the first step between two passes larger than three
 /// times every step before it (the y reading's noise) and than `floor`
 /// (a fiftieth of a pixel), so neither a y pitch smaller than the x pixel
-/// nor a noisy reading is taken for a change that is not one.
+/// nor a noisy reading is taken for a change that is not one; and one the
+/// next pass stays at (within half the jump), since a line's passes share
+/// its y. The last pass of a line can carry a sample or two of the next
+/// line's y (the pass detector ends a pass once x has turned by its
+/// hysteresis), which moves its mean by a pitch over its samples: at 40
+/// samples per pass more than the floor, and the next pass then jumps on.
 fn first_pass_off_the_first_line(lines: &BTreeMap<u32, Line>, floor: f32) -> Option<u32> {
     let first = lines.get(&0)?;
     if !first.y.is_finite() {
         return None;
     }
-    let mut previous = first.y;
+    let ys: Vec<f32> = lines
+        .iter()
+        .enumerate()
+        .map_while(|(i, (&p, line))| {
+            (u32::try_from(i).ok() == Some(p) && line.y.is_finite()).then_some(line.y)
+        })
+        .collect();
     let mut noise = 0.0f32;
-    for (i, (&p, line)) in lines.iter().enumerate().skip(1) {
-        if u32::try_from(i).ok() != Some(p) || !line.y.is_finite() {
-            return None;
-        }
-        let step = (line.y - previous).abs();
+    for (p, pair) in ys.windows(2).enumerate() {
+        let step = (pair[1] - pair[0]).abs();
         if step > floor.max(3.0 * noise) {
-            return Some(p);
+            // Confirmed by the pass after it, once fetched.
+            let next = *ys.get(p + 2)?;
+            if (next - pair[1]).abs() < 0.5 * step {
+                return u32::try_from(p + 1).ok();
+            }
         }
         noise = noise.max(step);
-        previous = line.y;
     }
     None
 }
@@ -220,6 +235,10 @@ pub fn record_supervised(
     let mut next = 0u32;
     let mut telemetry = Vec::new();
     let mut dropped = 0;
+    // The board's late-turn count when the recording began, and how many
+    // came since (said once, as they begin).
+    let mut late_from: Option<u32> = None;
+    let mut late_turns = 0u32;
     while (lines.len() as u32) < wanted {
         if next >= wanted {
             // Every wanted pass is behind the board's oldest: the missing
@@ -239,6 +258,19 @@ pub fn record_supervised(
         }
         let step = (|| -> Result<(), LinkError> {
             let status = client.status()?;
+            let late = status.counters.late_turns;
+            let since = late.saturating_sub(*late_from.get_or_insert(late));
+            if since > late_turns && late_turns == 0 {
+                crate::cli::note(&format!(
+                    "warning: the board's feedforward turn did not fit the scanner's pass \
+                     (feedforward.turn_bins_per_sample = {}: the turn takes {} samples): the \
+                     next pass's first sample did the rest at once; give more bins per sample, \
+                     or 0 (at once)",
+                    layout.turn_bins_per_sample,
+                    layout.turn_samples()
+                ));
+            }
+            late_turns = late_turns.max(since);
             supervise(client, &status)?;
             next = next.max(status.lines.oldest);
             while next < status.lines.completed && next < wanted {
@@ -334,6 +366,7 @@ pub fn record_supervised(
             telemetry_dropped: dropped,
             passes: own.len(),
             reconnects,
+            late_turns,
             dip: controller.dip.name().to_string(),
             params,
             affected_lines,
@@ -478,6 +511,17 @@ mod tests {
             .map(|k| 1.5 + 0.01 * ((k % 3) as f32 - 1.0))
             .collect();
         assert_eq!(first_pass_off_the_first_line(&passes(&long), f), None);
+        // A short pass (40 samples, pitch 15 Å): the last pass of each
+        // line carries a sample of the next line's y, 0.375 Å on its
+        // mean, more than the floor of 0.3 Å; the change is at pass 2,
+        // where the line's passes both moved (the old rule said pass 1).
+        let short = passes(&[0.0, 0.375, 15.0, 15.375, 30.0]);
+        assert_eq!(first_pass_off_the_first_line(&short, 0.3), Some(2));
+        // A jump the next pass has not confirmed yet: not decided.
+        assert_eq!(
+            first_pass_off_the_first_line(&passes(&[0.0, 0.375, 15.0]), 0.3),
+            None
+        );
         // Pass 0 missing or without y: not decided.
         let mut gap = passes(&[1.5, 1.5, 4.5]);
         gap.remove(&0);
