@@ -107,8 +107,8 @@ pub const SEARCH_ATTEMPTS: u8 = 13;
 /// unchanged: there the sampling itself limits the bandwidth.
 pub const ROLLOFF_PER_BANDWIDTH: f32 = 20.0;
 
-/// Corner of [`TrackerStep::on_point`]'s correction low-pass in units of
-/// the loop bandwidth λ. Any unity-gain low-pass of the correction `e/S`
+/// The default corner of [`TrackerStep::on_point`]'s correction low-pass
+/// in units of the loop bandwidth λ ([`TrackerParams::on_point_corner`]). Any unity-gain low-pass of the correction `e/S`
 /// added to `PLL(Vb)` cancels a first-order loop's velocity lag
 /// (`PLL(Vb) + LP(V − PLL(Vb))` misses the dip only by `s²/((s + λ)(s +
 /// ω_c))`: acceleration), so the corner trades what is left of the lag
@@ -170,6 +170,23 @@ pub struct TrackerParams {
     /// runs at `bandwidth` always.
     #[cfg_attr(feature = "serde", serde(default))]
     pub adaptive: Option<AdaptiveBandwidth>,
+    /// Corner of the on-point correction's low-pass
+    /// ([`TrackerStep::on_point`], what a predicting feedforward learns),
+    /// in units of `bandwidth`, 0.25 … 8 (default
+    /// [`ON_POINT_PER_BANDWIDTH`], 1; a parameter file may leave it out).
+    /// Higher follows a feedforward that is off at a sharp edge more
+    /// closely and lets more Δf noise into what the predictor learns
+    /// (README "A feedforward that predicts": 1.75 holds the step at 10
+    /// min per map after a lead-in line on every seed, and costs scans of
+    /// 60 px 1.1–1.3 dB). Added in protocol version 9.
+    #[cfg_attr(feature = "serde", serde(default = "default_on_point_corner"))]
+    pub on_point_corner: f32,
+}
+
+/// A parameter file without `on_point_corner`: the default.
+#[cfg(feature = "serde")]
+fn default_on_point_corner() -> f32 {
+    ON_POINT_PER_BANDWIDTH
 }
 
 /// A loop bandwidth that follows what the scan needs, between
@@ -248,6 +265,7 @@ impl TrackerParams {
             recover_after_s: 0.3,
             hold_when_lost: false,
             adaptive: None,
+            on_point_corner: ON_POINT_PER_BANDWIDTH,
         }
     }
 
@@ -281,7 +299,7 @@ pub struct Tracker<T> {
     pll: FirstOrder<T>,
     /// The error's low-pass at ω_r = [`rolloff_omega`] (run twice).
     rolloff: FirstOrder<T>,
-    /// The on-point correction's low-pass ([`ON_POINT_PER_BANDWIDTH`]·λ).
+    /// The on-point correction's low-pass ([`TrackerParams::on_point_corner`]·λ).
     on_point_lp: FirstOrder<T>,
     /// `1/b` of the PLL model: its inverse, `x[n−1] = u[n−1] + (u[n] −
     /// u[n−1])/b`.
@@ -466,7 +484,7 @@ pub struct TrackerStep<T> {
     /// predicting feedforward learns from
     /// ([`crate::FeedforwardSource::Predicted`]). The PLL is inverted on
     /// `e/S` (its first-order model, then a low-pass at
-    /// [`ON_POINT_PER_BANDWIDTH`]·λ against the noise the inversion
+    /// [`TrackerParams::on_point_corner`]·λ against the noise the inversion
     /// amplifies), so it refers to two samples back (the PLL's sample of
     /// delay and the inversion's). `None` where it cannot be trusted
     /// (off the dip, or more than [`ON_POINT_RANGE_WIDTHS`] from the
@@ -506,6 +524,7 @@ impl<T: Real> Tracker<T> {
             0.0,
             100.0,
         )?;
+        ParamError::check("tracker.on_point_corner", params.on_point_corner, 0.25, 8.0)?;
         let pll = FirstOrder::<T>::new("tracker.pll_omega", params.pll_omega, ts)?;
         // Backward Euler: its delay is the continuous pole's at every Ts.
         let rolloff =
@@ -516,8 +535,8 @@ impl<T: Real> Tracker<T> {
             1.0 / pll.input_gain().to_f32(),
         )?;
         let on_point_lp = FirstOrder::backward_euler(
-            "tracker.bandwidth",
-            ON_POINT_PER_BANDWIDTH * params.bandwidth,
+            "tracker.on_point_corner",
+            params.on_point_corner * params.bandwidth,
             ts,
         )?;
         let recover_after = if params.recover_after_s > 0.0 {
@@ -1133,23 +1152,36 @@ mod tests {
         assert!(adaptive[199].abs() < 1e-5, "{}", adaptive[199]);
     }
 
+    /// Builds the default tracker changed by `change`: the field a
+    /// refusal names.
+    fn refused_field(change: impl Fn(&mut TrackerParams)) -> Result<(), &'static str> {
+        let mut p = TrackerParams::adaptive(Dip::Negative, 5e-3);
+        change(&mut p);
+        Tracker::<f32>::new(
+            &p,
+            &Spectrum::paper(),
+            Dip::Negative,
+            SpectrumParams::paper_positions(),
+            5e-3,
+        )
+        .map(|_| ())
+        .map_err(|e| e.field)
+    }
+
+    #[test]
+    fn an_on_point_corner_out_of_range_is_named() {
+        let build = |corner: f32| refused_field(|p| p.on_point_corner = corner);
+        for ok in [0.25, ON_POINT_PER_BANDWIDTH, 1.75, 8.0] {
+            assert_eq!(build(ok), Ok(()), "{ok}");
+        }
+        for bad in [0.0, 0.2, 8.5, -1.0, f32::NAN, f32::INFINITY] {
+            assert_eq!(build(bad), Err("tracker.on_point_corner"), "{bad}");
+        }
+    }
+
     #[test]
     fn adaptive_parameters_out_of_range_are_named() {
-        let build = |a: AdaptiveBandwidth| {
-            let p = TrackerParams {
-                adaptive: Some(a),
-                ..TrackerParams::adaptive(Dip::Negative, 5e-3)
-            };
-            Tracker::<f32>::new(
-                &p,
-                &Spectrum::paper(),
-                Dip::Negative,
-                SpectrumParams::paper_positions(),
-                5e-3,
-            )
-            .map(|_| ())
-            .map_err(|e| e.field)
-        };
+        let build = |a: AdaptiveBandwidth| refused_field(|p| p.adaptive = Some(a));
         let d = AdaptiveBandwidth::DEFAULT;
         assert_eq!(build(d), Ok(()));
         for (a, field) in [

@@ -203,21 +203,11 @@ fn the_adaptive_bandwidth_in_a_params_file_is_checked_before_any_work() {
     // of the wrong type: one line each, naming the field or its position,
     // and no output folder; `null` switches it off (a fixed bandwidth).
     let d = dir("adaptive-params");
-    std::fs::create_dir_all(&d).unwrap();
-    let base = d.join("base.json");
-    succeeds(&sqdm(&["tune", "--synthetic", "--write-params", s(&base)]));
-    let mut set: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&base).unwrap()).unwrap();
+    let mut tracker_file = tracker_files(&d);
     let mut write = |name: &str, adaptive: serde_json::Value| {
-        set["neg"]["tracker"] = serde_json::json!({
-            "offset_widths": 0.7, "bandwidth": 32.0, "pll_omega": 10.0,
-            "remove_background": true, "off_dip_fraction": 0.1,
-            "recover_after_s": 0.3, "adaptive": adaptive
-        });
-        let path = d.join(format!("{name}.json"));
-        // One member per line, so a position names its line.
-        std::fs::write(&path, serde_json::to_string_pretty(&set).unwrap()).unwrap();
-        path
+        let mut tracker = tracker_section();
+        tracker["adaptive"] = adaptive;
+        tracker_file(name, tracker)
     };
     let good = serde_json::json!({
         "bandwidth_min": 8.0, "lag_widths": 0.08, "lookahead_s": 0.2, "full_at_widths": 0.1
@@ -230,23 +220,7 @@ fn the_adaptive_bandwidth_in_a_params_file_is_checked_before_any_work() {
     let mut missing = good.clone();
     missing.as_object_mut().unwrap().remove("lag_widths");
     let out = d.join("run");
-    let run = |file: &Path| {
-        sqdm(&[
-            "simulate",
-            "--controller",
-            "tracker",
-            "--dip",
-            "neg",
-            "--pixels",
-            "20",
-            "--scan-time",
-            "10min",
-            "--params",
-            s(file),
-            "--out",
-            s(&out),
-        ])
-    };
+    let run = |file: &Path| simulate_neg_tracker(file, &out, "20");
     let cases: [(&str, serde_json::Value, Vec<String>); 6] = [
         (
             "above-max",
@@ -327,21 +301,7 @@ fn the_turn_budget_in_a_params_file_and_on_pil_is_checked_before_any_work() {
     let simulate = |name: &str, p: &serde_json::Value, pixels: &str| {
         let path = d.join(format!("{name}.json"));
         std::fs::write(&path, serde_json::to_string_pretty(p).unwrap()).unwrap();
-        let o = sqdm(&[
-            "simulate",
-            "--controller",
-            "tracker",
-            "--dip",
-            "neg",
-            "--pixels",
-            pixels,
-            "--scan-time",
-            "10min",
-            "--params",
-            s(&path),
-            "--out",
-            s(&out),
-        ]);
+        let o = simulate_neg_tracker(&path, &out, pixels);
         (o, path)
     };
     let run = |name: &str, value: serde_json::Value| {
@@ -997,4 +957,110 @@ fn malformed_inputs_name_their_position_once() {
         &[&format!("{}: No such file", s(&missing))],
     );
     assert!(!out.exists());
+}
+
+#[test]
+fn the_on_point_corner_in_a_params_file_is_checked_before_any_work() {
+    // `tracker.on_point_corner`: out of range, of the wrong type: one
+    // line naming it (and its range), no output folder; left out, the
+    // default 1; given, what the run reports.
+    let d = dir("on-point-corner");
+    let mut tracker_file = tracker_files(&d);
+    let mut write = |name: &str, corner: Option<serde_json::Value>| {
+        let mut tracker = tracker_section();
+        if let Some(c) = corner {
+            tracker["on_point_corner"] = c;
+        }
+        tracker_file(name, tracker)
+    };
+    let out = d.join("run");
+    let run = |file: &Path| simulate_neg_tracker(file, &out, "20");
+    for (name, value, needles) in [
+        (
+            "zero",
+            serde_json::json!(0.0),
+            &["tracker.on_point_corner = 0", "[0.25, 8]"][..],
+        ),
+        (
+            "huge",
+            serde_json::json!(1e9),
+            &["tracker.on_point_corner", "[0.25, 8]"][..],
+        ),
+        (
+            "wrong-type",
+            serde_json::json!("fast"),
+            &["invalid type: string \"fast\""][..],
+        ),
+    ] {
+        fails_with(&run(&write(name, Some(value))), 1, needles);
+        assert!(
+            !out.exists(),
+            "{name}: a refused run made {}",
+            out.display()
+        );
+    }
+    let corner = |file: &Path| {
+        succeeds(&run(file));
+        let r = report(&out);
+        let _ = std::fs::remove_dir_all(&out);
+        r["runs"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|x| x["dip"] == "neg")
+            .unwrap()["feedback"]["tracker"]["on_point_corner"]
+            .as_f64()
+            .unwrap()
+    };
+    assert_eq!(corner(&write("absent", None)), 1.0);
+    assert_eq!(corner(&write("given", Some(serde_json::json!(1.75)))), 1.75);
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+/// The tracker section the parameter-file tests start from: sqdm-core's
+/// defaults at a fixed bandwidth of 32 s⁻¹.
+fn tracker_section() -> serde_json::Value {
+    serde_json::json!({
+        "offset_widths": 0.7, "bandwidth": 32.0, "pll_omega": 10.0,
+        "remove_background": true, "off_dip_fraction": 0.1,
+        "recover_after_s": 0.3
+    })
+}
+
+/// Parameter files in `d`: `sqdm tune --synthetic --write-params`'s, with
+/// the negative dip's `tracker` section replaced by the one given, one
+/// member per line (so a position names its line).
+fn tracker_files(d: &Path) -> impl FnMut(&str, serde_json::Value) -> PathBuf {
+    std::fs::create_dir_all(d).unwrap();
+    let base = d.join("base.json");
+    succeeds(&sqdm(&["tune", "--synthetic", "--write-params", s(&base)]));
+    let mut set: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&base).unwrap()).unwrap();
+    let d = d.to_path_buf();
+    move |name, tracker| {
+        set["neg"]["tracker"] = tracker;
+        let path = d.join(format!("{name}.json"));
+        std::fs::write(&path, serde_json::to_string_pretty(&set).unwrap()).unwrap();
+        path
+    }
+}
+
+/// `sqdm simulate` of the negative dip's tracker, `pixels` px at 10 min
+/// per map, with the parameter file `file`, into `out`.
+fn simulate_neg_tracker(file: &Path, out: &Path, pixels: &str) -> Output {
+    sqdm(&[
+        "simulate",
+        "--controller",
+        "tracker",
+        "--dip",
+        "neg",
+        "--pixels",
+        pixels,
+        "--scan-time",
+        "10min",
+        "--params",
+        s(file),
+        "--out",
+        s(out),
+    ])
 }

@@ -171,3 +171,38 @@ fn the_predictor_beats_the_previous_pass_on_the_island_at_15_min() {
         previous.psnr_db
     );
 }
+
+#[test]
+fn a_higher_on_point_corner_holds_the_step_at_10_min_after_a_lead_in() {
+    // The step at 10 min per map, 200 px, one lead-in line: with the
+    // on-point correction's corner at 1·λ the predictor learns its own
+    // error at the moving edge and the negative dip is re-acquired (the
+    // headline's "lead-in, predicted" column: 198 px); at 1.75·λ nothing
+    // is (measured 51.46 dB; README "A feedforward that predicts").
+    let mut cfg = common::tracker_scan(BuiltIn::Step, 200, 600.0);
+    cfg.lead_in_lines = 1;
+    let run = |corner: f32| {
+        let mut c = cfg.clone();
+        for dip in [sqdm_core::Dip::Negative, sqdm_core::Dip::Positive] {
+            c.params
+                .dip_mut(dip)
+                .set(sqdm_core::FeedbackParams::Tracker(
+                    sqdm_core::TrackerParams {
+                        on_point_corner: corner,
+                        ..sqdm_core::TrackerParams::adaptive(dip, c.ts as f32)
+                    },
+                ));
+        }
+        let o = simulate(&c, &|_| {}).unwrap();
+        (o.recovered_pixels(), o.potentials[0].record.clone())
+    };
+    let (recovered_default, default) = run(sqdm_core::tracker::ON_POINT_PER_BANDWIDTH);
+    let (recovered, higher) = run(1.75);
+    eprintln!(
+        "corner 1·λ: {recovered_default} px recovered, {:.2} dB; 1.75·λ: {recovered} px, {:.2} dB",
+        default.psnr_db, higher.psnr_db
+    );
+    assert!(recovered_default > 0, "the default recovered nothing");
+    assert!(!higher.lost && recovered == 0, "{recovered} px recovered");
+    assert!(higher.psnr_db > default.psnr_db + 2.0);
+}

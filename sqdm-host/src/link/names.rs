@@ -233,6 +233,16 @@ mod tests {
     }
 
     #[test]
+    fn the_on_point_corner_is_set_by_name() {
+        let p = set(&board(), "tracker.on_point_corner", "1.75").unwrap();
+        match p.controller.feedback {
+            FeedbackParams::Tracker(t) => assert_eq!(t.on_point_corner, 1.75),
+            other => panic!("{other:?}"),
+        }
+        assert!(names(&p).iter().any(|n| n == "tracker.on_point_corner"));
+    }
+
+    #[test]
     fn the_adaptive_bandwidth_is_set_by_member_switched_off_and_on() {
         let tracker = |p: &BoardParams| match p.controller.feedback {
             FeedbackParams::Tracker(t) => t,
