@@ -870,7 +870,8 @@ pub fn scan_orders(
 /// One row of the feedforward comparison: the tracker's Φ* with the
 /// previous pass, with the multi-line predictor and with the mean of both
 /// last passes as its feedforward, then after a lead-in line ([`LEAD_IN_LINES`] at the default lead-in
-/// speed) with the same-direction pass and with the predictor.
+/// speed) with the same-direction pass and with the predictor, the last
+/// also with the tracker's on-point corner at [`LEAD_IN_CORNER`].
 #[derive(Clone, Debug, Serialize)]
 pub struct SourceRow {
     /// Sample name.
@@ -888,10 +889,18 @@ pub struct SourceRow {
     pub lead_in_same_direction: (RunRecord, usize),
     /// Φ* with `FeedforwardSource::Predicted` after a lead-in.
     pub lead_in_predicted: (RunRecord, usize),
+    /// The same with `TrackerParams::on_point_corner` at
+    /// [`LEAD_IN_CORNER`] in both dips.
+    pub lead_in_predicted_corner: (RunRecord, usize),
 }
 
 /// Lead-in lines of the headline's lead-in columns.
 pub const LEAD_IN_LINES: u16 = 1;
+
+/// The on-point corner of the last lead-in column (`tracker.on_point_corner`,
+/// in units of λ): where the step at 10 min per map recovers nothing (README
+/// "A feedforward that predicts").
+pub const LEAD_IN_CORNER: f32 = 1.75;
 
 /// Every built-in sample at 2 h, 30, 15 and 10 min per map, the tracker
 /// with each feedforward source of [`SourceRow`].
@@ -914,10 +923,30 @@ pub fn feedforward_sources(
         .par_iter()
         .map(|&(sample, t)| {
             let built = sample.build(base.pixels(), base.size_angstrom(), &base.reference)?;
-            let run = |source, lead_in_lines| -> Result<(RunRecord, usize), SimError> {
+            let run = |source,
+                       lead_in_lines,
+                       corner: Option<f32>|
+             -> Result<(RunRecord, usize), SimError> {
                 let mut cfg = tracker_scan(base, &built, t);
                 cfg.params.feedforward_source = Some(source);
                 cfg.lead_in_lines = lead_in_lines;
+                if let Some(corner) = corner {
+                    for dip in [sqdm_core::Dip::Negative, sqdm_core::Dip::Positive] {
+                        let laws = cfg.params.dip_mut(dip);
+                        let ts = cfg.ts as f32;
+                        if let sqdm_core::FeedbackParams::Tracker(t) = laws
+                            .resolve("tracker", dip, ts)
+                            .map_err(|e| SimError::Invalid(e.to_string()))?
+                        {
+                            laws.set(sqdm_core::FeedbackParams::Tracker(
+                                sqdm_core::TrackerParams {
+                                    on_point_corner: corner,
+                                    ..t
+                                },
+                            ));
+                        }
+                    }
+                }
                 let o = simulate(&cfg, progress)?;
                 let phi = o
                     .potentials
@@ -930,11 +959,16 @@ pub fn feedforward_sources(
             Ok(SourceRow {
                 sample: built.name.clone(),
                 scan_time_s: t,
-                previous_pass: run(FeedforwardSource::PreviousPass, 0)?,
-                predicted: run(FeedforwardSource::Predicted, 0)?,
-                both_passes: run(FeedforwardSource::BothPasses, 0)?,
-                lead_in_same_direction: run(FeedforwardSource::SameDirection, LEAD_IN_LINES)?,
-                lead_in_predicted: run(FeedforwardSource::Predicted, LEAD_IN_LINES)?,
+                previous_pass: run(FeedforwardSource::PreviousPass, 0, None)?,
+                predicted: run(FeedforwardSource::Predicted, 0, None)?,
+                both_passes: run(FeedforwardSource::BothPasses, 0, None)?,
+                lead_in_same_direction: run(FeedforwardSource::SameDirection, LEAD_IN_LINES, None)?,
+                lead_in_predicted: run(FeedforwardSource::Predicted, LEAD_IN_LINES, None)?,
+                lead_in_predicted_corner: run(
+                    FeedforwardSource::Predicted,
+                    LEAD_IN_LINES,
+                    Some(LEAD_IN_CORNER),
+                )?,
             })
         })
         .collect()
@@ -942,9 +976,9 @@ pub fn feedforward_sources(
 
 /// The feedforward table as the headline prints it.
 pub fn feedforward_source_text(rows: &[SourceRow]) -> String {
-    let mut text = String::from(
+    let mut text = format!(
         "\nΦ* PSNR [dB], tracker  sample    T_scan   previous pass (recovered px)  predicted (recovered px)  \
-         both passes (recovered px)  lead-in, same direction   lead-in, predicted\n",
+         both passes (recovered px)  lead-in, same direction   lead-in, predicted        lead-in, predicted, corner {LEAD_IN_CORNER}\n",
     );
     let cell = |(r, px): &(RunRecord, usize)| {
         format!(
@@ -955,14 +989,15 @@ pub fn feedforward_source_text(rows: &[SourceRow]) -> String {
     };
     for r in rows {
         text.push_str(&format!(
-            "                        {:<9} {:>6} min {:<29} {:<25} {:<27} {:<25} {}\n",
+            "                        {:<9} {:>6} min {:<29} {:<25} {:<27} {:<25} {:<25} {}\n",
             r.sample,
             r.scan_time_s / 60.0,
             cell(&r.previous_pass),
             cell(&r.predicted),
             cell(&r.both_passes),
             cell(&r.lead_in_same_direction),
-            cell(&r.lead_in_predicted)
+            cell(&r.lead_in_predicted),
+            cell(&r.lead_in_predicted_corner)
         ));
     }
     text
