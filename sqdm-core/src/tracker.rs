@@ -108,8 +108,9 @@ pub const SEARCH_ATTEMPTS: u8 = 13;
 pub const ROLLOFF_PER_BANDWIDTH: f32 = 20.0;
 
 /// The default corner of [`TrackerStep::on_point`]'s correction low-pass
-/// in units of the loop bandwidth λ ([`TrackerParams::on_point_corner`]). Any unity-gain low-pass of the correction `e/S`
-/// added to `PLL(Vb)` cancels a first-order loop's velocity lag
+/// in units of the loop bandwidth λ ([`TrackerParams::on_point_corner`]).
+/// Any unity-gain low-pass of the correction `e/S` added to `PLL(Vb)`
+/// cancels a first-order loop's velocity lag
 /// (`PLL(Vb) + LP(V − PLL(Vb))` misses the dip only by `s²/((s + λ)(s +
 /// ω_c))`: acceleration), so the corner trades what is left of the lag
 /// against the Δf noise the correction carries.

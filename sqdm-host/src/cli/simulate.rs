@@ -569,19 +569,20 @@ pub fn simulate_config(a: &SimulateArgs) -> Result<SimConfig, SimError> {
             p
         }
     };
-    // The warning names where the source came from: the flag, or the
-    // file's key (a user who set it in a file never typed the flag).
-    let source_origin = if let Some(SourceArg(f)) = a.feedforward_source {
+    if let Some(SourceArg(f)) = a.feedforward_source {
         cfg.params.feedforward_source = Some(f);
-        "--feedforward-source predicted".to_string()
-    } else {
-        format!("{}: \"feedforward_source\": \"predicted\"", a.params)
-    };
+    }
     // Only a source the user gave can be the wrong one for a law: each
     // law's own is right for it.
     if let (true, Some(given)) = (cfg.feedforward, cfg.params.feedforward_source) {
         if let Some(w) = crate::laws::predictor_warning(given, cfg.laws.iter().copied()) {
-            super::note(&format!("warning: {source_origin}: {w}"));
+            // Named where it came from: the flag, or the file's key (a
+            // user who set it in a file never typed the flag).
+            let origin = match a.feedforward_source {
+                Some(_) => "--feedforward-source predicted".to_string(),
+                None => format!("{}: \"feedforward_source\": \"predicted\"", a.params),
+            };
+            super::note(&format!("warning: {origin}: {w}"));
         }
     }
     let source = match a.params.as_str() {
